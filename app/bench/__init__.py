@@ -1,0 +1,1 @@
+"""Microbenchmarks: one module per target with add_arguments(parser) and run(args) -> dict."""

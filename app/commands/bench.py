@@ -1,0 +1,44 @@
+"""`bench TARGET`: a microbenchmark, printed and written as JSON (medians over repeats)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+from pathlib import Path
+
+from app.core.errors import AppError
+from app.core.io import atomic_write_json, to_jsonable
+
+HELP = "microbenchmarks (synth, features, scoring, hypotheses, scan), JSON out"
+TARGETS = ("synth", "features", "scoring", "hypotheses", "scan")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
+    for name in TARGETS:
+        p = sub.add_parser(name, help=f"benchmark {name}")
+        p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+        p.add_argument("--repeats", type=int, default=5, help="repeats; medians are reported")
+        p.add_argument("--seed", type=int, default=0)
+        try:
+            mod = importlib.import_module(f"app.bench.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"app.bench.{name}":
+                raise
+            continue
+        mod.add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        mod = importlib.import_module(f"app.bench.{args.target}")
+    except ModuleNotFoundError as e:
+        if e.name != f"app.bench.{args.target}":
+            raise
+        raise AppError(f"the '{args.target}' benchmark is not built yet in this version") from None
+    result = to_jsonable(mod.run(args))
+    print(json.dumps(result, indent=2))
+    if args.json:
+        atomic_write_json(args.json, result)
+    return 0

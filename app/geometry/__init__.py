@@ -1,0 +1,1 @@
+"""Rigid transforms, depth back-projection and normals, mesh ray casting."""

@@ -1,0 +1,74 @@
+"""Depth images to points and normals, vectorised over pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H, W) metres -> (H, W, 3) camera-frame points (zeros where depth is 0)."""
+    h, w = depth.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u = np.arange(w, dtype=np.float32)[None, :]
+    v = np.arange(h, dtype=np.float32)[:, None]
+    z = depth.astype(np.float32)
+    return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None):
+    """Valid pixels as points. Returns (points (N,3) float32, pixels (N,2) int [u, v])."""
+    valid = depth > 0
+    if mask is not None:
+        valid &= mask
+    if stride > 1:
+        sub = np.zeros_like(valid)
+        sub[::stride, ::stride] = True
+        valid &= sub
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float32)
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1).astype(np.float32), np.stack([u, v], axis=1)
+
+
+def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_jump: float = 0.03) -> np.ndarray:
+    """Per-pixel normals from central differences of back-projected points, oriented to the camera.
+
+    Cross product of the horizontal and vertical tangents (`step` pixels apart): the
+    integral-image plane fit of the reference at a fraction of the cost. Pixels whose
+    neighbours are missing or jump by more than `max_rel_jump` x depth (occlusion edges) get
+    a zero normal, which the features treat as undefined.
+    """
+    P = backproject(depth, K)
+    h, w = depth.shape
+    s = step
+    N = np.zeros((h, w, 3), dtype=np.float32)
+    if h <= 2 * s or w <= 2 * s:
+        return N
+    c = P[s:-s, s:-s]
+    dx = P[s:-s, 2 * s :] - P[s:-s, : -2 * s]
+    dy = P[2 * s :, s:-s] - P[: -2 * s, s:-s]
+    n = np.cross(dx, dy)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    z = depth[s:-s, s:-s]
+    zl, zr = depth[s:-s, : -2 * s], depth[s:-s, 2 * s :]
+    zu, zd = depth[: -2 * s, s:-s], depth[2 * s :, s:-s]
+    lim = max_rel_jump * z * 2 * s
+    ok = (
+        (z > 0) & (zl > 0) & (zr > 0) & (zu > 0) & (zd > 0)
+        & (np.abs(zr - zl) < lim) & (np.abs(zd - zu) < lim) & (norm[..., 0] > 0)
+    )
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-12), 0.0)
+    # Orient towards the camera: n . p < 0.
+    flip = np.sum(n * c, axis=-1) > 0
+    n[flip] *= -1
+    N[s:-s, s:-s] = n
+    return N
+
+
+def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(..., 3) camera-frame points -> (..., 2) float pixel coordinates (u, v)."""
+    z = np.where(np.abs(points[..., 2]) < 1e-9, 1e-9, points[..., 2])
+    u = K[0, 0] * points[..., 0] / z + K[0, 2]
+    v = K[1, 1] * points[..., 1] / z + K[1, 2]
+    return np.stack([u, v], axis=-1)

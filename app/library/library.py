@@ -1,0 +1,128 @@
+"""Read an object library folder (one sub-folder per registered object, docs/design.md).
+
+`LibraryObject` loads the `ObjectModel` eagerly (small) and the stage extras (PPF table, SIFT
+features, grasps, the trimesh mesh) only when a stage asks, so scoring never pays for SIFT.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.types import ObjectModel
+from app.library.register import symmetries_from_json
+
+
+def _load_extra(module: str, class_name: str, path: Path, what: str, name: str):
+    import importlib
+
+    if not path.is_file():
+        raise AppError(
+            f"object '{name}' has no {what} ({path.name} is missing); register it again "
+            "(python -m app register ... --force) with a version that builds it"
+        )
+    mod = importlib.import_module(module)
+    cls = getattr(mod, class_name, None)
+    loader = getattr(cls, "load", None) if cls is not None else None
+    if loader is None:
+        loader = getattr(mod, "load", None)
+    if loader is None:
+        raise AppError(f"{module} has no loader for {path.name}")
+    return loader(path)
+
+
+@dataclass
+class LibraryObject:
+    """One registered object: its model now, the stage extras on first use."""
+
+    name: str
+    dir: Path
+    model: ObjectModel
+    manifest: dict
+
+    @functools.cached_property
+    def ppf(self):
+        """The PPF model table (`app.hypotheses.ppf.PPFModel`)."""
+        return _load_extra("app.hypotheses.ppf", "PPFModel", self.dir / "ppf.npz", "PPF table", self.name)
+
+    @functools.cached_property
+    def sift(self):
+        """SIFT features of rendered views (`app.hypotheses.sift.SiftModel`)."""
+        return _load_extra("app.hypotheses.sift", "SiftModel", self.dir / "sift.npz", "SIFT features", self.name)
+
+    @functools.cached_property
+    def grasps(self) -> list:
+        """Grasp annotations (list of `Grasp`, object frame)."""
+        path = self.dir / "grasps.json"
+        if not path.is_file():
+            raise AppError(
+                f"object '{self.name}' has no grasps (grasps.json is missing); register it again "
+                "with --grasps FILE or with a version that annotates grasps"
+            )
+        from grasping.io import load_grasps
+
+        return load_grasps(path)
+
+    @functools.cached_property
+    def mesh(self):
+        """The library's copy of the mesh as a `trimesh.Trimesh` (metres, object frame)."""
+        from app.library.mesh import load_mesh
+
+        return load_mesh(self.dir / self.manifest["mesh_file"], units="m")
+
+    @property
+    def mesh_path(self) -> Path:
+        return self.dir / self.manifest["mesh_file"]
+
+
+class ObjectLibrary:
+    """A folder of registered objects."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        if self.root.exists() and not self.root.is_dir():
+            raise AppError(f"object library {self.root} is not a folder")
+
+    def names(self) -> list[str]:
+        """Sorted names of complete objects (a folder with a manifest; partial writes are hidden)."""
+        if not self.root.is_dir():
+            return []
+        return sorted(
+            p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
+        )
+
+    def __contains__(self, name: str) -> bool:
+        return (self.root / name / "manifest.json").is_file()
+
+    def load(self, name: str) -> LibraryObject:
+        d = self.root / name
+        mf = d / "manifest.json"
+        if not mf.is_file():
+            have = self.names()
+            listing = ", ".join(have) if have else "none"
+            raise AppError(
+                f"object '{name}' is not in the library {self.root} (objects: {listing}); "
+                "register it with python -m app register MESH --name NAME --library DIR"
+            )
+        try:
+            manifest = json.loads(mf.read_text())
+            with np.load(d / "points.npz") as z:
+                points, normals, colors = z["points"], z["normals"], z["colors"]
+        except (OSError, ValueError, KeyError) as e:
+            raise AppError(f"object '{name}' in {self.root} is damaged ({e}); register it again with --force") from None
+        model = ObjectModel(
+            name=manifest["name"],
+            points=points.astype(np.float32),
+            normals=normals.astype(np.float32),
+            colors=colors.astype(np.float32),
+            diameter=float(manifest["diameter"]),
+            symmetries=symmetries_from_json(manifest.get("symmetries", {})),
+            mesh_path=str(d / manifest["mesh_file"]),
+            has_color=bool(manifest.get("has_color", True)),
+        )
+        return LibraryObject(name=name, dir=d, model=model, manifest=manifest)

@@ -1,0 +1,271 @@
+"""Register a mesh as a library object: the whole cost of a new object (no training).
+
+Steps (each timed): load the mesh -> model points (dense samples, 7 mm voxel, cap 2000) ->
+diameter -> copy of the mesh -> PPF table -> SIFT features of rendered views -> grasps. The
+object folder is written through `atomic_dir`, so an interrupted registration leaves nothing
+that looks complete. The PPF, SIFT and grasp builders belong to other stages and are imported
+lazily: while one is missing its step is skipped with a note in the report and the manifest.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import logging
+import re
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.io import atomic_dir, atomic_write_json
+from app.core.types import ObjectModel, Symmetries
+from app.library.mesh import MAX_POINTS, VOXEL_LEAF_M, load_mesh, mesh_diameter, sample_model_points
+
+log = logging.getLogger(__name__)
+
+MANIFEST_VERSION = 1
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+
+
+@dataclass
+class RegisterReport:
+    """What registration did, for the CLI and the manifest."""
+
+    name: str
+    dir: Path
+    n_points: int
+    diameter: float
+    has_color: bool
+    timings_s: dict[str, float] = field(default_factory=dict)
+    """Step name -> seconds; 'total' is the wall time of the whole registration."""
+    skipped: dict[str, str] = field(default_factory=dict)
+    """Step name -> why it was skipped (a stage not built yet)."""
+    warnings: list[str] = field(default_factory=list)
+
+
+def symmetries_from_bop(info: dict) -> Symmetries:
+    """`Symmetries` (metres) from one BOP models_info entry (millimetres).
+
+    Accepts `symmetries_discrete` (list of 16 row-major numbers, translation in mm) and
+    `symmetries_continuous` (list of {axis, offset (mm)}); other keys are ignored.
+    """
+    if not isinstance(info, dict):
+        raise AppError("symmetries must be a JSON object like a BOP models_info entry")
+    if info and all(str(k).isdigit() for k in info):
+        raise AppError(
+            "the symmetries JSON looks like a whole models_info.json; give one object's entry "
+            '(e.g. {"symmetries_continuous": [{"axis": [0,0,1], "offset": [0,0,0]}]})'
+        )
+    from app.bop.io import symmetries_from_bop as _from_bop
+
+    try:
+        sym = _from_bop(info)
+    except (ValueError, TypeError, KeyError) as e:
+        raise AppError(
+            f"cannot read the symmetries ({e}); symmetries_discrete must be lists of 16 numbers "
+            "and symmetries_continuous a list of {axis: [3], offset: [3]} (BOP models_info, mm)"
+        ) from None
+    if len(sym.continuous_axes):
+        nrm = np.linalg.norm(sym.continuous_axes, axis=1, keepdims=True)
+        if np.any(nrm < 1e-9):
+            raise AppError("a continuous symmetry axis is zero; give a non-zero axis")
+        sym = Symmetries(sym.discrete, sym.continuous_axes / nrm, sym.continuous_offsets)
+    return sym
+
+
+def symmetries_to_json(sym: Symmetries) -> dict:
+    """Manifest form (metres): the inverse of `symmetries_from_json`."""
+    return {
+        "discrete": np.asarray(sym.discrete).tolist(),
+        "continuous_axes": np.asarray(sym.continuous_axes).tolist(),
+        "continuous_offsets": np.asarray(sym.continuous_offsets).tolist(),
+    }
+
+
+def symmetries_from_json(d: dict) -> Symmetries:
+    return Symmetries(
+        discrete=np.asarray(d.get("discrete", []), dtype=np.float64).reshape(-1, 4, 4),
+        continuous_axes=np.asarray(d.get("continuous_axes", []), dtype=np.float64).reshape(-1, 3),
+        continuous_offsets=np.asarray(d.get("continuous_offsets", []), dtype=np.float64).reshape(-1, 3),
+    )
+
+
+def _optional_import(module: str, attr: str):
+    """The stage function `module.attr`, or None while that stage is not built yet."""
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name and (module == e.name or module.startswith(e.name + ".")):
+            return None
+        raise
+    return getattr(mod, attr, None)
+
+
+def _export_mesh(mesh, out_dir: Path, color_source: str) -> str:
+    """Write the (metres, object frame) mesh into the object folder; returns its file name.
+
+    Textured meshes go out as OBJ + MTL + texture image (readable by trimesh, Open3D and
+    PyBullet); vertex- or face-coloured and colourless ones as PLY, which keeps colours per
+    vertex. Exporting (rather than copying bytes) also applies a millimetre conversion.
+    """
+    import trimesh.exchange.obj as tobj
+
+    if color_source in ("texture", "material"):
+        text, files = tobj.export_obj(mesh, include_texture=True, return_texture=True, mtl_name="mesh.mtl")
+        (out_dir / "mesh.obj").write_text(text)
+        for fname, data in files.items():
+            (out_dir / fname).write_bytes(data)
+        return "mesh.obj"
+    mesh.export(str(out_dir / "mesh.ply"))
+    return "mesh.ply"
+
+
+def register_object(
+    mesh_path: str | Path,
+    name: str,
+    library_dir: str | Path,
+    symmetries: Symmetries | dict | None = None,
+    force: bool = False,
+    grasps_file: str | Path | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    units: str = "m",
+) -> RegisterReport:
+    """Register `mesh_path` as object `name` in `library_dir` (layout: docs/design.md).
+
+    `symmetries`: a `Symmetries` or one BOP models_info entry (mm). `grasps_file`: grasps to
+    store instead of annotating them (a grasps JSON, architecture-page format). `units='mm'`
+    converts a millimetre mesh. `force` replaces an object of the same name.
+    """
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise AppError(
+            f"object name {name!r} is not allowed; use letters, digits, '_', '-' or '.' "
+            "(starting with a letter or digit)"
+        )
+    library_dir = Path(library_dir)
+    final = library_dir / name
+    if final.exists() and not force:
+        raise AppError(f"object '{name}' is already in the library {library_dir}; pass --force to replace it")
+    if grasps_file is not None and not Path(grasps_file).is_file():
+        raise AppError(f"grasps file {grasps_file} does not exist")
+    if isinstance(symmetries, dict):
+        symmetries = symmetries_from_bop(symmetries)
+    symmetries = symmetries if symmetries is not None else Symmetries()
+
+    report = RegisterReport(name=name, dir=final, n_points=0, diameter=0.0, has_color=False)
+    steps = ["load", "points", "diameter", "save", "ppf", "sift", "grasps"]
+    bar = tqdm(total=len(steps), desc=f"register {name}", disable=not progress, leave=False)
+    clock = [time.perf_counter()]
+
+    def done(step: str) -> None:
+        now = time.perf_counter()
+        report.timings_s[step] = now - clock[0]
+        clock[0] = now
+        bar.update(1)
+        bar.set_postfix_str(step)
+
+    try:
+        mesh = load_mesh(mesh_path, units=units)
+        done("load")
+        sp = sample_model_points(mesh, seed=seed)
+        if not sp.has_color:
+            msg = (
+                f"mesh {mesh_path} has no texture or vertex colours; the colour channels of this "
+                "object will be zero and texture-based (SIFT) hypotheses unavailable"
+            )
+            log.warning(msg)
+            report.warnings.append(msg)
+        if sp.flipped_normals:
+            report.warnings.append("the mesh's faces were wound inwards; model normals were flipped")
+        done("points")
+        diameter = mesh_diameter(mesh)
+        done("diameter")
+
+        with atomic_dir(final, overwrite=True) as tmp:
+            mesh_file = _export_mesh(mesh, tmp, sp.color_source)
+            model = ObjectModel(
+                name=name,
+                points=sp.points,
+                normals=sp.normals,
+                colors=sp.colors,
+                diameter=diameter,
+                symmetries=symmetries,
+                mesh_path=str(final / mesh_file),
+                has_color=sp.has_color,
+            )
+            np.savez(tmp / "points.npz", points=model.points, normals=model.normals, colors=model.colors)
+            done("save")
+
+            build_ppf = _optional_import("app.hypotheses.ppf", "build_ppf_model")
+            if build_ppf is None:
+                report.skipped["ppf"] = "app.hypotheses.ppf.build_ppf_model is not built yet"
+            else:
+                build_ppf(model).save(tmp / "ppf.npz")
+            done("ppf")
+
+            build_sift = _optional_import("app.hypotheses.sift", "build_sift_model")
+            if build_sift is None:
+                report.skipped["sift"] = "app.hypotheses.sift.build_sift_model is not built yet"
+            elif not sp.has_color:
+                report.skipped["sift"] = "the mesh has no colour, so there is nothing for SIFT to match"
+            else:
+                build_sift(mesh, model).save(tmp / "sift.npz")
+            done("sift")
+
+            save_grasps = _optional_import("grasping.io", "save_grasps")
+            if grasps_file is not None:
+                load_grasps = _optional_import("grasping.io", "load_grasps")
+                if load_grasps is not None:  # validate through the owner's reader
+                    grasps = load_grasps(Path(grasps_file))
+                    save_grasps(tmp / "grasps.json", grasps)
+                else:
+                    json.loads(Path(grasps_file).read_text())
+                    shutil.copyfile(grasps_file, tmp / "grasps.json")
+            else:
+                annotate = _optional_import("grasping.annotate", "annotate_grasps")
+                if annotate is None or save_grasps is None:
+                    report.skipped["grasps"] = "grasping.annotate.annotate_grasps is not built yet"
+                else:
+                    save_grasps(tmp / "grasps.json", annotate(mesh, seed=seed))
+            done("grasps")
+
+            report.n_points = len(model.points)
+            report.diameter = diameter
+            report.has_color = sp.has_color
+            report.timings_s["total"] = time.perf_counter() - t_start
+            for step, why in report.skipped.items():
+                log.info("register %s: skipped %s: %s", name, step, why)
+            atomic_write_json(
+                tmp / "manifest.json",
+                {
+                    "format_version": MANIFEST_VERSION,
+                    "name": name,
+                    "mesh_file": mesh_file,
+                    "source_mesh": str(Path(mesh_path).resolve()),
+                    "units_in": units,
+                    "diameter": diameter,
+                    "symmetries": symmetries_to_json(symmetries),
+                    "has_color": sp.has_color,
+                    "color_source": sp.color_source,
+                    "n_points": len(model.points),
+                    "n_dense_samples": sp.n_dense,
+                    "voxel_leaf": VOXEL_LEAF_M,
+                    "max_points": MAX_POINTS,
+                    "seed": seed,
+                    "extras": {k: (k not in report.skipped) for k in ("ppf", "sift", "grasps")},
+                    "skipped": report.skipped,
+                    "warnings": report.warnings,
+                    "timings_s": report.timings_s,
+                },
+            )
+    finally:
+        bar.close()
+    report.timings_s["total"] = time.perf_counter() - t_start
+    return report

@@ -1,0 +1,398 @@
+"""The ZePHyR scoring network: PointNet++ (single-scale grouping) over point differences.
+
+Input per hypothesis: the (N, C) point differences of `app.scoring.features.point_differences`,
+channels [u_norm, v_norm, H_diff, S_diff, V_diff, D_diff, norm_cos]. The first two channels are
+the positions that sampling and grouping work on (normalised image coordinates, as in the
+paper); the remaining ones are per-point features. Architecture (method.md, 26,657 parameters):
+
+    SA(128 centroids, r=0.2, 32 samples, MLP [16, 32])
+    SA(16 centroids,  r=0.5, 16 samples, MLP [32, 64])
+    SA(group all, MLP [64, 128])
+    FC 64 (dropout 0.4) -> FC 16 (dropout 0.4) -> FC 1
+    BatchNorm + ReLU after every layer but the last.
+
+Two ways to group, same weights:
+
+* exact (`grouping=None`): farthest point sampling and ball query on each hypothesis's own
+  normalised (u, v), as in the paper. Costly on a CPU (FPS and the N x 128 distance matrix per
+  hypothesis dominate), so it is the reference, not the default.
+* fixed per object (`model_grouping(model.points)`): centroids chosen once by FPS in model space
+  and neighbourhoods found once by a ball query in model space; every hypothesis reuses the same
+  indices. The model points under a pose project to (u, v) without changing which ones are
+  close on the surface, so the groups are nearly the ones the image would give, and the same
+  indices for every hypothesis turn the gathers into one `index_select` over the whole batch.
+  The network is trained with this grouping (see docs/notes/scorer.md for the measured cost).
+
+`ZephyrScorer.score` (eval mode) runs a fused inference path: BatchNorm folded into the linear
+layers, the first linear layer of each set abstraction applied per point before the gather
+(linear commutes with the gather; the centroid offset is subtracted per group), the bias and ReLU
+of the second layer moved after the max over neighbours (both are monotone), and chunked,
+preallocated buffers so memory stays flat and no large allocation page-faults per call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from app.core.errors import AppError
+
+N_COORDS = 2
+"""Leading feature channels used as positions (normalised u, v)."""
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "zephyr_scorer.pt"
+
+# Set-abstraction configuration of method.md: (centroids, radius, samples, mlp).
+SA1 = (128, 0.2, 32, (16, 32))
+SA2 = (16, 0.5, 16, (32, 64))
+SA3_MLP = (64, 128)
+FC = (64, 16)
+DROPOUT = 0.4
+
+
+# --------------------------------------------------------------------------- sampling, grouping
+def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, N, D) -> (B, n) indices of farthest point sampling, vectorised over the batch.
+
+    Starts from the point farthest from the set's mean, so the result does not depend on the
+    order of the points (up to exact ties). With n >= N every point is returned once, then the
+    first ones repeat.
+    """
+    B, N, _ = xyz.shape
+    idx = torch.empty(B, n, dtype=torch.long, device=xyz.device)
+    d_mean = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1)
+    far = d_mean.argmax(1)
+    dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
+    ar = torch.arange(B, device=xyz.device)
+    for i in range(min(n, N)):
+        idx[:, i] = far
+        d = ((xyz - xyz[ar, far][:, None, :]) ** 2).sum(-1)
+        dist = torch.minimum(dist, d)
+        far = dist.argmax(1)
+    if n > N:
+        idx[:, N:] = idx[:, : n - N] if n - N <= N else idx[:, :1]
+    return idx
+
+
+def ball_query(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """Up to k nearest points of `xyz` (B, N, D) within `radius` of each of `centers` (B, S, D).
+
+    Returns (B, S, k) indices; slots without a point inside the radius are padded with the
+    nearest point (the centroid itself when it belongs to the set).
+    """
+    k = min(k, xyz.shape[1])
+    d = torch.cdist(centers, xyz)
+    dk, ik = torch.topk(d, k, dim=-1, largest=False, sorted=True)
+    return torch.where(dk > radius, ik[..., :1], ik)
+
+
+def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather rows of x (B, N, C) by idx (B or 1, *S) -> (B, *S, C)."""
+    B = x.shape[0]
+    if idx.shape[0] == 1:
+        return x.index_select(1, idx.reshape(-1)).view(B, *idx.shape[1:], x.shape[-1])
+    flat = idx.reshape(B, -1)
+    out = torch.gather(x, 1, flat[..., None].expand(-1, -1, x.shape[-1]))
+    return out.view(B, *idx.shape[1:], x.shape[-1])
+
+
+@dataclass(frozen=True)
+class Grouping:
+    """Sampling and grouping indices of both set abstractions.
+
+    Leading dimension B (one set per hypothesis) or 1 (shared by every hypothesis).
+    """
+
+    c1: torch.Tensor
+    """(B|1, S1) centroid indices into the N points."""
+    n1: torch.Tensor
+    """(B|1, S1, K1) neighbour indices into the N points."""
+    c2: torch.Tensor
+    """(B|1, S2) centroid indices into the S1 first-level centroids."""
+    n2: torch.Tensor
+    """(B|1, S2, K2) neighbour indices into the S1 first-level centroids."""
+
+    @property
+    def shared(self) -> bool:
+        return self.c1.shape[0] == 1
+
+    def to(self, device) -> "Grouping":
+        return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)))
+
+
+def _grouping_from_positions(pos: torch.Tensor, r1: float, r2: float) -> Grouping:
+    S1, _, K1, _ = SA1
+    S2, _, K2, _ = SA2
+    c1 = farthest_point_sample(pos, S1)
+    p1 = index_points(pos, c1)
+    n1 = ball_query(pos, p1, r1, K1)
+    c2 = farthest_point_sample(p1, min(S2, p1.shape[1]))
+    p2 = index_points(p1, c2)
+    n2 = ball_query(p1, p2, r2, K2)
+    return Grouping(c1, n1, c2, n2)
+
+
+def exact_grouping(features: torch.Tensor) -> Grouping:
+    """Per-hypothesis FPS and ball query on the normalised (u, v) (the paper's network)."""
+    with torch.no_grad():
+        return _grouping_from_positions(features[..., :N_COORDS].contiguous(), SA1[1], SA2[1])
+
+
+def model_grouping(points: np.ndarray | torch.Tensor, radius_scale: float = 1.0) -> Grouping:
+    """One grouping per object from its model points (N, 3), shared by every hypothesis.
+
+    The points are centred and divided by sqrt(trace(cov) / 3), the spread one image axis sees on
+    average over viewpoints, so the radii 0.2 and 0.5 mean what they mean on normalised (u, v).
+    """
+    p = torch.as_tensor(np.asarray(points, dtype=np.float32))
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
+        raise ValueError(f"model points must have shape (N, 3), got {tuple(p.shape)}")
+    p = p - p.mean(0)
+    scale = float(torch.sqrt((p**2).sum(1).mean() / 3.0).clamp_min(1e-9))
+    p = (p / scale)[None]
+    with torch.no_grad():
+        return _grouping_from_positions(p, SA1[1] * radius_scale, SA2[1] * radius_scale)
+
+
+def reference_grouping(features: torch.Tensor, which: int = 0) -> Grouping:
+    """A shared grouping from the (u, v) of one hypothesis, for callers without model points."""
+    return Grouping(*(t for t in exact_grouping(features[which : which + 1])))
+
+
+# --------------------------------------------------------------------------------- the network
+def _mlp(channels: list[int]) -> nn.ModuleList:
+    layers = nn.ModuleList()
+    for cin, cout in zip(channels[:-1], channels[1:]):
+        layers.append(nn.ModuleDict({"lin": nn.Linear(cin, cout), "bn": nn.BatchNorm1d(cout)}))
+    return layers
+
+
+def _apply(layers: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
+    """Linear + BN + ReLU over the last dimension of x (any leading shape)."""
+    shape = x.shape[:-1]
+    h = x.reshape(-1, x.shape[-1])
+    for layer in layers:
+        h = torch.relu(layer["bn"](layer["lin"](h)))
+    return h.view(*shape, h.shape[-1])
+
+
+def _fold(layer: nn.ModuleDict) -> tuple[torch.Tensor, torch.Tensor]:
+    """BatchNorm (running statistics) folded into the linear layer: (W (out, in), b (out,))."""
+    lin, bn = layer["lin"], layer["bn"]
+    s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return (lin.weight * s[:, None]).detach(), ((lin.bias - bn.running_mean) * s + bn.bias).detach()
+
+
+class ZephyrScorer(nn.Module):
+    """Rates pose hypotheses from their point differences; higher score = better pose.
+
+    `variant="pointnet2"` is the paper's network; `variant="pointnet"` is the ablation without
+    grouping (shared per-point MLP [32, 64, 128], max pool, the same head).
+    """
+
+    def __init__(self, in_channels: int = 7, variant: str = "pointnet2"):
+        super().__init__()
+        if variant not in ("pointnet2", "pointnet"):
+            raise ValueError(f"variant must be 'pointnet2' or 'pointnet', got {variant!r}")
+        if in_channels <= N_COORDS:
+            raise ValueError(f"in_channels must exceed {N_COORDS} (u, v first), got {in_channels}")
+        self.in_channels = in_channels
+        self.variant = variant
+        nf = in_channels - N_COORDS
+        if variant == "pointnet2":
+            self.sa1 = _mlp([N_COORDS + nf, *SA1[3]])
+            self.sa2 = _mlp([N_COORDS + SA1[3][-1], *SA2[3]])
+            self.sa3 = _mlp([N_COORDS + SA2[3][-1], *SA3_MLP])
+            head_in = SA3_MLP[-1]
+        else:
+            self.pn = _mlp([in_channels, 32, 64, 128])
+            head_in = 128
+        self.fc = _mlp([head_in, *FC])
+        self.drop = nn.Dropout(DROPOUT)
+        self.out = nn.Linear(FC[-1], 1)
+
+    # -- training / reference forward ---------------------------------------------------------
+    def forward(self, features: torch.Tensor, grouping: Grouping | None = None) -> torch.Tensor:
+        """features (B, N, C) -> scores (B,). `grouping=None` groups exactly per hypothesis."""
+        self._check(features)
+        if self.variant == "pointnet":
+            g = _apply(self.pn, features).amax(1)
+        else:
+            if grouping is None:
+                grouping = exact_grouping(features)
+            grouping = grouping.to(features.device)
+            uv, f = features[..., :N_COORDS], features[..., N_COORDS:]
+            # SA1
+            p1 = index_points(uv, grouping.c1)  # (B, S1, 2)
+            g_uv = index_points(uv, grouping.n1) - p1[:, :, None, :]
+            g_f = index_points(f, grouping.n1)
+            f1 = _apply(self.sa1, torch.cat([g_uv, g_f], -1)).amax(2)  # (B, S1, 32)
+            # SA2
+            p2 = index_points(p1, grouping.c2)
+            g_uv = index_points(p1, grouping.n2) - p2[:, :, None, :]
+            g_f = index_points(f1, grouping.n2)
+            f2 = _apply(self.sa2, torch.cat([g_uv, g_f], -1)).amax(2)  # (B, S2, 64)
+            # SA3 (group all: absolute positions)
+            g = _apply(self.sa3, torch.cat([p2, f2], -1)).amax(1)  # (B, 128)
+        for layer in self.fc:
+            g = self.drop(torch.relu(layer["bn"](layer["lin"](g))))
+        return self.out(g)[:, 0]
+
+    def _check(self, features: torch.Tensor) -> None:
+        if features.ndim != 3 or features.shape[-1] != self.in_channels:
+            raise ValueError(
+                f"features must have shape (M, N, {self.in_channels}), got {tuple(features.shape)}"
+            )
+
+    # -- fast inference -----------------------------------------------------------------------
+    @torch.no_grad()
+    def score(
+        self,
+        features: torch.Tensor | np.ndarray,
+        model_points: np.ndarray | None = None,
+        grouping: Grouping | None = None,
+        exact: bool = False,
+        chunk: int = 8,
+    ) -> torch.Tensor:
+        """Scores (M,) float32 of M hypotheses, in eval mode, chunked to keep memory flat.
+
+        Grouping: `grouping` if given; else `model_points` (the object's ObjectModel.points,
+        in the order point_differences used) give the shared per-object grouping (cached);
+        else `exact=True` groups per hypothesis (slow reference); else the grouping of the
+        first hypothesis's (u, v) is shared by all (when the caller has no model points).
+        """
+        was_training = self.training
+        self.eval()
+        try:
+            x = torch.as_tensor(features, dtype=torch.float32)
+            dev = next(self.parameters()).device
+            x = x.to(dev)
+            self._check(x)
+            if x.shape[0] == 0:
+                return torch.zeros(0, device=dev)
+            if self.variant == "pointnet" or exact:
+                return torch.cat([self.forward(x[s : s + 64]) for s in range(0, x.shape[0], 64)])
+            if grouping is None:
+                grouping = self._cached_grouping(model_points) if model_points is not None else None
+            if grouping is None:
+                grouping = reference_grouping(x)
+            if not grouping.shared:
+                return torch.cat([self.forward(x[s : s + 64], grouping.__class__(
+                    *(t[s : s + 64] for t in (grouping.c1, grouping.n1, grouping.c2, grouping.n2))
+                )) for s in range(0, x.shape[0], 64)])
+            if int(grouping.n1.max()) >= x.shape[1]:
+                raise ValueError("grouping indices exceed the number of points; wrong model_points?")
+            return self._fast(x.contiguous(), grouping.to(dev), chunk)
+        finally:
+            self.train(was_training)
+
+    def _cached_grouping(self, points: np.ndarray) -> Grouping:
+        key = (points.shape, hash(np.ascontiguousarray(points, dtype=np.float32).tobytes()))
+        cache = self.__dict__.setdefault("_grouping_cache", {})
+        if key not in cache:
+            if len(cache) > 64:
+                cache.clear()
+            cache[key] = model_grouping(points)
+        return cache[key]
+
+    def _fast(self, x: torch.Tensor, grp: Grouping, chunk: int) -> torch.Tensor:
+        M, N, C = x.shape
+        (W1, b1), (W2, b2) = (_fold(l) for l in self.sa1)
+        (W3, b3), (W4, b4) = (_fold(l) for l in self.sa2)
+        (W5, b5), (W6, b6) = (_fold(l) for l in self.sa3)
+        (W7, b7), (W8, b8) = (_fold(l) for l in self.fc)
+        W9, b9 = self.out.weight, self.out.bias
+        c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)
+        c2, n2 = grp.c2[0], grp.n2[0].reshape(-1)
+        S1, K1 = grp.n1.shape[1:]
+        S2, K2 = grp.n2.shape[1:]
+        W1t, W1uv = W1.t().contiguous(), W1[:, :N_COORDS].t().contiguous()
+        W2t, W3t, W4t = W2.t().contiguous(), W3.t().contiguous(), W4.t().contiguous()
+        W3uv = W3[:, :N_COORDS].t().contiguous()
+        c1_ = W1.shape[0]
+        out = torch.empty(M, device=x.device)
+        B = max(1, min(chunk, M))
+        # Preallocated work buffers, reused by every chunk (no per-call page faults).
+        a1 = x.new_empty(B, N, c1_)
+        g1 = x.new_empty(B, S1 * K1, c1_)
+        h1 = x.new_empty(B * S1 * K1, W2.shape[0])
+        for s in range(0, M, B):
+            xb = x[s : s + B]
+            b = xb.shape[0]
+            A1, G1, H1 = a1[:b], g1[:b], h1[: b * S1 * K1]
+            # SA1: first layer per point, gather, minus the centroid's (u, v) term, ReLU.
+            torch.addmm(b1, xb.reshape(-1, C), W1t, out=A1.view(-1, c1_))
+            p1 = xb[:, c1, :N_COORDS]  # (b, S1, 2)
+            cen = (p1.reshape(-1, N_COORDS) @ W1uv).view(b, S1, 1, c1_)
+            torch.index_select(A1, 1, n1, out=G1)
+            G4 = G1.view(b, S1, K1, c1_)
+            torch.sub(G4, cen, out=G4).relu_()
+            torch.mm(G1.view(-1, c1_), W2t, out=H1)
+            f1 = H1.view(b, S1, K1, -1).amax(2).add_(b2).relu_()  # (b, S1, 32)
+            # SA2: same trick over the S1 centroids.
+            A2 = torch.addmm(b3, torch.cat([p1, f1], -1).view(b * S1, -1), W3t).view(b, S1, -1)
+            p2 = p1[:, c2]  # (b, S2, 2)
+            cen2 = (p2.reshape(-1, N_COORDS) @ W3uv).view(b, S2, 1, -1)
+            G2 = (A2[:, n2].view(b, S2, K2, -1) - cen2).relu_()
+            f2 = (G2.view(-1, G2.shape[-1]) @ W4t).view(b, S2, K2, -1).amax(2).add_(b4).relu_()
+            # SA3 (group all) and the head.
+            h = torch.cat([p2, f2], -1).view(b * S2, -1)
+            h = torch.addmm(b5, h, W5.t()).relu_()
+            h = (h @ W6.t()).view(b, S2, -1).amax(1).add_(b6).relu_()
+            h = torch.addmm(b7, h, W7.t()).relu_()
+            h = torch.addmm(b8, h, W8.t()).relu_()
+            out[s : s + b] = (h @ W9.t() + b9)[:, 0]
+        return out
+
+
+def n_parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())
+
+
+def save_scorer(net: ZephyrScorer, path: Path, meta: dict | None = None) -> None:
+    """Weights + architecture in one small file (state dict in float32, written atomically)."""
+    import io
+
+    from app.core.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    torch.save(
+        {
+            "format": "zephyr-scorer-v1",
+            "in_channels": net.in_channels,
+            "variant": net.variant,
+            "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+            "meta": meta or {},
+        },
+        buf,
+    )
+    atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def load_scorer(path: str | Path | None = None, device: str | torch.device | None = None) -> ZephyrScorer:
+    """The shipped scorer (assets/scorer/zephyr_scorer.pt) or another saved one, in eval mode.
+
+    CPU by default; `device="cuda"` (or "auto": CUDA when available) puts it on a GPU.
+    """
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.is_file():
+        raise AppError(f"scorer weights not found at {path}; train them with `python -m app train` "
+                       "or pass the path of a saved scorer")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        net = ZephyrScorer(in_channels=int(blob["in_channels"]), variant=str(blob["variant"]))
+        net.load_state_dict(blob["state_dict"])
+    except (KeyError, RuntimeError, ValueError, OSError, EOFError) as e:
+        raise AppError(f"{path} is not a saved ZePHyR scorer ({e}); re-train or re-download it") from None
+    net.meta = dict(blob.get("meta", {}))
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device is not None:
+        if str(device).startswith("cuda") and not torch.cuda.is_available():
+            raise AppError("a GPU was asked for but torch sees none; leave the device out for CPU")
+        net = net.to(device)
+    return net.eval()

@@ -1,0 +1,139 @@
+"""Small shared helpers of the viewers: the score colour map, projection, pose errors, glyphs.
+
+Kept here (not in app.geometry) because they are presentation details: a score -> colour scale
+that all three viewers share so a hypothesis looks the same in the browser, in rerun and in a PNG.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
+# red = high score, blue = low).
+_STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
+_STOP_RGB = np.array(
+    [[0, 0, 255], [0, 200, 255], [0, 220, 0], [255, 220, 0], [255, 0, 0]], dtype=np.float64
+)
+
+
+def normalise_scores(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """Min-max scale to [0, 1] (all 1 when the scores are equal); NaN scores map to 0."""
+    s = np.asarray(scores, dtype=np.float64)
+    if s.size == 0:
+        return s
+    finite = np.isfinite(s)
+    if not finite.any():
+        return np.zeros_like(s)
+    lo = float(np.min(s[finite])) if lo is None else lo
+    hi = float(np.max(s[finite])) if hi is None else hi
+    if hi - lo < 1e-12:
+        return np.where(finite, 1.0, 0.0)
+    return np.where(finite, np.clip((s - lo) / (hi - lo), 0.0, 1.0), 0.0)
+
+
+def score_colors(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """(M,) scores -> (M, 3) uint8 RGB, red for the highest score, blue for the lowest."""
+    t = normalise_scores(scores, lo, hi)
+    rgb = np.stack([np.interp(t, _STOPS, _STOP_RGB[:, c]) for c in range(3)], axis=-1)
+    return np.round(rgb).astype(np.uint8).reshape(-1, 3)
+
+
+def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(4,4) or (M,4,4) with (N,3) -> (N,3) or (M,N,3)."""
+    T = np.asarray(T, dtype=np.float64)
+    p = np.asarray(p, dtype=np.float64)
+    return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
+
+
+def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., N, 3) camera-frame points -> ((..., N, 2) float pixels, (..., N) bool in front)."""
+    z = points_cam[..., 2]
+    front = z > 1e-6
+    zs = np.where(front, z, 1.0)
+    u = K[0, 0] * points_cam[..., 0] / zs + K[0, 2]
+    v = K[1, 1] * points_cam[..., 1] / zs + K[1, 2]
+    return np.stack([u, v], axis=-1), front
+
+
+def backproject_colored(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int = 1,
+                        max_points: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Depth + RGB -> (N, 3) camera-frame points and (N, 3) uint8 colours of valid pixels."""
+    d = depth[::stride, ::stride]
+    vs, us = np.nonzero(d > 0)
+    z = d[vs, us].astype(np.float64)
+    u = us * stride
+    v = vs * stride
+    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
+    cols = rgb[v, u]
+    if max_points is not None and len(pts) > max_points:
+        idx = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
+        pts, cols = pts[idx], cols[idx]
+    return pts, cols
+
+
+def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """Angle of R_a^T R_b in degrees; batched over leading dimensions."""
+    tr = np.einsum("...ij,...ij->...", R_a, R_b)
+    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> dict[str, np.ndarray]:
+    """Errors of (M,4,4) or (4,4) estimates against one GT pose: rotation (deg), translation
+    (mm), ADD (mean model-point distance, mm) and ADD-S (mean closest-point distance, mm).
+
+    ADD-S uses a KD-tree per estimate; callers pass a handful of poses (the selected one), not
+    thousands.
+    """
+    from scipy.spatial import cKDTree
+
+    T_est = np.asarray(T_est, dtype=np.float64)
+    single = T_est.ndim == 2
+    T_est = T_est[None] if single else T_est
+    p_gt = transform_points(T_gt, points)
+    p_est = transform_points(T_est, points)
+    add = np.linalg.norm(p_est - p_gt[None], axis=-1).mean(axis=-1) * 1000.0
+    tree = cKDTree(p_gt)
+    adds = np.array([tree.query(p, k=1)[0].mean() for p in p_est]) * 1000.0
+    out = {
+        "rot_deg": rotation_error_deg(T_est[:, :3, :3], T_gt[None, :3, :3]),
+        "trans_mm": np.linalg.norm(T_est[:, :3, 3] - T_gt[None, :3, 3], axis=-1) * 1000.0,
+        "add_mm": add,
+        "adds_mm": adds,
+    }
+    return {k: (v[0] if single else v) for k, v in out.items()}
+
+
+def gripper_glyph_segments(width: float, finger_len: float = 0.05, stem_len: float = 0.05) -> np.ndarray:
+    """Franka hand glyph as (5, 2, 3) line segments in the grasp frame.
+
+    The grasp frame has its origin between the fingertips (PyBullet's `panda_grasptarget`),
+    approach along +z and fingers along +-x, so the fingers run from z = -finger_len to 0 at
+    x = +-width/2, joined by a palm bar, with a stem behind the palm pointing back along -z.
+    """
+    h = max(float(width), 0.005) / 2.0
+    zb = -finger_len
+    return np.array(
+        [
+            [[-h, 0, zb], [-h, 0, 0]],  # left finger
+            [[h, 0, zb], [h, 0, 0]],  # right finger
+            [[-h, 0, zb], [h, 0, zb]],  # palm
+            [[0, 0, zb], [0, 0, zb - stem_len]],  # stem (wrist)
+            [[-h, 0, 0], [-h * 0.6, 0, 0]],  # short tip marker so the opening reads
+        ],
+        dtype=np.float64,
+    )
+
+
+def grasp_segments_batch(T_ref_grasp: np.ndarray, widths: np.ndarray) -> np.ndarray:
+    """(G,4,4) grasp poses in some frame + (G,) widths -> (G*5, 2, 3) segments in that frame."""
+    T = np.asarray(T_ref_grasp, dtype=np.float64).reshape(-1, 4, 4)
+    w = np.asarray(widths, dtype=np.float64).reshape(-1)
+    if len(T) == 0:
+        return np.zeros((0, 2, 3))
+    # One template per width (vectorised by scaling x of a unit template).
+    unit = gripper_glyph_segments(1.0)  # x in +-0.5
+    seg = np.broadcast_to(unit, (len(T),) + unit.shape).copy()
+    seg[..., 0] *= np.maximum(w, 0.005)[:, None, None]
+    flat = seg.reshape(len(T), -1, 3)  # (G, 10, 3)
+    out = flat @ np.swapaxes(T[:, :3, :3], -1, -2) + T[:, None, :3, 3]
+    return out.reshape(-1, 2, 3)

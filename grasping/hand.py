@@ -1,0 +1,65 @@
+"""The Franka hand as a few boxes, in the grasp frame of the architecture page.
+
+Why boxes: the annotation needs a collision test of thousands of candidate grasps against an
+object's surface points; point-in-box tests batch into one numpy expression, and the boxes below
+are the bounding boxes of pybullet_data's `franka_panda/meshes/collision/{hand,finger}.obj`
+(measured, see `docs/notes/grasping.md`), which is tight for the palm and fingers.
+
+Grasp frame (contract): origin between the finger pads, approach along +z, fingers close along
++-x. It is PyBullet's `panda_grasptarget` (link 11, 0.105 m in front of the hand frame) turned by
++90 degrees about z, because the URDF's fingers slide along the hand's y axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MAX_OPENING = 0.08
+"""Largest distance between the finger pads, metres (two 0.04 m prismatic joints)."""
+
+GRASP_DEPTH_IN_HAND = 0.105
+"""Distance of the grasp origin (link 11) from the hand frame along z."""
+
+# Measured from the collision meshes (hand frame): hand.obj x +-0.0316, y +-0.104,
+# z -0.026..0.066; finger.obj x +-0.0105, y 0..0.0264, z 0..0.0538 from the finger joint at
+# z = 0.0584. In the grasp frame x and y swap and z shifts by -0.105.
+PALM_BOX = np.array([[-0.1040, -0.0316, -0.1310], [0.1040, 0.0316, -0.0390]])
+"""(2, 3) min/max corner of the palm in the grasp frame."""
+WRIST_BOX = np.array([[-0.0600, -0.0600, -0.2600], [0.0600, 0.0600, -0.1310]])
+"""Flange and link 7 behind the palm (a generous box)."""
+FINGER_THICKNESS = 0.0264
+"""Finger extent along the closing axis, from its pad outwards."""
+FINGER_HALF_WIDTH = 0.0105
+FINGER_Z = (0.0584 - GRASP_DEPTH_IN_HAND, 0.0584 + 0.0538 - GRASP_DEPTH_IN_HAND)
+"""Finger extent along the approach axis in the grasp frame (its tip is 7 mm past the origin)."""
+
+# Rotation from PyBullet's grasp-target link to our grasp frame (+90 deg about z).
+R_LINK_GRASP = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def opening_for(width: float | np.ndarray, clearance: float = 0.02) -> np.ndarray:
+    """Opening used before closing on an object of `width`: some clearance, capped at the max."""
+    return np.minimum(MAX_OPENING, np.asarray(width, dtype=np.float64) + clearance)
+
+
+def hand_collides(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003) -> np.ndarray:
+    """(M,) True where the hand of grasp m (R (M,3,3) columns x,y,z; origin (M,3); opening (M,))
+    has any of `points` (N, 3), expressed in the same frame, inside its palm, wrist or fingers.
+
+    One GEMM puts every point in every grasp frame ((N, 3) @ (3, 3M)); the box tests then run on
+    (N, M) float32 coordinate planes.
+    """
+    m = len(R)
+    P = np.asarray(points, dtype=np.float32)
+    Rf = np.asarray(R, dtype=np.float32)
+    local = (P @ Rf.transpose(1, 0, 2).reshape(3, 3 * m)).reshape(len(P), m, 3)
+    local -= np.einsum("mji,mj->mi", Rf, np.asarray(origin, dtype=np.float32))[None]
+    x, y, z = np.abs(local[..., 0]), np.abs(local[..., 1]), local[..., 2]
+    hit = (z < PALM_BOX[1, 2] + margin) & (z > WRIST_BOX[0, 2] - margin)
+    palm = (x < PALM_BOX[1, 0] + margin) & (y < PALM_BOX[1, 1] + margin) & (z > PALM_BOX[0, 2] - margin)
+    wrist = (x < WRIST_BOX[1, 0] + margin) & (y < WRIST_BOX[1, 1] + margin)
+    hit &= palm | wrist
+    half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
+    finger = (y < FINGER_HALF_WIDTH + margin) & (z > FINGER_Z[0] - margin) & (z < FINGER_Z[1] + margin)
+    finger &= (x > half - margin) & (x < half + FINGER_THICKNESS + margin)
+    return (hit | finger).any(axis=0)

@@ -1,0 +1,198 @@
+"""Board detection and the board's pose in one image; the same code the scan and `board detect` use.
+
+Detection uses OpenCV's >= 4.7 objects (`CharucoDetector` for ChArUco boards, `ArucoDetector`
+for grids) with sub-pixel corner refinement; the pose comes from `board.matchImagePoints`,
+`cv2.solvePnP` (IPPE for a plane, which has no initial-guess problems) and `solvePnPRefineLM`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from reconstruction.board import BoardSpec, marker_object_corners, to_cv_board
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics K (3x3) and OpenCV distortion coefficients (may be empty) of an image size."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Board features found in one image (pixel coordinates, OpenCV sub-pixel convention)."""
+
+    marker_ids: np.ndarray
+    """(N,) int."""
+    marker_corners: np.ndarray
+    """(N, 4, 2) float, each marker's corners in OpenCV order (clockwise from top-left)."""
+    charuco_ids: np.ndarray
+    """(M,) int chessboard corner ids (empty for grid boards)."""
+    charuco_corners: np.ndarray
+    """(M, 2) float."""
+
+    def to_json(self) -> dict:
+        return {
+            "marker_ids": self.marker_ids.tolist(),
+            "marker_corners": self.marker_corners.tolist(),
+            "charuco_ids": self.charuco_ids.tolist(),
+            "charuco_corners": self.charuco_corners.tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Pose of the board in the camera from one image, with its quality figures."""
+
+    T_cam_board: np.ndarray
+    """(4, 4) float64, maps board-frame points (metres) into the camera frame."""
+    reprojection_error_px: float
+    """RMS reprojection error over the points used."""
+    n_points: int
+    """How many 2D-3D correspondences were used."""
+
+
+class BoardDetector:
+    """Reusable detector for one board (building the OpenCV objects once per scan)."""
+
+    def __init__(self, spec: BoardSpec) -> None:
+        import cv2
+
+        self.spec = spec
+        self.board = to_cv_board(spec)
+        params = cv2.aruco.DetectorParameters()
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        params.cornerRefinementWinSize = 3
+        if spec.type == "charuco":
+            cparams = cv2.aruco.CharucoParameters()
+            cparams.tryRefineMarkers = True
+            self._charuco = cv2.aruco.CharucoDetector(self.board, cparams, params)
+        else:
+            self._aruco = cv2.aruco.ArucoDetector(self.board.getDictionary(), params,
+                                                  cv2.aruco.RefineParameters())
+        self._marker_ids = marker_object_corners(spec)[0]
+
+    def detect(self, image: np.ndarray) -> Detection:
+        """Find markers (and ChArUco corners) in an RGB or grayscale uint8 image."""
+        import cv2
+
+        if image.ndim == 3:
+            image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        image = np.ascontiguousarray(image)
+        if self.spec.type == "charuco":
+            cc, ci, mc, mi = self._charuco.detectBoard(image)
+        else:
+            mc, mi, rejected = self._aruco.detectMarkers(image)
+            if mi is not None and len(mi):
+                mc, mi, _, _ = self._aruco.refineDetectedMarkers(image, self.board, mc, mi, rejected)
+            cc, ci = None, None
+        marker_ids = np.zeros(0, np.int64) if mi is None else np.asarray(mi).reshape(-1).astype(np.int64)
+        marker_corners = (np.zeros((0, 4, 2)) if mi is None or not len(mc)
+                          else np.asarray(mc, dtype=np.float64).reshape(-1, 4, 2))
+        # Keep only markers that belong to this board (another board or a stray marker may be seen).
+        keep = np.isin(marker_ids, self._marker_ids)
+        marker_ids, marker_corners = marker_ids[keep], marker_corners[keep]
+        charuco_ids = np.zeros(0, np.int64) if ci is None else np.asarray(ci).reshape(-1).astype(np.int64)
+        charuco_corners = np.zeros((0, 2)) if ci is None else np.asarray(cc, dtype=np.float64).reshape(-1, 2)
+        return Detection(marker_ids, marker_corners, charuco_ids, charuco_corners)
+
+    def correspondences(self, det: Detection) -> tuple[np.ndarray, np.ndarray]:
+        """(object points (P, 3), image points (P, 2)) for the pose, via `board.matchImagePoints`.
+
+        ChArUco: the chessboard corners (saddle points, the accurate ones). Grid: marker corners.
+        """
+        if self.spec.type == "charuco":
+            if not len(det.charuco_ids):
+                return np.zeros((0, 3)), np.zeros((0, 2))
+            obj, img = self.board.matchImagePoints(
+                det.charuco_corners.reshape(-1, 1, 2).astype(np.float32),
+                det.charuco_ids.reshape(-1, 1).astype(np.int32))
+        else:
+            if not len(det.marker_ids):
+                return np.zeros((0, 3)), np.zeros((0, 2))
+            obj, img = self.board.matchImagePoints(
+                [c.reshape(1, 4, 2).astype(np.float32) for c in det.marker_corners],
+                det.marker_ids.reshape(-1, 1).astype(np.int32))
+        if obj is None or not len(obj):
+            return np.zeros((0, 3)), np.zeros((0, 2))
+        return np.asarray(obj, np.float64).reshape(-1, 3), np.asarray(img, np.float64).reshape(-1, 2)
+
+    def pose(self, det: Detection, camera: Camera, min_points: int = 6) -> BoardPose | None:
+        """Board pose from a detection, or None when fewer than `min_points` corners were found."""
+        import cv2
+
+        obj, img = self.correspondences(det)
+        if len(obj) < max(4, min_points):
+            return None
+        obj32 = obj.astype(np.float64).reshape(-1, 1, 3)
+        img32 = img.astype(np.float64).reshape(-1, 1, 2)
+        dist = camera.dist if camera.dist.size else None
+        # Collinear ChArUco corners (a single row) give no pose.
+        centred = obj[:, :2] - obj[:, :2].mean(0)
+        if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6:
+            return None
+        ok, rvec, tvec = cv2.solvePnP(obj32, img32, camera.K, dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj32, img32, camera.K, dist, rvec, tvec)
+        proj, _ = cv2.projectPoints(obj32, rvec, tvec, camera.K, dist)
+        err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = tvec.reshape(3)
+        if T[2, 3] <= 0:
+            return None
+        return BoardPose(T, err, int(len(obj)))
+
+
+def load_camera(path: str | Path) -> Camera:
+    """Read BOP `camera.json` (fx, fy, cx, cy, width, height[, dist]) or an OpenCV calibration YAML.
+
+    A BOP `scene_camera.json` is accepted too (its first entry's cam_K; no image size).
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise AppError(f"camera file {path} does not exist; pass a BOP camera.json or an OpenCV YAML")
+    if path.suffix.lower() in (".yaml", ".yml", ".xml"):
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        if not fs.isOpened():
+            raise AppError(f"camera file {path} could not be read as OpenCV YAML")
+        K = fs.getNode("camera_matrix").mat()
+        dist = fs.getNode("distortion_coefficients").mat()
+        w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
+        fs.release()
+        if K is None or np.shape(K) != (3, 3):
+            raise AppError(f"camera file {path}: no 3x3 'camera_matrix'; write an OpenCV calibration "
+                           "YAML with camera_matrix and distortion_coefficients")
+        dist = np.zeros(0) if dist is None else np.asarray(dist, np.float64).reshape(-1)
+        return Camera(np.asarray(K, np.float64), dist, int(w or 0), int(h or 0))
+    try:
+        d = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise AppError(f"camera file {path} is not valid JSON ({e})") from None
+    if isinstance(d, dict) and "cam_K" not in d and all(isinstance(v, dict) for v in d.values()) and d:
+        d = next(iter(d.values()))  # scene_camera.json: {im_id: {cam_K, depth_scale}}
+    try:
+        if "cam_K" in d:
+            K = np.asarray(d["cam_K"], np.float64).reshape(3, 3)
+        else:
+            K = np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1]], np.float64)
+        dist = np.asarray(d.get("dist", []), np.float64).reshape(-1)
+        w, h = int(d.get("width", 0)), int(d.get("height", 0))
+    except (KeyError, TypeError, ValueError):
+        raise AppError(f"camera file {path}: expected BOP camera.json keys fx, fy, cx, cy, width, "
+                       "height (optional dist)") from None
+    if dist.size not in (0, 4, 5, 8, 12, 14):
+        raise AppError(f"camera file {path}: 'dist' must have 4, 5, 8, 12 or 14 OpenCV coefficients")
+    return Camera(K, dist, w, h)

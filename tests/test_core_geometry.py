@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+import trimesh
+
+from app.core.types import CameraIntrinsics
+from app.geometry.depth import depth_to_points, normals_from_depth, project
+from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+from app.geometry.transforms import invert_T, look_at, make_T, random_rotation, rotation_error_deg, transform_points
+
+
+def test_transforms_invert_and_batch():
+    rng = np.random.default_rng(0)
+    T = make_T(random_rotation(rng, 5), rng.normal(size=(5, 3)))
+    assert np.allclose(T @ invert_T(T), np.eye(4), atol=1e-12)
+    p = rng.normal(size=(7, 3))
+    batched = transform_points(T, p)
+    assert batched.shape == (5, 7, 3) and np.allclose(batched[2], transform_points(T[2], p))
+    assert rotation_error_deg(T[:, :3, :3], T[:, :3, :3]).max() < 1e-5
+
+
+def test_look_at_opencv_convention():
+    T_world_cam = look_at([0, 0, 1.0], [0, 0, 0])
+    p_cam = transform_points(invert_T(T_world_cam), np.array([[0.0, 0, 0]]))
+    assert np.allclose(p_cam, [[0, 0, 1.0]])
+
+
+def test_raycast_depth_matches_geometry_and_backprojection():
+    cam = CameraIntrinsics.from_fov(160, 120, 45)
+    K = cam.K
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    T = make_T(np.eye(3), [0.0, 0.0, 0.5])
+    hits = MeshRaycaster.from_trimesh(box).render(K, 160, 120, T)
+    assert hits.depth[60, 80] == pytest.approx(0.45, abs=1e-5)
+    pts, pix = depth_to_points(hits.depth, K)
+    # every back-projected point lies on the front face z = 0.45 within the box footprint
+    assert np.allclose(pts[:, 2], 0.45, atol=1e-5) and np.abs(pts[:, :2]).max() <= 0.05 + 1e-4
+    assert np.allclose(project(pts, K), pix, atol=1e-3)
+    n = normals_from_depth(hits.depth, K)
+    inner = n[hits.depth > 0]
+    defined = np.linalg.norm(inner, axis=1) > 0
+    assert defined.mean() > 0.7  # only a 2-pixel rim at the occlusion edge is undefined
+    assert (inner[defined][:, 2] < -0.99).all()  # the face points back at the camera
+
+
+def test_textured_renderer_samples_vertex_colours():
+    box = trimesh.creation.box((0.1, 0.1, 0.1))
+    box.visual.vertex_colors = np.tile([255, 0, 0, 255], (len(box.vertices), 1))
+    r = TexturedRenderer(box)
+    rgb, depth, _, _ = r.render(CameraIntrinsics.from_fov(32, 24, 45).K, 32, 24, make_T(np.eye(3), [0, 0, 0.4]))
+    assert r.has_color and (rgb[depth > 0][:, 0] == 255).all() and (rgb[depth == 0] == 0).all()
