@@ -162,6 +162,7 @@ def register_object(
     report = RegisterReport(name=name, dir=final, n_points=0, diameter=0.0, has_color=False)
     steps = ["load", "points", "diameter", "save", "ppf", "sift", "grasps"]
     bar = tqdm(total=len(steps), desc=f"register {name}", disable=not progress, leave=False)
+    bar.set_postfix_str(steps[0])
     clock = [time.perf_counter()]
 
     def done(step: str) -> None:
@@ -169,7 +170,8 @@ def register_object(
         report.timings_s[step] = now - clock[0]
         clock[0] = now
         bar.update(1)
-        bar.set_postfix_str(step)
+        i = steps.index(step)
+        bar.set_postfix_str(steps[i + 1] if i + 1 < len(steps) else "done")
 
     try:
         mesh = load_mesh(mesh_path, units=units)

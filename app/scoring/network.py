@@ -214,6 +214,8 @@ class ZephyrScorer(nn.Module):
         self.fc = _mlp([head_in, *FC])
         self.drop = nn.Dropout(DROPOUT)
         self.out = nn.Linear(FC[-1], 1)
+        self.low_precision = False
+        """Fast path only: the widest matmul (SA1's second layer) in bfloat16 on CPUs with bf16."""
 
     # -- training / reference forward ---------------------------------------------------------
     def forward(self, features: torch.Tensor, grouping: Grouping | None = None) -> torch.Tensor:
@@ -306,47 +308,69 @@ class ZephyrScorer(nn.Module):
         (W5, b5), (W6, b6) = (_fold(l) for l in self.sa3)
         (W7, b7), (W8, b8) = (_fold(l) for l in self.fc)
         W9, b9 = self.out.weight, self.out.bias
+        k = N_COORDS
         c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)
         c2, n2 = grp.c2[0], grp.n2[0].reshape(-1)
         S1, K1 = grp.n1.shape[1:]
         S2, K2 = grp.n2.shape[1:]
-        W1t, W1uv = W1.t().contiguous(), W1[:, :N_COORDS].t().contiguous()
-        W2t, W3t, W4t = W2.t().contiguous(), W3.t().contiguous(), W4.t().contiguous()
-        W3uv = W3[:, :N_COORDS].t().contiguous()
-        c1_ = W1.shape[0]
+        T = lambda w: w.t().contiguous()  # noqa: E731
+        W1t, W1uv, W2t = T(W1), T(W1[:, :k]), T(W2)
+        W3uv, W3f, W4t = T(W3[:, :k]), T(W3[:, k:]), T(W4)
+        W5uv, W5f, W6t, W7t, W8t, W9t = T(W5[:, :k]), T(W5[:, k:]), T(W6), T(W7), T(W8), T(W9)
+        lp = self.low_precision and x.device.type == "cpu" and _bf16_ok()
+        dt = torch.bfloat16 if lp else x.dtype
+        W2l = W2t.to(dt)
+        c1_, c2_ = W1.shape[0], W2.shape[0]
         out = torch.empty(M, device=x.device)
         B = max(1, min(chunk, M))
         # Preallocated work buffers, reused by every chunk (no per-call page faults).
         a1 = x.new_empty(B, N, c1_)
-        g1 = x.new_empty(B, S1 * K1, c1_)
-        h1 = x.new_empty(B * S1 * K1, W2.shape[0])
+        a1l = x.new_empty(B, N, c1_, dtype=dt) if lp else a1
+        g1 = x.new_empty(B, S1 * K1, c1_, dtype=dt)
+        h1 = x.new_empty(B * S1 * K1, c2_, dtype=dt)
+        m1 = x.new_empty(B, S1, c2_, dtype=dt)
         for s in range(0, M, B):
             xb = x[s : s + B]
             b = xb.shape[0]
             A1, G1, H1 = a1[:b], g1[:b], h1[: b * S1 * K1]
             # SA1: first layer per point, gather, minus the centroid's (u, v) term, ReLU.
             torch.addmm(b1, xb.reshape(-1, C), W1t, out=A1.view(-1, c1_))
-            p1 = xb[:, c1, :N_COORDS]  # (b, S1, 2)
-            cen = (p1.reshape(-1, N_COORDS) @ W1uv).view(b, S1, 1, c1_)
-            torch.index_select(A1, 1, n1, out=G1)
+            p1 = xb.index_select(1, c1)[..., :k]  # (b, S1, 2)
+            cen = (p1.reshape(-1, k) @ W1uv).view(b, S1, 1, c1_)
+            if lp:
+                a1l[:b].copy_(A1)
+                torch.index_select(a1l[:b], 1, n1, out=G1)
+                cen = cen.to(dt)
+            else:
+                torch.index_select(A1, 1, n1, out=G1)
             G4 = G1.view(b, S1, K1, c1_)
             torch.sub(G4, cen, out=G4).relu_()
-            torch.mm(G1.view(-1, c1_), W2t, out=H1)
-            f1 = H1.view(b, S1, K1, -1).amax(2).add_(b2).relu_()  # (b, S1, 32)
-            # SA2: same trick over the S1 centroids.
-            A2 = torch.addmm(b3, torch.cat([p1, f1], -1).view(b * S1, -1), W3t).view(b, S1, -1)
-            p2 = p1[:, c2]  # (b, S2, 2)
-            cen2 = (p2.reshape(-1, N_COORDS) @ W3uv).view(b, S2, 1, -1)
-            G2 = (A2[:, n2].view(b, S2, K2, -1) - cen2).relu_()
+            torch.mm(G1.view(-1, c1_), W2l, out=H1)
+            torch.amax(H1.view(b, S1, K1, c2_), 2, out=m1[:b])
+            f1 = m1[:b].float().add_(b2).relu_()  # (b, S1, 32)
+            # SA2: the same over the S1 centroids.
+            A2 = torch.addmm(b3, f1.view(b * S1, -1), W3f).view(b, S1, -1)
+            A2 += (p1.reshape(-1, k) @ W3uv).view(b, S1, -1)
+            p2 = p1.index_select(1, c2)  # (b, S2, 2)
+            cen2 = (p2.reshape(-1, k) @ W3uv).view(b, S2, 1, -1)
+            G2 = (A2.index_select(1, n2).view(b, S2, K2, -1) - cen2).relu_()
             f2 = (G2.view(-1, G2.shape[-1]) @ W4t).view(b, S2, K2, -1).amax(2).add_(b4).relu_()
-            # SA3 (group all) and the head.
-            h = torch.cat([p2, f2], -1).view(b * S2, -1)
-            h = torch.addmm(b5, h, W5.t()).relu_()
-            h = (h @ W6.t()).view(b, S2, -1).amax(1).add_(b6).relu_()
-            h = torch.addmm(b7, h, W7.t()).relu_()
-            h = torch.addmm(b8, h, W8.t()).relu_()
-            out[s : s + b] = (h @ W9.t() + b9)[:, 0]
+            # SA3 (group all, absolute positions) and the head.
+            h = torch.addmm(b5, f2.view(b * S2, -1), W5f)
+            h += p2.reshape(-1, k) @ W5uv
+            h = (h.relu_() @ W6t).view(b, S2, -1).amax(1).add_(b6).relu_()
+            h = torch.addmm(b7, h, W7t).relu_()
+            h = torch.addmm(b8, h, W8t).relu_()
+            out[s : s + b] = torch.addmm(b9, h, W9t)[:, 0]
         return out
+
+
+def _bf16_ok() -> bool:
+    """bfloat16 matmuls pay off only where the CPU has native bf16 (oneDNN says so)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def n_parameters(net: nn.Module) -> int:

@@ -1,0 +1,136 @@
+"""`estimate`: the pose of one library object in one RGB-D image, as JSON (+ pictures, run folder)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.io import atomic_write_json
+
+HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--library", type=Path, required=True, help="object library folder (python -m app register)")
+    p.add_argument("--object", required=True, help="name of the object in the library")
+    src = p.add_argument_group("input: a BOP dataset image, or image files")
+    src.add_argument("--dataset", type=Path, help="BOP dataset folder")
+    src.add_argument("--split", default="test")
+    src.add_argument("--scene", type=int, help="scene id (with --dataset)")
+    src.add_argument("--image", type=int, help="image id (with --dataset)")
+    src.add_argument("--rgb", type=Path, help="RGB image file")
+    src.add_argument("--depth", type=Path, help="16-bit depth PNG")
+    src.add_argument("--camera", type=Path, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
+    src.add_argument("--depth-scale", type=float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
+    p.add_argument("--method", default="both+zephyr", help="ppf, sift, ppf+zephyr, sift+zephyr, both+zephyr, both+handcrafted, both+oracle")
+    p.add_argument("--scorer", type=Path, default=None, help="scorer weights (default: the shipped ones)")
+    p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
+    p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
+    p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
+    p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
+    p.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd)")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def load_input(args):
+    from app.bop import BopDataset
+    from app.bop import io as bio
+    from app.core.types import CameraIntrinsics, RGBDFrame
+
+    if args.dataset is not None:
+        if args.scene is None or args.image is None:
+            raise AppError("with --dataset, give --scene and --image")
+        ds = BopDataset(args.dataset)
+        frame = ds.load_frame(args.split, args.scene, args.image)
+        gt = [g.T_cam_obj for g in ds.gt(args.split, args.scene, args.image)]
+        return frame, gt
+    if not (args.rgb and args.depth and args.camera):
+        raise AppError("give either --dataset/--scene/--image or --rgb, --depth and --camera")
+    cam = bio.load_json(args.camera)
+    try:
+        camera = CameraIntrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
+                                  int(cam["width"]), int(cam["height"]))
+    except KeyError as e:
+        raise AppError(f"{args.camera}: missing key {e} (need fx, fy, cx, cy, width, height)") from None
+    scale = args.depth_scale if args.depth_scale is not None else float(cam.get("depth_scale", 1.0))
+    rgb = bio.load_rgb(args.rgb)
+    depth = bio.load_depth(args.depth, scale)
+    if rgb.shape[:2] != depth.shape or depth.shape != (camera.height, camera.width):
+        raise AppError(f"rgb {rgb.shape[1::-1]}, depth {depth.shape[::-1]} and camera {camera.width}x{camera.height} must have the same size")
+    return RGBDFrame(rgb, depth, camera), []
+
+
+def estimate_to_json(est, gt_T=None, diameter=None) -> dict:
+    from app.core.types import SOURCE_NAMES
+
+    out = {
+        "object": est.obj_name,
+        "T_cam_obj": est.T_cam_obj.tolist(),
+        "score": est.score,
+        "chosen_source": SOURCE_NAMES.get(int(est.hypotheses.source[est.chosen_index]), "other"),
+        "n_hypotheses": len(est.hypotheses),
+        "timings_s": est.timings_s,
+    }
+    if gt_T is not None:
+        from app.geometry.transforms import rotation_error_deg
+
+        out["translation_error_mm"] = float(np.linalg.norm(est.T_cam_obj[:3, 3] - gt_T[:3, 3]) * 1000)
+        out["rotation_error_deg"] = float(rotation_error_deg(est.T_cam_obj[:3, :3], gt_T[:3, :3]))
+    return out
+
+
+def closest_gt(est_T, gts):
+    if not gts:
+        return None
+    d = [np.linalg.norm(est_T[:3, 3] - g[:3, 3]) for g in gts]
+    return gts[int(np.argmin(d))]
+
+
+def run(args) -> int:
+    from app.estimation import EstimatorConfig, estimate_pose
+    from app.library.library import ObjectLibrary
+
+    obj = ObjectLibrary(args.library).load(args.object)
+    frame, gts = load_input(args)
+    scorer = None
+    if "zephyr" in args.method:
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer(args.scorer)
+    gt_for_oracle = None
+    if "oracle" in args.method:
+        if not gts:
+            raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
+        gt_for_oracle = gts[0]
+    est = estimate_pose(frame, obj, args.method, scorer=scorer, config=EstimatorConfig(icp=not args.no_icp, seed=args.seed),
+                        gt_T_cam_obj=gt_for_oracle)
+    if est is None:
+        raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")
+    gt_T = closest_gt(est.T_cam_obj, gts)
+    result = estimate_to_json(est, gt_T)
+    print(json.dumps(result, indent=2))
+    if args.json:
+        atomic_write_json(args.json, result)
+    if args.picture:
+        from app.viewers.pictures import hypotheses_overlay
+
+        hypotheses_overlay(frame.rgb, frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
+                           chosen_T=est.T_cam_obj, out_path=args.picture)
+    if args.out:
+        from app.viewers.run_folder import save_run_frame
+
+        save_run_frame(args.out, frame, obj.model, est, gt_T_cam_obj=gt_T)
+    if args.record:
+        from app.viewers import rerun_log
+
+        rec = rerun_log.open_recording(args.record, "zephyr-estimate")
+        rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=0, gt=gt_T)
+        rerun_log.close_recording(rec)
+    print(f"pose of {args.object}: score {est.score:.3f}, {len(est.hypotheses)} hypotheses, "
+          f"{est.timings_s.get('total', 0):.2f} s", file=sys.stderr)
+    return 0

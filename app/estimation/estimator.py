@@ -1,0 +1,133 @@
+"""One call a reader can remember: `estimate_pose(frame, obj, method)` -> `PoseEstimate`.
+
+The generators, the rating and the refiner are separate stages; the method name says which
+generators feed the set (`ppf`, `sift`, `both`) and who rates it (`zephyr`: the learned scorer;
+`handcrafted`: a hand-written agreement score; `oracle`: the hypothesis closest to ground
+truth, an upper bound). A bare `ppf` / `sift` keeps the generator's own ranking.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
+
+METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
+
+
+@dataclass
+class EstimatorConfig:
+    ppf_top_k: int = 100
+    """PPF poses per object and image (method.md: the top 100)."""
+    sift_max: int = 1000
+    """SIFT single-match poses per object and image (method.md: up to 1000)."""
+    free_space_threshold: float | None = 0.1
+    """Drop a hypothesis when more than this share of its points lies > 2 cm in front of the
+    observed surface (reference: 10 % on textured scenes); None disables pruning."""
+    icp: bool = True
+    seed: int = 0
+    ppf_settings: dict = field(default_factory=dict)
+
+
+def parse_method(method: str) -> tuple[tuple[str, ...], str]:
+    if method not in METHODS:
+        raise AppError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
+    gen, _, rater = method.partition("+")
+    sources = ("ppf", "sift") if gen == "both" else (gen,)
+    return sources, rater or "generator"
+
+
+def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig, timings: dict) -> PoseHypotheses:
+    parts = []
+    if "ppf" in sources:
+        from app.hypotheses.ppf import ppf_hypotheses
+
+        t = time.perf_counter()
+        parts.append(ppf_hypotheses(frame, obj.ppf, obj.model, top_k=config.ppf_top_k, seed=config.seed, **config.ppf_settings))
+        timings["ppf"] = time.perf_counter() - t
+    if "sift" in sources:
+        from app.hypotheses.sift import sift_hypotheses
+
+        t = time.perf_counter()
+        parts.append(sift_hypotheses(frame, obj.sift, max_hypotheses=config.sift_max, seed=config.seed))
+        timings["sift"] = time.perf_counter() - t
+    return PoseHypotheses.concatenate(parts)
+
+
+def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: EstimatorConfig, timings: dict,
+                    scorer=None, gt_T_cam_obj: np.ndarray | None = None) -> np.ndarray:
+    """(M,) ratings, higher is better; -inf for pruned hypotheses."""
+    if rater == "generator":
+        return hyps.scores.astype(np.float64)
+    if rater == "oracle":
+        if gt_T_cam_obj is None:
+            raise AppError("the oracle needs ground truth; it is only available on datasets with scene_gt.json")
+        from app.estimation.pose_error import adds_or_add
+
+        return -adds_or_add(obj.model, hyps.T_cam_obj, gt_T_cam_obj)
+    from app.scoring.features import free_space_violation, point_differences, prepare_observation
+
+    t = time.perf_counter()
+    obs = prepare_observation(frame)
+    timings["observation"] = time.perf_counter() - t
+    if rater == "handcrafted":
+        from app.scoring.handcrafted import handcrafted_scores
+
+        t = time.perf_counter()
+        scores = np.asarray(handcrafted_scores(obs, obj.model, hyps), dtype=np.float64)
+        timings["scoring"] = time.perf_counter() - t
+    else:
+        if scorer is None:
+            from app.scoring.network import load_scorer
+
+            scorer = load_scorer()
+        t = time.perf_counter()
+        feats = point_differences(obs, obj.model, hyps)
+        timings["projection"] = time.perf_counter() - t
+        t = time.perf_counter()
+        scores = scorer.score(feats, model_points=obj.model.points).cpu().numpy().astype(np.float64)
+        timings["scoring"] = time.perf_counter() - t
+    if config.free_space_threshold is not None:
+        viol = np.asarray(free_space_violation(obs, obj.model, hyps))
+        pruned = viol > config.free_space_threshold
+        if pruned.all():  # never prune everything: keep the least-violating ones rated
+            pruned = viol > viol.min()
+        scores = np.where(pruned, -np.inf, scores)
+    return scores
+
+
+def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=None,
+                  config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None) -> PoseEstimate | None:
+    """Estimate the pose of library object `obj` (`app.library.LibraryObject`) in `frame`.
+
+    Returns None when no generator produced a hypothesis (e.g. the object is not in view);
+    the caller decides whether that is an error.
+    """
+    config = config or EstimatorConfig()
+    sources, rater = parse_method(method)
+    frame.check_depth()
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    if "sift" in sources and not getattr(obj.model, "has_color", True):
+        sources = tuple(s for s in sources if s != "sift")  # untextured: SIFT has nothing to match
+    hyps = generate_hypotheses(frame, obj, sources, config, timings)
+    if len(hyps) == 0:
+        return None
+    ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+    chosen = int(np.argmax(ratings))
+    T = hyps.T_cam_obj[chosen]
+    if config.icp:
+        from app.hypotheses.icp import refine_pose
+
+        t = time.perf_counter()
+        res = refine_pose(frame, obj.model, T)
+        timings["icp"] = time.perf_counter() - t
+        if res.converged:
+            T = res.T_cam_obj
+    timings["total"] = time.perf_counter() - t_all
+    score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
+    return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)

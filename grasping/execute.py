@@ -1,0 +1,305 @@
+"""Plan and execute one grasp of a posed object with the Panda, in the scene the camera saw.
+
+Why it is split into plan and execute: planning sees only what the robot would know (the
+estimated object pose, the table and the other objects as obstacles); execution runs the physics
+with the object where it really is, so a pose error shows up as a missed or dropped grasp.
+During planning the target body is moved to its *estimated* pose and put back afterwards, so
+collision checks never use its true pose.
+
+Outcomes: 'success' (object between both fingers and lifted off the table after the shake),
+'dropped' (lifted at first, lost during lift or shake), 'missed' (never lifted), 'unreachable'
+(no grasp has an IK solution: reported apart from failed grasps), 'no_feasible_grasp' (reachable
+grasps all collide with the table or other objects, or the object has no grasps).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as p
+
+from app.core.types import Grasp
+from grasping import hand
+from grasping.annotate import grasps_to_arrays
+from grasping.panda import Q_HOME, Panda, pose_to_pq, pq_to_pose
+
+OUTCOMES = ("success", "dropped", "missed", "unreachable", "no_feasible_grasp")
+
+# Rotating a grasp by 180 deg about its approach axis swaps the fingers: the same grasp for a
+# symmetric hand, but a different wrist angle, so both are tried.
+_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class PlanConfig:
+    pregrasp_offset: float = 0.10
+    """Distance of the pre-grasp behind the grasp along -z of the gripper, metres."""
+    max_ik_pos_err: float = 0.005
+    max_ik_rot_err_deg: float = 3.0
+    max_candidates: int = 30
+    """IK + collision checks are run on at most this many best-ranked grasps."""
+    top_down_weight: float = 0.6
+    """Ranking bonus for approaching from above (cosine of approach and world -z)."""
+    max_reach: float = 0.86
+    """Grasps farther than this from the shoulder are not even tried (the Panda reaches 0.855 m)."""
+    obstacle_margin: float = 0.003
+    target_penetration: float = -0.002
+    """At the grasp pose the open fingers may touch the (estimated) target by this much."""
+
+
+@dataclass(frozen=True)
+class ExecConfig:
+    move_steps: int = 180
+    approach_steps: int = 120
+    close_steps: int = 90
+    lift_steps: int = 150
+    shake_steps: int = 150
+    hold_steps: int = 60
+    lift_height: float = 0.15
+    shake_angle: float = 0.35
+    """Wrist (joint 6) swing amplitude during the shake, radians."""
+    success_lift: float = 0.08
+    """The object must end at least this much higher than it started."""
+
+
+@dataclass
+class Plan:
+    grasp_index: int
+    T_world_grasp: np.ndarray
+    q_pre: np.ndarray
+    q_grasp: np.ndarray
+    q_approach: np.ndarray
+    """(W, 7) joint waypoints from pre-grasp to grasp."""
+    opening: float
+    score: float
+
+
+@dataclass
+class PlanResult:
+    plan: Plan | None
+    outcome: str | None
+    """None when a plan was found, else 'unreachable' / 'no_feasible_grasp'."""
+    n_grasps: int = 0
+    n_tried: int = 0
+    n_reachable: int = 0
+    n_collision_free: int = 0
+    message: str = ""
+
+
+@dataclass
+class TrialResult:
+    outcome: str
+    lifted_m: float = 0.0
+    plan_s: float = 0.0
+    exec_s: float = 0.0
+    grasp_index: int = -1
+    n_grasps: int = 0
+    n_reachable: int = 0
+    n_collision_free: int = 0
+    message: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.outcome == "success"
+
+
+def grasps_in_frame(T_frame_obj: np.ndarray, grasps: list[Grasp]) -> np.ndarray:
+    """(G, 4, 4) grasp poses in the frame that `T_frame_obj` maps into."""
+    T, _, _ = grasps_to_arrays(grasps)
+    return np.asarray(T_frame_obj, dtype=np.float64)[None] @ T
+
+
+def _body_pose(client: int, body: int) -> np.ndarray:
+    pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
+    return pq_to_pose(pos, quat)
+
+
+def _set_body_pose(client: int, body: int, T: np.ndarray) -> None:
+    pos, quat = pose_to_pq(T)
+    p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=client)
+
+
+def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg: PlanConfig):
+    """Vectorised pre-filter and ranking: (poses (C,4,4) world, widths, grasp index, score), best first."""
+    T = grasps_in_frame(T_world_obj, grasps)
+    _, widths, quality = grasps_to_arrays(grasps)
+    T = np.concatenate([T, T @ _FLIP])
+    idx = np.concatenate([np.arange(len(grasps))] * 2)
+    widths, quality = widths[idx], quality[idx]
+    approach = T[:, :3, 2]
+    down = -approach[:, 2]
+    shoulder = panda.T_world_base[:3, 3] + panda.T_world_base[:3, 2] * 0.333
+    pre = T[:, :3, 3] - approach * cfg.pregrasp_offset
+    reach = np.maximum(np.linalg.norm(T[:, :3, 3] - shoulder, axis=1), np.linalg.norm(pre - shoulder, axis=1))
+    # prefer the wrist orientation nearest the home pose's (hand x along the base's -y at home)
+    T_home = panda.T_world_base @ _home_grasp_in_base(panda)
+    wrist = np.einsum("ij,ij->i", T[:, :3, 0], np.broadcast_to(T_home[:3, 0], T[:, :3, 0].shape))
+    score = quality + cfg.top_down_weight * down + 0.05 * wrist
+    ok = (down > -0.2) & (reach < cfg.max_reach)
+    order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]
+    return T[order], widths[order], idx[order], score[order], int((~ok & (reach >= cfg.max_reach)).sum())
+
+
+_HOME_CACHE: dict[int, np.ndarray] = {}
+
+
+def _home_grasp_in_base(panda: Panda) -> np.ndarray:
+    key = id(panda)
+    if key not in _HOME_CACHE:
+        q = panda.joints()
+        panda.reset(Q_HOME)
+        _HOME_CACHE[key] = np.linalg.inv(panda.T_world_base) @ panda.grasp_pose()
+        panda.reset(q)
+    return _HOME_CACHE[key]
+
+
+def plan_grasp(
+    panda: Panda,
+    target_body: int,
+    T_world_obj_est: np.ndarray,
+    grasps: list[Grasp],
+    obstacles: list[int],
+    cfg: PlanConfig = PlanConfig(),
+) -> PlanResult:
+    """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
+
+    `obstacles` are the bodies the hand must not touch (table, other objects; not the target).
+    """
+    client = panda.client
+    if not grasps:
+        return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
+    T_c, widths, gidx, score, n_far = rank_grasps(panda, T_world_obj_est, grasps, cfg)
+    if len(T_c) == 0:
+        outcome = "unreachable" if n_far else "no_feasible_grasp"
+        msg = "every grasp is out of the arm's reach" if n_far else "every grasp approaches from below"
+        return PlanResult(None, outcome, n_grasps=len(grasps), message=msg)
+
+    T_true = _body_pose(client, target_body)
+    q_saved = panda.joints()
+    fingers_saved = panda.finger_positions()
+    _set_body_pose(client, target_body, T_world_obj_est)
+    n_tried = n_reach = n_free = 0
+    result = None
+    try:
+        for k in range(min(cfg.max_candidates, len(T_c))):
+            n_tried += 1
+            Tg = T_c[k]
+            opening = float(hand.opening_for(widths[k]))
+            q_g, e_p, e_r = panda.ik(Tg)
+            if e_p > cfg.max_ik_pos_err or e_r > cfg.max_ik_rot_err_deg:
+                continue
+            T_pre = Tg.copy()
+            T_pre[:3, 3] -= Tg[:3, 2] * cfg.pregrasp_offset
+            q_p, e_p2, e_r2 = panda.ik(T_pre, q_seed=q_g)
+            if e_p2 > cfg.max_ik_pos_err or e_r2 > cfg.max_ik_rot_err_deg:
+                continue
+            n_reach += 1
+            # collision checks: the hand open at the pre-grasp, midway and at the grasp
+            T_mid = Tg.copy()
+            T_mid[:3, 3] -= Tg[:3, 2] * cfg.pregrasp_offset / 2
+            q_m, e_pm, _ = panda.ik(T_mid, q_seed=q_g)
+            bad = False
+            for q, with_target in ((q_p, True), (q_m, False), (q_g, False)):
+                panda.reset(q, opening=opening)
+                if panda.collides(obstacles, cfg.obstacle_margin) or (
+                    with_target and panda.collides([target_body], cfg.obstacle_margin)
+                ):
+                    bad = True
+                    break
+            if not bad:
+                panda.reset(q_g, opening=opening)
+                bad = panda.collides([target_body], cfg.target_penetration)
+            if bad:
+                continue
+            n_free += 1
+            result = Plan(int(gidx[k]), Tg, q_p, q_g, np.stack([q_p, q_m, q_g]), opening, float(score[k]))
+            break
+    finally:
+        _set_body_pose(client, target_body, T_true)
+        panda.reset(q_saved)
+        for j, v in zip((9, 10), fingers_saved):
+            p.resetJointState(panda.body, j, float(v), physicsClientId=client)
+
+    common = dict(n_grasps=len(grasps), n_tried=n_tried, n_reachable=n_reach, n_collision_free=n_free)
+    if result is not None:
+        return PlanResult(result, None, **common)
+    if n_reach == 0:
+        return PlanResult(None, "unreachable", message=f"none of the {n_tried} best grasps has an IK solution", **common)
+    return PlanResult(None, "no_feasible_grasp", message=f"{n_reach} reachable grasps all collide with the scene", **common)
+
+
+def _contacts(client: int, a: int, b: int, link: int) -> bool:
+    return len(p.getContactPoints(a, b, linkIndexA=link, physicsClientId=client)) > 0
+
+
+def execute_plan(panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = ExecConfig()) -> tuple[str, float]:
+    """Run the physics: home -> pre-grasp -> approach -> close -> lift -> shake -> hold.
+
+    Returns (outcome, height gained by the object in metres).
+    """
+    client = panda.client
+    z0 = _body_pose(client, target_body)[2, 3]
+    panda.reset(Q_HOME, opening=plan.opening)
+    panda.command_gripper(plan.opening)
+    panda.follow(np.stack([Q_HOME, plan.q_pre]), cfg.move_steps)
+    panda.follow(plan.q_approach, cfg.approach_steps)
+    panda.command_gripper(0.0)
+    panda.follow(plan.q_grasp[None], cfg.close_steps)
+    # lift straight up in the world
+    T_lift = plan.T_world_grasp.copy()
+    T_lift[2, 3] += cfg.lift_height
+    T_half = plan.T_world_grasp.copy()
+    T_half[2, 3] += cfg.lift_height / 2
+    q_now = panda.joints()
+    q_half = _ik_quiet(panda, T_half, plan.q_grasp)
+    q_lift = _ik_quiet(panda, T_lift, q_half)
+    panda.follow(np.stack([q_now, q_half, q_lift]), cfg.lift_steps)
+    lifted_before_shake = _body_pose(client, target_body)[2, 3] - z0
+    shake = np.stack([q_lift] * 5)
+    shake[1, 6] += cfg.shake_angle
+    shake[2, 6] -= cfg.shake_angle
+    shake[3, 6] += cfg.shake_angle
+    shake[[1, 3], 0] += 0.1
+    shake[2, 0] -= 0.1
+    panda.follow(shake, cfg.shake_steps)
+    panda.follow(q_lift[None], cfg.hold_steps)
+    lifted = _body_pose(client, target_body)[2, 3] - z0
+    held = _contacts(client, panda.body, target_body, 9) and _contacts(client, panda.body, target_body, 10)
+    if lifted >= cfg.success_lift and held:
+        return "success", float(lifted)
+    if lifted_before_shake >= cfg.success_lift:
+        return "dropped", float(lifted)
+    return "missed", float(lifted)
+
+
+def _ik_quiet(panda: Panda, T: np.ndarray, seed: np.ndarray) -> np.ndarray:
+    """IK that leaves the simulated joint state untouched (the physics is running)."""
+    saved = [p.getJointState(panda.body, j, physicsClientId=panda.client)[:2] for j in range(p.getNumJoints(panda.body, physicsClientId=panda.client))]
+    q, _, _ = panda.ik(T, q_seed=seed)
+    for j, (pos, vel) in enumerate(saved):
+        p.resetJointState(panda.body, j, pos, vel, physicsClientId=panda.client)
+    return q
+
+
+def rehearse_grasp(
+    panda: Panda,
+    target_body: int,
+    T_world_obj_est: np.ndarray,
+    grasps: list[Grasp],
+    obstacles: list[int],
+    plan_cfg: PlanConfig = PlanConfig(),
+    exec_cfg: ExecConfig = ExecConfig(),
+) -> TrialResult:
+    """Plan from the estimated pose, then execute on the real scene."""
+    t0 = time.perf_counter()
+    pr = plan_grasp(panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg)
+    t1 = time.perf_counter()
+    common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)
+    if pr.plan is None:
+        return TrialResult(pr.outcome, plan_s=t1 - t0, message=pr.message, **common)
+    outcome, lifted = execute_plan(panda, target_body, pr.plan, exec_cfg)
+    t2 = time.perf_counter()
+    return TrialResult(outcome, lifted, t1 - t0, t2 - t1, pr.plan.grasp_index, **common)
