@@ -73,7 +73,7 @@ def annotate_grasps(
     seed: int = 0,
     n_samples: int = 3000,
     n_rotations: int = 12,
-    depths: tuple[float, ...] = (0.0, 0.012),
+    depths: tuple[float, ...] = (0.0,),
     friction: float = 0.5,
     max_width: float = hand.MAX_OPENING - 0.005,
     max_grasps: int = 300,

@@ -38,13 +38,15 @@ class PlanConfig:
     """Distance of the pre-grasp behind the grasp along -z of the gripper, metres."""
     max_ik_pos_err: float = 0.005
     max_ik_rot_err_deg: float = 3.0
-    max_candidates: int = 30
+    max_candidates: int = 60
     """IK + collision checks are run on at most this many best-ranked grasps."""
     top_down_weight: float = 0.6
     """Ranking bonus for approaching from above (cosine of approach and world -z)."""
     max_reach: float = 0.86
     """Grasps farther than this from the shoulder are not even tried (the Panda reaches 0.855 m)."""
     obstacle_margin: float = 0.003
+    deeper: float = 0.01
+    """Each grasp is also tried this much deeper along its approach (contacts nearer the palm)."""
     target_penetration: float = -0.002
     """At the grasp pose the open fingers may touch the (estimated) target by this much."""
 
@@ -85,6 +87,8 @@ class PlanResult:
     n_tried: int = 0
     n_reachable: int = 0
     n_collision_free: int = 0
+    rejected: dict = field(default_factory=dict)
+    """Why candidates were dropped: 'ik', '<pregrasp|approach|grasp>_scene', 'pregrasp_target', 'grasp_target'."""
     message: str = ""
 
 
@@ -113,6 +117,7 @@ def grasps_in_frame(T_frame_obj: np.ndarray, grasps: list[Grasp]) -> np.ndarray:
 
 
 def _body_pose(client: int, body: int) -> np.ndarray:
+    """PyBullet's base (link) frame of `body` in the world."""
     pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=client)
     return pq_to_pose(pos, quat)
 
@@ -120,14 +125,34 @@ def _body_pose(client: int, body: int) -> np.ndarray:
 def _set_body_pose(client: int, body: int, T: np.ndarray) -> None:
     pos, quat = pose_to_pq(T)
     p.resetBasePositionAndOrientation(body, pos, quat, physicsClientId=client)
+    p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
 
 
-def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg: PlanConfig):
-    """Vectorised pre-filter and ranking: (poses (C,4,4) world, widths, grasp index, score), best first."""
-    T = grasps_in_frame(T_world_obj, grasps)
+def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg: PlanConfig, table_z: float | None = None):
+    """Vectorised pre-filter and ranking, best first.
+
+    Returns (poses (C,4,4) world, widths, grasp index, score, number dropped as out of reach).
+    Drops grasps from below, beyond the arm's reach and (with `table_z`) with any corner of the
+    open hand below the table top.
+    """
+    T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)
+    # Variants with the same contacts: turned about the closing axis to approach as steeply
+    # from above as possible (the annotation cannot know which way is up), 180 deg flips, and
+    # a deeper one. The hand's collisions of each are checked later in PyBullet.
+    x, y, z = T0[:, :3, 0], T0[:, :3, 1], T0[:, :3, 2]
+    phi = np.arctan2(-y[:, 2], -z[:, 2])
+    z_td = np.cos(phi)[:, None] * z + np.sin(phi)[:, None] * y
+    T_td = T0.copy()
+    T_td[:, :3, 2] = z_td
+    T_td[:, :3, 1] = np.cross(z_td, x)
+    T = np.concatenate([T0, T_td])
     T = np.concatenate([T, T @ _FLIP])
-    idx = np.concatenate([np.arange(len(grasps))] * 2)
+    T_deep = T.copy()
+    T_deep[:, :3, 3] += T[:, :3, 2] * cfg.deeper
+    T = np.concatenate([T, T_deep])
+    idx = np.tile(np.arange(len(grasps)), 8)
+    deep = np.repeat([0.0, 1.0], 4 * len(grasps))
     widths, quality = widths[idx], quality[idx]
     approach = T[:, :3, 2]
     down = -approach[:, 2]
@@ -137,8 +162,12 @@ def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg:
     # prefer the wrist orientation nearest the home pose's (hand x along the base's -y at home)
     T_home = panda.T_world_base @ _home_grasp_in_base(panda)
     wrist = np.einsum("ij,ij->i", T[:, :3, 0], np.broadcast_to(T_home[:3, 0], T[:, :3, 0].shape))
-    score = quality + cfg.top_down_weight * down + 0.05 * wrist
+    score = quality + cfg.top_down_weight * down + 0.05 * wrist + 0.05 * deep
     ok = (down > -0.2) & (reach < cfg.max_reach)
+    if table_z is not None:
+        corners = hand.hand_corners(hand.opening_for(widths))  # (C, 24, 3) grasp frame
+        z_world = np.einsum("cj,ckj->ck", T[:, 2, :3], corners) + T[:, 2, 3][:, None]
+        ok &= z_world.min(axis=1) > table_z + cfg.obstacle_margin
     order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]
     return T[order], widths[order], idx[order], score[order], int((~ok & (reach >= cfg.max_reach)).sum())
 
@@ -163,25 +192,32 @@ def plan_grasp(
     grasps: list[Grasp],
     obstacles: list[int],
     cfg: PlanConfig = PlanConfig(),
+    T_obj_body: np.ndarray | None = None,
+    table_z: float | None = None,
 ) -> PlanResult:
     """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
 
     `obstacles` are the bodies the hand must not touch (table, other objects; not the target).
+    `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
+    differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
+    table top height, for a quick vectorised rejection of grasps that would put the hand into it.
     """
     client = panda.client
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
-    T_c, widths, gidx, score, n_far = rank_grasps(panda, T_world_obj_est, grasps, cfg)
+    T_c, widths, gidx, score, n_far = rank_grasps(panda, T_world_obj_est, grasps, cfg, table_z)
     if len(T_c) == 0:
         outcome = "unreachable" if n_far else "no_feasible_grasp"
-        msg = "every grasp is out of the arm's reach" if n_far else "every grasp approaches from below"
+        msg = "every grasp is out of the arm's reach" if n_far else "every grasp approaches from below or hits the table"
         return PlanResult(None, outcome, n_grasps=len(grasps), message=msg)
 
     T_true = _body_pose(client, target_body)
     q_saved = panda.joints()
     fingers_saved = panda.finger_positions()
-    _set_body_pose(client, target_body, T_world_obj_est)
+    T_obj_body = np.eye(4) if T_obj_body is None else np.asarray(T_obj_body)
+    _set_body_pose(client, target_body, np.asarray(T_world_obj_est) @ T_obj_body)
     n_tried = n_reach = n_free = 0
+    reasons: dict[str, int] = {}
     result = None
     try:
         for k in range(min(cfg.max_candidates, len(T_c))):
@@ -190,29 +226,34 @@ def plan_grasp(
             opening = float(hand.opening_for(widths[k]))
             q_g, e_p, e_r = panda.ik(Tg)
             if e_p > cfg.max_ik_pos_err or e_r > cfg.max_ik_rot_err_deg:
+                reasons["ik"] = reasons.get("ik", 0) + 1
                 continue
             T_pre = Tg.copy()
             T_pre[:3, 3] -= Tg[:3, 2] * cfg.pregrasp_offset
             q_p, e_p2, e_r2 = panda.ik(T_pre, q_seed=q_g)
             if e_p2 > cfg.max_ik_pos_err or e_r2 > cfg.max_ik_rot_err_deg:
+                reasons["ik"] = reasons.get("ik", 0) + 1
                 continue
             n_reach += 1
             # collision checks: the hand open at the pre-grasp, midway and at the grasp
             T_mid = Tg.copy()
             T_mid[:3, 3] -= Tg[:3, 2] * cfg.pregrasp_offset / 2
             q_m, e_pm, _ = panda.ik(T_mid, q_seed=q_g)
-            bad = False
-            for q, with_target in ((q_p, True), (q_m, False), (q_g, False)):
+            bad = None
+            for q, where in ((q_p, "pregrasp"), (q_m, "approach"), (q_g, "grasp")):
                 panda.reset(q, opening=opening)
-                if panda.collides(obstacles, cfg.obstacle_margin) or (
-                    with_target and panda.collides([target_body], cfg.obstacle_margin)
-                ):
-                    bad = True
+                if panda.collides(obstacles, cfg.obstacle_margin):
+                    bad = f"{where}_scene"
                     break
-            if not bad:
+                if where == "pregrasp" and panda.collides([target_body], cfg.obstacle_margin):
+                    bad = "pregrasp_target"
+                    break
+            if bad is None:
                 panda.reset(q_g, opening=opening)
-                bad = panda.collides([target_body], cfg.target_penetration)
-            if bad:
+                if panda.collides([target_body], cfg.target_penetration):
+                    bad = "grasp_target"
+            if bad is not None:
+                reasons[bad] = reasons.get(bad, 0) + 1
                 continue
             n_free += 1
             result = Plan(int(gidx[k]), Tg, q_p, q_g, np.stack([q_p, q_m, q_g]), opening, float(score[k]))
@@ -223,40 +264,50 @@ def plan_grasp(
         for j, v in zip((9, 10), fingers_saved):
             p.resetJointState(panda.body, j, float(v), physicsClientId=client)
 
-    common = dict(n_grasps=len(grasps), n_tried=n_tried, n_reachable=n_reach, n_collision_free=n_free)
+    common = dict(n_grasps=len(grasps), n_tried=n_tried, n_reachable=n_reach, n_collision_free=n_free, rejected=reasons)
     if result is not None:
         return PlanResult(result, None, **common)
     if n_reach == 0:
         return PlanResult(None, "unreachable", message=f"none of the {n_tried} best grasps has an IK solution", **common)
-    return PlanResult(None, "no_feasible_grasp", message=f"{n_reach} reachable grasps all collide with the scene", **common)
+    why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()) if k != "ik")
+    return PlanResult(None, "no_feasible_grasp", message=f"{n_reach} reachable grasps all collide ({why})", **common)
 
 
 def _contacts(client: int, a: int, b: int, link: int) -> bool:
     return len(p.getContactPoints(a, b, linkIndexA=link, physicsClientId=client)) > 0
 
 
-def execute_plan(panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = ExecConfig()) -> tuple[str, float]:
+def execute_plan(panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = ExecConfig(),
+                 trace: dict | None = None) -> tuple[str, float]:
     """Run the physics: home -> pre-grasp -> approach -> close -> lift -> shake -> hold.
 
-    Returns (outcome, height gained by the object in metres).
+    Returns (outcome, height gained by the object in metres). When `trace` is a dict it receives
+    'ee' (T, 3) and 'object' (T, 3) world positions every 10 steps.
     """
     client = panda.client
+    ee, obj = [], []
+
+    def record():
+        ee.append(panda.grasp_pose()[:3, 3])
+        obj.append(_body_pose(client, target_body)[:3, 3])
+
+    rec = record if trace is not None else None
     z0 = _body_pose(client, target_body)[2, 3]
-    panda.reset(Q_HOME, opening=plan.opening)
-    panda.command_gripper(plan.opening)
-    panda.follow(np.stack([Q_HOME, plan.q_pre]), cfg.move_steps)
-    panda.follow(plan.q_approach, cfg.approach_steps)
-    panda.command_gripper(0.0)
-    panda.follow(plan.q_grasp[None], cfg.close_steps)
-    # lift straight up in the world
     T_lift = plan.T_world_grasp.copy()
     T_lift[2, 3] += cfg.lift_height
     T_half = plan.T_world_grasp.copy()
     T_half[2, 3] += cfg.lift_height / 2
+    q_half, _, _ = panda.ik(T_half, q_seed=plan.q_grasp)
+    q_lift, _, _ = panda.ik(T_lift, q_seed=q_half)
+    panda.reset(Q_HOME, opening=plan.opening)
+    panda.command_gripper(plan.opening)
+    panda.follow(np.stack([Q_HOME, plan.q_pre]), cfg.move_steps, rec)
+    panda.follow(plan.q_approach, cfg.approach_steps, rec)
+    panda.command_gripper(0.0)
+    panda.follow(plan.q_grasp[None], cfg.close_steps, rec)
+    # lift straight up in the world
     q_now = panda.joints()
-    q_half = _ik_quiet(panda, T_half, plan.q_grasp)
-    q_lift = _ik_quiet(panda, T_lift, q_half)
-    panda.follow(np.stack([q_now, q_half, q_lift]), cfg.lift_steps)
+    panda.follow(np.stack([q_now, q_half, q_lift]), cfg.lift_steps, rec)
     lifted_before_shake = _body_pose(client, target_body)[2, 3] - z0
     shake = np.stack([q_lift] * 5)
     shake[1, 6] += cfg.shake_angle
@@ -264,24 +315,17 @@ def execute_plan(panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = E
     shake[3, 6] += cfg.shake_angle
     shake[[1, 3], 0] += 0.1
     shake[2, 0] -= 0.1
-    panda.follow(shake, cfg.shake_steps)
-    panda.follow(q_lift[None], cfg.hold_steps)
+    panda.follow(shake, cfg.shake_steps, rec)
+    panda.follow(q_lift[None], cfg.hold_steps, rec)
     lifted = _body_pose(client, target_body)[2, 3] - z0
+    if trace is not None:
+        trace["ee"], trace["object"] = np.array(ee), np.array(obj)
     held = _contacts(client, panda.body, target_body, 9) and _contacts(client, panda.body, target_body, 10)
     if lifted >= cfg.success_lift and held:
         return "success", float(lifted)
     if lifted_before_shake >= cfg.success_lift:
         return "dropped", float(lifted)
     return "missed", float(lifted)
-
-
-def _ik_quiet(panda: Panda, T: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """IK that leaves the simulated joint state untouched (the physics is running)."""
-    saved = [p.getJointState(panda.body, j, physicsClientId=panda.client)[:2] for j in range(p.getNumJoints(panda.body, physicsClientId=panda.client))]
-    q, _, _ = panda.ik(T, q_seed=seed)
-    for j, (pos, vel) in enumerate(saved):
-        p.resetJointState(panda.body, j, pos, vel, physicsClientId=panda.client)
-    return q
 
 
 def rehearse_grasp(
@@ -292,14 +336,23 @@ def rehearse_grasp(
     obstacles: list[int],
     plan_cfg: PlanConfig = PlanConfig(),
     exec_cfg: ExecConfig = ExecConfig(),
+    T_obj_body: np.ndarray | None = None,
+    trace: dict | None = None,
+    table_z: float | None = None,
 ) -> TrialResult:
-    """Plan from the estimated pose, then execute on the real scene."""
+    """Plan from the estimated pose, then execute on the real scene.
+
+    `trace` (a dict) receives the chosen grasp ('T_world_grasp', 'width'), the candidates
+    ranked in the world ('candidates') and the trajectories of `execute_plan`."""
     t0 = time.perf_counter()
-    pr = plan_grasp(panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg)
+    pr = plan_grasp(panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg, T_obj_body, table_z)
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)
     if pr.plan is None:
         return TrialResult(pr.outcome, plan_s=t1 - t0, message=pr.message, **common)
-    outcome, lifted = execute_plan(panda, target_body, pr.plan, exec_cfg)
+    if trace is not None:
+        trace["T_world_grasp"], trace["width"] = pr.plan.T_world_grasp, pr.plan.opening
+        trace["candidates"] = grasps_in_frame(T_world_obj_est, grasps[:50])
+    outcome, lifted = execute_plan(panda, target_body, pr.plan, exec_cfg, trace)
     t2 = time.perf_counter()
     return TrialResult(outcome, lifted, t1 - t0, t2 - t1, pr.plan.grasp_index, **common)

@@ -63,3 +63,25 @@ def hand_collides(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening
     finger = (y < FINGER_HALF_WIDTH + margin) & (z > FINGER_Z[0] - margin) & (z < FINGER_Z[1] + margin)
     finger &= (x > half - margin) & (x < half + FINGER_THICKNESS + margin)
     return (hit | finger).any(axis=0)
+
+
+def hand_corners(opening: np.ndarray) -> np.ndarray:
+    """(M, 24, 3) corners of the palm and both fingers (grasp frame) for openings (M,).
+
+    Used for the quick 'does the hand go below the table top' test before any IK.
+    """
+    opening = np.atleast_1d(np.asarray(opening, dtype=np.float64))
+    m = len(opening)
+    signs = np.array([[sx, sy, sz] for sx in (0, 1) for sy in (0, 1) for sz in (0, 1)], dtype=np.float64)
+    palm = PALM_BOX[0] + signs * (PALM_BOX[1] - PALM_BOX[0])  # (8, 3)
+    out = np.zeros((m, 24, 3))
+    out[:, :8] = palm
+    half = opening[:, None] / 2.0
+    for k, sign in ((1, 1.0), (2, -1.0)):
+        xs = np.where(signs[None, :, 0] > 0, half + FINGER_THICKNESS, half) * sign  # (m, 8)
+        ys = np.where(signs[:, 1] > 0, FINGER_HALF_WIDTH, -FINGER_HALF_WIDTH)
+        zs = np.where(signs[:, 2] > 0, FINGER_Z[1], FINGER_Z[0])
+        out[:, 8 * k : 8 * k + 8, 0] = xs
+        out[:, 8 * k : 8 * k + 8, 1] = ys
+        out[:, 8 * k : 8 * k + 8, 2] = zs
+    return out

@@ -92,37 +92,53 @@ class Panda:
         return pq_to_pose(st[4], st[5]) @ T_LINK_GRASP
 
     # --- kinematics --------------------------------------------------------------------------
-    def ik(self, T_world_grasp: np.ndarray, q_seed: np.ndarray | None = None, iterations: int = 3):
+    def ik(self, T_world_grasp: np.ndarray, q_seed: np.ndarray | None = None, iterations: int = 8):
         """Joint angles reaching `T_world_grasp`: (q (7,), position error m, rotation error deg).
 
-        Uses PyBullet's null-space IK from `q_seed` (the home pose by default), re-seeded from its
-        own answer a few times; leaves the arm at the answer (callers reset as needed).
+        PyBullet's null-space IK (joint limits, rest pose = home) from `q_seed` (home by
+        default) for two rounds, then plain IK re-seeded from its own answer until within 0.2 mm / 0.2 deg or `iterations`
+        rounds; leaves the arm at the answer (callers reset as needed).
         """
         pos, quat = pose_to_pq(T_world_grasp @ T_GRASP_LINK)
         q = Q_HOME if q_seed is None else np.asarray(q_seed)
         rng = self.upper - self.lower
-        for _ in range(iterations):
+        pos_err = rot_err = np.inf
+        for k in range(iterations):
             self.reset(q)
-            sol = p.calculateInverseKinematics(
-                self.body, EE_LINK, pos, quat,
-                lowerLimits=list(self.lower) + [0.0, 0.0], upperLimits=list(self.upper) + [0.04, 0.04],
-                jointRanges=list(rng) + [0.04, 0.04], restPoses=list(Q_HOME) + [0.02, 0.02],
-                maxNumIterations=100, residualThreshold=1e-5, physicsClientId=self.client,
-            )
+            if k < 2:  # null-space rounds pick a branch near home within the limits
+                sol = p.calculateInverseKinematics(
+                    self.body, EE_LINK, pos, quat,
+                    lowerLimits=list(self.lower) + [0.0, 0.0], upperLimits=list(self.upper) + [0.04, 0.04],
+                    jointRanges=list(rng) + [0.04, 0.04], restPoses=list(Q_HOME) + [0.02, 0.02],
+                    maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self.client,
+                )
+            else:  # plain damped least squares from there is more accurate
+                sol = p.calculateInverseKinematics(
+                    self.body, EE_LINK, pos, quat, maxNumIterations=100, residualThreshold=1e-7,
+                    physicsClientId=self.client,
+                )
             q = np.clip(np.array(sol[:7]), self.lower, self.upper)
-        self.reset(q)
-        T = self.grasp_pose()
-        pos_err = float(np.linalg.norm(T[:3, 3] - T_world_grasp[:3, 3]))
-        cos = (np.trace(T[:3, :3].T @ T_world_grasp[:3, :3]) - 1.0) / 2.0
-        rot_err = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            self.reset(q)
+            T = self.grasp_pose()
+            pos_err = float(np.linalg.norm(T[:3, 3] - T_world_grasp[:3, 3]))
+            cos = (np.trace(T[:3, :3].T @ T_world_grasp[:3, :3]) - 1.0) / 2.0
+            rot_err = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+            if pos_err < 2e-4 and rot_err < 0.2:
+                break
         return q, pos_err, rot_err
 
     # --- collision ---------------------------------------------------------------------------
     def collides(self, bodies: list[int], margin: float = 0.0) -> bool:
-        """Whether any robot link is within `margin` (negative: penetrating deeper) of `bodies`."""
+        """Whether a moving robot link is within `margin` (negative: penetrating) of `bodies`.
+
+        The base (link -1) and link 0 stand on the table by design and are not checked.
+        """
         for b in bodies:
             pts = p.getClosestPoints(self.body, b, distance=max(margin, 0.0) + 1e-4, physicsClientId=self.client)
-            if any(c[8] < margin for c in pts):
+            if any(c[8] < margin and c[3] > 0 for c in pts):
+                import os
+                if os.environ.get("GRASP_DEBUG"):
+                    print("collide", b, [(c[3], c[4], round(c[8], 4)) for c in pts if c[8] < margin and c[3] > 0][:4])
                 return True
         return False
 
@@ -140,8 +156,10 @@ class Panda:
             forces=[force, force], positionGains=[0.2, 0.2], physicsClientId=self.client,
         )
 
-    def follow(self, waypoints: np.ndarray, steps: int) -> None:
-        """Track joint waypoints (W, 7), linearly interpolated over `steps` simulation steps."""
+    def follow(self, waypoints: np.ndarray, steps: int, on_step=None, every: int = 10) -> None:
+        """Track joint waypoints (W, 7), linearly interpolated over `steps` simulation steps.
+
+        `on_step()` is called every `every` steps (e.g. to record a trajectory)."""
         waypoints = np.asarray(waypoints)
         s = np.linspace(0.0, len(waypoints) - 1, steps)
         i0 = np.minimum(np.floor(s).astype(int), len(waypoints) - 2) if len(waypoints) > 1 else np.zeros(steps, int)
@@ -150,6 +168,8 @@ class Panda:
         else:
             f = (s - i0)[:, None]
             path = waypoints[i0] * (1 - f) + waypoints[i0 + 1] * f
-        for q in path:
+        for k, q in enumerate(path):
             self.command_arm(q)
             p.stepSimulation(physicsClientId=self.client)
+            if on_step is not None and k % every == 0:
+                on_step()

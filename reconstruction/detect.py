@@ -58,7 +58,7 @@ class BoardPose:
     reprojection_error_px: float
     """RMS reprojection error over the points used."""
     n_points: int
-    """How many 2D-3D correspondences were used."""
+    """How many 2D-3D correspondences were used (inliers)."""
 
 
 class BoardDetector:
@@ -75,11 +75,17 @@ class BoardDetector:
         if spec.type == "charuco":
             cparams = cv2.aruco.CharucoParameters()
             cparams.tryRefineMarkers = True
+            cparams.minMarkers = 1  # a corner next to one found marker (the other may be occluded)
             self._charuco = cv2.aruco.CharucoDetector(self.board, cparams, params)
         else:
             self._aruco = cv2.aruco.ArucoDetector(self.board.getDictionary(), params,
                                                   cv2.aruco.RefineParameters())
-        self._marker_ids = marker_object_corners(spec)[0]
+        ids, corners = marker_object_corners(spec)
+        self._marker_ids = ids
+        # A plain Board with the same marker layout: its matchImagePoints pairs marker corners
+        # (a CharucoBoard's pairs ChArUco corners instead).
+        self._marker_board = cv2.aruco.Board(
+            [c.astype(np.float32) for c in corners], self.board.getDictionary(), ids.astype(np.int32))
 
     def detect(self, image: np.ndarray) -> Detection:
         """Find markers (and ChArUco corners) in an RGB or grayscale uint8 image."""
@@ -108,23 +114,27 @@ class BoardDetector:
     def correspondences(self, det: Detection) -> tuple[np.ndarray, np.ndarray]:
         """(object points (P, 3), image points (P, 2)) for the pose, via `board.matchImagePoints`.
 
-        ChArUco: the chessboard corners (saddle points, the accurate ones). Grid: marker corners.
+        ChArUco: the chessboard corners (saddle points, the most accurate) plus the marker
+        corners (sub-pixel refined): near an object standing on the board many corners lack
+        a second neighbouring marker, and the marker corners keep the pose well conditioned.
+        Grid: the marker corners.
         """
-        if self.spec.type == "charuco":
-            if not len(det.charuco_ids):
-                return np.zeros((0, 3)), np.zeros((0, 2))
+        objs, imgs = [np.zeros((0, 3))], [np.zeros((0, 2))]
+        if self.spec.type == "charuco" and len(det.charuco_ids):
             obj, img = self.board.matchImagePoints(
                 det.charuco_corners.reshape(-1, 1, 2).astype(np.float32),
                 det.charuco_ids.reshape(-1, 1).astype(np.int32))
-        else:
-            if not len(det.marker_ids):
-                return np.zeros((0, 3)), np.zeros((0, 2))
-            obj, img = self.board.matchImagePoints(
+            if obj is not None and len(obj):
+                objs.append(np.asarray(obj, np.float64).reshape(-1, 3))
+                imgs.append(np.asarray(img, np.float64).reshape(-1, 2))
+        if len(det.marker_ids):
+            obj, img = self._marker_board.matchImagePoints(
                 [c.reshape(1, 4, 2).astype(np.float32) for c in det.marker_corners],
                 det.marker_ids.reshape(-1, 1).astype(np.int32))
-        if obj is None or not len(obj):
-            return np.zeros((0, 3)), np.zeros((0, 2))
-        return np.asarray(obj, np.float64).reshape(-1, 3), np.asarray(img, np.float64).reshape(-1, 2)
+            if obj is not None and len(obj):
+                objs.append(np.asarray(obj, np.float64).reshape(-1, 3))
+                imgs.append(np.asarray(img, np.float64).reshape(-1, 2))
+        return np.concatenate(objs), np.concatenate(imgs)
 
     def pose(self, det: Detection, camera: Camera, min_points: int = 6) -> BoardPose | None:
         """Board pose from a detection, or None when fewer than `min_points` corners were found."""
@@ -140,18 +150,30 @@ class BoardDetector:
         centred = obj[:, :2] - obj[:, :2].mean(0)
         if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6:
             return None
-        ok, rvec, tvec = cv2.solvePnP(obj32, img32, camera.K, dist, flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
+        # RANSAC rejects corners displaced by an occluding object (the object stands on the
+        # board, so partly hidden markers and corners are the rule, not the exception).
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj32, img32, camera.K, dist, iterationsCount=100,
+                                                 reprojectionError=3.0, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_SQPNP)
+        if not ok or inl is None or len(inl) < max(4, min_points):
             return None
-        rvec, tvec = cv2.solvePnPRefineLM(obj32, img32, camera.K, dist, rvec, tvec)
-        proj, _ = cv2.projectPoints(obj32, rvec, tvec, camera.K, dist)
-        err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+        keep = inl.reshape(-1)
+        for thresh in (2.0, 1.5):
+            rvec, tvec = cv2.solvePnPRefineLM(obj32[keep], img32[keep], camera.K, dist, rvec, tvec)
+            proj, _ = cv2.projectPoints(obj32, rvec, tvec, camera.K, dist)
+            res = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+            keep = np.nonzero(res < max(thresh, 3.0 * float(np.median(res))))[0]
+            if len(keep) < max(4, min_points):
+                return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj32[keep], img32[keep], camera.K, dist, rvec, tvec)
+        proj, _ = cv2.projectPoints(obj32[keep], rvec, tvec, camera.K, dist)
+        err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img[keep]) ** 2, axis=1))))
         T = np.eye(4)
         T[:3, :3] = cv2.Rodrigues(rvec)[0]
         T[:3, 3] = tvec.reshape(3)
         if T[2, 3] <= 0:
             return None
-        return BoardPose(T, err, int(len(obj)))
+        return BoardPose(T, err, int(len(keep)))
 
 
 def load_camera(path: str | Path) -> Camera:

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--units", choices=("m", "mm"), default="m", help="units of the mesh file (default m)")
     parser.add_argument("--force", action="store_true", help="replace an object of the same name")
     parser.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and grasp annotation")
+    parser.add_argument(
+        "--skip", default="", help="extras not to build now, comma-separated: ppf,sift,grasps (default: none)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -60,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.quiet,
         units=args.units,
+        skip=tuple(s.strip() for s in args.skip.split(",") if s.strip()),
     )
     print(
         f"registered '{report.name}' in {report.dir}: {report.n_points} points, "

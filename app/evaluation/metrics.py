@@ -51,7 +51,7 @@ def symmetry_transforms(symmetries: Symmetries | None, max_sym_disc_step: float 
     disc = np.stack(disc)  # (D, 4, 4)
     cont = []
     if symmetries is not None:
-        for axis, offset in zip(symmetries.continuous_axes, symmetries.continuous_offsets):
+        for axis, offset in zip(symmetries.continuous_axes, symmetries.continuous_offsets, strict=True):
             n = int(np.ceil(np.pi / max_sym_disc_step))
             R = _axis_angle_matrix(axis, np.arange(n) * (2.0 * np.pi / n))
             T = np.tile(np.eye(4), (n, 1, 1))

@@ -241,12 +241,18 @@ def build_ppf_model(
     n_alpha: int = 30,
     normal_bins: int = 40,
     max_points: int = 1500,
+    max_per_key: int = 48,
     seed: int = 0,
 ) -> PPFModel:
     """PPF table of `model`: downsample at `sampling` x diameter, hash all ordered pairs.
 
     `dist_step` defaults to `sampling` x diameter. More than `max_points` downsampled points
     (huge flat objects) are subsampled randomly to bound the N^2 table.
+
+    `max_per_key` caps the entries of one feature key (a seeded random subset is kept). Why:
+    on flat faces a handful of keys (coplanar pairs) hold thousands of entries, so a scene pair
+    would cast ~1000 votes that say little more than "on a plane"; measured on a box, the cap
+    cuts the votes ~20x without losing the true pose (docs/notes/hypotheses.md).
     """
     t0 = time.perf_counter()
     diam = float(model.diameter)
@@ -275,9 +281,23 @@ def build_ppf_model(
         ref_l.append(i.astype(np.int32))
         alpha_l.append(q.alpha_bin(_alpha(R[i], p64[i], p64[j])).astype(np.uint8))
     keys = np.concatenate(keys_l)
+    ref = np.concatenate(ref_l)
+    alpha = np.concatenate(alpha_l)
+    # one entry per (key, m_r, alpha_m): duplicates would only repeat the same vote
+    code = np.unique((keys.astype(np.int64) * n + ref) * n_alpha + alpha)
+    alpha = (code % n_alpha).astype(np.uint8)
+    ref = ((code // n_alpha) % n).astype(np.int32)
+    keys = (code // (n_alpha * n)).astype(np.int32)
+    if max_per_key and max_per_key > 0:
+        prio = np.random.default_rng(seed).random(len(keys))
+        order = np.lexsort((prio, keys))
+        keys, ref, alpha = keys[order], ref[order], alpha[order]
+        first = np.searchsorted(keys, keys, side="left")
+        keep = (np.arange(len(keys)) - first) < max_per_key
+        keys, ref, alpha = keys[keep], ref[keep], alpha[keep]
     order = np.argsort(keys, kind="stable")
     return PPFModel(
-        pts, nrm, keys[order], np.concatenate(ref_l)[order], np.concatenate(alpha_l)[order],
+        pts, nrm, keys[order], ref[order], alpha[order],
         diam, q.dist_step, n_angle, n_alpha, sampling, time.perf_counter() - t0,
     )
 
@@ -401,8 +421,14 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         n_loc = int(min(st.chunk_refs, len(refs) - r0))
         acc = np.bincount(flat, minlength=n_loc * nm * na).reshape(n_loc, nm * na)
         k = min(st.peaks_per_ref, acc.shape[1])
-        top = np.argpartition(acc, -k, axis=1)[:, -k:]
-        v = np.take_along_axis(acc, top, axis=1)
+        # k argmax passes (argpartition over the whole accumulator was 10x slower)
+        top = np.empty((n_loc, k), dtype=np.int64)
+        v = np.empty((n_loc, k), dtype=acc.dtype)
+        rows = np.arange(n_loc)
+        for j in range(k):
+            top[:, j] = np.argmax(acc, axis=1)
+            v[:, j] = acc[rows, top[:, j]]
+            acc[rows, top[:, j]] = 0
         rr = np.repeat(refs[r0 : r0 + n_loc], k)
         out_r.append(rr)
         out_m.append((top // na).ravel())
@@ -501,21 +527,23 @@ def rescore_poses(
         return np.zeros(0)
     K = frame.K
     H, W = frame.depth.shape
-    x = np.einsum("mij,nj->mni", T[:, :3, :3], model.points.astype(np.float64)) + T[:, None, :3, 3]
-    n = np.einsum("mij,nj->mni", T[:, :3, :3], model.normals.astype(np.float64))
-    z = x[..., 2]
+    R = T[:, :3, :3].astype(np.float32)
+    x = np.matmul(R, model.points.T.astype(np.float32)) + T[:, :3, 3:4].astype(np.float32)  # (M, 3, N)
+    n = np.matmul(R, model.normals.T.astype(np.float32))
+    z = x[:, 2]
     zs = np.where(z > 1e-3, z, 1.0)
-    u = np.round(K[0, 0] * x[..., 0] / zs + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * x[..., 1] / zs + K[1, 2]).astype(np.int64)
-    facing = (n * x).sum(-1) < 0
+    u = np.rint(K[0, 0] * x[:, 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * x[:, 1] / zs + K[1, 2]).astype(np.int64)
+    facing = (n * x).sum(1) < 0
     inside = (z > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     vis = facing & inside
     uc, vc = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
     d_obs = frame.depth[vc, uc]
-    n_obs = obs_normals[vc, uc]
+    n_obs = obs_normals[vc, uc]  # (M, N, 3)
     valid = vis & (d_obs > 0)
     diff = z - d_obs
-    fit = valid & (np.abs(diff) < fit_tol) & ((n * n_obs).sum(-1) >= normal_cos)
+    cos = np.einsum("mdn,mnd->mn", n, n_obs)
+    fit = valid & (np.abs(diff) < fit_tol) & (cos >= normal_cos)
     front = valid & (diff < -front_tol)
     n_vis = vis.sum(1)
     denom = np.maximum(n_vis, 1)

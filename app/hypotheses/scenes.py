@@ -155,3 +155,80 @@ def render_scene(
     if depth_noise > 0:
         depth = np.where(depth > 0, depth + rng.normal(0, depth_noise, depth.shape), 0).astype(np.float32)
     return TestScene(RGBDFrame(rgb, depth.astype(np.float32), cam), T_cam_obj, vis)
+
+
+@dataclass(frozen=True)
+class ClutterTarget:
+    index: int
+    """Index of the object in the mesh list given to `render_clutter`."""
+    T_cam_obj: np.ndarray
+    visible_fraction: float
+
+
+def render_clutter(
+    meshes: list,
+    seed: int = 0,
+    n_objects: int = 5,
+    width: int = 640,
+    height: int = 480,
+    distance=(0.55, 0.8),
+    depth_noise: float = 0.001,
+) -> tuple[RGBDFrame, list[ClutterTarget]]:
+    """`n_objects` of `meshes` (drawn without replacement) upright or lying on a table, touching-ish.
+
+    Objects stand upright with a random yaw (30 % lie on their side), at random spots of a
+    30 cm disc; the camera looks at the clutter from 30-70 deg elevation. Returns the frame and
+    every placed object with its visible fraction (ray-cast with and without the others).
+    """
+    import trimesh
+
+    from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+    from app.geometry.transforms import invert_T, look_at
+
+    rng = np.random.default_rng(seed)
+    cam = CameraIntrinsics.from_fov(width, height, 45.0)
+    K = cam.K
+    chosen = rng.choice(len(meshes), size=min(n_objects, len(meshes)), replace=False)
+    placed, poses, xy_used = [], [], []
+    for idx in chosen:
+        m = meshes[idx]
+        T = np.eye(4)
+        if rng.random() < 0.3:
+            T = trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0])
+        T = trimesh.transformations.rotation_matrix(rng.uniform(0, 2 * np.pi), [0, 0, 1]) @ T
+        v = trimesh.transform_points(m.vertices, T)
+        r = 0.5 * np.linalg.norm(v[:, :2].max(0) - v[:, :2].min(0))
+        for _ in range(50):  # rejection sampling of a free spot (few tries, per object)
+            xy = rng.uniform(-0.15, 0.15, 2)
+            if all(np.linalg.norm(xy - q) > 0.8 * (r + rq) for q, rq in xy_used):
+                break
+        xy_used.append((xy, r))
+        c = 0.5 * (v[:, :2].max(0) + v[:, :2].min(0))
+        T[:3, 3] = [xy[0] - c[0], xy[1] - c[1], -v[:, 2].min()]
+        placed.append(m.copy().apply_transform(T))
+        poses.append((int(idx), T))
+    table = trimesh.creation.box((1.5, 1.5, 0.02))
+    table.apply_translation([0, 0, -0.01])
+    elev = np.deg2rad(rng.uniform(30, 70))
+    az = rng.uniform(0, 2 * np.pi)
+    dist = rng.uniform(*distance)
+    eye = dist * np.array([np.cos(elev) * np.cos(az), np.cos(elev) * np.sin(az), np.sin(elev)])
+    T_cam_world = invert_T(look_at(eye, np.array([0.0, 0.0, 0.04]) + rng.normal(0, 0.02, 3), up=(0.0, 0.0, 1.0)))
+    hits = MeshRaycaster.from_trimesh(placed + [table]).render(K, width, height, T_cam_world)
+    rgb = np.zeros((height, width, 3), dtype=np.uint8)
+    tcol = rng.integers(90, 200, 3)
+    rgb[hits.geometry == len(placed)] = tcol
+    targets = []
+    for i, (idx, T_world_obj) in enumerate(poses):
+        m_obj = hits.geometry == i
+        T_cam_obj = T_cam_world @ T_world_obj
+        if m_obj.any():
+            rgb[m_obj] = TexturedRenderer(meshes[idx]).colors_at(hits.triangle[m_obj], hits.barycentric[m_obj])
+        alone = MeshRaycaster.from_trimesh(meshes[idx]).render_depth(K, width, height, T_cam_obj)
+        targets.append(ClutterTarget(idx, T_cam_obj, float(m_obj.sum() / max(1, (alone > 0).sum()))))
+    shade = np.clip(-hits.normals_cam[..., 2], 0.3, 1.0)
+    rgb = np.clip(rgb * (0.55 + 0.45 * shade[..., None]) + rng.normal(0, 3, rgb.shape), 0, 255).astype(np.uint8)
+    depth = hits.depth
+    if depth_noise > 0:
+        depth = np.where(depth > 0, depth + rng.normal(0, depth_noise, depth.shape) * depth / 0.6, 0)
+    return RGBDFrame(rgb, depth.astype(np.float32), cam), targets

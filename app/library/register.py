@@ -28,6 +28,7 @@ from app.library.mesh import MAX_POINTS, VOXEL_LEAF_M, load_mesh, mesh_diameter,
 log = logging.getLogger(__name__)
 
 MANIFEST_VERSION = 1
+EXTRAS = ("ppf", "sift", "grasps")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
@@ -134,12 +135,15 @@ def register_object(
     seed: int = 0,
     progress: bool = True,
     units: str = "m",
+    skip: tuple[str, ...] | list[str] = (),
 ) -> RegisterReport:
     """Register `mesh_path` as object `name` in `library_dir` (layout: docs/design.md).
 
     `symmetries`: a `Symmetries` or one BOP models_info entry (mm). `grasps_file`: grasps to
     store instead of annotating them (a grasps JSON, architecture-page format). `units='mm'`
-    converts a millimetre mesh. `force` replaces an object of the same name.
+    converts a millimetre mesh. `force` replaces an object of the same name. `skip`: extras
+    not to build now ('ppf', 'sift', 'grasps'), e.g. for a quick look; the library reports
+    them missing until the object is registered again.
     """
     from tqdm import tqdm
 
@@ -155,12 +159,15 @@ def register_object(
         raise AppError(f"object '{name}' is already in the library {library_dir}; pass --force to replace it")
     if grasps_file is not None and not Path(grasps_file).is_file():
         raise AppError(f"grasps file {grasps_file} does not exist")
+    bad_skip = set(skip) - set(EXTRAS)
+    if bad_skip:
+        raise AppError(f"cannot skip {sorted(bad_skip)}; skippable steps are {', '.join(EXTRAS)}")
     if isinstance(symmetries, dict):
         symmetries = symmetries_from_bop(symmetries)
     symmetries = symmetries if symmetries is not None else Symmetries()
 
     report = RegisterReport(name=name, dir=final, n_points=0, diameter=0.0, has_color=False)
-    steps = ["load", "points", "diameter", "save", "ppf", "sift", "grasps"]
+    steps = ["imports", "load", "points", "diameter", "save", "ppf", "sift", "grasps"]
     bar = tqdm(total=len(steps), desc=f"register {name}", disable=not progress, leave=False)
     bar.set_postfix_str(steps[0])
     clock = [time.perf_counter()]
@@ -174,6 +181,10 @@ def register_object(
         bar.set_postfix_str(steps[i + 1] if i + 1 < len(steps) else "done")
 
     try:
+        import open3d  # noqa: F401  (one-off per process: timed apart so steps read true)
+        import trimesh  # noqa: F401
+
+        done("imports")
         mesh = load_mesh(mesh_path, units=units)
         done("load")
         sp = sample_model_points(mesh, seed=seed)
@@ -206,23 +217,29 @@ def register_object(
             done("save")
 
             build_ppf = _optional_import("app.hypotheses.ppf", "build_ppf_model")
-            if build_ppf is None:
+            if "ppf" in skip:
+                report.skipped["ppf"] = "skipped on request"
+            elif build_ppf is None:
                 report.skipped["ppf"] = "app.hypotheses.ppf.build_ppf_model is not built yet"
             else:
-                build_ppf(model).save(tmp / "ppf.npz")
+                build_ppf(model, seed=seed).save(tmp / "ppf.npz")
             done("ppf")
 
             build_sift = _optional_import("app.hypotheses.sift", "build_sift_model")
-            if build_sift is None:
+            if "sift" in skip:
+                report.skipped["sift"] = "skipped on request"
+            elif build_sift is None:
                 report.skipped["sift"] = "app.hypotheses.sift.build_sift_model is not built yet"
             elif not sp.has_color:
                 report.skipped["sift"] = "the mesh has no colour, so there is nothing for SIFT to match"
             else:
-                build_sift(mesh, model).save(tmp / "sift.npz")
+                build_sift(mesh, model, seed=seed).save(tmp / "sift.npz")
             done("sift")
 
             save_grasps = _optional_import("grasping.io", "save_grasps")
-            if grasps_file is not None:
+            if "grasps" in skip and grasps_file is None:
+                report.skipped["grasps"] = "skipped on request"
+            elif grasps_file is not None:
                 load_grasps = _optional_import("grasping.io", "load_grasps")
                 if load_grasps is not None:  # validate through the owner's reader
                     grasps = load_grasps(Path(grasps_file))
@@ -261,7 +278,7 @@ def register_object(
                     "voxel_leaf": VOXEL_LEAF_M,
                     "max_points": MAX_POINTS,
                     "seed": seed,
-                    "extras": {k: (k not in report.skipped) for k in ("ppf", "sift", "grasps")},
+                    "extras": {k: (k not in report.skipped) for k in EXTRAS},
                     "skipped": report.skipped,
                     "warnings": report.warnings,
                     "timings_s": report.timings_s,

@@ -26,6 +26,7 @@ drop points.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +36,10 @@ from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
-_TABLE_COLS = 8  # depth, nx, ny, nz, h, s, v, pad (32-byte rows gather fastest)
+_TABLE_ROWS = ("depth", "nx", "ny", "nz", "h", "s", "v")
+DEFAULT_CHUNK = 128
+"""Hypotheses per inner block: (128, N) float temporaries stay in cache (L2/L3), which made the
+whole computation ~2x faster than one pass over all hypotheses (docs/notes/features.md)."""
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,8 @@ class Observation:
     """(H, W, 3) float32 RGB in [0, 1], unblurred (augmentations start from it and redo the HSV,
     so they compose)."""
     table: torch.Tensor
-    """(H*W, 8) float32 rows [depth, nx, ny, nz, h, s, v, 0]: one gather per point."""
+    """(7, H*W) float32 planes [depth, nx, ny, nz, h, s, v]: 1-D gathers from a plane are the
+    fastest lookups torch has on a CPU (several times faster than gathering 2-D rows)."""
     blur: bool = True
 
     @property
@@ -72,10 +77,11 @@ class PointDifferences:
 
     features: torch.Tensor
     """(M, N, 7) float32, channels `CHANNELS`."""
-    valid: torch.Tensor
-    """(M, N) bool: projects inside the image, in front of the camera, with observed depth."""
-    in_image: torch.Tensor
-    """(M, N) bool: projects inside the image and in front of the camera."""
+    valid: torch.Tensor | None
+    """(M, N) bool: projects inside the image, in front of the camera, with observed depth
+    (None when computed with `need_mask=False`)."""
+    in_image: torch.Tensor | None
+    """(M, N) bool: projects inside the image and in front of the camera (or None)."""
 
 
 # ----------------------------------------------------------------------------- colour helpers
@@ -130,10 +136,10 @@ def observation_from_arrays(
     normals = np.ascontiguousarray(normals, dtype=np.float32)
     hsv = image_hsv(rgb01, blur=blur)
     h, w = depth.shape
-    table = np.zeros((h * w, _TABLE_COLS), dtype=np.float32)
-    table[:, 0] = depth.reshape(-1)
-    table[:, 1:4] = normals.reshape(-1, 3)
-    table[:, 4:7] = hsv.reshape(-1, 3)
+    table = np.empty((len(_TABLE_ROWS), h * w), dtype=np.float32)
+    table[0] = depth.reshape(-1)
+    table[1:4] = normals.reshape(-1, 3).T
+    table[4:7] = hsv.reshape(-1, 3).T
     return Observation(
         depth=torch.from_numpy(depth),
         normals=torch.from_numpy(normals),
@@ -197,29 +203,68 @@ def _poses_tensor(hyps: PoseHypotheses | np.ndarray | torch.Tensor) -> torch.Ten
 
 
 # ----------------------------------------------------------------------------- projection
-def _project(obs: Observation, mt: ModelTensors, T: torch.Tensor):
-    """Shared by features and the free-space rule: (u, v, z) float (M, N) and the flat pixel index.
+class _Workspace:
+    """Scratch buffers for one block of hypotheses, reused across blocks and calls.
 
-    K is folded into R and t, so [u*z, v*z, z] = (K R) x + K t are three (M,3)@(3,N) GEMMs.
+    Reuse matters: a fresh multi-megabyte tensor page-faults on first touch, which cost as much
+    as the arithmetic. Kept per thread so concurrent callers do not share buffers.
     """
+
+    def __init__(self, b: int, n: int):
+        self.shape = (b, n)
+        self.z = torch.empty(b, n)
+        self.uv = torch.empty(2, b, n)
+        self.t1 = torch.empty(b, n)
+        self.t2 = torch.empty(b, n)
+        self.idx = torch.empty(b * n, dtype=torch.int32)
+        self.cf = torch.empty(N_CHANNELS, b, n)
+
+
+_local = threading.local()
+
+
+def _workspace(b: int, n: int) -> _Workspace:
+    ws = getattr(_local, "ws", None)
+    if ws is None or ws.shape[0] < b or ws.shape[1] != n:
+        ws = _Workspace(b, n)
+        _local.ws = ws
+    return ws
+
+
+def _prepare_poses(obs: Observation, T: torch.Tensor):
+    """K folded into the poses: [u z, v z, z] = (K R) x + K t, three (b,3)@(3,N) GEMMs a block."""
     K = torch.as_tensor(obs.K, dtype=torch.float32)
-    R = T[:, :3, :3]
-    t = T[:, :3, 3]
-    KR = torch.matmul(K, R)  # (M, 3, 3)
-    Kt = t @ K.T  # (M, 3)
+    R = T[:, :3, :3].contiguous()
+    KR = torch.matmul(K, R)
+    Kt = T[:, :3, 3] @ K.T
+    return R, KR, Kt
+
+
+def _project_block(obs, mt, KR, Kt, ws: _Workspace, b: int):
+    """z (b,N), float (u, v) (2,b,N) and nothing else; all into workspace buffers."""
     P = mt.points_T
-    z = torch.addmm(Kt[:, 2:3], KR[:, 2, :], P)
-    zs = z.clamp_min(1e-6)
-    u = torch.addmm(Kt[:, 0:1], KR[:, 0, :], P).div_(zs)
-    v = torch.addmm(Kt[:, 1:2], KR[:, 1, :], P).div_(zs)
+    z, uv = ws.z[:b], ws.uv[:, :b]
+    torch.addmm(Kt[:, 2:3], KR[:, 2, :], P, out=z)
+    torch.addmm(Kt[:, 0:1], KR[:, 0, :], P, out=uv[0])
+    torch.addmm(Kt[:, 1:2], KR[:, 1, :], P, out=uv[1])
+    torch.div(uv, torch.clamp_min(z, 1e-6, out=ws.t1[:b]), out=uv)
+    return z, uv
+
+
+def _pixel_index(obs, uv: torch.Tensor, z: torch.Tensor, ws: _Workspace, b: int, need_mask: bool):
+    """Round (u, v) to the integer pixel (centres at integers), clamp to the image and return
+    the flat index (b*N,) int32 and, when asked, the in-image mask (in front of the camera)."""
     w, h = obs.width, obs.height
-    # Round to the integer pixel (pixel centres at integers, OpenCV); clamp in float first so
-    # huge values from near-zero depths cannot overflow the integer cast.
-    ui = torch.round(u.clamp(-1.0, float(w))).to(torch.int32)
-    vi = torch.round(v.clamp(-1.0, float(h))).to(torch.int32)
-    in_image = (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h) & (z > 1e-6)
-    idx = vi.clamp_(0, h - 1).mul_(w).add_(ui.clamp_(0, w - 1))
-    return u, v, z, idx, in_image, R
+    uv.round_()
+    in_image = None
+    if need_mask:
+        in_image = (uv[0] >= 0) & (uv[0] <= w - 1) & (uv[1] >= 0) & (uv[1] <= h - 1) & (z > 1e-6)
+    uv[0].clamp_(0, w - 1)
+    uv[1].clamp_(0, h - 1)
+    flat = torch.add(uv[0], uv[1], alpha=w, out=ws.t1[:b])  # exact in float32 below 2^24 pixels
+    idx = ws.idx[: b * uv.shape[2]]
+    idx.copy_(flat.view(-1))
+    return idx, in_image
 
 
 def point_differences_full(
@@ -228,44 +273,67 @@ def point_differences_full(
     hyps: PoseHypotheses | np.ndarray | torch.Tensor,
     off_image: str = "clamp",
     model_colors: np.ndarray | None = None,
+    need_mask: bool = True,
+    chunk: int = DEFAULT_CHUNK,
 ) -> PointDifferences:
-    """The 7 feature channels with the validity masks (see the module docstring)."""
+    """The 7 feature channels with the validity masks (see the module docstring).
+
+    Works through the hypotheses in blocks of `chunk` (a batched loop over blocks, not over
+    hypotheses) so the temporaries stay in cache; the result is one contiguous (M, N, 7) tensor.
+    `need_mask=False` skips the masks (the scorer does not use them) and returns them as None.
+    """
     if off_image not in ("clamp", "zero"):
         raise ValueError(f"off_image must be 'clamp' or 'zero', got {off_image!r}")
     mt = model_tensors(model, colors=model_colors)
     T = _poses_tensor(hyps)
     m, n = T.shape[0], mt.points_T.shape[1]
     out = torch.empty((m, n, N_CHANNELS), dtype=torch.float32)
+    need_mask = need_mask or off_image == "zero"
+    valid_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
+    in_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
     if m == 0:
-        empty = torch.zeros((0, n), dtype=torch.bool)
-        return PointDifferences(out, empty, empty)
-    u, v, z, idx, in_image, R = _project(obs, mt, T)
-
-    # Normalised image coordinates per hypothesis.
-    for c, a in ((0, u), (1, v)):
-        std, mean = torch.std_mean(a, dim=1, keepdim=True, correction=0)
-        torch.div(a.sub_(mean), std.clamp_min_(1e-6), out=out[..., c])
-
-    look = obs.table.index_select(0, idx.view(-1)).view(m, n, _TABLE_COLS)
-    d_obs = look[..., 0]
-    # Colour: hue circular, saturation and value signed (model - observation).
-    hsv_m = mt.hsv
-    hd = torch.sub(hsv_m[:, 0], look[..., 4]).abs_()
-    torch.minimum(hd, 1.0 - hd, out=out[..., 2])
-    torch.sub(hsv_m[:, 1], look[..., 5], out=out[..., 3])
-    torch.sub(hsv_m[:, 2], look[..., 6], out=out[..., 4])
-    torch.sub(z, d_obs, out=out[..., 5])
-    # Normal agreement: n' = R n, as three (M,3)@(3,N) products, dotted with the looked-up normal.
-    NT = mt.normals_T
-    cos = torch.matmul(R[:, 0, :], NT).mul_(look[..., 1])
-    cos.addcmul_(torch.matmul(R[:, 1, :], NT), look[..., 2])
-    cos.addcmul_(torch.matmul(R[:, 2, :], NT), look[..., 3])
-    out[..., 6] = cos
-
-    valid = in_image & (d_obs > 0)
-    if off_image == "zero":
-        out[..., 2:].masked_fill_(~in_image[..., None], 0.0)
-    return PointDifferences(out, valid, in_image)
+        return PointDifferences(out, valid_all, in_all)
+    with torch.no_grad():
+        R_all, KR_all, Kt_all = _prepare_poses(obs, T)
+        tab = obs.table
+        NT, hm = mt.normals_T, mt.hsv
+        ws = _workspace(min(chunk, m), n)
+        for s in range(0, m, chunk):
+            e = min(m, s + chunk)
+            b = e - s
+            R = R_all[s:e]
+            z, uv = _project_block(obs, mt, KR_all[s:e], Kt_all[s:e], ws, b)
+            cf, t1, t2 = ws.cf[:, :b], ws.t1[:b], ws.t2[:b]
+            # u, v normalised per hypothesis: mean and variance from sums (std_mean along the
+            # last dim was ~10x slower than two reductions here).
+            mean = uv.mean(dim=2, keepdim=True)
+            var = torch.square(uv, out=cf[0:2]).mean(dim=2, keepdim=True).sub_(mean.square())
+            inv = var.clamp_min_(1e-12).rsqrt_()
+            torch.addcmul(-mean * inv, uv, inv, out=cf[0:2])
+            idx, in_image = _pixel_index(obs, uv, z, ws, b, need_mask)
+            # Lookups: one 1-D gather per observation plane, straight into the output channels.
+            for c, k in ((2, 4), (3, 5), (4, 6), (5, 0), (6, 1)):
+                torch.index_select(tab[k], 0, idx, out=cf[c].view(-1))
+            if need_mask:
+                valid_all[s:e] = in_image & (cf[5] > 0)
+                in_all[s:e] = in_image
+            # Hue: circular difference in [0, 0.5]; S, V: model minus observation.
+            hd = torch.sub(hm[:, 0], cf[2], out=cf[2]).abs_()
+            torch.minimum(hd, torch.neg(hd, out=t1).add_(1.0), out=cf[2])
+            torch.sub(hm[:, 1], cf[3], out=cf[3])
+            torch.sub(hm[:, 2], cf[4], out=cf[4])
+            torch.sub(z, cf[5], out=cf[5])  # D_diff = x'_z - d_obs (missing depth: d_obs = 0)
+            # norm_cos = (R n) . n_obs, one component at a time; zero observed normals give 0.
+            cos = cf[6]
+            cos.mul_(torch.mm(R[:, 0, :], NT, out=t1))
+            torch.index_select(tab[2], 0, idx, out=t2.view(-1))
+            cos.addcmul_(torch.mm(R[:, 1, :], NT, out=t1), t2)
+            torch.index_select(tab[3], 0, idx, out=t2.view(-1))
+            cos.addcmul_(torch.mm(R[:, 2, :], NT, out=t1), t2)
+            if off_image == "zero":
+                cf[2:].masked_fill_(~in_image, 0.0)
+            out[s:e].copy_(cf.permute(1, 2, 0))
+    return PointDifferences(out, valid_all, in_all)
 
 
 def point_differences(
@@ -275,15 +343,22 @@ def point_differences(
     off_image: str = "clamp",
     return_valid: bool = False,
     model_colors: np.ndarray | None = None,
+    chunk: int = DEFAULT_CHUNK,
 ):
     """(M, N, 7) float32 point differences; with `return_valid`, also the (M, N) validity mask."""
-    pd = point_differences_full(obs, model, hyps, off_image=off_image, model_colors=model_colors)
+    pd = point_differences_full(
+        obs, model, hyps, off_image=off_image, model_colors=model_colors, need_mask=return_valid, chunk=chunk
+    )
     return (pd.features, pd.valid) if return_valid else pd.features
 
 
 # ----------------------------------------------------------------------------- free space
 def free_space_violation(
-    obs: Observation, model: ObjectModel, hyps: PoseHypotheses | np.ndarray | torch.Tensor, margin: float = 0.02
+    obs: Observation,
+    model: ObjectModel,
+    hyps: PoseHypotheses | np.ndarray | torch.Tensor,
+    margin: float = 0.02,
+    chunk: int = DEFAULT_CHUNK,
 ) -> torch.Tensor:
     """(M,) share of model points more than `margin` metres in front of the observed surface.
 
@@ -293,12 +368,22 @@ def free_space_violation(
     """
     mt = model_tensors(model)
     T = _poses_tensor(hyps)
-    if T.shape[0] == 0:
-        return torch.zeros(0)
-    _, _, z, idx, in_image, _ = _project(obs, mt, T)
-    d_obs = obs.depth.reshape(-1).index_select(0, idx.view(-1)).view_as(z)
-    bad = in_image & (d_obs > 0) & (z < d_obs - margin)
-    return bad.float().mean(dim=1)
+    m, n = T.shape[0], mt.points_T.shape[1]
+    share = torch.zeros(m)
+    if m == 0:
+        return share
+    with torch.no_grad():
+        _, KR_all, Kt_all = _prepare_poses(obs, T)
+        ws = _workspace(min(chunk, m), n)
+        for s in range(0, m, chunk):
+            e = min(m, s + chunk)
+            b = e - s
+            z, uv = _project_block(obs, mt, KR_all[s:e], Kt_all[s:e], ws, b)
+            idx, in_image = _pixel_index(obs, uv, z, ws, b, True)
+            d_obs = torch.index_select(obs.table[0], 0, idx, out=ws.t2[:b].view(-1)).view(b, n)
+            bad = in_image & (d_obs > 0) & (z < d_obs - margin)
+            share[s:e] = bad.sum(dim=1).float() / n
+    return share
 
 
 def free_space_from_features(features: torch.Tensor, valid: torch.Tensor, margin: float = 0.02) -> torch.Tensor:

@@ -167,24 +167,42 @@ def reference_grouping(features: torch.Tensor, which: int = 0) -> Grouping:
 def _mlp(channels: list[int]) -> nn.ModuleList:
     layers = nn.ModuleList()
     for cin, cout in zip(channels[:-1], channels[1:]):
-        layers.append(nn.ModuleDict({"lin": nn.Linear(cin, cout), "bn": nn.BatchNorm1d(cout)}))
+        lin = nn.Linear(cin, cout)
+        nn.init.zeros_(lin.bias)  # followed by BatchNorm: a bias is redundant (see _apply_cf)
+        layers.append(nn.ModuleDict({"lin": lin, "bn": nn.BatchNorm1d(cout)}))
     return layers
 
 
-def _apply(layers: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
-    """Linear + BN + ReLU over the last dimension of x (any leading shape)."""
-    shape = x.shape[:-1]
-    h = x.reshape(-1, x.shape[-1])
+def _apply_cf(layers: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
+    """Linear + BN + ReLU over the channel dimension of x (C, *rest), one matmul per layer."""
+    rest = x.shape[1:]
+    h = x.reshape(x.shape[0], -1)
     for layer in layers:
-        h = torch.relu(layer["bn"](layer["lin"](h)))
-    return h.view(*shape, h.shape[-1])
+        lin = layer["lin"]
+        # No bias: it is zero at init and BatchNorm cancels any constant, so it stays zero
+        # (its gradient is exactly zero); skipping it saves a full pass over h.
+        h = torch.relu(layer["bn"](torch.mm(lin.weight, h)[None])[0])
+    return h.view(h.shape[0], *rest)
 
 
-def _fold(layer: nn.ModuleDict) -> tuple[torch.Tensor, torch.Tensor]:
-    """BatchNorm (running statistics) folded into the linear layer: (W (out, in), b (out,))."""
+def _gather_cf(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Gather x (C, B, N) along the points by idx (B or 1, *S) -> (C, B, prod(S))."""
+    if idx.shape[0] == 1:
+        return x.index_select(2, idx.reshape(-1))
+    flat = idx.reshape(1, idx.shape[0], -1).expand(x.shape[0], -1, -1)
+    return torch.gather(x, 2, flat)
+
+
+def _fold(layer: nn.ModuleDict, use_bias: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """BatchNorm (running statistics) folded into the linear layer: (W (out, in), b (out,)).
+
+    Set-abstraction layers never add their linear bias (see `_apply_cf`), so neither does this
+    unless `use_bias` (the head's layers, which run as plain nn.Linear).
+    """
     lin, bn = layer["lin"], layer["bn"]
     s = bn.weight / torch.sqrt(bn.running_var + bn.eps)
-    return (lin.weight * s[:, None]).detach(), ((lin.bias - bn.running_mean) * s + bn.bias).detach()
+    b = lin.bias if use_bias else torch.zeros_like(lin.bias)
+    return (lin.weight * s[:, None]).detach(), ((b - bn.running_mean) * s + bn.bias).detach()
 
 
 class ZephyrScorer(nn.Module):
@@ -219,27 +237,38 @@ class ZephyrScorer(nn.Module):
 
     # -- training / reference forward ---------------------------------------------------------
     def forward(self, features: torch.Tensor, grouping: Grouping | None = None) -> torch.Tensor:
-        """features (B, N, C) -> scores (B,). `grouping=None` groups exactly per hypothesis."""
+        """features (B, N, C) -> scores (B,). `grouping=None` groups exactly per hypothesis.
+
+        Runs on (C, B, points) tensors: every shared-MLP layer is one plain (Cout, Cin) @ (Cin, R)
+        matmul and BatchNorm reduces along contiguous memory, ~4x faster on a CPU than
+        BatchNorm over (rows, C).
+        """
         self._check(features)
+        k = N_COORDS
+        B = features.shape[0]
+        xt = features.permute(2, 0, 1).contiguous()  # (C, B, N)
         if self.variant == "pointnet":
-            g = _apply(self.pn, features).amax(1)
+            g = _apply_cf(self.pn, xt).amax(2).t()
         else:
             if grouping is None:
                 grouping = exact_grouping(features)
             grouping = grouping.to(features.device)
-            uv, f = features[..., :N_COORDS], features[..., N_COORDS:]
-            # SA1
-            p1 = index_points(uv, grouping.c1)  # (B, S1, 2)
-            g_uv = index_points(uv, grouping.n1) - p1[:, :, None, :]
-            g_f = index_points(f, grouping.n1)
-            f1 = _apply(self.sa1, torch.cat([g_uv, g_f], -1)).amax(2)  # (B, S1, 32)
+            uv = xt[:k]
+            S1, K1 = grouping.n1.shape[1:]
+            S2, K2 = grouping.n2.shape[1:]
+            # SA1: [uv_j - uv_c, f_j] over the K1 neighbours of each of the S1 centroids.
+            p1 = _gather_cf(uv, grouping.c1)  # (2, B, S1)
+            g = _gather_cf(xt, grouping.n1).view(-1, B, S1, K1)
+            g = torch.cat([g[:k] - p1[..., None], g[k:]], 0).view(-1, B, S1 * K1)
+            f1 = _apply_cf(self.sa1, g).view(-1, B, S1, K1).max(3).values  # (32, B, S1)
             # SA2
-            p2 = index_points(p1, grouping.c2)
-            g_uv = index_points(p1, grouping.n2) - p2[:, :, None, :]
-            g_f = index_points(f1, grouping.n2)
-            f2 = _apply(self.sa2, torch.cat([g_uv, g_f], -1)).amax(2)  # (B, S2, 64)
+            x1 = torch.cat([p1, f1], 0)
+            p2 = _gather_cf(p1, grouping.c2)  # (2, B, S2)
+            g = _gather_cf(x1, grouping.n2).view(-1, B, S2, K2)
+            g = torch.cat([g[:k] - p2[..., None], g[k:]], 0).view(-1, B, S2 * K2)
+            f2 = _apply_cf(self.sa2, g).view(-1, B, S2, K2).max(3).values  # (64, B, S2)
             # SA3 (group all: absolute positions)
-            g = _apply(self.sa3, torch.cat([p2, f2], -1)).amax(1)  # (B, 128)
+            g = _apply_cf(self.sa3, torch.cat([p2, f2], 0)).amax(2).t()  # (B, 128)
         for layer in self.fc:
             g = self.drop(torch.relu(layer["bn"](layer["lin"](g))))
         return self.out(g)[:, 0]
@@ -306,7 +335,7 @@ class ZephyrScorer(nn.Module):
         (W1, b1), (W2, b2) = (_fold(l) for l in self.sa1)
         (W3, b3), (W4, b4) = (_fold(l) for l in self.sa2)
         (W5, b5), (W6, b6) = (_fold(l) for l in self.sa3)
-        (W7, b7), (W8, b8) = (_fold(l) for l in self.fc)
+        (W7, b7), (W8, b8) = (_fold(l, use_bias=True) for l in self.fc)
         W9, b9 = self.out.weight, self.out.bias
         k = N_COORDS
         c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)

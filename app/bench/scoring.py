@@ -1,0 +1,100 @@
+"""`bench scoring`: features and scorer time for 100 and 1100 hypotheses x 1000 points.
+
+Reports medians over `--repeats` runs of: `features_s` (app.scoring.features.point_differences
+on a rendered 640x480 scene), `scoring_s` (the shipped scorer's fast path, the grouping shared
+per object and computed once, as at registration: `grouping_once_s`), `exact_scoring_s` for
+100 hypotheses (per-hypothesis FPS + ball query, the paper's network), and `gemm_s`: a dense
+square float32 matrix multiply with the same number of multiply-adds as the network
+(`network_gmac`), timed in the same run with the same threads, the yardstick of the target
+(scoring 1100 <= 0.15 s and <= 2 x gemm). `peak_rss_mb` is the process's peak resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--points", type=int, default=1000)
+    parser.add_argument("--weights", default=None, help="scorer weights (default: the shipped ones)")
+    parser.add_argument("--no-exact", action="store_true", help="skip the slow exact-network timing")
+
+
+def network_macs_per_hypothesis(n_points: int = 1000) -> int:
+    """Multiply-adds of the paper's network for one hypothesis (grouped rows x Cin x Cout)."""
+    from app.scoring.network import FC, SA1, SA2, SA3_MLP
+
+    s1, _, k1, (a, b) = SA1
+    s2, _, k2, (c, d) = SA2
+    e, f = SA3_MLP
+    macs = s1 * k1 * (7 * a + a * b)
+    macs += s2 * k2 * ((2 + b) * c + c * d)
+    macs += s2 * ((2 + d) * e + e * f)
+    macs += f * FC[0] + FC[0] * FC[1] + FC[1]
+    return int(macs)
+
+
+def _median_time(fn, repeats: int) -> float:
+    fn()  # warm-up (allocations, oneDNN kernels)
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def run(args: argparse.Namespace) -> dict:
+    import torch
+
+    from app.core.types import replace
+    from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
+    from app.scoring.features import point_differences, prepare_observation
+    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, load_scorer, model_grouping
+    from app.scoring.training_data import perturbed_poses
+
+    torch.set_num_threads(max(1, args.threads))
+    rng = np.random.default_rng(args.seed)
+    mesh = textured_box((0.16, 0.11, 0.07), seed=args.seed)
+    scene = render_scene(mesh, seed=args.seed)
+    model = object_model_from_mesh(mesh, seed=args.seed)
+    n = args.points
+    idx = np.sort(rng.choice(len(model.points), n, replace=len(model.points) < n))
+    model = replace(model, points=model.points[idx], normals=model.normals[idx], colors=model.colors[idx])
+    obs = prepare_observation(scene.frame)
+    if args.weights or DEFAULT_WEIGHTS.is_file():
+        net = load_scorer(args.weights)
+        weights = str(args.weights or DEFAULT_WEIGHTS)
+    else:
+        net = ZephyrScorer().eval()
+        weights = "random init (no shipped weights yet)"
+    t = time.perf_counter()
+    grouping = model_grouping(model.points)
+    grouping_s = time.perf_counter() - t
+    out: dict = {"threads": args.threads, "points": n, "repeats": args.repeats, "weights": weights,
+                 "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}}
+    feats = {}
+    for m in (100, 1100):
+        T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
+        out["features_s"][str(m)] = _median_time(lambda: point_differences(obs, model, T), args.repeats)
+        feats[m] = point_differences(obs, model, T)
+        out["scoring_s"][str(m)] = _median_time(lambda: net.score(feats[m], grouping=grouping), args.repeats)
+    if not args.no_exact:
+        out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
+    macs = network_macs_per_hypothesis(n) * 1100
+    k = int(round(macs ** (1 / 3)))
+    a = torch.randn(k, k)
+    b = torch.randn(k, k)
+    gemm = _median_time(lambda: a @ b, args.repeats)
+    out["network_gmac"] = {"1100": macs / 1e9}
+    out["gemm_s"] = gemm * macs / k**3
+    out["gemm_shape"] = [k, k, k]
+    out["scoring_over_gemm"] = out["scoring_s"]["1100"] / out["gemm_s"]
+    out["targets"] = {"scoring_1100_s": 0.15, "scoring_over_gemm": 2.0, "features_1100_s": 0.03}
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return out

@@ -1,0 +1,49 @@
+"""`benchmark`: regenerate lmo-like / ycbv-like and write the report with the paper's tables."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "regenerate the benchmark datasets and the report with the paper's tables"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
+    parser.add_argument("--quick", action="store_true", help="a few images per benchmark: a smoke test of the whole chain")
+    parser.add_argument("--datasets", type=Path, default=None,
+                        help="where the benchmark datasets live (default: OUT/datasets); existing ones are reused")
+    parser.add_argument("--regenerate", action="store_true", help="render the datasets again even if present")
+    parser.add_argument("--only", choices=("lmo-like", "ycbv-like"), default=None, help="run one benchmark only")
+    parser.add_argument("--methods", default=None,
+                        help="comma-separated subset of methods (default: the Table 1 methods + ablation extras)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from app.evaluation import benchmark as B
+
+    kw = {}
+    if args.only:
+        kw["benchmarks"] = tuple(b for b in B.BENCHMARKS if b.name == args.only)
+    if args.methods:
+        from app.core.errors import AppError
+        from app.estimation.estimator import METHODS
+
+        ms = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+        bad = [m for m in ms if m not in METHODS]
+        if bad:
+            raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
+        kw["methods"] = ms
+    try:
+        report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets, regenerate=args.regenerate,
+                                 progress=not args.quiet, **kw)
+    except KeyboardInterrupt:
+        print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",
+              file=sys.stderr)
+        return 130
+    print((args.out / "report.md").read_text())
+    print(f"wrote {args.out / 'report.md'} and {args.out / 'report.json'} in {report['seconds']:.0f} s")
+    return 0

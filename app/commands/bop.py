@@ -1,0 +1,43 @@
+"""`bop`: run the estimator on every target of a BOP dataset and write a BOP results CSV."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.estimation.estimator import METHODS
+
+    parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (real LM-O / YCB-V or synth output)")
+    parser.add_argument("--split", default="test", help="dataset split (default: test)")
+    parser.add_argument("--method", required=True, choices=METHODS, help="hypotheses + rating")
+    parser.add_argument("--out", type=Path, required=True, help="results CSV to write (resumed if it exists)")
+    parser.add_argument("--library", type=Path, default=None,
+                        help="object library folder (default: DATASET/library; missing objects are registered from "
+                             "the dataset's models)")
+    parser.add_argument("--limit", type=int, default=None, help="only the first N target images")
+    parser.add_argument("--overwrite", action="store_true", help="start again instead of resuming an existing --out")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from app.evaluation.runner import run_bop
+
+    try:
+        s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
+                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"interrupted; {args.out} holds every image finished so far; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    print(f"{s.out}: {s.n_rows} rows; {s.n_images} images estimated now, {s.n_images_skipped} already done, "
+          f"{s.n_failed} targets without an estimate; {s.seconds:.1f} s")
+    if s.stage_seconds:
+        print("mean seconds per image: " + ", ".join(f"{k} {v:.3f}" for k, v in sorted(s.stage_seconds.items())))
+    return 0

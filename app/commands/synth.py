@@ -1,0 +1,47 @@
+"""`synth`: render a BOP-format dataset of simulated scenes (see app/sim/synth.py for presets)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "render a BOP-format dataset of simulated scenes (presets lmo-like, ycbv-like, scan, train)"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.sim.synth import PRESETS
+
+    parser.add_argument("--preset", choices=list(PRESETS), default="ycbv-like",
+                        help="; ".join(f"{k}: {v.description}" for k, v in PRESETS.items()))
+    parser.add_argument("--out", type=Path, required=True, help="output dataset folder (BOP layout)")
+    parser.add_argument("--scenes", type=int, default=1, help="number of scenes")
+    parser.add_argument("--images-per-scene", type=int, default=None,
+                        help="images per scene (default 5; 48 for --preset scan)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--objects", type=Path, default=None,
+                        help="folder of extra TRAINING objects (<name>.urdf, <name>/textured.obj or mesh files), "
+                             "e.g. ../shared/objects/ycb; used by --preset train (and as distractors)")
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--split", default=None, help="split folder name (default: test; train for --preset train)")
+    parser.add_argument("--board", default=None, help="board JSON for --preset scan (default assets/boards/charuco_5x7.json)")
+    parser.add_argument("--scan-object", default="duck", help="catalogue object for --preset scan")
+    parser.add_argument("--renderer", choices=("tiny", "raycast"), default="tiny",
+                        help="PyBullet's CPU renderer (default) or Open3D ray casting")
+    parser.add_argument("--noise-free", action="store_true", help="switch the sensor model off")
+    parser.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.sim.sensor import SensorModel
+    from app.sim.synth import synthesize
+
+    report = synthesize(
+        args.preset, args.out, scenes=args.scenes, images_per_scene=args.images_per_scene, seed=args.seed,
+        width=args.width, height=args.height, objects_dir=args.objects, split_name=args.split, board=args.board,
+        scan_object=args.scan_object, sensor=SensorModel.noise_free() if args.noise_free else SensorModel(),
+        backend=args.renderer, overwrite=args.force,
+    )
+    print(f"wrote {report.n_images} images in {report.n_scenes} scenes to {report.out_dir} "
+          f"({report.images_per_s:.2f} images/s; objects: {', '.join(report.obj_ids.values())})")
+    return 0

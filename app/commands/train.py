@@ -1,0 +1,123 @@
+"""`train`: train the zero-shot scorer on simulated images of training objects.
+
+Examples:
+    python -m app train --generate 400 --out runs/scorer/zephyr_scorer.pt --epochs 20 --seed 0
+    python -m app train --data runs/synth_train --out runs/scorer/zephyr_scorer.pt
+
+Writes FILE (best-validation weights, < 1 MB), FILE.log.json (loss and validation error per
+epoch, the configuration) and FILE.ckpt/ (last epoch's weights and the running log). Only
+training objects are used; validation is on held-out images of the same (seen) objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from app.core.errors import AppError
+
+HELP = "train the zero-shot scorer on simulated scenes of training objects"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_argument_group("data (one of)")
+    src.add_argument("--data", type=Path, nargs="+", default=None,
+                     help="sample cache folder(s) of this command, or BOP dataset(s) of training objects "
+                          "(e.g. `synth --preset train`)")
+    src.add_argument("--generate", type=int, default=None, metavar="N",
+                     help="render N training images here (procedural training objects, or --objects)")
+    parser.add_argument("--objects", type=Path, default=None,
+                        help="with --generate: a folder of meshes / an object library to use as training objects")
+    parser.add_argument("--n-objects", type=int, default=24, help="with --generate: procedural objects to make")
+    parser.add_argument("--cache", type=Path, default=None,
+                        help="where generated / converted samples are cached (default: next to --out)")
+    parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hypotheses-per-image", type=int, default=96,
+                        help="hypotheses cached per image (one ground-truth-like, the rest perturbed)")
+    parser.add_argument("--hypotheses-per-step", type=int, default=32,
+                        help="random subset (GT-like always in) used per step; 0 = all")
+    parser.add_argument("--points", type=int, default=600, help="model points per hypothesis")
+    parser.add_argument("--val-fraction", type=float, default=0.15)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
+    parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
+    parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
+                        help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
+    parser.add_argument("--no-augment", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from app.scoring.train import TrainConfig, prepare, train
+    from app.scoring.training_data import generate_cache, load_objects, load_samples, open_data
+
+    if (args.data is None) == (args.generate is None):
+        raise AppError("give exactly one of --data DIR... or --generate N")
+    if args.epochs < 1:
+        raise AppError("--epochs must be at least 1")
+    if args.points < 16 or args.hypotheses_per_image < 2:
+        raise AppError("--points must be >= 16 and --hypotheses-per-image >= 2")
+    if args.out.suffix != ".pt":
+        raise AppError(f"--out {args.out} must end in .pt")
+    torch.set_num_threads(max(1, args.threads))
+    cache_root = args.cache or args.out.parent / "cache"
+    t0 = time.perf_counter()
+    samples, models, metas = [], {}, []
+    if args.generate is not None:
+        folder = cache_root / f"gen_n{args.generate}_h{args.hypotheses_per_image}_p{args.points}_s{args.seed}"
+        if not (folder / "cache.json").is_file():
+            generate_cache(folder, args.generate, args.seed, args.hypotheses_per_image, args.points,
+                           objects_dir=args.objects, n_objects=args.n_objects, val_fraction=args.val_fraction,
+                           progress=not args.quiet)
+        import json
+
+        samples, models = load_samples(folder), load_objects(folder)
+        metas.append({"cache": str(folder), **json.loads((folder / "cache.json").read_text())})
+    else:
+        for d in args.data:
+            s, m, meta = open_data(d, cache_root, args.seed, args.hypotheses_per_image, args.points,
+                                   progress=not args.quiet)
+            samples += s
+            models.update(m)
+            metas.append({"source": str(d), **meta})
+    data_s = time.perf_counter() - t0
+    prepared = prepare(samples, models)
+    tr = [p for p in prepared if not p.sample.is_val]
+    va = [p for p in prepared if p.sample.is_val]
+    if not va:
+        raise AppError("the data has no validation images; use more images or a larger --val-fraction")
+    cfg = TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads, variant=args.variant,
+                      drop_channels=tuple(args.drop_channels), augment=not args.no_augment,
+                      max_hypotheses=args.hypotheses_per_step or None)
+    meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),
+            "objects": sorted(models), "data_prep_s": data_s,
+            "command": "python -m app train " + " ".join(_argv_of(args))}
+    print(f"{len(tr)} training / {len(va)} validation samples of {len(models)} training objects "
+          f"(data ready in {data_s:.0f} s)")
+    t1 = time.perf_counter()
+    _, log = train(tr, va, cfg, out=args.out, ckpt_dir=Path(str(args.out) + ".ckpt"), progress=not args.quiet,
+                   meta=meta)
+    best = min(log, key=lambda r: r["val_error_m"])
+    print(f"done in {time.perf_counter() - t1:.0f} s; epoch {best['epoch']} selected: validation top-1 error "
+          f"{best['val_error_m'] * 1000:.1f} mm (oracle {best['val_oracle_error_m'] * 1000:.1f} mm), "
+          f"recall@0.1d {best['val_recall_0.1d']:.3f}; weights {args.out}")
+    return 0
+
+
+def _argv_of(args: argparse.Namespace) -> list[str]:
+    out = []
+    for k, v in vars(args).items():
+        if v is None or v is False or v == []:
+            continue
+        flag = "--" + k.replace("_", "-")
+        if v is True:
+            out.append(flag)
+        elif isinstance(v, list):
+            out += [flag, *map(str, v)]
+        else:
+            out += [flag, str(v)]
+    return out

@@ -1,0 +1,458 @@
+"""Our benchmarks and the report with the paper's tables (`python -m app benchmark`).
+
+1. Generate (or reuse) `lmo-like` and `ycbv-like` with `app.sim.synth` (fixed seeds, test
+   objects only).
+2. Run every method over every target with the `bop` runner, sharing the hypotheses between
+   methods: `CachedEstimator` generates the PPF and SIFT hypotheses of a (frame, object) once
+   (cached on disk, so an interrupted benchmark resumes) and replays their measured time, so
+   each method's CSV still shows what a cold run of that method costs.
+3. Evaluate each CSV with the BOP 2019 protocol (`app.evaluation.ar`).
+4. Write REPORT_DIR/report.md + report.json: Table 1 analogue, the hypothesis ablation, the
+   stage time breakdown, a time-accuracy plot over PPF settings (paper Figure 4) and pictures
+   of hypotheses coloured by score.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
+from app.core.types import PoseEstimate, PoseHypotheses
+
+
+@dataclass(frozen=True)
+class BenchSpec:
+    name: str
+    preset: str
+    scenes: int
+    images_per_scene: int
+    seed: int
+    min_targets: int
+    paper: dict = field(default_factory=dict)
+    """Reference AR of the paper on the real dataset (method.md)."""
+
+
+BENCHMARKS = (
+    BenchSpec("lmo-like", "lmo-like", 5, 8, 1001, 200,
+              {"ppf": 0.527, "ppf+zephyr": 0.598, "sift+zephyr": 0.011, "both+zephyr": 0.595}),
+    BenchSpec("ycbv-like", "ycbv-like", 6, 10, 2002, 300,
+              {"ppf": 0.344, "ppf+zephyr": 0.458, "sift+zephyr": 0.390, "both+zephyr": 0.516}),
+)
+QUICK = {"scenes": 1, "images_per_scene": 2}
+
+TABLE1 = ("ppf", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle")
+ABLATION_EXTRA = ("sift", "ppf+oracle")
+"""Methods run only for the hypothesis ablation (generator ranking, per-source oracle)."""
+STAGES = ("sift", "ppf", "projection", "scoring", "icp")
+PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {"ref_step": 5}, {"ref_step": 3})
+PPF_SWEEP_QUICK = ({"ref_step": 20}, {"ref_step": 5})
+
+
+# ------------------------------------------------------------------------- hypothesis cache
+class CachedEstimator:
+    """`estimate_pose` with the hypotheses of each (image, object, source, settings) computed
+    once. Same stages as `app.estimation.estimator.estimate_pose` (generate -> rate -> ICP),
+    built from its public pieces; a stage served from the cache reports its original time in
+    `timings_s` and again under "replayed" (which the runner adds to the image's time)."""
+
+    needs_scorer = True
+    """Tells the runner to load the learned scorer for +zephyr methods."""
+
+    def __init__(self, cache_dir: Path | None = None):
+        self.cache_dir = Path(cache_dir) if cache_dir else None
+        self._mem: dict[tuple, tuple[PoseHypotheses, float]] = {}
+
+    def _key(self, frame, obj, source: str, config) -> tuple:
+        settings = json.dumps({"s": config.ppf_settings, "k": config.ppf_top_k} if source == "ppf" else
+                              {"m": config.sift_max}, sort_keys=True)
+        h = hashlib.sha1(f"{settings}|{config.seed}".encode()).hexdigest()[:10]
+        return (frame.scene_id, frame.im_id, obj.name, source, h)
+
+    def hypotheses(self, frame, obj, source: str, config) -> tuple[PoseHypotheses, float, bool]:
+        """(hypotheses, seconds it took to generate them, whether they came from the cache)."""
+        from app.estimation.estimator import generate_hypotheses
+
+        key = self._key(frame, obj, source, config)
+        if key in self._mem:
+            return (*self._mem[key], True)
+        path = self.cache_dir / ("_".join(map(str, key)) + ".npz") if self.cache_dir else None
+        if path is not None and path.is_file():
+            with np.load(path) as z:
+                hyps = PoseHypotheses(z["T"], z["scores"], z["source"].astype(np.int8))
+                sec = float(z["seconds"])
+            self._mem[key] = (hyps, sec)
+            return hyps, sec, True
+        timings: dict[str, float] = {}
+        hyps = generate_hypotheses(frame, obj, (source,), config, timings)
+        sec = float(timings.get(source, 0.0))
+        self._mem[key] = (hyps, sec)
+        if path is not None:
+            import io
+
+            path.parent.mkdir(parents=True, exist_ok=True)
+            buf = io.BytesIO()
+            np.savez(buf, T=hyps.T_cam_obj, scores=hyps.scores, source=hyps.source, seconds=sec)
+            from app.core.io import atomic_write_bytes
+
+            atomic_write_bytes(path, buf.getvalue())
+        return hyps, sec, False
+
+    def __call__(self, frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
+        from app.estimation.estimator import EstimatorConfig, parse_method, rate_hypotheses
+
+        config = config or EstimatorConfig()
+        sources, rater = parse_method(method)
+        frame.check_depth()
+        if "sift" in sources and not getattr(obj.model, "has_color", True):
+            sources = tuple(s for s in sources if s != "sift")
+        timings: dict[str, float] = {}
+        replayed = 0.0
+        parts = []
+        for s in sources:
+            h, sec, cached = self.hypotheses(frame, obj, s, config)
+            timings[s] = sec
+            replayed += sec if cached else 0.0
+            parts.append(h)
+        hyps = PoseHypotheses.concatenate(parts)
+        if len(hyps) == 0:
+            return None
+        t0 = time.perf_counter()
+        ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+        chosen = int(np.argmax(ratings))
+        T = hyps.T_cam_obj[chosen]
+        if config.icp:
+            from app.hypotheses.icp import refine_pose
+
+            t = time.perf_counter()
+            res = refine_pose(frame, obj.model, T)
+            timings["icp"] = time.perf_counter() - t
+            if res.converged:
+                T = res.T_cam_obj
+        timings["total"] = sum(timings[s] for s in sources) + time.perf_counter() - t0
+        if replayed:
+            timings["replayed"] = replayed
+        score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
+        return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+
+
+# ------------------------------------------------------------------------- datasets
+def make_synth_dataset(spec: BenchSpec, out_dir: Path, scenes: int, images_per_scene: int) -> Path:
+    """Render one benchmark with the simulator (`app.sim.synth.synthesize`)."""
+    try:
+        from app.sim.synth import synthesize
+    except ModuleNotFoundError as e:
+        raise AppError(f"cannot generate '{spec.name}': the simulator's synth module is not available ({e})") from None
+    synthesize(spec.preset, out_dir, scenes=scenes, images_per_scene=images_per_scene, seed=spec.seed)
+    return out_dir
+
+
+def ensure_dataset(spec: BenchSpec, root: Path, quick: bool, regenerate: bool, make_dataset: Callable) -> Path:
+    d = root / spec.name
+    if d.is_dir() and (d / "models" / "models_info.json").is_file() and not regenerate:
+        return d
+    n_sc = QUICK["scenes"] if quick else spec.scenes
+    n_im = QUICK["images_per_scene"] if quick else spec.images_per_scene
+    if d.exists():
+        import shutil
+
+        shutil.rmtree(d)
+    make_dataset(spec, d, n_sc, n_im)
+    return d
+
+
+# ------------------------------------------------------------------------- one benchmark
+def _stage_breakdown(stages_file: Path) -> dict:
+    if not stages_file.is_file():
+        return {}
+    recs = json.loads(stages_file.read_text()).get("images", {}).values()
+    recs = list(recs)
+    if not recs:
+        return {}
+    out = {s: float(np.mean([r["stages"].get(s, 0.0) for r in recs])) for s in STAGES}
+    out["total"] = float(np.mean([r["time"] for r in recs]))
+    out["hypotheses_per_image"] = float(np.mean([r["n_hypotheses"] for r in recs]))
+    out["images"] = len(recs)
+    return out
+
+
+def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir: Path, config=None, limit=None,
+               get_object=None, progress: bool = True) -> dict:
+    """Run + evaluate one method; a missing stage becomes {"error": why} instead of a crash.
+
+    With `limit`, only the first `limit` target images are run and evaluated.
+    """
+    from app.evaluation.ar import evaluate
+    from app.evaluation.runner import run_bop, stages_path
+
+    try:
+        summary = run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
+                          limit=limit, get_object=get_object, progress=progress)
+        rep = evaluate(_subset_dataset(ds_dir, limit), out_csv, progress=False)
+    except (ImportError, NotImplementedError, AppError) as e:
+        # A stage not built yet or missing weights: report it in the table, run the rest.
+        return {"method": method, "error": f"{type(e).__name__}: {e}"}
+    return {
+        "method": method,
+        "AR": rep["AR"], "AR_VSD": rep["AR_VSD"], "AR_MSSD": rep["AR_MSSD"], "AR_MSPD": rep["AR_MSPD"],
+        "time_per_image": rep["time_per_image"], "n_targets": rep["n_targets"], "per_object": rep["per_object"],
+        "n_failed": summary.n_failed, "stages": _stage_breakdown(stages_path(out_csv)), "csv": str(out_csv),
+    }
+
+
+def _subset_dataset(ds_dir: Path, limit: int | None):
+    """The evaluation view of the dataset, restricted to the first `limit` target images."""
+    from app.bop import BopDataset
+    from app.evaluation.ar import eval_dataset
+
+    base = eval_dataset(ds_dir)
+    if limit is None:
+        return base
+
+    class _Subset(BopDataset):
+        def targets(self, split="test", min_visib_fract=0.1):
+            ts = super().targets(split, min_visib_fract)
+            keep = set(sorted({(t.scene_id, t.im_id) for t in ts})[:limit])
+            return [t for t in ts if (t.scene_id, t.im_id) in keep]
+
+    return _Subset(base.root, models_dir=base.models_dir)
+
+
+def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int) -> list[str]:
+    """PNG overlays of the top-10 hypotheses coloured by score (both+ZePHyR) for the first `n`
+    targets; the filled outline is the final pose."""
+    try:
+        from app.viewers.pictures import hypotheses_overlay
+    except ModuleNotFoundError:
+        return []
+    from app.bop import BopDataset
+
+    ds = BopDataset(ds_dir)
+    scorer = None
+    if isinstance(estimator, CachedEstimator):
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer()
+    written = []
+    for t in ds.targets("test")[:n]:
+        frame = ds.load_frame("test", t.scene_id, t.im_id)
+        obj = get_object(t.obj_id)
+        est = estimator(frame, obj, "both+zephyr", scorer=scorer)
+        if est is None:
+            continue
+        ok = np.isfinite(est.hypothesis_scores)
+        pts = obj.model.points
+        if len(pts) == 0 or not ok.any():
+            continue
+        path = out_dir / f"{ds_dir.name}_s{t.scene_id}_i{t.im_id}_o{t.obj_id}.png"
+        hypotheses_overlay(frame.rgb, frame.K, pts, est.hypotheses.T_cam_obj[ok], est.hypothesis_scores[ok],
+                           chosen_T=est.T_cam_obj, top_k=10, out_path=path)
+        written.append(path.name)
+    return written
+
+
+def _library_getter(ds_dir: Path, obj_ids: list[int], progress: bool):
+    from app.bop import BopDataset
+    from app.evaluation.runner import library_name, prepare_library
+
+    lib = prepare_library(BopDataset(ds_dir), obj_ids, ds_dir / "library", progress=progress)
+    cache: dict = {}
+
+    def get(obj_id: int):
+        if obj_id not in cache:
+            cache[obj_id] = lib.load(library_name(obj_id))
+        return cache[obj_id]
+
+    return get
+
+
+def run_benchmark(
+    out: Path | str,
+    quick: bool = False,
+    datasets_dir: Path | str | None = None,
+    regenerate: bool = False,
+    methods: tuple = TABLE1 + ABLATION_EXTRA,
+    benchmarks: tuple = BENCHMARKS,
+    make_dataset: Callable = make_synth_dataset,
+    estimator: Callable | None = None,
+    get_object: Callable | None = None,
+    sweep: tuple | None = None,
+    sweep_images: int | None = None,
+    n_pictures: int = 3,
+    progress: bool = True,
+) -> dict:
+    """Everything above; returns the report dict (also written as report.json / report.md)."""
+    from app.estimation.estimator import EstimatorConfig
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    datasets_dir = Path(datasets_dir) if datasets_dir else out / "datasets"
+    sweep = sweep if sweep is not None else (PPF_SWEEP_QUICK if quick else PPF_SWEEP)
+    sweep_images = sweep_images if sweep_images is not None else (1 if quick else 8)
+    t0 = time.perf_counter()
+    report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
+                    + (" --quick" if quick else "")}
+    for spec in benchmarks:
+        ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
+        from app.bop import BopDataset
+
+        targets = BopDataset(ds_dir).targets("test")
+        n_targets = len(targets)
+        run_dir = out / "runs" / spec.name
+        est = estimator if estimator is not None else CachedEstimator(out / "cache" / spec.name)
+        lib = ds_dir / "library"
+        get = get_object or _library_getter(ds_dir, sorted({t.obj_id for t in targets}), progress)
+        res: dict = {"dataset": str(ds_dir), "n_targets": n_targets, "min_targets": spec.min_targets,
+                     "paper": spec.paper, "methods": {}}
+        for m in methods:
+            res["methods"][m] = run_method(ds_dir, m, run_dir / f"{m}.csv", est, lib, get_object=get, progress=progress)
+        # Time-accuracy over PPF settings (Figure 4), on the first images.
+        res["ppf_sweep"] = []
+        for st in sweep:
+            tag = "_".join(f"{k}{v}" for k, v in st.items())
+            cfg = EstimatorConfig(ppf_settings=dict(st))
+            row = {"settings": st}
+            for m in ("ppf", "ppf+zephyr"):
+                r = run_method(ds_dir, m, run_dir / "sweep" / f"{m}_{tag}.csv", est, lib, config=cfg,
+                               limit=sweep_images, get_object=get, progress=progress)
+                row[m] = {k: r.get(k) for k in ("AR", "time_per_image", "error")}
+            res["ppf_sweep"].append(row)
+        try:
+            res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures)
+        except (ImportError, AppError) as e:
+            res["pictures"] = []
+            res["pictures_error"] = str(e)
+        report["benchmarks"][spec.name] = res
+        atomic_write_json(out / "report.json", to_jsonable(report))  # partial report after each benchmark
+    report["seconds"] = time.perf_counter() - t0
+    plot = _plot_sweep(report, out / "ppf_time_accuracy.png")
+    report["plot"] = plot
+    report = to_jsonable(report)
+    atomic_write_json(out / "report.json", report)
+    atomic_write_text(out / "report.md", report_markdown(report))
+    return report
+
+
+# ------------------------------------------------------------------------- report
+def _plot_sweep(report: dict, path: Path) -> str | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    drawn = False
+    for name, res in report["benchmarks"].items():
+        for m, style in (("ppf", "--o"), ("ppf+zephyr", "-s")):
+            pts = [(r[m]["time_per_image"], r[m]["AR"]) for r in res.get("ppf_sweep", [])
+                   if r.get(m) and r[m].get("AR") is not None and r[m].get("time_per_image", -1) >= 0]
+            if pts:
+                x, y = zip(*pts, strict=True)
+                ax.plot(x, y, style, label=f"{name} {m}")
+                drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("time per image [s] (2-core CPU, shared)")
+    ax.set_ylabel("AR (BOP 2019)")
+    ax.set_title("Time vs accuracy over PPF settings (ref_step)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    import io as _io
+
+    buf = _io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    from app.core.io import atomic_write_bytes
+
+    atomic_write_bytes(path, buf.getvalue())
+    return path.name
+
+
+def _fmt(x, nd=3) -> str:
+    """A number for the tables; None and the "unknown" time -1 print as a dash."""
+    if x is None or (isinstance(x, (int, float)) and x < 0):
+        return "—"
+    return f"{x:.{nd}f}" if isinstance(x, (int, float)) else str(x)
+
+
+def report_markdown(report: dict) -> str:
+    names = list(report["benchmarks"])
+    L = ["# ZePHyR benchmark report", "",
+         f"Regenerate: `{report['command']}` ({report.get('seconds', 0):.0f} s). "
+         "AR is the BOP 2019 average recall (VSD, MSSD, MSPD) from `app.evaluation.ar`; times are wall "
+         "seconds per image on the shared 2-core CPU.", ""]
+    for n in names:
+        r = report["benchmarks"][n]
+        flag = "" if r["n_targets"] >= r["min_targets"] else f" (below the required {r['min_targets']}: quick mode)"
+        L.append(f"- `{n}`: {r['n_targets']} targets{flag}, dataset `{r['dataset']}`")
+    L += ["", "## Table 1 analogue (AR)", "",
+          "| method | " + " | ".join(f"{n} AR | {n} s/img | paper (real)" for n in names) + " |",
+          "|---|" + "---|---|---|" * len(names)]
+    for m in TABLE1:
+        cells = []
+        for n in names:
+            r = report["benchmarks"][n]["methods"].get(m, {})
+            if "error" in r:
+                cells += ["n/a", "n/a", _fmt(report["benchmarks"][n]["paper"].get(m))]
+            else:
+                cells += [_fmt(r.get("AR")), _fmt(r.get("time_per_image"), 2), _fmt(report["benchmarks"][n]["paper"].get(m))]
+        L.append(f"| {m} | " + " | ".join(cells) + " |")
+    errs = [(n, m, r["error"]) for n in names for m, r in report["benchmarks"][n]["methods"].items() if "error" in r]
+    if errs:
+        L += ["", "Not run: " + "; ".join(f"{n} {m}: {e}" for n, m, e in errs)]
+    L += ["", "### AR components", "", "| benchmark | method | AR_VSD | AR_MSSD | AR_MSPD | failed targets |",
+          "|---|---|---|---|---|---|"]
+    for n in names:
+        for m, r in report["benchmarks"][n]["methods"].items():
+            if "error" not in r:
+                L.append(f"| {n} | {m} | {_fmt(r['AR_VSD'])} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | {r['n_failed']} |")
+    L += ["", "## Hypothesis ablation (AR by hypothesis source and rating)", "",
+          "Generator = the source's own ranking; oracle = the hypothesis closest to GT (upper bound of any rater).", ""]
+    for n in names:
+        ms = report["benchmarks"][n]["methods"]
+
+        def ar(m, ms=ms):
+            r = ms.get(m)
+            return "—" if r is None or "error" in r else _fmt(r["AR"])
+
+        L += [f"**{n}**", "", "| source | generator | ZePHyR | handcrafted | oracle |", "|---|---|---|---|---|",
+              f"| PPF | {ar('ppf')} | {ar('ppf+zephyr')} | — | {ar('ppf+oracle')} |",
+              f"| SIFT | {ar('sift')} | {ar('sift+zephyr')} | — | — |",
+              f"| both | — | {ar('both+zephyr')} | {ar('both+handcrafted')} | {ar('both+oracle')} |", ""]
+    L += ["## Stage time breakdown (both+ZePHyR, mean seconds per image)", "",
+          "| benchmark | " + " | ".join(STAGES) + " | total | hypotheses/img |", "|---|" + "---|" * (len(STAGES) + 2)]
+    for n in names:
+        st = report["benchmarks"][n]["methods"].get("both+zephyr", {}).get("stages") or {}
+        if st:
+            L.append(f"| {n} | " + " | ".join(_fmt(st.get(s), 3) for s in STAGES)
+                     + f" | {_fmt(st.get('total'), 3)} | {_fmt(st.get('hypotheses_per_image'), 0)} |")
+    L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
+          "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",
+          "## Time vs accuracy over PPF settings", ""]
+    for n in names:
+        rows = report["benchmarks"][n].get("ppf_sweep", [])
+        if rows:
+            L += [f"**{n}** (first images only)", "", "| settings | PPF AR | PPF s/img | PPF+ZePHyR AR | PPF+ZePHyR s/img |",
+                  "|---|---|---|---|---|"]
+            for r in rows:
+                a, b = r.get("ppf", {}), r.get("ppf+zephyr", {})
+                L.append(f"| {r['settings']} | {_fmt(a.get('AR'))} | {_fmt(a.get('time_per_image'), 2)} | "
+                         f"{_fmt(b.get('AR'))} | {_fmt(b.get('time_per_image'), 2)} |")
+            L.append("")
+    if report.get("plot"):
+        L += [f"![time vs accuracy]({report['plot']})", ""]
+    pics = [(n, p) for n in names for p in report["benchmarks"][n].get("pictures", [])]
+    if pics:
+        L += ["## Hypotheses coloured by score (both+ZePHyR; filled: the final pose)", ""]
+        L += [f"![{p}](pictures/{p})" for _, p in pics]
+        L.append("")
+    return "\n".join(L)

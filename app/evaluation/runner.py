@@ -1,0 +1,200 @@
+"""Run the estimator on every target of a BOP dataset and write the BOP results CSV.
+
+Resumable and safe to interrupt: after each image the whole CSV is rewritten to a temporary
+file and renamed over the output (`save_results_csv` is atomic), so the file on disk is always
+a complete, valid CSV of the images done so far; a rerun skips those images. The CSV holds
+whole-image wall times (from the loaded frame to the last estimate, as BOP asks). A sidecar
+`OUT.stages.json` keeps per-image stage timings (SIFT, PPF, projection, scoring, ICP) and
+hypothesis counts for the benchmark report; it is rewritten the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from app.bop import BopDataset, ResultRow, load_results_csv, save_results_csv
+from app.core.errors import AppError
+from app.core.io import atomic_write_json
+
+
+def library_name(obj_id: int) -> str:
+    """Name of a BOP object in the object library."""
+    return f"obj_{obj_id:06d}"
+
+
+def stages_path(out: Path) -> Path:
+    return Path(out).with_suffix(".stages.json")
+
+
+@dataclass
+class RunSummary:
+    out: Path
+    method: str
+    n_images: int
+    n_images_skipped: int
+    n_rows: int
+    n_failed: int
+    """Targets where the estimator returned nothing."""
+    seconds: float
+    stage_seconds: dict = field(default_factory=dict)
+    """Mean seconds per image of each stage, over the images run now and before."""
+
+
+def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed: int = 0, progress: bool = True):
+    """An `ObjectLibrary` holding every object in `obj_ids`, registering the missing ones from
+    the dataset's models (PLY in mm, symmetries from models_info)."""
+    from app.library import ObjectLibrary, register_object
+
+    lib = ObjectLibrary(library_dir)
+    for obj_id in obj_ids:
+        name = library_name(obj_id)
+        if name not in lib:
+            info = ds.models_info[obj_id]
+            register_object(ds.model_path(obj_id), name, library_dir, symmetries=info["symmetries"], seed=seed,
+                            progress=progress, units="mm")
+    return lib
+
+
+def _default_estimator():
+    from app.estimation.estimator import estimate_pose
+
+    return estimate_pose
+
+
+def run_bop(
+    dataset: Path | str,
+    method: str,
+    out: Path | str,
+    split: str = "test",
+    library_dir: Path | str | None = None,
+    limit: int | None = None,
+    overwrite: bool = False,
+    config=None,
+    scorer=None,
+    estimator: Callable | None = None,
+    get_object: Callable[[int], object] | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> RunSummary:
+    """Estimate every target of `dataset`/`split` with `method` into the CSV `out`.
+
+    `estimator(frame, obj, method, scorer=, config=, gt_T_cam_obj=) -> PoseEstimate | None`
+    (default: `app.estimation.estimator.estimate_pose`); `get_object(obj_id)` gives the object
+    (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
+    models on first use). `limit`: only the first N target images.
+    """
+    from tqdm import tqdm
+
+    t_start = time.perf_counter()
+    out = Path(out)
+    ds = BopDataset(dataset)
+    targets = ds.targets(split)
+    if not targets:
+        raise AppError(f"{ds.root} has no targets in split '{split}' (no test_targets_bop19.json and no ground truth)")
+    by_image: dict[tuple[int, int], dict[int, int]] = defaultdict(dict)
+    for t in targets:
+        by_image[(t.scene_id, t.im_id)][t.obj_id] = t.inst_count
+    images = sorted(by_image)
+    if limit is not None:
+        images = images[: max(int(limit), 0)]
+
+    rows: list[ResultRow] = []
+    stages: dict = {"method": method, "dataset": str(ds.root), "split": split, "images": {}}
+    sp = stages_path(out)
+    if out.exists() and not overwrite:
+        rows = load_results_csv(out)
+        if sp.is_file():
+            prev = json.loads(sp.read_text())
+            if prev.get("method") != method:
+                raise AppError(
+                    f"{out} holds results of method '{prev.get('method')}', not '{method}'; "
+                    "choose another --out or pass --overwrite"
+                )
+            stages["images"] = prev.get("images", {})
+    done = {(r.scene_id, r.im_id) for r in rows} | {tuple(int(x) for x in k.split("_")) for k in stages["images"]}
+    todo = [k for k in images if k not in done]
+
+    # Only our own estimators rate with the learned scorer; an injected one brings its own.
+    wants_scorer = estimator is None or getattr(estimator, "needs_scorer", False)
+    if estimator is None:
+        estimator = _default_estimator()
+    if get_object is None:
+        needed = sorted({o for k in todo for o in by_image[k]})
+        lib = prepare_library(ds, needed, Path(library_dir) if library_dir else ds.root / "library", seed, progress)
+        cache: dict[int, object] = {}
+
+        def get_object(obj_id: int):
+            if obj_id not in cache:
+                cache[obj_id] = lib.load(library_name(obj_id))
+            return cache[obj_id]
+    if scorer is None and wants_scorer and method.endswith("+zephyr") and todo:
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer()
+    if config is None:
+        from app.estimation.estimator import EstimatorConfig
+
+        config = EstimatorConfig(seed=seed)
+
+    n_failed = 0
+    bar = tqdm(todo, desc=f"bop {method}", unit="img", disable=not progress)
+    for scene_id, im_id in bar:
+        frame = ds.load_frame(split, scene_id, im_id)
+        gts = ds.gt(split, scene_id, im_id) if "oracle" in method else []
+        objs = {o: get_object(o) for o in by_image[(scene_id, im_id)]}
+        t0 = time.perf_counter()
+        ests = []
+        stage_sum: dict[str, float] = defaultdict(float)
+        n_hyps = 0
+        for obj_id in sorted(objs):
+            gt_T = None
+            if gts:
+                cand = [g for g in gts if g.obj_id == obj_id]
+                if cand:
+                    gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
+            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config, gt_T_cam_obj=gt_T)
+            if est is None:
+                n_failed += 1
+                continue
+            ests.append((obj_id, est))
+            for k, v in est.timings_s.items():
+                if k != "replayed":
+                    stage_sum[k] += float(v)
+            n_hyps += len(est.hypotheses)
+        # Stages an estimator served from a cache (the benchmark shares hypotheses between
+        # methods) report their original cost as "replayed"; the CSV shows a cold run's time.
+        elapsed = time.perf_counter() - t0 + sum(float(e.timings_s.get("replayed", 0.0)) for _, e in ests)
+        rows += [ResultRow(scene_id, im_id, o, float(e.score), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
+                 for o, e in ests]
+        stages["images"][f"{scene_id}_{im_id}"] = {"time": elapsed, "stages": dict(stage_sum), "n_hypotheses": n_hyps,
+                                                   "n_rows": len(ests)}
+        save_results_csv(out, rows)
+        atomic_write_json(sp, stages)
+        bar.set_postfix_str(f"{elapsed:.2f}s/img")
+    if not todo:  # nothing new: make sure the output exists even for an empty run
+        if not out.exists():
+            save_results_csv(out, rows)
+            atomic_write_json(sp, stages)
+
+    per_stage: dict[str, list[float]] = defaultdict(list)
+    for rec in stages["images"].values():
+        for k, v in rec["stages"].items():
+            per_stage[k].append(v)
+    n_img = max(len(stages["images"]), 1)
+    return RunSummary(
+        out=out,
+        method=method,
+        n_images=len(todo),
+        n_images_skipped=len(images) - len(todo),
+        n_rows=len(rows),
+        n_failed=n_failed,
+        seconds=time.perf_counter() - t_start,
+        stage_seconds={k: float(np.sum(v)) / n_img for k, v in per_stage.items()},
+    )

@@ -1,0 +1,127 @@
+"""ICP refinement of a pose on the observed depth near the projected model (Open3D).
+
+The reference refines with point-to-point ICP (1 cm correspondences) on the depth inside the
+projected model's enlarged box. We do the same crop, use the camera-visible model points as the
+source, and default to point-to-plane with a Tukey kernel (robust to the table and neighbours in
+the box) in two stages (2.5x then 1x the correspondence distance) so a 1-2 cm start converges.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.types import ObjectModel, RGBDFrame
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    T_cam_obj: np.ndarray
+    """(4, 4) refined pose."""
+    fitness: float
+    """Share of source (visible model) points with a scene point within the final distance."""
+    rmse: float
+    """RMS distance of those inlier correspondences, metres."""
+    converged: bool
+    """True when one more iteration moves the pose by < 0.5 mm / 0.1 deg and fitness > 0."""
+
+
+def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: float, stride: int, depth_margin: float):
+    """Back-projected depth pixels inside the enlarged box of the projected model and its depth range."""
+    K = frame.K
+    H, W = frame.depth.shape
+    x = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    z = x[:, 2]
+    front = z > 1e-3
+    if front.sum() < 3:
+        return np.zeros((0, 3))
+    u = K[0, 0] * x[front, 0] / z[front] + K[0, 2]
+    v = K[1, 1] * x[front, 1] / z[front] + K[1, 2]
+    du, dv = (u.max() - u.min()) * margin + 3, (v.max() - v.min()) * margin + 3
+    u0, u1 = int(max(0, np.floor(u.min() - du))), int(min(W, np.ceil(u.max() + du) + 1))
+    v0, v1 = int(max(0, np.floor(v.min() - dv))), int(min(H, np.ceil(v.max() + dv) + 1))
+    if u1 <= u0 or v1 <= v0:
+        return np.zeros((0, 3))
+    d = frame.depth[v0:v1:stride, u0:u1:stride]
+    vv, uu = np.nonzero((d > 0) & (d > z.min() - depth_margin) & (d < z.max() + depth_margin))
+    zz = d[vv, uu].astype(np.float64)
+    uu = uu * stride + u0
+    vv = vv * stride + v0
+    return np.stack([(uu - K[0, 2]) / K[0, 0] * zz, (vv - K[1, 2]) / K[1, 1] * zz, zz], axis=1)
+
+
+def refine_pose(
+    frame: RGBDFrame,
+    model: ObjectModel,
+    T_cam_obj: np.ndarray,
+    max_corr: float = 0.01,
+    method: str = "point_to_plane",
+    iterations: int = 20,
+    coarse_factor: float = 2.5,
+    box_margin: float = 0.15,
+    stride: int = 2,
+    profile: dict | None = None,
+) -> IcpResult:
+    """Refine `T_cam_obj` by ICP of the visible model points onto the nearby observed depth.
+
+    `method`: "point_to_plane" (Tukey kernel, default) or "point_to_point" (the reference).
+    `max_corr` is the final correspondence distance in metres; a first stage uses
+    `coarse_factor` x that. When no usable depth lies near the pose the input pose is returned
+    with fitness 0 and converged False (a wrong hypothesis, not an error).
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    if method not in ("point_to_plane", "point_to_point"):
+        raise AppError(f"unknown ICP method {method!r}; use point_to_plane or point_to_point")
+    frame.check_depth()
+    prof = profile if profile is not None else {}
+    t0 = time.perf_counter()
+    T = np.asarray(T_cam_obj, dtype=np.float64)
+    scene = _crop_scene(frame, model, T, box_margin, stride, max(coarse_factor * max_corr, 0.1 * model.diameter))
+    n_cam = model.normals.astype(np.float64) @ T[:3, :3].T
+    x_cam = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    vis = np.einsum("ij,ij->i", n_cam, x_cam) < 0
+    if vis.sum() < 10:
+        vis[:] = True
+    prof.update(crop_s=time.perf_counter() - t0, n_scene=len(scene), n_model=int(vis.sum()))
+    if len(scene) < 10:
+        return IcpResult(T.copy(), 0.0, float("inf"), False)
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene))
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[vis].astype(np.float64)))
+    t1 = time.perf_counter()
+    if method == "point_to_plane":
+        tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 3 * max_corr), max_nn=20))
+        tgt.orient_normals_towards_camera_location(np.zeros(3))
+    prof["normals_s"] = time.perf_counter() - t1
+
+    def est(dist):
+        if method == "point_to_plane":
+            return reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
+        return reg.TransformationEstimationPointToPoint()
+
+    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+    cur = T
+    for dist in ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]:
+        cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
+    final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr), reg.ICPConvergenceCriteria(max_iteration=1))
+    step = np.linalg.inv(cur) @ final.transformation
+    ang = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
+    converged = bool(final.fitness > 0 and np.linalg.norm(step[:3, 3]) < 5e-4 and ang < 0.1)
+    prof["icp_s"] = time.perf_counter() - t1
+    rmse = float(final.inlier_rmse) if final.fitness > 0 else float("inf")
+    return IcpResult(np.asarray(final.transformation).copy(), float(final.fitness), rmse, converged)
+
+
+def refine_poses(frame: RGBDFrame, model: ObjectModel, T_cam_obj: np.ndarray, top_k: int | None = None, **options) -> list[IcpResult]:
+    """`refine_pose` for each of the first `top_k` poses of (M, 4, 4) `T_cam_obj` (all by default).
+
+    One Open3D ICP per pose (each a compiled call; only the short list of finalists is refined).
+    """
+    T = np.asarray(T_cam_obj, dtype=np.float64).reshape(-1, 4, 4)
+    if top_k is not None:
+        T = T[:top_k]
+    return [refine_pose(frame, model, t, **options) for t in T]

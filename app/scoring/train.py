@@ -1,0 +1,210 @@
+"""DSAC-style training of the scorer (method.md, "Loss and training").
+
+Loss for one image with hypotheses h_1..h_m, scores s and pose errors e (ADD, or ADD-S for
+symmetric objects, metres):  L = sum_i softmax(s)_i * log(e_i + 1e-6), the expected log error of
+a hypothesis drawn by the scores. One image is one step (its hypotheses are the batch, so
+BatchNorm sees one image's hypotheses, as in the reference).
+
+Adam 3e-4, learning rate x0.1 after 30 % and 80 % of the epochs (the method's 30 and 80 of 100),
+the epoch with the lowest validation error on SEEN objects (held-out images) is kept. The
+network is trained with the grouping fixed per object (`model_grouping`), the grouping the fast
+inference path uses. Augmentation per step, all seeded: colour jitter of the observation
+(0.2/0.2/0.2/0.05), joint colour jitter of observation and model colours (0.5), Gaussian depth
+noise; the observation is rebuilt once per step (one normals + HSV pass).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from app.core.errors import AppError
+from app.core.types import ObjectModel
+from app.scoring.network import Grouping, ZephyrScorer, model_grouping, save_scorer
+from app.scoring.training_data import Sample
+
+LOG_EPS = 1e-6
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 30
+    seed: int = 0
+    lr: float = 3e-4
+    milestones: tuple[float, float] = (0.3, 0.8)
+    """Fractions of the epochs after which the learning rate drops x0.1."""
+    threads: int = 2
+    variant: str = "pointnet2"
+    drop_channels: tuple[int, ...] = ()
+    """Ablations: feature channels set to zero (0-1 coords, 2-4 colour, 5 depth, 6 normals)."""
+    augment: bool = True
+    color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.05)
+    joint_jitter: float = 0.5
+    joint_jitter_p: float = 0.5
+    depth_noise_m: float = 0.001
+    max_hypotheses: int | None = None
+    """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
+    notes: dict = field(default_factory=dict)
+
+
+def dsac_loss(scores: torch.Tensor, errors: torch.Tensor) -> torch.Tensor:
+    """sum_i softmax(scores)_i * log(errors_i + 1e-6) for one image (scores, errors: (M,))."""
+    return (torch.softmax(scores, 0) * torch.log(errors + LOG_EPS)).sum()
+
+
+@dataclass
+class PreparedSample:
+    sample: Sample
+    model: ObjectModel
+    """The sample's model restricted to its point subset (the points the features use)."""
+    grouping: Grouping
+    errors: torch.Tensor
+
+
+def prepare(samples: list[Sample], models: dict[str, ObjectModel]) -> list[PreparedSample]:
+    from app.core.types import replace
+
+    out = []
+    sub_cache: dict[tuple, tuple[ObjectModel, Grouping]] = {}
+    for s in samples:
+        if s.obj not in models:
+            raise AppError(f"sample of {s.obj!r} has no object model in its cache; rebuild the cache")
+        key = (s.obj, s.point_idx.tobytes())
+        if key not in sub_cache:
+            m = models[s.obj]
+            idx = s.point_idx
+            sm = replace(m, points=m.points[idx], normals=m.normals[idx], colors=m.colors[idx])
+            sub_cache[key] = (sm, model_grouping(sm.points))
+        sm, g = sub_cache[key]
+        out.append(PreparedSample(s, sm, g, torch.as_tensor(s.errors, dtype=torch.float32)))
+    return out
+
+
+def sample_features(ps: PreparedSample, cfg: TrainConfig, rng: np.random.Generator | None,
+                    hyp_idx: np.ndarray | None = None) -> torch.Tensor:
+    """(H, P, 7) features of one sample; augmented when `rng` is given."""
+    from app.scoring.features import color_jitter, observation_from_arrays, point_differences
+
+    s = ps.sample
+    rgb = s.rgb.astype(np.float32) / 255.0
+    depth = s.depth
+    colors = None
+    if rng is not None and cfg.augment:
+        rgb = color_jitter(rgb, rng, *cfg.color_jitter)
+        if cfg.joint_jitter > 0 and rng.random() < cfg.joint_jitter_p:
+            # One jitter over image pixels and model colours together (same parameters).
+            j = cfg.joint_jitter
+            both = color_jitter(np.concatenate([rgb.reshape(-1, 3), ps.model.colors]), rng, j, j, j, min(0.5, j / 2))
+            rgb = both[: rgb.shape[0] * rgb.shape[1]].reshape(rgb.shape)
+            colors = both[rgb.shape[0] * rgb.shape[1]:]
+        if cfg.depth_noise_m > 0:
+            have = depth > 0
+            depth = np.where(have, depth + rng.normal(0.0, cfg.depth_noise_m, depth.shape).astype(np.float32), 0.0)
+            depth = np.where(depth > 0, depth, 0.0).astype(np.float32)
+    obs = observation_from_arrays(rgb, depth, s.K)
+    T = s.T_hyps if hyp_idx is None else s.T_hyps[hyp_idx]
+    f = point_differences(obs, ps.model, T, model_colors=colors)
+    if cfg.drop_channels:
+        f[..., list(cfg.drop_channels)] = 0.0
+    return f
+
+
+def _choose_hyps(n: int, k: int | None, rng: np.random.Generator) -> np.ndarray | None:
+    if k is None or k >= n:
+        return None
+    return np.concatenate([[0], 1 + rng.choice(n - 1, k - 1, replace=False)])
+
+
+@torch.no_grad()
+def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) -> dict:
+    """Validation figures: mean top-1 error (m), recall of top-1 at 0.1 x diameter, loss, oracle."""
+    if not data:
+        return {}
+    net.eval()
+    top1, rec, losses, oracle = [], [], [], []
+    for ps in data:
+        f = sample_features(ps, cfg, None)
+        if net.variant == "pointnet":
+            s = net.score(f)
+        else:
+            s = net.score(f, grouping=ps.grouping)
+        e = ps.errors
+        i = int(torch.argmax(s))
+        top1.append(float(e[i]))
+        rec.append(float(e[i] < 0.1 * ps.model.diameter))
+        losses.append(float(dsac_loss(s, e)))
+        oracle.append(float(e.min()))
+    return {"val_error_m": float(np.mean(top1)), "val_recall_0.1d": float(np.mean(rec)),
+            "val_loss": float(np.mean(losses)), "val_oracle_error_m": float(np.mean(oracle)),
+            "val_median_error_m": float(np.median(top1))}
+
+
+def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg: TrainConfig,
+          out: Path | None = None, ckpt_dir: Path | None = None, progress: bool = True,
+          in_channels: int = 7, meta: dict | None = None) -> tuple[ZephyrScorer, list[dict]]:
+    """Train; returns the best-validation network (eval mode) and the per-epoch log."""
+    from tqdm import tqdm
+
+    from app.core.io import atomic_write_json
+
+    if not train_data:
+        raise AppError("no training samples; generate some (--generate N) or pass --data")
+    torch.set_num_threads(max(1, cfg.threads))
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    net = ZephyrScorer(in_channels=in_channels, variant=cfg.variant)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    ms = sorted({max(1, int(round(f * cfg.epochs))) for f in cfg.milestones})
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=ms, gamma=0.1)
+    log: list[dict] = []
+    best, best_state = math.inf, None
+    bar = tqdm(total=cfg.epochs * len(train_data), desc="training scorer", disable=not progress, unit="img")
+    for epoch in range(cfg.epochs):
+        net.train()
+        t0 = time.perf_counter()
+        losses = []
+        for j in rng.permutation(len(train_data)):
+            ps = train_data[j]
+            hi = _choose_hyps(len(ps.errors), cfg.max_hypotheses, rng)
+            f = sample_features(ps, cfg, rng, hi)
+            e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
+            s = net(f, None if cfg.variant == "pointnet" else ps.grouping)
+            loss = dsac_loss(s, e)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            bar.update(1)
+        lr_used = opt.param_groups[0]["lr"]
+        sched.step()
+        rec = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "lr": lr_used,
+               "epoch_s": time.perf_counter() - t0}
+        rec.update(evaluate(net, val_data, cfg))
+        score = rec.get("val_error_m", rec["train_loss"])
+        rec["best"] = False
+        if score < best:
+            best, best_state = score, copy.deepcopy(net.state_dict())
+            rec["best"] = True
+        log.append(rec)
+        bar.set_postfix(loss=f"{rec['train_loss']:.3f}", val=f"{rec.get('val_error_m', float('nan')) * 1000:.1f}mm")
+        if ckpt_dir is not None:
+            Path(ckpt_dir).mkdir(parents=True, exist_ok=True)
+            save_scorer(net, Path(ckpt_dir) / "last.pt", {"epoch": epoch + 1, "optimizer_lr": opt.param_groups[0]["lr"]})
+            atomic_write_json(Path(ckpt_dir) / "log.json", {"config": asdict(cfg), "epochs": log})
+        if out is not None:
+            atomic_write_json(Path(str(out) + ".log.json"), {"config": asdict(cfg), "meta": meta or {}, "epochs": log})
+    bar.close()
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    if out is not None:
+        best_rec = min(log, key=lambda r: r.get("val_error_m", r["train_loss"]))
+        save_scorer(net, Path(out), {**(meta or {}), "config": asdict(cfg), "selected_epoch": best_rec["epoch"],
+                                     "selected": best_rec})
+    return net, log

@@ -1,0 +1,330 @@
+"""Training data for the scorer: images of TRAINING objects, hypotheses, their pose errors.
+
+What one sample is: one (image, object) pair with H hypotheses (always one ground-truth-like,
+then perturbed ground truth from near to far, plus PPF hypotheses when asked for), their ADD /
+ADD-S errors in metres, and a fixed seeded subset of P model points. Samples are cached on disk
+(one small .npz each: the raw RGB-D arrays, not the features) so that every epoch can redo the
+augmentations (colour jitter, joint colour jitter, depth noise) and the features cheaply.
+
+Where images come from:
+* `--data DIR`: a cache folder written by this module, or a BOP dataset (e.g. `python -m app
+  synth --preset train`); BOP images are turned into samples on first use. Only objects that
+  the simulator's catalogue calls training objects are used when the catalogue is present.
+* `--generate N`: N scenes rendered here with the ray-casting test-scene renderer
+  (`app.hypotheses.scenes.render_scene`) around procedural objects of `app.sim.procedural`
+  (or meshes of `--objects DIR`), with seeds in a range reserved for training
+  (`TRAIN_SEED_BASE`); the held-out objects for ablations use `TEST_SEED_BASE`.
+
+Split: the last `val_fraction` of the images of every object are the validation set (seen
+objects, unseen images); test objects never enter a training cache.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from app.core.errors import AppError
+from app.core.types import ObjectModel, Symmetries
+
+TRAIN_SEED_BASE = 100_000
+"""Procedural objects with seeds from here are training objects (disjoint from TEST_SEED_BASE)."""
+TEST_SEED_BASE = 200_000
+KIND_STYLES = [("box", "label"), ("can", "label"), ("bottle", "pattern"), ("mug", "noise"),
+               ("blob", "pattern"), ("box", "lowtex"), ("can", "plain"), ("blob", "noise"),
+               ("box", "pattern"), ("can", "bands"), ("bottle", "lowtex"), ("mug", "label")]
+CACHE_VERSION = 1
+
+
+# ----------------------------------------------------------------------------- objects
+@dataclass
+class TrainObject:
+    name: str
+    model: ObjectModel
+    mesh: object = field(repr=False, default=None)
+
+
+def _symmetries(bop_sym: dict | None) -> Symmetries:
+    if not bop_sym:
+        return Symmetries()
+    disc = np.array([np.asarray(m, dtype=np.float64).reshape(4, 4) for m in bop_sym.get("symmetries_discrete", [])])
+    for m in disc:
+        m[:3, 3] /= 1000.0
+    cont = bop_sym.get("symmetries_continuous", [])
+    axes = np.array([c["axis"] for c in cont], dtype=np.float64).reshape(-1, 3)
+    offs = np.array([c["offset"] for c in cont], dtype=np.float64).reshape(-1, 3) / 1000.0
+    return Symmetries(disc.reshape(-1, 4, 4), axes, offs)
+
+
+def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
+    """n procedural objects (kinds and styles cycled) with seeds seed_base, seed_base + 1, ..."""
+    from app.library.mesh import mesh_diameter, sample_model_points
+    from app.sim.procedural import generate
+
+    out = []
+    for i in range(n):
+        kind, style = KIND_STYLES[i % len(KIND_STYLES)]
+        po = generate(kind, seed_base + i, style)
+        sp = sample_model_points(po.mesh, seed=i)
+        name = f"{kind}_{style}_{seed_base + i}"
+        model = ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(po.mesh),
+                            symmetries=_symmetries(po.visual_symmetry), has_color=sp.has_color)
+        out.append(TrainObject(name, model, po.mesh))
+    return out
+
+
+def mesh_objects(folder: Path) -> list[TrainObject]:
+    """Objects from a folder of meshes (OBJ/PLY/GLB/OFF) or an object library (NAME/manifest.json)."""
+    from app.library.mesh import load_mesh, mesh_diameter, sample_model_points
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise AppError(f"--objects {folder} is not a folder; give a folder of meshes or an object library")
+    paths = sorted(p for p in folder.rglob("*") if p.suffix.lower() in (".obj", ".ply", ".glb", ".off"))
+    if not paths:
+        raise AppError(f"no meshes (.obj/.ply/.glb/.off) under {folder}")
+    out = []
+    for i, p in enumerate(paths):
+        mesh = load_mesh(p)
+        sp = sample_model_points(mesh, seed=i)
+        name = p.parent.name if p.stem == "mesh" else p.stem
+        out.append(TrainObject(name, ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(mesh),
+                                                 has_color=sp.has_color, mesh_path=str(p)), mesh))
+    return out
+
+
+# ----------------------------------------------------------------------------- hypotheses, errors
+def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(axis * ang[:, None]).as_matrix()
+
+
+def perturbed_poses(T_gt: np.ndarray, n: int, diameter: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 4, 4) poses around T_gt: index 0 ground-truth-like (0.5 deg, 1 mm), then a spread.
+
+    Rotation angles: a third small (|N(0, 5 deg)|), a third medium (|N(0, 30 deg)|), a third
+    uniform up to 180 deg, about random axes through the object origin; translations
+    N(0, s) per axis with s log-uniform in [2 mm, 0.3 x diameter + 1 cm].
+    """
+    ax = rng.normal(size=(n, 3))
+    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
+    kind = rng.integers(0, 3, n)
+    ang = np.where(kind == 0, np.abs(rng.normal(0, np.deg2rad(5), n)),
+                   np.where(kind == 1, np.abs(rng.normal(0, np.deg2rad(30), n)), rng.uniform(0, np.pi, n)))
+    s = np.exp(rng.uniform(np.log(0.002), np.log(0.3 * diameter + 0.01), n))
+    dt = rng.normal(size=(n, 3)) * s[:, None]
+    ang[0] = np.deg2rad(0.5)
+    dt[0] = rng.normal(size=3) * 0.001 / np.sqrt(3)
+    T = np.repeat(T_gt[None], n, axis=0).copy()
+    T[:, :3, :3] = T_gt[:3, :3] @ _axis_angle(ax, ang)
+    T[:, :3, 3] += dt
+    return T
+
+
+def pose_errors(model: ObjectModel, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
+    """(M,) ADD (asymmetric objects) or ADD-S (symmetric), metres; vectorised over hypotheses."""
+    pts = model.points
+    if len(pts) > max_points:
+        pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
+    p = torch.as_tensor(pts, dtype=torch.float64)
+    T = torch.as_tensor(np.asarray(T_hyps), dtype=torch.float64)
+    Tg = torch.as_tensor(np.asarray(T_gt), dtype=torch.float64)
+    est = p @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
+    gt = p @ Tg[:3, :3].T + Tg[:3, 3]
+    if model.symmetries.is_symmetric:
+        d = torch.cdist(est, gt[None].expand(est.shape[0], -1, -1)).amin(-1)
+    else:
+        d = (est - gt).norm(dim=-1)
+    return d.mean(1).numpy()
+
+
+# ----------------------------------------------------------------------------- samples on disk
+@dataclass
+class Sample:
+    """One (image, object) training sample as cached on disk."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    T_hyps: np.ndarray
+    errors: np.ndarray
+    T_gt: np.ndarray
+    obj: str
+    point_idx: np.ndarray
+    image_key: str
+    is_val: bool
+
+
+def save_object(obj: TrainObject, folder: Path) -> None:
+    from app.core.io import atomic_write_bytes
+    import io
+
+    m = obj.model
+    buf = io.BytesIO()
+    np.savez(buf, points=m.points, normals=m.normals, colors=m.colors, diameter=m.diameter,
+             sym_discrete=m.symmetries.discrete, sym_axes=m.symmetries.continuous_axes,
+             sym_offsets=m.symmetries.continuous_offsets, has_color=m.has_color)
+    atomic_write_bytes(folder / "objects" / f"{obj.name}.npz", buf.getvalue())
+
+
+def load_objects(folder: Path) -> dict[str, ObjectModel]:
+    out = {}
+    for p in sorted((folder / "objects").glob("*.npz")):
+        z = np.load(p)
+        out[p.stem] = ObjectModel(p.stem, z["points"], z["normals"], z["colors"], float(z["diameter"]),
+                                  symmetries=Symmetries(z["sym_discrete"], z["sym_axes"], z["sym_offsets"]),
+                                  has_color=bool(z["has_color"]))
+    return out
+
+
+def save_sample(s: Sample, folder: Path, index: int) -> None:
+    from app.core.io import atomic_write_bytes
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, rgb=s.rgb, depth=s.depth, K=s.K, T_hyps=s.T_hyps, errors=s.errors, T_gt=s.T_gt,
+                        obj=s.obj, point_idx=s.point_idx, image_key=s.image_key, is_val=s.is_val)
+    atomic_write_bytes(folder / "samples" / f"{index:06d}.npz", buf.getvalue())
+
+
+def load_samples(folder: Path) -> list[Sample]:
+    out = []
+    for p in sorted((folder / "samples").glob("*.npz")):
+        z = np.load(p)
+        out.append(Sample(z["rgb"], z["depth"], z["K"], z["T_hyps"], z["errors"], z["T_gt"], str(z["obj"]),
+                          z["point_idx"], str(z["image_key"]), bool(z["is_val"])))
+    return out
+
+
+def _point_subset(n_model: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    if n_model <= n:
+        return np.arange(n_model)
+    return np.sort(rng.choice(n_model, n, replace=False))
+
+
+def generate_cache(out: Path, n_images: int, seed: int, hyps_per_image: int, points: int,
+                   objects_dir: Path | None = None, n_objects: int = 24, val_fraction: float = 0.15,
+                   seed_base: int = TRAIN_SEED_BASE, size: tuple[int, int] = (320, 240),
+                   progress: bool = True) -> Path:
+    """Render n_images scenes (one target object each) and write a sample cache to `out`."""
+    from tqdm import tqdm
+
+    from app.core.io import atomic_dir, atomic_write_json
+    from app.hypotheses.scenes import render_scene
+
+    if n_images < 2:
+        raise AppError("--generate needs at least 2 images (one for validation)")
+    objs = mesh_objects(objects_dir) if objects_dir else procedural_objects(n_objects, seed_base)
+    rng = np.random.default_rng(seed)
+    with atomic_dir(Path(out), overwrite=True) as tmp:
+        for o in objs:
+            save_object(o, tmp)
+        per_obj: dict[str, int] = {}
+        assign = [i % len(objs) for i in range(n_images)]
+        n_per = {j: assign.count(j) for j in set(assign)}
+        for i in tqdm(range(n_images), desc="rendering training scenes", disable=not progress):
+            o = objs[assign[i]]
+            k = per_obj.get(o.name, 0)
+            per_obj[o.name] = k + 1
+            is_val = k >= n_per[assign[i]] - max(1, round(val_fraction * n_per[assign[i]])) if n_per[assign[i]] > 1 else False
+            sc = render_scene(o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1],
+                              n_distractors=int(rng.integers(1, 5)), distance=float(rng.uniform(0.35, 0.75)),
+                              depth_noise=float(rng.uniform(0.0, 0.002)))
+            if sc.visible_fraction < 0.1:
+                sc = render_scene(o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1],
+                                  n_distractors=1, distance=0.5)
+            T = perturbed_poses(sc.T_cam_obj, hyps_per_image, o.model.diameter, rng)
+            err = pose_errors(o.model, T, sc.T_cam_obj)
+            s = Sample(sc.frame.rgb, sc.frame.depth, sc.frame.K, T, err.astype(np.float32), sc.T_cam_obj, o.name,
+                       _point_subset(len(o.model.points), points, rng), f"gen/{i}", bool(is_val))
+            save_sample(s, tmp, i)
+        atomic_write_json(tmp / "cache.json", {
+            "version": CACHE_VERSION, "kind": "generated", "n_images": n_images, "seed": seed,
+            "hypotheses_per_image": hyps_per_image, "points": points, "objects": [o.name for o in objs],
+            "objects_source": str(objects_dir) if objects_dir else f"app.sim.procedural seeds {seed_base}+",
+            "val_fraction": val_fraction, "image_size": list(size),
+        })
+    return Path(out)
+
+
+def cache_from_bop(root: Path, out: Path, seed: int, hyps_per_image: int, points: int,
+                   max_images: int | None = None, val_fraction: float = 0.15, progress: bool = True) -> Path:
+    """Samples from a BOP dataset of training objects (every GT instance with >= 10 % visible)."""
+    from tqdm import tqdm
+
+    from app.bop.dataset import BopDataset
+    from app.core.io import atomic_dir, atomic_write_json
+    from app.library.mesh import sample_model_points
+
+    ds = BopDataset(root)
+    splits = [s for s in ("train", "train_pbr", "val", "test") if (Path(root) / s).is_dir()]
+    if not splits:
+        raise AppError(f"{root} has no train/ train_pbr/ val/ or test/ split folder; is it a BOP dataset?")
+    split = splits[0]
+    is_train = None
+    try:
+        from app.sim.catalog import is_training_object as is_train  # type: ignore
+    except ImportError:
+        pass
+    rng = np.random.default_rng(seed)
+    models: dict[int, ObjectModel] = {}
+    items = []
+    for sid in ds.scene_ids(split):
+        for im in ds.image_ids(split, sid):
+            for g in ds.gt(split, sid, im):
+                if g.visib_fract is not None and g.visib_fract < 0.1:
+                    continue
+                items.append((sid, im, g))
+    if max_images:
+        keys = sorted({(s, i) for s, i, _ in items})[:max_images]
+        items = [it for it in items if (it[0], it[1]) in set(keys)]
+    with atomic_dir(Path(out), overwrite=True) as tmp:
+        n = 0
+        for sid, im, g in tqdm(items, desc=f"samples from {Path(root).name}", disable=not progress):
+            name = f"obj_{g.obj_id:06d}"
+            if is_train is not None:
+                info = ds.models_info.get(g.obj_id, {})
+                if not is_train(info.get("name", name)):
+                    continue
+            if g.obj_id not in models:
+                mesh = ds.load_model_mesh(g.obj_id)
+                sp = sample_model_points(mesh, seed=g.obj_id)
+                models[g.obj_id] = ObjectModel(name, sp.points, sp.normals, sp.colors, ds.diameter(g.obj_id),
+                                               symmetries=ds.symmetries(g.obj_id), has_color=sp.has_color)
+                save_object(TrainObject(name, models[g.obj_id]), tmp)
+            m = models[g.obj_id]
+            fr = ds.load_frame(split, sid, im)
+            T = perturbed_poses(g.T_cam_obj, hyps_per_image, m.diameter, rng)
+            err = pose_errors(m, T, g.T_cam_obj)
+            s = Sample(fr.rgb, fr.depth, fr.K, T, err.astype(np.float32), g.T_cam_obj, name,
+                       _point_subset(len(m.points), points, rng), f"{sid}/{im}", rng.random() < val_fraction)
+            save_sample(s, tmp, n)
+            n += 1
+        if n == 0:
+            raise AppError(f"no usable training instances in {root} (all hidden, or no training objects)")
+        atomic_write_json(tmp / "cache.json", {"version": CACHE_VERSION, "kind": "bop", "source": str(root),
+                                               "split": split, "n_samples": n, "seed": seed,
+                                               "hypotheses_per_image": hyps_per_image, "points": points})
+    return Path(out)
+
+
+def open_data(path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int,
+              progress: bool = True) -> tuple[list[Sample], dict[str, ObjectModel], dict]:
+    """A cache folder as is, or a BOP dataset converted once into `cache_root/NAME`."""
+    path = Path(path)
+    if not path.is_dir():
+        raise AppError(f"--data {path} is not a folder; give a sample cache or a BOP dataset")
+    if not (path / "cache.json").is_file():
+        if not (path / "models").is_dir():
+            raise AppError(f"{path} is neither a sample cache (cache.json) nor a BOP dataset (models/)")
+        target = Path(cache_root) / f"{path.name}_h{hyps_per_image}_p{points}_s{seed}"
+        if not (target / "cache.json").is_file():
+            cache_from_bop(path, target, seed, hyps_per_image, points, progress=progress)
+        path = target
+    meta = json.loads((path / "cache.json").read_text())
+    return load_samples(path), load_objects(path), meta

@@ -1,0 +1,241 @@
+"""Grasp trials: cluttered scene -> camera image -> pose (estimated, PPF-only or ground truth) ->
+grasp planned in the robot frame -> executed in PyBullet -> statistics.
+
+Why each trial builds its own world: the clutter is dropped and settled by physics
+(app.sim.scenes), the camera renders it without the robot in view, and only then is the Panda
+added at its fixed base; the camera's pose relative to the base (`T_base_cam`) is the known
+extrinsic, so an estimate T_cam_obj becomes T_base_obj = T_base_cam @ T_cam_obj, exactly as on
+a real cell. Planning never sees the target's true pose (grasping.execute).
+
+Scene frame: app.sim puts the table top at z = 0 around the origin; the robot base stands on the
+table at `base_xy`, facing +x, so the clutter is 0.35-0.65 m in front of it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.geometry.transforms import invert_T, look_at, make_T, rotation_error_deg
+from grasping.execute import OUTCOMES, ExecConfig, PlanConfig, rehearse_grasp
+
+POSE_SOURCES = ("estimated", "ppf", "gt")
+SOURCE_METHOD = {"estimated": "both+zephyr", "ppf": "ppf"}
+TRIAL_OUTCOMES = OUTCOMES + ("no_estimate",)
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """The robot cell: where the base stands and where the camera looks from (base frame)."""
+
+    base_xy: tuple[float, float] = (-0.5, 0.0)
+    camera_eye_base: tuple[float, float, float] = (1.05, -0.3, 0.55)
+    """Camera position in the robot base frame (metres): across the table from the robot."""
+    camera_target_base: tuple[float, float, float] = (0.5, 0.0, 0.03)
+    width: int = 640
+    height: int = 480
+    fov_y_deg: float = 45.0
+    n_distractors: tuple[int, int] = (2, 4)
+    """Inclusive range of clutter objects besides the target."""
+    sensor_noise: bool = True
+
+    @property
+    def T_world_base(self) -> np.ndarray:
+        return make_T(np.eye(3), [self.base_xy[0], self.base_xy[1], 0.0])
+
+    @property
+    def T_base_cam(self) -> np.ndarray:
+        return look_at(np.array(self.camera_eye_base), np.array(self.camera_target_base))
+
+
+@dataclass
+class TrialRecord:
+    scene: int
+    seed: int
+    outcome: str
+    success: bool
+    pose_error: dict
+    """add_m (ADD or ADD-S by the object's symmetries), te_m, re_deg; None values when no estimate."""
+    lifted_m: float = 0.0
+    time_s: float = 0.0
+    """Planning + execution wall time (the grasp rehearsal)."""
+    total_s: float = 0.0
+    """Scene build + render + estimation + rehearsal."""
+    estimate_s: float = 0.0
+    grasp_index: int = -1
+    n_reachable: int = 0
+    n_collision_free: int = 0
+    n_distractors: int = 0
+    message: str = ""
+    trace: dict = field(default_factory=dict, repr=False)
+
+
+def _scene_spec(obj):
+    """Catalogue-style spec that makes the simulator load exactly the library's mesh."""
+    from app.sim.catalog import ObjectSpec, get_object
+
+    mass = 0.2
+    try:
+        mass = get_object(obj.name).mass
+    except AppError:
+        pass
+    path = Path(obj.mesh_path)
+    if path.suffix.lower() != ".obj":
+        try:
+            return get_object(obj.name)
+        except AppError:
+            raise AppError(
+                f"object '{obj.name}': the simulator needs an OBJ mesh but the library holds {path.name}; "
+                "register the object from an OBJ file"
+            ) from None
+    return ObjectSpec(name=obj.name, source="folder", textured=True, params={"path": str(path.resolve()), "scale": [1.0, 1.0, 1.0]},
+                      split="test", mass=mass)
+
+
+def _distractor_pool(target_name: str):
+    from app.sim.catalog import list_objects
+
+    return [s for s in list_objects("all") if s.name != target_name and not s.name.startswith("duck")]
+
+
+def pose_errors(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> dict:
+    if T_est is None:
+        return {"add_m": None, "te_m": None, "re_deg": None}
+    from app.estimation.pose_error import adds_or_add
+
+    return {
+        "add_m": float(adds_or_add(model, T_est[None], T_gt)[0]),
+        "te_m": float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3])),
+        "re_deg": float(rotation_error_deg(T_est[:3, :3], T_gt[:3, :3])),
+    }
+
+
+def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: CellConfig = CellConfig(),
+              scorer=None, plan_cfg: PlanConfig = PlanConfig(), exec_cfg: ExecConfig = ExecConfig(),
+              trace: bool = False) -> TrialRecord:
+    """One scene, one pose, one grasp attempt."""
+    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.sim.scenes import build_clutter_scene
+    from app.sim.sensor import SensorModel
+    from app.sim.world import SimWorld
+    from grasping.panda import Panda
+
+    if pose_source not in POSE_SOURCES:
+        raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([seed, scene_index])
+    pool = _distractor_pool(obj.name)
+    k = int(rng.integers(cell.n_distractors[0], cell.n_distractors[1] + 1))
+    distractors = [pool[i] for i in rng.choice(len(pool), size=min(k, len(pool)), replace=False)]
+    with SimWorld() as world:
+        scene = build_clutter_scene(world, _scene_spec(obj), distractors, rng)
+        targets = scene.targets
+        if not targets:
+            raise AppError(f"scene {scene_index}: the target rolled off the table; try another --seed")
+        target = targets[0].body
+        camera = CameraIntrinsics.from_fov(cell.width, cell.height, cell.fov_y_deg)
+        T_world_cam = cell.T_world_base @ cell.T_base_cam
+        sensor = SensorModel() if cell.sensor_noise else SensorModel.noise_free()
+        render = world.render(camera, T_world_cam, lighting=sensor.sample_lighting(rng))
+        rgb, depth = sensor.apply(render.rgb, render.depth, rng, fx=camera.fx)
+        frame = RGBDFrame(rgb=rgb, depth=depth.astype(np.float32), camera=camera, scene_id=scene_index)
+        T_world_obj_true = world.object_pose(target)
+        T_cam_obj_gt = invert_T(T_world_cam) @ T_world_obj_true
+
+        t_est = time.perf_counter()
+        if pose_source == "gt":
+            T_cam_obj = T_cam_obj_gt
+        else:
+            from app.estimation.estimator import EstimatorConfig, estimate_pose
+
+            est = estimate_pose(frame, obj, SOURCE_METHOD[pose_source], scorer=scorer,
+                                config=EstimatorConfig(seed=seed + scene_index))
+            T_cam_obj = None if est is None else est.T_cam_obj
+        estimate_s = time.perf_counter() - t_est
+        errors = pose_errors(obj.model, T_cam_obj, T_cam_obj_gt)
+        base = dict(scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s,
+                    n_distractors=len(scene.objects) - 1)
+        if T_cam_obj is None:
+            return TrialRecord(outcome="no_estimate", success=False, total_s=time.perf_counter() - t0,
+                               message="the estimator returned no pose", **base)
+
+        # the robot arrives after the picture; grasps move by T_base_cam @ T_cam_obj
+        panda = Panda(world.client, cell.T_world_base)
+        T_base_obj = cell.T_base_cam @ T_cam_obj
+        T_world_obj_est = cell.T_world_base @ T_base_obj
+        T_obj_body = invert_T(world.object_pose(target)) @ _link_pose(world, target)
+        obstacles = [o.body for o in scene.objects if o.body != target] + ([scene.table_body] if scene.table_body >= 0 else [])
+        tr: dict | None = {} if trace else None
+        res = rehearse_grasp(panda, target, T_world_obj_est, grasps, obstacles, plan_cfg, exec_cfg, T_obj_body, trace=tr,
+                             table_z=0.0 if scene.table_body >= 0 else None)
+        return TrialRecord(outcome=res.outcome, success=res.success, lifted_m=res.lifted_m, time_s=res.plan_s + res.exec_s,
+                           total_s=time.perf_counter() - t0, grasp_index=res.grasp_index, n_reachable=res.n_reachable,
+                           n_collision_free=res.n_collision_free, message=res.message, trace=tr or {}, **base)
+
+
+def _link_pose(world, body: int) -> np.ndarray:
+    import pybullet as p
+
+    from grasping.panda import pq_to_pose
+
+    return pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=world.client))
+
+
+def summarize(records: list[TrialRecord], pose_source: str, object_name: str) -> dict:
+    """The contract summary: trials, successes, success_rate, time_per_trial_s, per-trial rows."""
+    n = len(records)
+    succ = sum(r.success for r in records)
+    counts = {o: sum(r.outcome == o for r in records) for o in TRIAL_OUTCOMES}
+    attempted = [r for r in records if r.outcome not in ("unreachable", "no_estimate", "no_feasible_grasp")]
+    bins = [(0.0, 0.01), (0.01, 0.02), (0.02, 0.05), (0.05, np.inf)]
+    by_err = []
+    for lo, hi in bins:
+        rows = [r for r in records if r.pose_error.get("add_m") is not None and lo <= r.pose_error["add_m"] < hi]
+        by_err.append({"add_from_m": lo, "add_to_m": None if not np.isfinite(hi) else hi, "trials": len(rows),
+                       "successes": sum(r.success for r in rows)})
+    med = lambda xs: float(np.median(xs)) if len(xs) else None  # noqa: E731
+    return {
+        "object": object_name,
+        "pose_source": pose_source,
+        "trials": n,
+        "successes": int(succ),
+        "success_rate": float(succ / n) if n else 0.0,
+        "time_per_trial_s": med([r.time_s for r in records]),
+        "time_per_trial_note": "median wall time of grasp planning + execution (PyBullet DIRECT); "
+                               "total_per_trial_s adds scene building, rendering and pose estimation",
+        "total_per_trial_s": med([r.total_s for r in records]),
+        "estimate_s": med([r.estimate_s for r in records]),
+        "outcomes": counts,
+        "success_rate_of_attempts": float(sum(r.success for r in attempted) / len(attempted)) if attempted else None,
+        "median_add_m": med([r.pose_error["add_m"] for r in records if r.pose_error.get("add_m") is not None]),
+        "success_by_pose_error": by_err,
+        "per_trial": [{k: v for k, v in asdict(r).items() if k != "trace"} for r in records],
+    }
+
+
+def summary_markdown(s: dict) -> str:
+    lines = [
+        f"# Grasp trials: {s['object']} ({s['pose_source']} poses)",
+        "",
+        f"- trials {s['trials']}, successes {s['successes']}, success rate {s['success_rate']:.1%}",
+        f"- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
+        f"- time per trial (plan + execute, median) {s['time_per_trial_s'] or 0:.2f} s; "
+        f"with scene + estimation {s['total_per_trial_s'] or 0:.2f} s (estimation {s['estimate_s'] or 0:.2f} s)",
+        "",
+        "| ADD(-S) range | trials | successes |",
+        "|---|---|---|",
+    ]
+    for b in s["success_by_pose_error"]:
+        hi = f"{b['add_to_m'] * 100:.0f} cm" if b["add_to_m"] is not None else "inf"
+        lines.append(f"| {b['add_from_m'] * 100:.0f} cm - {hi} | {b['trials']} | {b['successes']} |")
+    lines += ["", "| scene | outcome | ADD(-S) mm | te mm | re deg | lifted cm | time s |", "|---|---|---|---|---|---|---|"]
+    for r in s["per_trial"]:
+        e = r["pose_error"]
+        f = lambda v, k=1: "-" if v is None else f"{v * k:.1f}"  # noqa: E731
+        lines.append(f"| {r['scene']} | {r['outcome']} | {f(e['add_m'], 1000)} | {f(e['te_m'], 1000)} | {f(e['re_deg'])} | "
+                     f"{r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,135 @@
+"""TSDF fusion of the accepted frames with Open3D's tensor `VoxelBlockGrid`.
+
+Why this volume: with open3d 0.20.0, `ScalableTSDFVolume` extracted empty meshes from frames
+that `UniformTSDFVolume` and `VoxelBlockGrid` fused correctly (see tests/test_recon_fusion.py,
+which fails on an empty or colourless mesh). `VoxelBlockGrid` is sparse (memory follows the
+surface, not the box) and the fastest of the working ones.
+
+Frames are fused in the board-up frame (`board.T_up_board`: origin at the board centre, z up).
+Before integration each depth image is masked to the region of interest: points inside the
+object's footprint box (estimated from the frames, see `object_footprint`) and between
+`z_min` and `max_height` above the board. That is the "working range" truncation: background,
+table and far board never enter the volume, which keeps fusion fast and the mesh clean.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.core.errors import AppError
+
+
+@dataclass(frozen=True)
+class FusionBox:
+    """Axis-aligned region of interest in the board-up frame (metres)."""
+
+    lo: np.ndarray
+    """(3,) min corner."""
+    hi: np.ndarray
+    """(3,) max corner."""
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3) camera frame, flat pixel indices (N,)) of valid depth pixels."""
+    H, W = depth.shape
+    v, u = np.mgrid[0:H:stride, 0:W:stride]
+    z = depth[v, u]
+    ok = z > 0
+    u, v, z = u[ok], v[ok], z[ok]
+    x = (u - K[0, 2]) / K[0, 0] * z
+    y = (v - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], 1), v * W + u
+
+
+def object_footprint(depths: list[np.ndarray], Ks: list[np.ndarray], T_up_cams: list[np.ndarray],
+                     board_half: np.ndarray, min_height: float = 0.008, max_height: float = 0.4,
+                     margin: float = 0.02, stride: int = 4) -> FusionBox:
+    """The box around whatever stands on the board, from sparse back-projected depth.
+
+    Points above `min_height` inside the board area are voted into a 5 mm grid over x/y; cells
+    seen in at least a quarter of the frames form the footprint (noise and stray points are seen
+    in few frames). Raises AppError when nothing stands on the board (an empty crop).
+    """
+    cell = 0.005
+    nx, ny = (np.ceil(2 * board_half / cell)).astype(int)
+    votes = np.zeros((nx, ny), np.int32)
+    zmax = np.zeros((nx, ny), np.float32)
+    for depth, K, T in zip(depths, Ks, T_up_cams):
+        p, _ = backproject(depth, K, stride)
+        q = p @ T[:3, :3].T + T[:3, 3]
+        keep = (np.abs(q[:, 0]) < board_half[0]) & (np.abs(q[:, 1]) < board_half[1]) \
+            & (q[:, 2] > min_height) & (q[:, 2] < max_height)
+        q = q[keep]
+        ix = np.clip(((q[:, 0] + board_half[0]) / cell).astype(int), 0, nx - 1)
+        iy = np.clip(((q[:, 1] + board_half[1]) / cell).astype(int), 0, ny - 1)
+        seen = np.zeros((nx, ny), bool)
+        seen[ix, iy] = True
+        votes += seen
+        np.maximum.at(zmax, (ix, iy), q[:, 2].astype(np.float32))
+    occupied = votes >= max(2, len(depths) // 4)
+    if not occupied.any():
+        raise AppError(
+            "empty crop: nothing was found standing on the board (no depth more than "
+            f"{min_height * 1000:.0f} mm above it inside the board area); put the object on the "
+            "board, check the board definition's sizes and the depth_scale")
+    ix, iy = np.nonzero(occupied)
+    lo = np.array([ix.min() * cell - board_half[0] - margin, iy.min() * cell - board_half[1] - margin, -0.01])
+    hi = np.array([(ix.max() + 1) * cell - board_half[0] + margin, (iy.max() + 1) * cell - board_half[1] + margin,
+                   min(max_height, float(np.percentile(zmax[occupied], 99)) + margin)])
+    lo[:2] = np.maximum(lo[:2], -board_half)
+    hi[:2] = np.minimum(hi[:2], board_half)
+    return FusionBox(lo, hi)
+
+
+def mask_depth(depth: np.ndarray, K: np.ndarray, T_up_cam: np.ndarray, box: FusionBox) -> np.ndarray:
+    """Copy of `depth` with zeros outside the box (vectorised over all valid pixels)."""
+    p, flat = backproject(depth, K)
+    q = p @ T_up_cam[:3, :3].T + T_up_cam[:3, 3]
+    inside = np.all((q >= box.lo) & (q <= box.hi), axis=1)
+    out = np.zeros(depth.size, np.float32)
+    out[flat[inside]] = depth.reshape(-1)[flat[inside]]
+    return out.reshape(depth.shape)
+
+
+class TsdfFusion:
+    """Colour TSDF in a sparse voxel block grid; `integrate` frames, then `extract_mesh`."""
+
+    def __init__(self, voxel_size: float = 0.002, trunc_voxels: float = 5.0, block_count: int = 40000,
+                 depth_max: float = 3.0) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+
+        if not 0.0005 <= voxel_size <= 0.02:
+            raise AppError(f"voxel size {voxel_size} m is out of range; use 0.001-0.003 (1-3 mm)")
+        self.o3d, self.o3c = o3d, o3c
+        self.voxel_size, self.trunc, self.depth_max = voxel_size, trunc_voxels, depth_max
+        self.device = o3c.Device("CPU:0")
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"),
+            attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=((1), (1), (3)),
+            voxel_size=voxel_size, block_resolution=8, block_count=block_count, device=self.device)
+        self.n_frames = 0
+
+    def integrate(self, rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray) -> None:
+        """Fuse one frame; `T_cam_world` maps fusion-frame points into the camera (extrinsic)."""
+        o3d, o3c = self.o3d, self.o3c
+        if not (depth > 0).any():
+            return
+        d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32)))
+        c = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, np.float32) / 255.0))
+        Kt = o3c.Tensor(np.asarray(K, np.float64))
+        Et = o3c.Tensor(np.asarray(T_cam_world, np.float64))
+        blocks = self.vbg.compute_unique_block_coordinates(d, Kt, Et, 1.0, self.depth_max, self.trunc)
+        self.vbg.integrate(blocks, d, c, Kt, Kt, Et, 1.0, self.depth_max, self.trunc)
+        self.n_frames += 1
+
+    def extract_mesh(self, weight_threshold: float = 2.0):
+        """(vertices (V, 3), faces (F, 3), colours (V, 3) float 0-1) of the zero level set."""
+        mesh = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
+        v = np.asarray(mesh.vertices)
+        f = np.asarray(mesh.triangles)
+        c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
+        return v, f, c

@@ -1,0 +1,323 @@
+"""A scan folder -> a textured object mesh, a report and a picture.
+
+A scan folder is one BOP scene folder (rgb/, depth/, scene_camera.json with cam_K and
+depth_scale per image) plus the board definition. Steps: board pose per frame (reject weak
+frames) -> depth scale check against the board -> object footprint -> TSDF fusion of the
+accepted frames -> crop / clean / simplify -> texture -> object frame (bottom centre, z up).
+
+User mistakes stop before anything is written, with a message saying what to fix: no board in
+any frame, the board in too few frames, depth of another size than rgb, depth in the wrong unit
+(the depth disagrees with the distance the markers give), an empty crop.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from reconstruction.board import BoardSpec, T_up_board, board_size_m
+from reconstruction.detect import BoardDetector, Camera
+from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
+from reconstruction.mesh import ObjectMesh, bake_texture, clean_mesh, to_object_frame
+from reconstruction.poses import FramePose, frame_pose, pose_errors, rejection_counts
+
+
+@dataclass(frozen=True)
+class ScanOptions:
+    """Settings of one reconstruction (metres, pixels)."""
+
+    voxel_size: float = 0.002
+    """TSDF voxel (1-3 mm)."""
+    trunc_voxels: float = 5.0
+    """TSDF truncation in voxels."""
+    min_corners: int = 8
+    """A frame needs at least this many board corners."""
+    max_reproj_px: float = 1.5
+    """A frame is rejected above this RMS reprojection error."""
+    min_frames: int = 5
+    """The scan needs at least this many accepted frames."""
+    z_cut: float = 0.003
+    """Crop this far above the board plane (removes the board)."""
+    max_height: float = 0.4
+    """Tallest object expected."""
+    target_faces: int = 20000
+    """Simplify to about this many triangles."""
+    stride: int = 1
+    """Use every stride-th frame."""
+    depth_scale_tolerance: float = 0.1
+    """Allowed relative disagreement between depth and the board's distance."""
+    texture_cell: int = 8
+    """Texels per atlas cell side (two triangles per cell)."""
+
+
+@dataclass
+class ScanFolder:
+    root: Path
+    im_ids: list[int]
+    rgb_paths: list[Path]
+    depth_paths: list[Path]
+    Ks: list[np.ndarray]
+    depth_scales: list[float]
+    T_cam_world_gt: list[np.ndarray] | None = None
+
+
+def read_scan_folder(root: Path) -> ScanFolder:
+    """Index a BOP scene folder; AppError names what is missing."""
+    root = Path(root)
+    if not root.is_dir():
+        raise AppError(f"scan folder {root} does not exist")
+    cam_path = root / "scene_camera.json"
+    if not cam_path.is_file():
+        raise AppError(f"{root} has no scene_camera.json; a scan folder is one BOP scene folder "
+                       "(rgb/, depth/, scene_camera.json with cam_K and depth_scale)")
+    try:
+        cams = json.loads(cam_path.read_text())
+    except json.JSONDecodeError as e:
+        raise AppError(f"{cam_path} is not valid JSON ({e})") from None
+    ids, rgbs, depths, Ks, scales, gts = [], [], [], [], [], []
+    for key in sorted(cams, key=lambda k: int(k)):
+        i = int(key)
+        entry = cams[key]
+        rgb = next((root / "rgb" / f"{i:06d}{ext}" for ext in (".png", ".jpg", ".jpeg")
+                    if (root / "rgb" / f"{i:06d}{ext}").is_file()), None)
+        dep = root / "depth" / f"{i:06d}.png"
+        if rgb is None:
+            raise AppError(f"{root}/rgb has no image {i:06d}.png/.jpg listed in scene_camera.json")
+        if not dep.is_file():
+            raise AppError(f"{root}/depth has no {i:06d}.png listed in scene_camera.json; a scan "
+                           "needs depth for every frame")
+        if "cam_K" not in entry:
+            raise AppError(f"{cam_path}: image {i} has no cam_K")
+        ids.append(i)
+        rgbs.append(rgb)
+        depths.append(dep)
+        Ks.append(np.asarray(entry["cam_K"], np.float64).reshape(3, 3))
+        scales.append(float(entry.get("depth_scale", 1.0)))
+        if "cam_R_w2c" in entry and "cam_t_w2c" in entry:
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(entry["cam_R_w2c"], np.float64).reshape(3, 3)
+            T[:3, 3] = np.asarray(entry["cam_t_w2c"], np.float64) / 1000.0
+            gts.append(T)
+    if not ids:
+        raise AppError(f"{cam_path} lists no images")
+    return ScanFolder(root, ids, rgbs, depths, Ks, scales, gts if len(gts) == len(ids) else None)
+
+
+def load_frame(folder: ScanFolder, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb uint8 HxWx3, depth float32 metres) of the k-th frame; checks their sizes agree."""
+    import cv2
+
+    bgr = cv2.imread(str(folder.rgb_paths[k]), cv2.IMREAD_COLOR)
+    d = cv2.imread(str(folder.depth_paths[k]), cv2.IMREAD_UNCHANGED)
+    if bgr is None:
+        raise AppError(f"{folder.rgb_paths[k]} could not be read as an image")
+    if d is None or d.ndim != 2:
+        raise AppError(f"{folder.depth_paths[k]} is not a single-channel depth PNG (uint16, BOP)")
+    if d.shape != bgr.shape[:2]:
+        raise AppError(
+            f"frame {folder.im_ids[k]}: depth is {d.shape[1]}x{d.shape[0]} but rgb is "
+            f"{bgr.shape[1]}x{bgr.shape[0]}; depth must be registered to the colour image (same size)")
+    depth = d.astype(np.float32) * np.float32(folder.depth_scales[k] / 1000.0)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth
+
+
+def depth_scale_ratio(poses: list[FramePose], depths: list[np.ndarray]) -> float | None:
+    """Median of measured depth / board-predicted depth at the board corners (1 = consistent)."""
+    ratios = []
+    for p, d in zip(poses, depths):
+        if not p.accepted or not len(p.corners_px):
+            continue
+        z_pred = (p.corners_board @ p.T_cam_board[:3, :3].T + p.T_cam_board[:3, 3])[:, 2]
+        u = np.clip(np.round(p.corners_px[:, 0]).astype(int), 0, d.shape[1] - 1)
+        v = np.clip(np.round(p.corners_px[:, 1]).astype(int), 0, d.shape[0] - 1)
+        z = d[v, u]
+        ok = z > 0
+        ratios.append(z[ok] / z_pred[ok])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    return float(np.median(r)) if len(r) >= 10 else None
+
+
+def _scale_message(r: float, scales: list[float]) -> str:
+    k = np.log10(r)
+    hint = ""
+    if abs(k - round(k)) < 0.15 and round(k) != 0:
+        hint = (f" (off by a factor of 10^{int(round(k))}: set depth_scale to "
+                f"{scales[0] / 10 ** round(k):g} in scene_camera.json)")
+    return (f"depth is in the wrong unit: the depth images say the board is {r:.3g} times as far "
+            f"as its markers do{hint}; BOP depth x depth_scale must be millimetres")
+
+
+@dataclass
+class ScanResult:
+    mesh: ObjectMesh
+    report: dict
+    poses: list[FramePose] = field(default_factory=list)
+    dense: tuple | None = None
+    """(vertices, faces, colours) of the fused mesh in the board-up frame, before cleaning."""
+
+
+def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOptions(),
+                progress: bool = True) -> ScanResult:
+    """Run the whole scan pipeline; nothing is written here."""
+    from tqdm import tqdm
+
+    t_all = time.perf_counter()
+    folder = read_scan_folder(scan_dir)
+    sel = list(range(0, len(folder.im_ids), max(1, options.stride)))
+    detector = BoardDetector(spec)
+    T_up_b = T_up_board(spec)
+    T_b_up = np.linalg.inv(T_up_b)
+    timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    rgbs, depths, poses = [], [], []
+    for k in tqdm(sel, desc="board poses", disable=not progress, leave=False):
+        rgb, depth = load_frame(folder, k)
+        cam = Camera(folder.Ks[k], np.zeros(0), rgb.shape[1], rgb.shape[0])
+        p = frame_pose(detector, rgb, cam, folder.im_ids[k], options.min_corners, options.max_reproj_px)
+        rgbs.append(rgb)
+        depths.append(depth)
+        poses.append(p)
+    timings["load_and_board_poses_s"] = time.perf_counter() - t0
+    n = len(poses)
+    acc = [i for i, p in enumerate(poses) if p.accepted]
+    counts = rejection_counts(poses)
+    if counts["no_board"] == n:
+        raise AppError(f"no board found in any of the {n} frames of {scan_dir}; check that --board "
+                       f"matches the printed board (type {spec.type}, {spec.dictionary}, sizes in "
+                       "metres) and that it is visible in the images")
+    if len(acc) < options.min_frames:
+        raise AppError(
+            f"the board was usable in only {len(acc)} of {n} frames (need {options.min_frames}; "
+            f"rejected: {counts['no_board']} without board, {counts['few_corners']} with fewer than "
+            f"{options.min_corners} corners, {counts['reprojection_error']} with reprojection error "
+            f"> {options.max_reproj_px} px); scan with more of the board in view, or check --board")
+
+    ratio = depth_scale_ratio(poses, depths)
+    if ratio is not None and abs(ratio - 1.0) > options.depth_scale_tolerance:
+        raise AppError(_scale_message(ratio, folder.depth_scales))
+
+    t0 = time.perf_counter()
+    half = np.array(board_size_m(spec)) / 2
+    T_up_cams = [T_up_b @ np.linalg.inv(poses[i].T_cam_board) for i in acc]
+    Ks = [folder.Ks[sel[i]] for i in acc]
+    box = object_footprint([depths[i] for i in acc], Ks, T_up_cams, half, max_height=options.max_height)
+    timings["footprint_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    fusion = TsdfFusion(options.voxel_size, options.trunc_voxels)
+    for j, i in enumerate(tqdm(acc, desc="fusion", disable=not progress, leave=False)):
+        T_cam_up = np.linalg.inv(T_up_cams[j])
+        fusion.integrate(rgbs[i], mask_depth(depths[i], Ks[j], T_up_cams[j], box), Ks[j], T_cam_up)
+    t_fuse = time.perf_counter() - t0
+    timings["fusion_s"] = t_fuse
+    t0 = time.perf_counter()
+    dv, df, dc = fusion.extract_mesh()
+    timings["extract_s"] = time.perf_counter() - t0
+    if len(df) and dc.shape[1] != 3:
+        raise AppError("the fused mesh has no colours; the rgb images could not be fused")
+
+    t0 = time.perf_counter()
+    v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces)
+    timings["clean_s"] = time.perf_counter() - t0
+    T_up_obj = to_object_frame(v)
+    v_obj = v - T_up_obj[:3, 3]
+    t0 = time.perf_counter()
+    face_uv, tex = bake_texture(v, f, dv, df, dc, options.texture_cell)
+    timings["texture_s"] = time.perf_counter() - t0
+    mesh = ObjectMesh(v_obj, f, c, nrm, T_up_obj, face_uv, tex)
+    timings["total_s"] = time.perf_counter() - t_all
+
+    errs = np.array([poses[i].reprojection_error_px for i in acc])
+    report = {
+        "scan_dir": str(scan_dir),
+        "board": spec.to_json(),
+        "options": asdict(options),
+        "frames": {"total": n, "used": len(acc), "rejected": n - len(acc), "rejected_by_reason": counts,
+                   "rejected_frames": [{"im_id": p.index, "reason": p.rejected, "corners": p.n_corners}
+                                       for p in poses if not p.accepted]},
+        "reprojection_error_px": {"median": float(np.median(errs)), "max": float(errs.max()),
+                                  "per_frame": {str(poses[i].index): float(poses[i].reprojection_error_px)
+                                                for i in acc}},
+        "depth_scale_ratio": ratio,
+        "fusion_box_m": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
+        "fusion_frames_per_s": len(acc) / max(t_fuse, 1e-9),
+        "mesh": {"vertices": int(len(v_obj)), "faces": int(len(f)),
+                 "size_m": (v_obj.max(0) - v_obj.min(0)).tolist(), "dense_faces": int(len(df)),
+                 "texture_px": list(tex.shape[:2])},
+        "T_board_obj": (T_b_up @ T_up_obj).tolist(),
+        "timings_s": timings,
+    }
+    if folder.T_cam_world_gt is not None:
+        gt_board = _gt_board_pose(folder.root)
+        if gt_board is not None:
+            T_gt = np.stack([folder.T_cam_world_gt[sel[i]] @ gt_board for i in acc])
+            T_est = np.stack([poses[i].T_cam_board for i in acc])
+            dt, dr = pose_errors(T_est, T_gt)
+            report["gt_camera_pose_error"] = {"median_mm": float(np.median(dt) * 1000),
+                                              "median_deg": float(np.median(dr)),
+                                              "max_mm": float(dt.max() * 1000), "max_deg": float(dr.max())}
+    return ScanResult(mesh, report, poses, (dv, df, dc))
+
+
+def _gt_board_pose(root: Path) -> np.ndarray | None:
+    """T_world_board from gt/board_pose.json (simulated scans), if present."""
+    for p in (root / "gt" / "board_pose.json", root / "board_pose.json"):
+        if p.is_file():
+            return np.asarray(json.loads(p.read_text())["T_world_board"], np.float64)
+    return None
+
+
+def render_preview(mesh: ObjectMesh, size: int = 320) -> np.ndarray:
+    """(size, 4*size, 3) uint8: the coloured mesh from four sides (ray cast, headlight shading)."""
+    import open3d as o3d
+
+    from reconstruction.synthetic import look_at
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
+    ext = np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0))
+    centre = (mesh.vertices.max(0) + mesh.vertices.min(0)) / 2
+    f = size / (2 * np.tan(np.deg2rad(20)))
+    K = np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]])
+    panels = []
+    for az in (30, 120, 210, 300):
+        a, el = np.deg2rad(az), np.deg2rad(30)
+        eye = centre + 1.6 * ext * np.array([np.cos(el) * np.cos(a), np.cos(el) * np.sin(a), np.sin(el)])
+        T = look_at(eye, centre)
+        rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(K, np.linalg.inv(T), size, size)
+        ans = scene.cast_rays(rays, nthreads=1)
+        t = ans["t_hit"].numpy().reshape(-1)
+        hit = np.isfinite(t)
+        img = np.full((size * size, 3), 235.0)
+        pid = ans["primitive_ids"].numpy().reshape(-1)[hit].astype(np.int64)
+        uv = ans["primitive_uvs"].numpy().reshape(-1, 2)[hit]
+        b = np.stack([1 - uv.sum(1), uv[:, 0], uv[:, 1]], 1)
+        col = np.einsum("nk,nkj->nj", b, mesh.vertex_colors[mesh.faces[pid]]) * 255
+        d = rays.numpy().reshape(-1, 6)[hit, 3:]
+        nrm = ans["primitive_normals"].numpy().reshape(-1, 3)[hit]
+        cos = np.abs(np.sum(nrm * d, 1)) / np.linalg.norm(d, axis=1)
+        img[hit] = col * (0.55 + 0.45 * cos[:, None])
+        panels.append(img.reshape(size, size, 3))
+    return np.clip(np.concatenate(panels, axis=1), 0, 255).astype(np.uint8)
+
+
+def write_outputs(result: ScanResult, out_dir: Path, overwrite: bool = False) -> Path:
+    """OUT_DIR/{mesh.obj, mesh.mtl, mesh_texture.png, mesh.ply, report.json, preview.png}."""
+    import cv2
+
+    from app.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, to_jsonable
+    from reconstruction.mesh import write_obj, write_ply
+
+    with atomic_dir(Path(out_dir), overwrite=overwrite) as tmp:
+        write_obj(tmp / "mesh.obj", result.mesh)
+        write_ply(tmp / "mesh.ply", result.mesh)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(render_preview(result.mesh), cv2.COLOR_RGB2BGR))
+        atomic_write_bytes(tmp / "preview.png", png.tobytes())
+        atomic_write_json(tmp / "report.json", to_jsonable(result.report))
+    return Path(out_dir)

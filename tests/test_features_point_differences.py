@@ -1,0 +1,234 @@
+"""Point-difference features, the free-space rule and the hand-written score on a rendered scene.
+
+The scene: a box with one flat colour per side (texture atlas) standing on a grey plane, ray-cast
+into a 160x120 frame; the model is sampled from the same mesh as registration does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from app.core.types import CameraIntrinsics, ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+from app.geometry.transforms import invert_T, look_at, make_T
+from app.library.mesh import mesh_diameter, sample_model_points
+from app.scoring.features import (
+    CHANNELS,
+    augment_observation,
+    free_space_from_features,
+    free_space_violation,
+    joint_color_jitter,
+    point_differences,
+    point_differences_full,
+    prepare_observation,
+    rgb_to_hsv,
+)
+from app.scoring.handcrafted import handcrafted_scores
+
+SIDE_COLORS = np.array(
+    [[220, 40, 40], [40, 200, 60], [40, 70, 220], [230, 210, 40], [200, 60, 200], [40, 200, 210]], np.uint8
+)
+EXTENTS = (0.08, 0.06, 0.05)
+H_, S_, V_, D_, C_ = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "V_diff", "D_diff", "norm_cos"))
+
+
+def textured_box(extents=EXTENTS, cell=32) -> trimesh.Trimesh:
+    ex = np.asarray(extents) / 2
+    verts, faces, uvs = [], [], []
+    atlas = np.zeros((2 * cell, 3 * cell, 3), np.uint8)
+    k = 0
+    for axis in range(3):
+        for sign in (-1, 1):
+            a1, a2 = [i for i in range(3) if i != axis]
+            quad = []
+            for s1, s2 in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+                p = np.zeros(3)
+                p[axis], p[a1], p[a2] = sign * ex[axis], s1 * ex[a1], s2 * ex[a2]
+                quad.append(p)
+            quad = np.array(quad)
+            n = np.cross(quad[1] - quad[0], quad[2] - quad[0])
+            quad = quad[[0, 1, 2, 3] if n[axis] * sign > 0 else [0, 3, 2, 1]]
+            r, c = divmod(k, 3)
+            atlas[r * cell : (r + 1) * cell, c * cell : (c + 1) * cell] = SIDE_COLORS[k]
+            u0, u1 = (c * cell + 4) / (3 * cell), ((c + 1) * cell - 4) / (3 * cell)
+            vt, vb = 1 - (r * cell + 4) / (2 * cell), 1 - ((r + 1) * cell - 4) / (2 * cell)
+            base = 4 * len(verts)
+            verts.append(quad)
+            uvs.append([[u0, vb], [u1, vb], [u1, vt], [u0, vt]])
+            faces += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
+            k += 1
+    vis = trimesh.visual.TextureVisuals(uv=np.concatenate(uvs), image=Image.fromarray(atlas))
+    return trimesh.Trimesh(np.concatenate(verts), np.array(faces), visual=vis, process=False)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """(frame, model, T_cam_obj true) of the box on a plane, seen obliquely at ~0.36 m."""
+    w, h = 160, 120
+    mesh = textured_box()
+    cam = CameraIntrinsics.from_fov(w, h, 45.0)
+    T_cam_world = invert_T(look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1)))
+    T_world_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+    T_cam_obj = T_cam_world @ T_world_obj
+    rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T_cam_obj)
+    plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
+    plane.apply_translation([0, 0, -EXTENTS[2] / 2 - 0.005])
+    pd = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world)
+    use_plane = (pd > 0) & ((depth == 0) | (pd < depth))
+    depth = np.where(use_plane, pd, depth).astype(np.float32)
+    rgb = rgb.copy()
+    rgb[use_plane] = (150, 150, 150)
+    sp = sample_model_points(mesh, seed=0)
+    model = ObjectModel("box", sp.points, sp.normals, sp.colors, mesh_diameter(mesh))
+    return RGBDFrame(rgb, depth, cam), model, T_cam_obj
+
+
+def _shift(T, dt_cam=(0, 0, 0), rot_deg=0.0, axis=(0, 0, 1)):
+    """T moved by dt in the camera frame and rotated about the object's axis."""
+    T2 = T.copy()
+    T2[:3, 3] += np.asarray(dt_cam)
+    if rot_deg:
+        T2[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(np.radians(rot_deg) * np.asarray(axis, float)).as_matrix()
+    return T2
+
+
+def _visible_stats(f: torch.Tensor, valid: torch.Tensor):
+    """Median |channel| over points whose depth agrees (the visible surface) and their share."""
+    f, valid = f.numpy(), valid.numpy()
+    vis = valid & (np.abs(f[:, D_]) < 0.005)
+    return vis.mean(), {c: float(np.median(np.abs(f[vis, i]))) for i, c in enumerate(CHANNELS)}
+
+
+def test_features_near_zero_at_true_pose_and_large_at_wrong(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    wrong = _shift(T, (0.03, 0.0, 0.0), rot_deg=40)
+    f, valid = point_differences(obs, model, np.stack([T, wrong]), return_valid=True)
+    assert f.shape == (2, len(model.points), 7) and f.dtype == torch.float32
+    share, med = _visible_stats(f[0], valid[0])
+    # About half the box's surface faces the camera.
+    assert share > 0.35
+    assert med["H_diff"] < 0.01 and med["S_diff"] < 0.02 and med["V_diff"] < 0.02
+    assert med["D_diff"] < 0.002 and med["norm_cos"] > 0.97
+    # The wrong pose: fewer points on the surface, large depth and colour differences.
+    f1, v1 = f[1].numpy(), valid[1].numpy()
+    f0, v0 = f[0].numpy(), valid[0].numpy()
+    front0 = v0 & (np.abs(f0[:, D_]) < 0.005)
+    assert np.mean(v1 & (np.abs(f1[:, D_]) < 0.005)) < 0.6 * front0.mean()
+    assert np.median(np.abs(f1[v1, D_])) > 5 * np.median(np.abs(f0[v0, D_]))
+    colour1 = np.abs(f1[v1][:, [H_, S_, V_]]).sum(1).mean()
+    colour0 = np.abs(f0[front0][:, [H_, S_, V_]]).sum(1).mean()
+    assert colour1 > 4 * colour0
+
+
+def test_channels_match_a_plain_per_point_implementation(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    rng = np.random.default_rng(1)
+    poses = np.stack([T] + [_shift(T, rng.normal(0, 0.02, 3), rng.normal(0, 20), rng.normal(size=3)) for _ in range(4)])
+    f = point_differences(obs, model, poses, chunk=2).numpy()  # chunk 2: blocks of 2, 2, 1
+    K = frame.K
+    hsv_m = rgb_to_hsv(model.colors)
+    depth, normals, hsv_o = obs.depth.numpy(), obs.normals.numpy(), obs.hsv.numpy()
+    for m, Tm in enumerate(poses):
+        x = model.points @ Tm[:3, :3].T + Tm[:3, 3]
+        n = model.normals @ Tm[:3, :3].T
+        u = K[0, 0] * x[:, 0] / x[:, 2] + K[0, 2]
+        v = K[1, 1] * x[:, 1] / x[:, 2] + K[1, 2]
+        ui = np.clip(np.round(u).astype(int), 0, frame.camera.width - 1)
+        vi = np.clip(np.round(v).astype(int), 0, frame.camera.height - 1)
+        hd = np.abs(hsv_m[:, 0] - hsv_o[vi, ui, 0])
+        expect = np.stack(
+            [
+                (u - u.mean()) / u.std(),
+                (v - v.mean()) / v.std(),
+                np.minimum(hd, 1 - hd),
+                hsv_m[:, 1] - hsv_o[vi, ui, 1],
+                hsv_m[:, 2] - hsv_o[vi, ui, 2],
+                x[:, 2] - depth[vi, ui],
+                np.sum(n * normals[vi, ui], axis=1),
+            ],
+            axis=1,
+        )
+        # Rounding at exact .5 pixels may differ in float32; allow a handful of such points.
+        close = np.isclose(f[m], expect, atol=2e-4).all(axis=1)
+        assert close.mean() > 0.99, (m, np.abs(f[m] - expect).max(axis=0))
+    assert np.allclose(f[:, :, 0].mean(1), 0, atol=1e-4) and np.allclose(f[:, :, 0].std(1), 1, atol=1e-3)
+    assert np.all((f[:, :, H_] >= 0) & (f[:, :, H_] <= 0.5))
+
+
+def test_off_image_points_are_finite_and_flagged(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    away = _shift(T, (5.0, 0.0, 0.0))  # far to the right of the image
+    behind = _shift(T, (0.0, 0.0, -1.0))  # behind the camera
+    poses = np.stack([T, away, behind])
+    pd = point_differences_full(obs, model, poses)
+    assert torch.isfinite(pd.features).all()
+    assert pd.in_image[0].float().mean() == 1.0
+    assert not pd.in_image[1].any() and not pd.valid[2].any()
+    zeroed = point_differences(obs, model, poses, off_image="zero")
+    assert torch.all(zeroed[1, :, 2:] == 0) and torch.allclose(zeroed[0], pd.features[0])
+    assert torch.allclose(zeroed[1, :, :2], pd.features[1, :, :2])
+
+
+def test_free_space_flags_a_pose_in_front_of_the_surface(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    toward = T.copy()
+    toward[:3, 3] *= 0.8  # 20 % closer to the camera along the viewing ray: floats in free space
+    poses = np.stack([T, toward, _shift(T, (0, 0, 0.1))])
+    share = free_space_violation(obs, model, poses).numpy()
+    assert share[0] < 0.02
+    assert share[1] > 0.3
+    assert share[2] < 0.02  # behind the surface is occluded, not impossible
+    f, valid = point_differences(obs, model, poses, return_valid=True)
+    assert np.allclose(free_space_from_features(f, valid).numpy(), share)
+
+
+def test_handcrafted_score_prefers_the_true_pose(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    rng = np.random.default_rng(0)
+    perturbed = [
+        _shift(T, rng.normal(0, 0.015, 3), rng.uniform(8, 30) * rng.choice([-1, 1]), rng.normal(size=3))
+        for _ in range(12)
+    ]
+    perturbed.append(_shift(T, rot_deg=180))  # the box turned around: same shape, other colours
+    s = handcrafted_scores(obs, model, PoseHypotheses(np.stack([T] + perturbed), np.zeros(14), np.zeros(14, np.int8)))
+    assert s.shape == (14,) and np.argmax(s) == 0
+    assert s[0] > 0.3 and s[0] > s[1:].max() + 0.05
+
+
+def test_augmentations_are_seeded_and_keep_differences_small(scene):
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    a1 = augment_observation(obs, np.random.default_rng(5))
+    a2 = augment_observation(obs, np.random.default_rng(5))
+    assert torch.equal(a1.table, a2.table)
+    assert not torch.equal(a1.hsv, obs.hsv)
+    noisy = a1.depth.numpy()[obs.depth.numpy() > 0] - obs.depth.numpy()[obs.depth.numpy() > 0]
+    assert 0.001 < noisy.std() < 0.004
+    # Jointly jittered observation and model colours still agree at the true pose.
+    j_obs, j_col = joint_color_jitter(obs, model.colors, np.random.default_rng(2))
+    assert j_col.shape == model.colors.shape and not np.allclose(j_col, model.colors)
+    f, valid = point_differences(j_obs, model, T[None], return_valid=True, model_colors=j_col)
+    _, med = _visible_stats(f[0], valid[0])
+    assert med["S_diff"] < 0.05 and med["V_diff"] < 0.05 and med["H_diff"] < 0.02
+    # ...while jittering the observation alone moves them apart more.
+    f2, valid2 = point_differences(j_obs, model, T[None], return_valid=True)
+    _, med2 = _visible_stats(f2[0], valid2[0])
+    assert med2["V_diff"] + med2["S_diff"] + med2["H_diff"] > med["V_diff"] + med["S_diff"] + med["H_diff"]
+
+
+def test_empty_hypotheses(scene):
+    frame, model, _ = scene
+    obs = prepare_observation(frame)
+    assert point_differences(obs, model, np.zeros((0, 4, 4))).shape == (0, len(model.points), 7)
+    assert free_space_violation(obs, model, np.zeros((0, 4, 4))).shape == (0,)
+    assert handcrafted_scores(obs, model, np.zeros((0, 4, 4))).shape == (0,)

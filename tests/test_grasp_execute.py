@@ -1,0 +1,99 @@
+"""The Panda in PyBullet: frame convention, a box grasped and lifted, unreachable and infeasible."""
+
+from __future__ import annotations
+
+import numpy as np
+import pybullet as p
+import pytest
+import trimesh
+
+from grasping.annotate import annotate_grasps
+from grasping.execute import plan_grasp, rehearse_grasp
+from grasping.panda import Panda, pq_to_pose
+
+TABLE_TOP = 0.7
+
+
+def box_scene(extents, xy, yaw=0.0):
+    """Table (top at 0.7 m), the Panda at its edge, one box on the table; returns ids and poses."""
+    cid = p.connect(p.DIRECT)
+    p.setGravity(0, 0, -9.81, physicsClientId=cid)
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, TABLE_TOP / 2], physicsClientId=cid)
+    table = p.createMultiBody(0, col, basePosition=[0.2, 0, TABLE_TOP / 2], physicsClientId=cid)
+    ext = np.asarray(extents, dtype=float)
+    col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(ext / 2), physicsClientId=cid)
+    box = p.createMultiBody(0.2, col, basePosition=[xy[0], xy[1], TABLE_TOP + ext[2] / 2],
+                            baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=cid)
+    p.changeDynamics(box, -1, lateralFriction=1.0, physicsClientId=cid)
+    T_world_base = np.eye(4)
+    T_world_base[:3, 3] = [-0.5, 0.0, TABLE_TOP]
+    panda = Panda(cid, T_world_base)
+    for _ in range(30):
+        p.stepSimulation(physicsClientId=cid)
+    T_world_box = pq_to_pose(*p.getBasePositionAndOrientation(box, physicsClientId=cid))
+    return cid, panda, table, box, T_world_box
+
+
+@pytest.fixture(scope="module")
+def box_grasps():
+    return annotate_grasps(trimesh.creation.box((0.04, 0.06, 0.07)), seed=0)
+
+
+def test_grasp_frame_matches_the_fingers(box_grasps):
+    cid, panda, table, box, T_box = box_scene((0.04, 0.06, 0.07), (0.1, 0.0))
+    try:
+        down = [-(T_box @ g.T_obj_grasp)[2, 2] for g in box_grasps]
+        T_target = T_box @ box_grasps[int(np.argmax(down))].T_obj_grasp  # a top-down grasp
+        q, pos_err, rot_err = panda.ik(T_target)
+        assert pos_err < 1e-3 and rot_err < 1.0
+        panda.reset(q, opening=0.06)
+        fl = np.array(p.getLinkState(panda.body, 9, computeForwardKinematics=True, physicsClientId=cid)[4])
+        fr = np.array(p.getLinkState(panda.body, 10, computeForwardKinematics=True, physicsClientId=cid)[4])
+        across = (fl - fr) / np.linalg.norm(fl - fr)
+        assert abs(across @ T_target[:3, 0]) > 0.99  # fingers slide along the grasp's x axis
+        mid = (fl + fr) / 2  # finger frames sit at the finger base, 0.0465 m behind the grasp origin
+        assert np.allclose(mid + T_target[:3, 2] * 0.0466, T_target[:3, 3], atol=2e-3)
+    finally:
+        p.disconnect(cid)
+
+
+@pytest.mark.parametrize("xy,yaw", [((0.1, 0.0), 0.3), ((0.0, 0.2), 2.0)])
+def test_box_on_table_is_grasped_and_lifted(box_grasps, xy, yaw):
+    cid, panda, table, box, T_box = box_scene((0.04, 0.06, 0.07), xy, yaw)
+    try:
+        z0 = T_box[2, 3]
+        r = rehearse_grasp(panda, box, T_box, box_grasps, [table])
+        assert r.outcome == "success", r
+        z1 = p.getBasePositionAndOrientation(box, physicsClientId=cid)[0][2]
+        assert z1 - z0 > 0.12  # lifted ~15 cm
+        assert r.plan_s + r.exec_s < 5.0
+    finally:
+        p.disconnect(cid)
+
+
+def test_object_out_of_reach_is_unreachable_not_failed(box_grasps):
+    cid, panda, table, box, T_box = box_scene((0.04, 0.06, 0.07), (0.7, 0.0))  # 1.2 m from the base
+    try:
+        r = rehearse_grasp(panda, box, T_box, box_grasps, [table])
+        assert r.outcome == "unreachable" and not r.success
+        far = T_box.copy()
+        far[:3, 3] = [25.0, -40.0, 3.0]  # a pose far outside the workspace: same answer, no crash
+        assert rehearse_grasp(panda, box, far, box_grasps, [table]).outcome == "unreachable"
+        # planning leaves the true object where it was
+        assert np.allclose(pq_to_pose(*p.getBasePositionAndOrientation(box, physicsClientId=cid))[:3, 3], T_box[:3, 3], atol=1e-6)
+    finally:
+        p.disconnect(cid)
+
+
+def test_object_without_feasible_grasp_is_reported(box_grasps):
+    cid, panda, table, box, T_box = box_scene((0.04, 0.06, 0.07), (0.1, 0.0))
+    try:
+        r = plan_grasp(panda, box, T_box, [], [table])
+        assert r.plan is None and r.outcome == "no_feasible_grasp" and "no grasp" in r.message
+        # grasps that only approach from below the table top: all collide or are filtered
+        below = T_box.copy()
+        below[2, 3] = TABLE_TOP - 0.2
+        r = plan_grasp(panda, box, below, box_grasps, [table])
+        assert r.plan is None and r.outcome in ("no_feasible_grasp", "unreachable")
+    finally:
+        p.disconnect(cid)

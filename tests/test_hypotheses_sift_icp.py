@@ -1,0 +1,97 @@
+"""SIFT single-match poses and ICP refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from app.core.errors import AppError
+from app.core.types import SOURCE_SIFT, RGBDFrame
+from app.geometry.transforms import rotation_error_deg
+from app.hypotheses.icp import refine_pose, refine_poses
+from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
+from app.hypotheses.sift import SiftModel, build_sift_model, poses_from_matches, sift_hypotheses
+
+
+@pytest.fixture(scope="module")
+def textured():
+    mesh = textured_box(seed=0)
+    model = object_model_from_mesh(mesh)
+    return mesh, model
+
+
+def test_single_match_pose_is_exact():
+    rng = np.random.default_rng(0)
+    R = Rotation.random(random_state=1).as_matrix()
+    t = np.array([0.1, -0.2, 0.7])
+    n_m = rng.normal(size=(20, 3))
+    n_m /= np.linalg.norm(n_m, axis=1, keepdims=True)
+    t_m = np.cross(n_m, rng.normal(size=(20, 3)))
+    t_m /= np.linalg.norm(t_m, axis=1, keepdims=True)
+    p_m = rng.normal(size=(20, 3)) * 0.05
+    T = poses_from_matches(p_m, n_m, t_m, p_m @ R.T + t, n_m @ R.T, t_m @ R.T)
+    assert np.allclose(T[:, :3, :3], R, atol=1e-9) and np.allclose(T[:, :3, 3], t, atol=1e-9)
+
+
+def test_sift_finds_textured_object(textured):
+    mesh, model = textured
+    sm = build_sift_model(mesh, model, n_views=30)
+    assert len(sm) > 500
+    sc = render_scene(mesh, seed=0, depth_noise=0.0005)
+    h = sift_hypotheses(sc.frame, sm, max_hypotheses=1000)
+    assert 0 < len(h) <= 1000 and np.all(h.source == SOURCE_SIFT)
+    te = np.linalg.norm(h.T_cam_obj[:, :3, 3] - sc.T_cam_obj[:3, 3], axis=1)
+    re = rotation_error_deg(h.T_cam_obj[:, :3, :3], sc.T_cam_obj[None, :3, :3])
+    assert np.any((te < 0.02) & (re < 10)), f"closest {te.min():.3f} m"
+
+
+def test_untextured_mesh_gives_empty_model_with_note(tmp_path):
+    mesh = textured_box(seed=0, textured=False)
+    model = object_model_from_mesh(mesh)
+    sm = build_sift_model(mesh, model, n_views=4)
+    assert len(sm) == 0 and "texture" in sm.note
+    sm.save(tmp_path / "sift.npz")
+    again = SiftModel.load(tmp_path / "sift.npz")
+    assert len(again) == 0 and again.note == sm.note
+    sc = render_scene(mesh, seed=0, width=160, height=120)
+    assert len(sift_hypotheses(sc.frame, again)) == 0
+
+
+def test_icp_converges_from_perturbation(textured):
+    mesh, model = textured
+    sc = render_scene(mesh, seed=2, depth_noise=0.0005)
+    rng = np.random.default_rng(0)
+    for method in ("point_to_plane", "point_to_point"):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        P = np.eye(4)
+        P[:3, :3] = Rotation.from_rotvec(np.deg2rad(5.0) * d).as_matrix()
+        P[:3, 3] = 0.01 * np.roll(d, 1)
+        r = refine_pose(sc.frame, model, sc.T_cam_obj @ P, method=method)
+        te = np.linalg.norm(r.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3])
+        re = rotation_error_deg(r.T_cam_obj[:3, :3], sc.T_cam_obj[:3, :3])
+        assert te < 0.003 and re < 1.5, (method, te, re)
+        assert r.fitness > 0.8
+    many = refine_poses(sc.frame, model, np.stack([sc.T_cam_obj] * 3), top_k=2)
+    assert len(many) == 2
+
+
+def test_icp_far_from_any_depth_is_not_a_crash(textured):
+    mesh, model = textured
+    sc = render_scene(mesh, seed=2, width=160, height=120)
+    T = np.eye(4)
+    T[:3, 3] = [5.0, 0.0, 1.0]  # projects outside the image
+    r = refine_pose(sc.frame, model, T)
+    assert r.fitness == 0.0 and not r.converged
+
+
+def test_bad_depth_raises(textured):
+    mesh, model = textured
+    f = render_scene(mesh, seed=0, width=64, height=48).frame
+    empty = RGBDFrame(f.rgb, np.zeros_like(f.depth), f.camera)
+    sm = SiftModel.empty(model.diameter, "")
+    with pytest.raises(AppError):
+        sift_hypotheses(empty, sm)
+    with pytest.raises(AppError):
+        refine_pose(empty, model, np.eye(4))

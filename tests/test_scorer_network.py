@@ -1,0 +1,130 @@
+"""The scoring network: architecture, invariances, the fast inference path, shipped weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from app.scoring.network import (
+    DEFAULT_WEIGHTS,
+    ZephyrScorer,
+    ball_query,
+    farthest_point_sample,
+    load_scorer,
+    model_grouping,
+    n_parameters,
+    save_scorer,
+)
+
+
+def _randomise_bn(net: ZephyrScorer, seed: int = 0) -> ZephyrScorer:
+    g = torch.Generator().manual_seed(seed)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.copy_(torch.rand(m.num_features, generator=g) - 0.5)
+            m.running_var.copy_(0.5 + torch.rand(m.num_features, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(m.num_features, generator=g))
+            m.bias.data.copy_(0.2 * torch.rand(m.num_features, generator=g) - 0.1)
+        if isinstance(m, torch.nn.Linear):
+            m.bias.data.copy_(0.1 * torch.randn(m.out_features, generator=g))
+    return net.eval()
+
+
+def _features(m: int, n: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(m, n, 7, generator=g)
+
+
+def test_parameter_count_matches_method():
+    assert n_parameters(ZephyrScorer()) == 26_657  # method.md: ~27k (26,657 measured there)
+    assert n_parameters(ZephyrScorer(variant="pointnet")) < 30_000
+
+
+def test_fps_spreads_points_and_ball_query_respects_radius():
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.rand(2, 300, 2, generator=g)
+    idx = farthest_point_sample(xyz, 16)
+    assert idx.shape == (2, 16) and all(len(set(r.tolist())) == 16 for r in idx)
+    c = torch.gather(xyz, 1, idx[..., None].expand(-1, -1, 2))
+    nb = ball_query(xyz, c, 0.1, 8)
+    d = (torch.gather(xyz, 1, nb.reshape(2, -1, 1).expand(-1, -1, 2)).view(2, 16, 8, 2) - c[:, :, None]).norm(dim=-1)
+    assert (d <= 0.1 + 1e-6).all()
+    assert (nb[..., 0] == idx).all()  # the nearest (padding) is the centroid itself
+
+
+@pytest.mark.parametrize("variant", ["pointnet2", "pointnet"])
+def test_output_invariant_to_point_order(variant):
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer(variant=variant))
+    x = _features(6, 400)
+    perm = torch.randperm(400)
+    with torch.no_grad():
+        a = net(x)  # exact grouping: FPS starts at the point farthest from the mean
+        b = net(x[:, perm])
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+
+
+def test_fixed_grouping_invariant_to_point_order():
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    pts = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)
+    x = _features(5, 500)
+    perm = np.random.default_rng(1).permutation(500)
+    a = net.score(x, model_points=pts)
+    b = net.score(x[:, torch.as_tensor(perm)], model_points=pts[perm])
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_fast_path_matches_network_in_eval_mode():
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    x = _features(37, 700)  # not a multiple of the chunk size
+    grp = model_grouping(np.random.default_rng(0).normal(size=(700, 3)))
+    with torch.no_grad():
+        ref = net(x, grp)
+    fast = net.score(x, grouping=grp, chunk=8)
+    assert fast.shape == (37,)
+    assert torch.allclose(ref, fast, atol=1e-5, rtol=1e-4), (ref - fast).abs().max()
+    net.low_precision = True  # bf16 for the widest matmul: looser, ranking must hold
+    lp = net.score(x, grouping=grp)
+    assert (lp - ref).abs().max() < 0.05 * ref.std() + 1e-3
+    assert net.training is False
+
+
+def test_score_accepts_numpy_and_empty_and_rejects_bad_shapes():
+    net = ZephyrScorer().eval()
+    assert net.score(np.zeros((0, 50, 7), np.float32)).shape == (0,)
+    with pytest.raises(ValueError, match="shape"):
+        net.score(torch.zeros(3, 50, 6))
+
+
+def test_save_load_roundtrip(tmp_path):
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    save_scorer(net, tmp_path / "w.pt", {"note": "test"})
+    back = load_scorer(tmp_path / "w.pt")
+    x = _features(4, 300)
+    assert torch.allclose(net.score(x), back.score(x))
+    assert back.meta["note"] == "test"
+    assert (tmp_path / "w.pt").stat().st_size < 1_000_000
+
+
+def test_load_errors_are_user_errors(tmp_path):
+    from app.core.errors import AppError
+
+    with pytest.raises(AppError, match="not found"):
+        load_scorer(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(AppError, match="not a saved"):
+        load_scorer(tmp_path / "bad.pt")
+
+
+def test_shipped_weights_load_and_score_on_cpu():
+    assert DEFAULT_WEIGHTS.is_file(), "assets/scorer/zephyr_scorer.pt must ship with the product"
+    assert DEFAULT_WEIGHTS.stat().st_size < 1_000_000
+    net = load_scorer()
+    assert next(net.parameters()).device.type == "cpu" and not net.training
+    x = _features(20, 500)
+    s = net.score(x, model_points=np.random.default_rng(0).normal(size=(500, 3)))
+    assert s.shape == (20,) and torch.isfinite(s).all()
