@@ -128,12 +128,35 @@ def _set_body_pose(client: int, body: int, T: np.ndarray) -> None:
     p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
 
 
-def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg: PlanConfig, table_z: float | None = None):
+def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: float) -> np.ndarray:
+    """(C,) True where the open hand at poses T (C,4,4) holds none of `points` (N,3), chunked."""
+    free = np.ones(len(T), dtype=bool)
+    if len(points) == 0 or len(T) == 0:
+        return free
+    chunk = max(1, 2_000_000 // len(points))
+    for s in range(0, len(T), chunk):
+        sl = slice(s, s + chunk)
+        free[sl] = ~hand.hand_collides(points, T[sl, :3, :3], T[sl, :3, 3], opening[sl], margin)
+    return free
+
+
+def rank_grasps(
+    panda: Panda,
+    T_world_obj: np.ndarray,
+    grasps: list[Grasp],
+    cfg: PlanConfig,
+    table_z: float | None = None,
+    target_points: np.ndarray | None = None,
+    obstacle_points: np.ndarray | None = None,
+):
     """Vectorised pre-filter and ranking, best first.
 
-    Returns (poses (C,4,4) world, widths, grasp index, score, number dropped as out of reach).
-    Drops grasps from below, beyond the arm's reach and (with `table_z`) with any corner of the
-    open hand below the table top.
+    Returns (poses (C,4,4) world, widths, grasp index, score, number that pass all but the reach test).
+    Drops grasps from below, beyond the arm's reach, (with `table_z`) with any corner of the
+    open hand below the table top, (with `target_points`, world frame) whose open hand at the
+    grasp overlaps the object believed there, and (with `obstacle_points`, e.g. the observed
+    depth cloud without table and target) whose hand meets them at the pre-grasp, half-way or
+    at the grasp.
     """
     T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)
@@ -163,13 +186,25 @@ def rank_grasps(panda: Panda, T_world_obj: np.ndarray, grasps: list[Grasp], cfg:
     T_home = panda.T_world_base @ _home_grasp_in_base(panda)
     wrist = np.einsum("ij,ij->i", T[:, :3, 0], np.broadcast_to(T_home[:3, 0], T[:, :3, 0].shape))
     score = quality + cfg.top_down_weight * down + 0.05 * wrist + 0.05 * deep
-    ok = (down > -0.2) & (reach < cfg.max_reach)
+    ok = down > -0.2
     if table_z is not None:
         corners = hand.hand_corners(hand.opening_for(widths))  # (C, 24, 3) grasp frame
         z_world = np.einsum("cj,ckj->ck", T[:, 2, :3], corners) + T[:, 2, 3][:, None]
         ok &= z_world.min(axis=1) > table_z + cfg.obstacle_margin
+    opening = hand.opening_for(widths)
+    if target_points is not None:
+        sel = np.flatnonzero(ok)
+        ok[sel] = _cloud_free(np.asarray(target_points, np.float32), T[sel], opening[sel], 0.001)
+    if obstacle_points is not None and len(obstacle_points):
+        for back in (0.0, 0.5, 1.0):
+            sel = np.flatnonzero(ok)
+            Tb = T[sel].copy()
+            Tb[:, :3, 3] -= Tb[:, :3, 2] * cfg.pregrasp_offset * back
+            ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin)
+    n_geometric = int(ok.sum())
+    ok &= reach < cfg.max_reach
     order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]
-    return T[order], widths[order], idx[order], score[order], int((~ok & (reach >= cfg.max_reach)).sum())
+    return T[order], widths[order], idx[order], score[order], n_geometric
 
 
 _HOME_CACHE: dict[int, np.ndarray] = {}
@@ -194,21 +229,27 @@ def plan_grasp(
     cfg: PlanConfig = PlanConfig(),
     T_obj_body: np.ndarray | None = None,
     table_z: float | None = None,
+    target_points: np.ndarray | None = None,
+    obstacle_points: np.ndarray | None = None,
 ) -> PlanResult:
     """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
 
     `obstacles` are the bodies the hand must not touch (table, other objects; not the target).
     `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
     differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
-    table top height, for a quick vectorised rejection of grasps that would put the hand into it.
+    table top height, for a quick vectorised rejection of grasps that would put the hand into it;
+    `target_points` / `obstacle_points` (world frame): see `rank_grasps`.
     """
     client = panda.client
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
-    T_c, widths, gidx, score, n_far = rank_grasps(panda, T_world_obj_est, grasps, cfg, table_z)
+    T_c, widths, gidx, score, n_geometric = rank_grasps(
+        panda, T_world_obj_est, grasps, cfg, table_z, target_points, obstacle_points
+    )
     if len(T_c) == 0:
-        outcome = "unreachable" if n_far else "no_feasible_grasp"
-        msg = "every grasp is out of the arm's reach" if n_far else "every grasp approaches from below or hits the table"
+        outcome = "unreachable" if n_geometric else "no_feasible_grasp"
+        msg = ("every grasp is out of the arm's reach" if n_geometric
+               else "every grasp approaches from below or puts the hand into the table, the object or the clutter")
         return PlanResult(None, outcome, n_grasps=len(grasps), message=msg)
 
     T_true = _body_pose(client, target_body)
@@ -261,7 +302,7 @@ def plan_grasp(
     finally:
         _set_body_pose(client, target_body, T_true)
         panda.reset(q_saved)
-        for j, v in zip((9, 10), fingers_saved):
+        for j, v in zip((9, 10), fingers_saved, strict=True):
             p.resetJointState(panda.body, j, float(v), physicsClientId=client)
 
     common = dict(n_grasps=len(grasps), n_tried=n_tried, n_reachable=n_reach, n_collision_free=n_free, rejected=reasons)
@@ -339,13 +380,17 @@ def rehearse_grasp(
     T_obj_body: np.ndarray | None = None,
     trace: dict | None = None,
     table_z: float | None = None,
+    target_points: np.ndarray | None = None,
+    obstacle_points: np.ndarray | None = None,
 ) -> TrialResult:
     """Plan from the estimated pose, then execute on the real scene.
 
     `trace` (a dict) receives the chosen grasp ('T_world_grasp', 'width'), the candidates
     ranked in the world ('candidates') and the trajectories of `execute_plan`."""
     t0 = time.perf_counter()
-    pr = plan_grasp(panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg, T_obj_body, table_z)
+    pr = plan_grasp(
+        panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg, T_obj_body, table_z, target_points, obstacle_points
+    )
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)
     if pr.plan is None:

@@ -72,7 +72,7 @@ class Panda:
     # --- state -------------------------------------------------------------------------------
     def reset(self, q: np.ndarray, opening: float | None = None) -> None:
         """Teleport the arm (and fingers) and hold them there with the motors."""
-        for j, v in zip(ARM_JOINTS, q):
+        for j, v in zip(ARM_JOINTS, q, strict=True):
             p.resetJointState(self.body, j, float(v), physicsClientId=self.client)
         if opening is not None:
             for j in FINGER_JOINTS:

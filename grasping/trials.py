@@ -115,9 +115,15 @@ def pose_errors(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> dict:
 
 
 def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: CellConfig = CellConfig(),
-              scorer=None, plan_cfg: PlanConfig = PlanConfig(), exec_cfg: ExecConfig = ExecConfig(),
-              trace: bool = False) -> TrialRecord:
-    """One scene, one pose, one grasp attempt."""
+              scorer=None, plan_cfg: PlanConfig | None = None, exec_cfg: ExecConfig | None = None,
+              trace: bool = False, pose_noise: tuple[float, float] = (0.0, 0.0),
+              hull_points: np.ndarray | None = None) -> TrialRecord:
+    """One scene, one pose, one grasp attempt.
+
+    `pose_noise` (metres, degrees): Gaussian noise added to the pose before planning (per-axis
+    translation std, rotation angle std about a random axis through the model's centre), for
+    measuring how much pose error the grasps tolerate.
+    """
     from app.core.types import CameraIntrinsics, RGBDFrame
     from app.sim.scenes import build_clutter_scene
     from app.sim.sensor import SensorModel
@@ -156,6 +162,8 @@ def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: 
                                 config=EstimatorConfig(seed=seed + scene_index))
             T_cam_obj = None if est is None else est.T_cam_obj
         estimate_s = time.perf_counter() - t_est
+        if T_cam_obj is not None and (pose_noise[0] > 0 or pose_noise[1] > 0):
+            T_cam_obj = perturb_pose(T_cam_obj, obj.model.points.mean(axis=0), pose_noise, rng)
         errors = pose_errors(obj.model, T_cam_obj, T_cam_obj_gt)
         base = dict(scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s,
                     n_distractors=len(scene.objects) - 1)
@@ -169,12 +177,56 @@ def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: 
         T_world_obj_est = cell.T_world_base @ T_base_obj
         T_obj_body = invert_T(world.object_pose(target)) @ _link_pose(world, target)
         obstacles = [o.body for o in scene.objects if o.body != target] + ([scene.table_body] if scene.table_body >= 0 else [])
+        t_pts = time.perf_counter()
+        target_pts, cloud = planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points)
+        t_pts = time.perf_counter() - t_pts
         tr: dict | None = {} if trace else None
-        res = rehearse_grasp(panda, target, T_world_obj_est, grasps, obstacles, plan_cfg, exec_cfg, T_obj_body, trace=tr,
-                             table_z=0.0 if scene.table_body >= 0 else None)
-        return TrialRecord(outcome=res.outcome, success=res.success, lifted_m=res.lifted_m, time_s=res.plan_s + res.exec_s,
+        res = rehearse_grasp(panda, target, T_world_obj_est, grasps, obstacles, plan_cfg or PlanConfig(),
+                             exec_cfg or ExecConfig(), T_obj_body, trace=tr,
+                             table_z=0.0 if scene.table_body >= 0 else None,
+                             target_points=target_pts, obstacle_points=cloud)
+        return TrialRecord(outcome=res.outcome, success=res.success, lifted_m=res.lifted_m,
+                           time_s=t_pts + res.plan_s + res.exec_s,
                            total_s=time.perf_counter() - t0, grasp_index=res.grasp_index, n_reachable=res.n_reachable,
                            n_collision_free=res.n_collision_free, message=res.message, trace=tr or {}, **base)
+
+
+def planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points=None, crop: float = 0.3):
+    """What the planner knows of the scene, world frame: (target points at the estimated pose,
+    observed depth points that are neither table nor the estimated target, within `crop` m).
+
+    `hull_points` (object frame) stand in for the target's shape where given (the simulator's
+    bodies are convex hulls); otherwise the model points.
+    """
+    from scipy.spatial import cKDTree
+
+    from app.geometry.depth import depth_to_points
+    from app.geometry.transforms import transform_points
+
+    pts_obj = obj.model.points if hull_points is None else hull_points
+    target = transform_points(T_world_obj_est, np.asarray(pts_obj, dtype=np.float64))
+    cloud_cam, _ = depth_to_points(frame.depth, frame.K, stride=3)
+    cloud = transform_points(T_world_cam, cloud_cam.astype(np.float64))
+    centre = T_world_obj_est[:3, 3]
+    keep = (cloud[:, 2] > 0.006) & (np.linalg.norm(cloud - centre, axis=1) < crop)
+    cloud = cloud[keep]
+    if len(cloud):
+        d, _ = cKDTree(target).query(cloud, distance_upper_bound=0.012)
+        cloud = cloud[~np.isfinite(d)]
+    return target.astype(np.float32), cloud.astype(np.float32)
+
+
+def perturb_pose(T: np.ndarray, centre: np.ndarray, noise: tuple[float, float], rng) -> np.ndarray:
+    """T with a random rotation about `centre` (object frame) and a translation added."""
+    from scipy.spatial.transform import Rotation
+
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R_d = Rotation.from_rotvec(axis * np.radians(rng.normal(0.0, noise[1]))).as_matrix()
+    R = T[:3, :3]
+    R_new = R_d @ R
+    t_new = T[:3, 3] + R @ centre - R_new @ centre + rng.normal(0.0, noise[0], 3)
+    return make_T(R_new, t_new)
 
 
 def _link_pose(world, body: int) -> np.ndarray:
@@ -222,7 +274,7 @@ def summary_markdown(s: dict) -> str:
         f"# Grasp trials: {s['object']} ({s['pose_source']} poses)",
         "",
         f"- trials {s['trials']}, successes {s['successes']}, success rate {s['success_rate']:.1%}",
-        f"- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
+        "- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
         f"- time per trial (plan + execute, median) {s['time_per_trial_s'] or 0:.2f} s; "
         f"with scene + estimation {s['total_per_trial_s'] or 0:.2f} s (estimation {s['estimate_s'] or 0:.2f} s)",
         "",
@@ -239,3 +291,89 @@ def summary_markdown(s: dict) -> str:
         lines.append(f"| {r['scene']} | {r['outcome']} | {f(e['add_m'], 1000)} | {f(e['te_m'], 1000)} | {f(e['re_deg'])} | "
                      f"{r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |")
     return "\n".join(lines) + "\n"
+
+
+def convex_hull_points(mesh, seed: int = 0, n: int = 1500) -> np.ndarray:
+    """(n, 3) points on the mesh's convex hull (object frame): the simulated body's shape."""
+    import trimesh
+
+    pts, _ = trimesh.sample.sample_surface_even(mesh.convex_hull, n, seed=seed)
+    return np.concatenate([pts, mesh.convex_hull.vertices]).astype(np.float32)
+
+
+def hull_grasps(obj, seed: int = 0) -> list:
+    """Grasps annotated on the convex hull of the object's mesh: the simulator's collision shape.
+
+    Why: app.sim gives every body its convex hull for collision, so grasps on concave parts (a
+    mug's rim, a duck's neck) cannot hold there, while a real gripper on the real object could.
+    """
+    from grasping.annotate import annotate_grasps
+
+    return annotate_grasps(obj.mesh.convex_hull, seed=seed)
+
+
+def run_trials(library_dir, object_name: str, n_scenes: int, pose_source: str, seed: int = 0,
+               distractors: tuple[int, int] = (2, 4), camera_eye=None, camera_target=None,
+               hull_grasps: bool = False, record: Path | None = None, progress: bool = True,
+               plan_cfg: PlanConfig | None = None, exec_cfg: ExecConfig | None = None,
+               pose_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
+    """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
+    from app.library.library import ObjectLibrary
+
+    if pose_source not in POSE_SOURCES:
+        raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
+    lib = ObjectLibrary(library_dir)
+    obj = lib.load(object_name)
+    grasps = globals()["hull_grasps"](obj, seed) if hull_grasps else obj.grasps
+    if not grasps:
+        raise AppError(
+            f"object '{object_name}' has no feasible grasp: nothing on it fits the Panda's 8 cm opening "
+            "(or every grasp collides with the hand); add grasps by hand with register --grasps FILE"
+        )
+    cell_kw = {"n_distractors": (int(distractors[0]), int(distractors[1]))}
+    if camera_eye is not None:
+        cell_kw["camera_eye_base"] = tuple(float(v) for v in camera_eye)
+    if camera_target is not None:
+        cell_kw["camera_target_base"] = tuple(float(v) for v in camera_target)
+    cell = CellConfig(**cell_kw)
+    hull_pts = convex_hull_points(obj.mesh, seed)
+    scorer = None
+    if pose_source == "estimated":
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer()
+    rec, record_note = None, ""
+    if record is not None:
+        try:
+            from app.viewers import rerun_log
+        except ImportError:
+            rerun_log = None
+            record_note = "--record: the rerun recorder (app.viewers.rerun_log) is not available in this version"
+        if rerun_log is not None:
+            rec = rerun_log.open_recording(record, app_id="zephyr-grasp")
+    from tqdm import tqdm
+
+    records = []
+    try:
+        for i in tqdm(range(n_scenes), desc=f"grasp {object_name} ({pose_source})", disable=not progress):
+            r = run_trial(obj, grasps, i, seed, pose_source, cell, scorer, plan_cfg, exec_cfg, trace=rec is not None,
+                          pose_noise=pose_noise, hull_points=hull_pts)
+            records.append(r)
+            if rec is not None and r.trace.get("T_world_grasp") is not None:
+                rerun_log.log_grasp_trial(
+                    rec, i, T_world_grasp=r.trace["T_world_grasp"], width=float(r.trace["width"]), success=r.success,
+                    ee_trajectory=r.trace.get("ee"), object_trajectory=r.trace.get("object"),
+                    candidates_T_world=r.trace.get("candidates"), label=r.outcome,
+                )
+    finally:
+        if rec is not None:
+            rerun_log.close(rec)
+    summary = summarize(records, pose_source, object_name)
+    summary["grasps"] = "convex hull" if hull_grasps else "library"
+    summary["pose_noise"] = {"translation_std_m": float(pose_noise[0]), "rotation_std_deg": float(pose_noise[1])}
+    summary["n_grasps"] = len(grasps)
+    summary["cell"] = {"T_base_cam": cell.T_base_cam.tolist(), "base_xy": list(cell.base_xy)}
+    if record is not None:
+        summary["record"] = str(record) if rec is not None else None
+        summary["record_note"] = record_note
+    return summary

@@ -219,6 +219,15 @@ def charuco_object_corners(spec: BoardSpec) -> np.ndarray:
     return np.asarray(to_cv_board(spec).getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
 
 
+def charuco_black_squares(spec: BoardSpec) -> np.ndarray:
+    """(squares_y, squares_x) bool: which chessboard squares are black (those without a marker)."""
+    s = spec.square_length
+    centres = marker_object_corners(spec)[1].mean(axis=1)[:, :2]
+    has_marker = np.zeros((spec.squares_y, spec.squares_x), bool)
+    has_marker[np.floor(centres[:, 1] / s).astype(int), np.floor(centres[:, 0] / s).astype(int)] = True
+    return ~has_marker
+
+
 def board_image(spec: BoardSpec, px_per_metre: float) -> np.ndarray:
     """(H, W) uint8 grayscale image covering exactly the board extent at `px_per_metre`.
 
@@ -249,10 +258,7 @@ def board_image(spec: BoardSpec, px_per_metre: float) -> np.ndarray:
     if spec.type == "charuco":
         # Squares that hold no marker are black: classify each square by the marker centres.
         s = spec.square_length
-        centres = corners.mean(axis=1)[:, :2]
-        has_marker = np.zeros((spec.squares_y, spec.squares_x), bool)
-        has_marker[np.floor(centres[:, 1] / s).astype(int), np.floor(centres[:, 0] / s).astype(int)] = True
-        for r, c in zip(*np.nonzero(~has_marker)):
+        for r, c in zip(*np.nonzero(charuco_black_squares(spec))):
             img[px(r * s):px((r + 1) * s), px(c * s):px((c + 1) * s)] = 0
     for mid, cs in zip(ids, corners):
         x0, y0 = cs[:, 0].min(), cs[:, 1].min()

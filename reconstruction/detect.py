@@ -14,7 +14,13 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
-from reconstruction.board import BoardSpec, marker_object_corners, to_cv_board
+from reconstruction.board import (
+    BoardSpec,
+    charuco_black_squares,
+    charuco_object_corners,
+    marker_object_corners,
+    to_cv_board,
+)
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,8 @@ class BoardPose:
 class BoardDetector:
     """Reusable detector for one board (building the OpenCV objects once per scan)."""
 
+    min_charuco_only = 12
+
     def __init__(self, spec: BoardSpec) -> None:
         import cv2
 
@@ -82,6 +90,9 @@ class BoardDetector:
                                                   cv2.aruco.RefineParameters())
         ids, corners = marker_object_corners(spec)
         self._marker_ids = ids
+        self._marker_obj = dict(zip(ids.tolist(), corners))
+        self._charuco_obj = charuco_object_corners(spec)
+        self._black = charuco_black_squares(spec) if spec.type == "charuco" else None
         # A plain Board with the same marker layout: its matchImagePoints pairs marker corners
         # (a CharucoBoard's pairs ChArUco corners instead).
         self._marker_board = cv2.aruco.Board(
@@ -109,14 +120,58 @@ class BoardDetector:
         marker_ids, marker_corners = marker_ids[keep], marker_corners[keep]
         charuco_ids = np.zeros(0, np.int64) if ci is None else np.asarray(ci).reshape(-1).astype(np.int64)
         charuco_corners = np.zeros((0, 2)) if ci is None else np.asarray(cc, dtype=np.float64).reshape(-1, 2)
+        if len(charuco_ids):
+            keep = self._saddle_check(image, marker_ids, marker_corners, charuco_ids, charuco_corners)
+            charuco_ids, charuco_corners = charuco_ids[keep], charuco_corners[keep]
         return Detection(marker_ids, marker_corners, charuco_ids, charuco_corners)
+
+    def _saddle_check(self, image, marker_ids, marker_corners, charuco_ids, charuco_corners) -> np.ndarray:
+        """Keep ChArUco corners whose four quadrants still show the chessboard pattern.
+
+        A corner hidden by an object in front of the board is "found" by interpolation and then
+        pulled onto the occluder's edge by the sub-pixel refinement (errors of 1-10 px seen). We
+        map 8 points near each corner (two along each diagonal) into the image
+        with the board homography from the markers and require every expected-white sample to
+        be brighter than every expected-black one by a margin.
+        """
+        import cv2
+
+        n = len(charuco_ids)
+        if len(marker_ids) == 0:
+            return np.ones(n, bool)
+        obj = np.concatenate([self._marker_obj[int(i)][:, :2] for i in marker_ids])
+        H, _ = cv2.findHomography(obj, marker_corners.reshape(-1, 2), cv2.RANSAC if len(obj) > 4 else 0, 3.0)
+        if H is None:
+            return np.ones(n, bool)
+        s = self.spec.square_length
+        margin = (s - self.spec.marker_length) / 2  # white border between a marker and its square
+        c = self._charuco_obj[charuco_ids][:, :2]
+        d = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], np.float64)
+        quad = np.floor((c[:, None, :] + 0.25 * s * d[None]) / s).astype(int)  # (n, 4, 2) squares
+        qblack = self._black[np.clip(quad[..., 1], 0, self._black.shape[0] - 1),
+                             np.clip(quad[..., 0], 0, self._black.shape[1] - 1)]
+        # Black squares are solid: sample them at 0.15 and 0.35 squares; white squares hold a
+        # marker, so sample only their white border (0.5 and 0.85 of it).
+        near = np.where(qblack, 0.15 * s, 0.5 * margin)
+        far = np.where(qblack, 0.35 * s, 0.85 * margin)
+        pts = np.concatenate([c[:, None, :] + near[..., None] * d[None], c[:, None, :] + far[..., None] * d[None]], 1)
+        black = np.concatenate([qblack, qblack], 1)
+        img_pts = cv2.perspectiveTransform(pts.reshape(-1, 1, 2), H).reshape(n, 8, 2)
+        u = np.clip(np.round(img_pts[..., 0]).astype(int), 0, image.shape[1] - 1)
+        v = np.clip(np.round(img_pts[..., 1]).astype(int), 0, image.shape[0] - 1)
+        val = image[v, u].astype(np.float64)
+        white_min = np.where(black, np.inf, val).min(1)
+        black_max = np.where(black, val, -np.inf).max(1)
+        contrast = float(np.median(val[~black]) - np.median(val[black]))
+        return white_min > black_max + max(15.0, 0.3 * contrast)
 
     def correspondences(self, det: Detection) -> tuple[np.ndarray, np.ndarray]:
         """(object points (P, 3), image points (P, 2)) for the pose, via `board.matchImagePoints`.
 
-        ChArUco: the chessboard corners (saddle points, the most accurate) plus the marker
-        corners (sub-pixel refined): near an object standing on the board many corners lack
-        a second neighbouring marker, and the marker corners keep the pose well conditioned.
+        ChArUco: the chessboard corners (saddle points, the most accurate: 0.26 mm / 0.03 deg
+        median on our synthetic scans vs 0.40 mm / 0.05 deg with marker corners added); when
+        fewer than `min_charuco_only` are found (an object hides much of the board) the marker
+        corners are added so that the frame still gives a well-conditioned pose.
         Grid: the marker corners.
         """
         objs, imgs = [np.zeros((0, 3))], [np.zeros((0, 2))]
@@ -127,7 +182,8 @@ class BoardDetector:
             if obj is not None and len(obj):
                 objs.append(np.asarray(obj, np.float64).reshape(-1, 3))
                 imgs.append(np.asarray(img, np.float64).reshape(-1, 2))
-        if len(det.marker_ids):
+        use_markers = self.spec.type != "charuco" or sum(len(o) for o in objs) < self.min_charuco_only
+        if len(det.marker_ids) and use_markers:
             obj, img = self._marker_board.matchImagePoints(
                 [c.reshape(1, 4, 2).astype(np.float32) for c in det.marker_corners],
                 det.marker_ids.reshape(-1, 1).astype(np.int32))
@@ -150,15 +206,16 @@ class BoardDetector:
         centred = obj[:, :2] - obj[:, :2].mean(0)
         if np.linalg.svd(centred, compute_uv=False)[-1] < 1e-6:
             return None
-        # RANSAC rejects corners displaced by an occluding object (the object stands on the
-        # board, so partly hidden markers and corners are the rule, not the exception).
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj32, img32, camera.K, dist, iterationsCount=100,
-                                                 reprojectionError=3.0, confidence=0.999,
-                                                 flags=cv2.SOLVEPNP_SQPNP)
-        if not ok or inl is None or len(inl) < max(4, min_points):
+        # Iterative trimming rejects corners displaced by an occluding object (the object stands
+        # on the board, so partly hidden markers and corners are the rule). RANSAC over minimal
+        # sets was tried and failed on the regular grid (degenerate samples); IPPE on all points
+        # then trimming at max(2 px, 3 x median residual) is robust to the few outliers left by
+        # the saddle check.
+        ok, rvec, tvec = cv2.solvePnP(obj32, img32, camera.K, dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
             return None
-        keep = inl.reshape(-1)
-        for thresh in (2.0, 1.5):
+        keep = np.arange(len(obj))
+        for thresh in (4.0, 2.0, 1.5):
             rvec, tvec = cv2.solvePnPRefineLM(obj32[keep], img32[keep], camera.K, dist, rvec, tvec)
             proj, _ = cv2.projectPoints(obj32, rvec, tvec, camera.K, dist)
             res = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)

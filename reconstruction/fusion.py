@@ -84,13 +84,35 @@ def object_footprint(depths: list[np.ndarray], Ks: list[np.ndarray], T_up_cams: 
 
 
 def mask_depth(depth: np.ndarray, K: np.ndarray, T_up_cam: np.ndarray, box: FusionBox) -> np.ndarray:
-    """Copy of `depth` with zeros outside the box (vectorised over all valid pixels)."""
-    p, flat = backproject(depth, K)
-    q = p @ T_up_cam[:3, :3].T + T_up_cam[:3, 3]
-    inside = np.all((q >= box.lo) & (q <= box.hi), axis=1)
-    out = np.zeros(depth.size, np.float32)
-    out[flat[inside]] = depth.reshape(-1)[flat[inside]]
-    return out.reshape(depth.shape)
+    """Copy of `depth` with zeros outside the box.
+
+    Only the image rectangle that the box projects into is examined (the object covers a
+    small part of the frame), in float32: this runs per frame inside the fusion loop.
+    """
+    H, W = depth.shape
+    out = np.zeros_like(depth, dtype=np.float32)
+    corners = np.array(np.meshgrid(*zip(box.lo, box.hi), indexing="ij")).reshape(3, -1).T
+    T_cam_up = np.linalg.inv(T_up_cam)
+    pc = corners @ T_cam_up[:3, :3].T + T_cam_up[:3, 3]
+    if (pc[:, 2] <= 1e-3).any():  # the box reaches behind the camera: examine the whole image
+        u0, v0, u1, v1 = 0, 0, W, H
+    else:
+        uv = pc[:, :2] / pc[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        u0, v0 = np.maximum(np.floor(uv.min(0)).astype(int), 0)
+        u1, v1 = np.minimum(np.ceil(uv.max(0)).astype(int) + 1, [W, H])
+        if u1 <= u0 or v1 <= v0:
+            return out
+    z = depth[v0:v1, u0:u1].astype(np.float32)
+    x = ((np.arange(u0, u1, dtype=np.float32) - np.float32(K[0, 2])) / np.float32(K[0, 0]))[None, :]
+    y = ((np.arange(v0, v1, dtype=np.float32) - np.float32(K[1, 2])) / np.float32(K[1, 1]))[:, None]
+    R = T_up_cam[:3, :3].astype(np.float32)
+    t = T_up_cam[:3, 3].astype(np.float32)
+    inside = z > 0
+    for axis in range(3):  # q_axis = z * (R[axis] . (x, y, 1)) + t[axis], one axis at a time
+        q = z * (R[axis, 0] * x + R[axis, 1] * y + R[axis, 2]) + t[axis]
+        inside &= (q >= box.lo[axis]) & (q <= box.hi[axis])
+    out[v0:v1, u0:u1] = np.where(inside, z, 0.0)
+    return out
 
 
 class TsdfFusion:

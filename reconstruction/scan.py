@@ -53,6 +53,8 @@ class ScanOptions:
     """Allowed relative disagreement between depth and the board's distance."""
     texture_cell: int = 8
     """Texels per atlas cell side (two triangles per cell)."""
+    weight_threshold: float = 0.0
+    """Keep TSDF surface seen at least this often; 0 = auto (1 below 16 frames, else 2)."""
 
 
 @dataclass
@@ -217,7 +219,8 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
     t_fuse = time.perf_counter() - t0
     timings["fusion_s"] = t_fuse
     t0 = time.perf_counter()
-    dv, df, dc = fusion.extract_mesh()
+    wt = options.weight_threshold or (1.0 if len(acc) < 16 else 2.0)
+    dv, df, dc = fusion.extract_mesh(wt)
     timings["extract_s"] = time.perf_counter() - t0
     if len(df) and dc.shape[1] != 3:
         raise AppError("the fused mesh has no colours; the rgb images could not be fused")

@@ -140,7 +140,7 @@ class ScanRenderer:
     """Ray-casts RGB-D frames of `mesh` (object frame = world) on the board (z = 0)."""
 
     def __init__(self, mesh, spec: BoardSpec, camera: ScanCamera = ScanCamera(), px_per_metre=4000.0,
-                 table_grey: float = 110.0, margin_m: float = 0.02):
+                 table_grey: float = 110.0, margin_m: float = 0.02, supersample: int = 2):
         import open3d as o3d
 
         self.mesh, self.spec, self.camera = mesh, spec, camera
@@ -148,7 +148,7 @@ class ScanRenderer:
         self.tex = board_image(spec, px_per_metre).astype(np.float32)
         self.T_board_up = np.linalg.inv(T_up_board(spec))
         self.w, self.h = board_size_m(spec)
-        self.margin, self.table_grey = margin_m, table_grey
+        self.margin, self.table_grey, self.ss = margin_m, table_grey, int(supersample)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.obj_id = self.scene.add_triangles(np.asarray(mesh.vertices, np.float32),
                                                np.asarray(mesh.faces, np.uint32))
@@ -159,10 +159,10 @@ class ScanRenderer:
     def _cast(self, T_world_cam: np.ndarray, K: np.ndarray, width: int, height: int):
         import open3d as o3d
 
-        # Open3D casts pixel (u, v) through (u + 0.5, v + 0.5); OpenCV's pixel centre is (u, v).
+        # Open3D casts pixel u along (u + 0.5 - cx) / fx; OpenCV's along (u - cx) / fx.
         K = np.array(K, np.float64)
-        K[0, 2] -= 0.5
-        K[1, 2] -= 0.5
+        K[0, 2] += 0.5
+        K[1, 2] += 0.5
         rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
             K, np.linalg.inv(T_world_cam), width, height)
         ans = self.scene.cast_rays(rays, nthreads=1)
@@ -203,11 +203,12 @@ class ScanRenderer:
         cam = self.camera
         K = cam.K
         W, H = cam.width, cam.height
-        # Colour: 2x2 supersampling (area filter) so the printed board does not alias.
+        # Colour: s x s supersampling (area filter) so the printed board does not alias.
+        s = self.ss
         K2 = K.copy()
-        K2[:2] *= 2.0
-        K2[0, 2], K2[1, 2] = (K[0, 2] + 0.5) * 2 - 0.5, (K[1, 2] + 0.5) * 2 - 0.5
-        col = self._colour(*self._cast(T_world_cam, K2, 2 * W, 2 * H)).reshape(H, 2, W, 2, 3).mean((1, 3))
+        K2[:2] *= s
+        K2[0, 2], K2[1, 2] = (K[0, 2] + 0.5) * s - 0.5, (K[1, 2] + 0.5) * s - 0.5
+        col = self._colour(*self._cast(T_world_cam, K2, s * W, s * H)).reshape(H, s, W, s, 3).mean((1, 3))
         r, t, gid, pid, puv, nrm = self._cast(T_world_cam, K, W, H)
         dirs = r[:, 3:]
         # create_rays_pinhole directions have unit z in the camera frame, so t_hit is z-depth.
@@ -224,7 +225,8 @@ class ScanRenderer:
 
 
 def write_synthetic_scan(out_dir: Path, mesh, spec: BoardSpec, n_frames: int = 30, seed: int = 0,
-                         camera: ScanCamera = ScanCamera(), noise: bool = True, **orbit) -> Path:
+                         camera: ScanCamera = ScanCamera(), noise: bool = True, supersample: int = 2,
+                         **orbit) -> Path:
     """Render `n_frames` around `mesh` (object frame = board-up frame) into a scan folder."""
     import cv2
 
@@ -235,7 +237,7 @@ def write_synthetic_scan(out_dir: Path, mesh, spec: BoardSpec, n_frames: int = 3
     height = float(mesh.bounds[1][2])
     orbit.setdefault("target_z", 0.35 * height)
     poses = orbit_poses(n_frames, seed=seed, **orbit)
-    renderer = ScanRenderer(mesh, spec, camera)
+    renderer = ScanRenderer(mesh, spec, camera, supersample=supersample)
     scene_camera, scene_gt = {}, {}
     for i, T_world_cam in enumerate(poses):
         rgb, depth = renderer.render(T_world_cam, rng, noise=noise)

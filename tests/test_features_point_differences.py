@@ -210,7 +210,7 @@ def test_augmentations_are_seeded_and_keep_differences_small(scene):
     obs = prepare_observation(frame)
     a1 = augment_observation(obs, np.random.default_rng(5))
     a2 = augment_observation(obs, np.random.default_rng(5))
-    assert torch.equal(a1.table, a2.table)
+    assert np.array_equal(a1.lut_color, a2.lut_color) and np.array_equal(a1.lut_geom, a2.lut_geom)
     assert not torch.equal(a1.hsv, obs.hsv)
     noisy = a1.depth.numpy()[obs.depth.numpy() > 0] - obs.depth.numpy()[obs.depth.numpy() > 0]
     assert 0.001 < noisy.std() < 0.004

@@ -87,7 +87,7 @@ def test_register_then_load_round_trip(box_obj, tmp_path):
     assert set(manifest["skipped"]) == set(NO_EXTRAS)
     # An extra that was not built says so clearly.
     with pytest.raises(AppError, match="no PPF table"):
-        obj.ppf
+        _ = obj.ppf
 
 
 def test_same_seed_same_points(box_obj, tmp_path):
@@ -174,7 +174,9 @@ def test_symmetries_from_bop_entry(box_obj, tmp_path):
 def test_cli_register_prints_step_times(box_obj, tmp_path, capsys):
     from app.cli import main
 
-    rc = main(["register", str(box_obj), "--name", "box", "--library", str(tmp_path), "--quiet", "--skip", "sift,grasps"])
+    rc = main(
+        ["register", str(box_obj), "--name", "box", "--library", str(tmp_path), "--quiet", "--skip", "sift,grasps"]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "registered 'box'" in out and "points" in out and "total" in out and "no training" in out

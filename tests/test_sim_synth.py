@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,7 +34,7 @@ def test_dataset_reloads_and_gt_matches_depth(noise_free_ds):
         frame = ds.load_frame("test", 0, im_id)
         assert frame.rgb.shape == (120, 160, 3) and frame.depth.max() > 0.3
         info = ds.scene_gt_info("test", 0)[im_id]
-        for g, inf in zip(ds.gt("test", 0, im_id), info):
+        for g, inf in zip(ds.gt("test", 0, im_id), info, strict=True):
             mesh = ds.load_model_mesh(g.obj_id)
             d = MeshRaycaster(np.asarray(mesh.vertices), np.asarray(mesh.faces)).render_depth(
                 frame.K, 160, 120, g.T_cam_obj)
@@ -74,7 +73,9 @@ def test_scan_and_lmo_presets(tmp_path):
     sd = tmp_path / "scan/test/000000"
     cams = json.loads((sd / "scene_camera_gt.json").read_text())
     T_bc = np.asarray(cams["0"]["T_board_cam"])
-    assert T_bc.shape == (4, 4) and 0.3 < np.linalg.norm(T_bc[:3, 3]) < 0.7
+    T_wc = np.asarray(cams["0"]["T_world_cam"])
+    assert np.allclose(np.asarray(cams["0"]["T_world_board"]) @ T_bc, T_wc)
+    assert 0.3 < np.linalg.norm(T_wc[:3, 3]) < 0.7  # world = board-up frame, object at the origin
     assert (sd / "board.json").is_file() and len(json.loads((sd / "scene_gt.json").read_text())["2"]) == 1
     synthesize("lmo-like", tmp_path / "lmo", scenes=1, images_per_scene=1, width=160, height=120, progress=False)
     ds = BopDataset(tmp_path / "lmo")

@@ -80,8 +80,12 @@ def test_sensor_model_noise_grows_with_distance_and_noise_free_is_identity():
     d[:, 80:] = 0.9
     out = s.apply_depth(d, rng, fx=200.0)
     assert (out[:, 78:82] == 0).mean() > 0.3
-    ramp = (0.5 + np.arange(160, dtype=np.float32) * 0.05)[None].repeat(120, 0)  # ~85 deg incidence
-    assert (s.apply_depth(ramp, rng, fx=200.0) == 0).mean() > 0.9
+    # z = z0 exp(k u) is a surface at a constant incidence, tan(angle) = k fx: 80 deg vs 45 deg.
+    u = np.arange(18, dtype=np.float32)
+    steep = np.repeat((0.6 * np.exp(np.tan(np.deg2rad(80)) / 200.0 * u))[None], 120, 0).astype(np.float32)
+    mild = np.repeat((0.6 * np.exp(1.0 / 200.0 * u))[None], 120, 0).astype(np.float32)
+    assert (s.apply_depth(steep, rng, fx=200.0)[:, 1:-1] == 0).mean() > 0.9
+    assert (s.apply_depth(mild, rng, fx=200.0)[:, 1:-1] > 0).mean() > 0.95
     rgb = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
     nf = SensorModel.noise_free()
     r2, d2 = nf.apply(rgb, d, rng)

@@ -34,8 +34,9 @@ def test_overlay_colours_where_poses_project(synth, tmp_path):
     out = tmp_path / "overlay.png"
     if (tmp_path.parent / "keep").exists():  # debugging aid: look at the picture
         out = tmp_path.parent / "keep" / "overlay.png"
-    img = hypotheses_overlay(f.rgb, f.K, model.points, hyps, np.array([1.0, 0.0]), chosen_T=gt, top_k=2,
-                             out_path=out, colorbar=False)
+    img = hypotheses_overlay(
+        f.rgb, f.K, model.points, hyps, np.array([1.0, 0.0]), chosen_T=gt, top_k=2, out_path=out, colorbar=False
+    )
     assert out.is_file() and img.shape == f.rgb.shape and img.dtype == np.uint8
     uv_gt = project(transform_points(gt, model.points), f.K)[0]
     uv_off = project(transform_points(off, model.points), f.K)[0]
@@ -50,7 +51,7 @@ def test_overlay_colours_where_poses_project(synth, tmp_path):
     def near(mask, uv, pad=4):
         u0, v0 = np.floor(uv.min(0)).astype(int) - pad
         u1, v1 = np.ceil(uv.max(0)).astype(int) + pad
-        sub = mask[max(v0, 0):v1, max(u0, 0):u1]
+        sub = mask[max(v0, 0) : v1, max(u0, 0) : u1]
         return int(sub.sum())
 
     assert near(red, uv_gt) > 20

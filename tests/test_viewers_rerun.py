@@ -35,22 +35,47 @@ def test_recording_verifies_and_lists_entities(tmp_path):
     path = tmp_path / "run.rrd"
     with rerun_log.recording(path, "zephyr-test") as rec:
         for i in range(2):
-            rerun_log.log_estimate(rec, s["frame"], s["model"], s["estimate"], frame_index=i,
-                                   gt=s["gt_T_cam_obj"], T_world_cam=s["T_world_cam"], top_k=5)
+            rerun_log.log_estimate(
+                rec,
+                s["frame"],
+                s["model"],
+                s["estimate"],
+                frame_index=i,
+                gt=s["gt_T_cam_obj"],
+                T_world_cam=s["T_world_cam"],
+                top_k=5,
+            )
         Tw = s["T_world_cam"] @ s["estimate"].T_cam_obj @ s["grasps"][0].T_obj_grasp
         ee = np.repeat(Tw[None], 8, axis=0)
         ee[:, 2, 3] += np.linspace(0.15, 0.0, 8)
-        rerun_log.log_grasp_trial(rec, 0, T_world_grasp=Tw, width=0.06, success=True, ee_trajectory=ee,
-                                  object_trajectory=ee[:, :3, 3] - [0, 0, 0.02], label="synthetic")
+        rerun_log.log_grasp_trial(
+            rec,
+            0,
+            T_world_grasp=Tw,
+            width=0.06,
+            success=True,
+            ee_trajectory=ee,
+            object_trajectory=ee[:, :3, 3] - [0, 0, 0.02],
+            label="synthetic",
+        )
     assert path.stat().st_size > 10_000
     v = _cli("rrd", "verify", str(path))
     assert v.returncode == 0, v.stdout + v.stderr
     p = _cli("rrd", "print", str(path))
     assert p.returncode == 0, p.stderr
     out = p.stdout + p.stderr
-    for entity in ("/world/cam/hypotheses/boxes", "/world/cam/hypotheses/points", "/world/cam/image/rgb",
-                   "/world/cam/image/depth", "/world/cam/chosen", "/world/cam/gt", "/scores/hypotheses",
-                   "/overlay/hypotheses", "/world/grasp/ee_path", "/summary"):
+    for entity in (
+        "/world/cam/hypotheses/boxes",
+        "/world/cam/hypotheses/points",
+        "/world/cam/image/rgb",
+        "/world/cam/image/depth",
+        "/world/cam/chosen",
+        "/world/cam/gt",
+        "/scores/hypotheses",
+        "/overlay/hypotheses",
+        "/world/grasp/ee_path",
+        "/summary",
+    ):
         assert entity in out, f"{entity} missing from rerun rrd print"
     assert "Boxes3D" in out and "Pinhole" in out
     assert "Blueprint" in out  # the default layout travelled with the recording

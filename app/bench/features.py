@@ -48,8 +48,13 @@ def make_inputs(n_points: int, n_hyps: int, width: int, height: int, seed: int):
     frame = RGBDFrame(rgb, depth, cam)
     p = rng.normal(size=(n_points, 3))
     p /= np.linalg.norm(p, axis=1, keepdims=True)
-    model = ObjectModel("bench_sphere", (0.05 * p).astype(np.float32), p.astype(np.float32),
-                        rng.random((n_points, 3)).astype(np.float32), 0.1)
+    model = ObjectModel(
+        "bench_sphere",
+        (0.05 * p).astype(np.float32),
+        p.astype(np.float32),
+        rng.random((n_points, 3)).astype(np.float32),
+        0.1,
+    )
     T = np.zeros((n_hyps, 4, 4))
     T[:, :3, :3] = Rotation.random(n_hyps, random_state=seed).as_matrix()
     T[:, :3, 3] = np.array([0.0, 0.0, 0.6]) + rng.normal(0, 0.05, (n_hyps, 3))
@@ -78,13 +83,15 @@ def run(args: argparse.Namespace) -> dict:
         "prepare_observation_s": prep,
     }
     for m in counts:
-        hyps = hyps_all.subset(np.arange(m))
-        out["features_s"][str(m)] = _median_time(lambda: F.point_differences(obs, model, hyps, chunk=chunk), args.repeats)
-        out["features_with_mask_s"][str(m)] = _median_time(
-            lambda: F.point_differences(obs, model, hyps, return_valid=True, chunk=chunk), args.repeats
-        )
-        out["free_space_s"][str(m)] = _median_time(lambda: F.free_space_violation(obs, model, hyps, chunk=chunk), args.repeats)
-        out["handcrafted_s"][str(m)] = _median_time(lambda: handcrafted_scores(obs, model, hyps), args.repeats)
+        h = hyps_all.subset(np.arange(m))
+        calls = {
+            "features_s": lambda h=h: F.point_differences(obs, model, h, chunk=chunk),
+            "features_with_mask_s": lambda h=h: F.point_differences(obs, model, h, return_valid=True, chunk=chunk),
+            "free_space_s": lambda h=h: F.free_space_violation(obs, model, h, chunk=chunk),
+            "handcrafted_s": lambda h=h: handcrafted_scores(obs, model, h),
+        }
+        for key, fn in calls.items():
+            out[key][str(m)] = _median_time(fn, args.repeats)
     out["target_features_1100_s"] = 0.03
     out["setup"] = {
         "points": args.points,

@@ -17,6 +17,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", choices=("lmo-like", "ycbv-like"), default=None, help="run one benchmark only")
     parser.add_argument("--methods", default=None,
                         help="comma-separated subset of methods (default: the Table 1 methods + ablation extras)")
+    parser.add_argument("--budget-minutes", type=float, default=None,
+                        help="stop adding images when this much time is spent (methods advance together, so the "
+                             "report covers the same first images for all); a rerun resumes")
+    parser.add_argument("--report-only", action="store_true",
+                        help="only rewrite OUT/report.md (and the plot) from OUT/report.json")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -25,6 +30,17 @@ def run(args: argparse.Namespace) -> int:
 
     from app.evaluation import benchmark as B
 
+    if args.report_only:
+        import json
+
+        from app.core.errors import AppError
+
+        src = args.out / "report.json"
+        if not src.is_file():
+            raise AppError(f"{src} not found; run the benchmark first")
+        B._write_report(args.out, json.loads(src.read_text()))
+        print((args.out / "report.md").read_text())
+        return 0
     kw = {}
     if args.only:
         kw["benchmarks"] = tuple(b for b in B.BENCHMARKS if b.name == args.only)
@@ -39,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         kw["methods"] = ms
     try:
         report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets, regenerate=args.regenerate,
+                                 time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
                                  progress=not args.quiet, **kw)
     except KeyboardInterrupt:
         print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",

@@ -43,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
+    parser.add_argument("--grouping", choices=("views", "model"), default="views",
+                        help="views: per-hypothesis grouping from 42 precomputed viewing directions (as at "
+                             "inference); model: one model-space grouping for all hypotheses")
     parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
                         help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
     parser.add_argument("--no-augment", action="store_true")
@@ -90,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     va = [p for p in prepared if p.sample.is_val]
     if not va:
         raise AppError("the data has no validation images; use more images or a larger --val-fraction")
-    cfg = TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads, variant=args.variant,
+    cfg = TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads, variant=args.variant, grouping=args.grouping,
                       drop_channels=tuple(args.drop_channels), augment=not args.no_augment,
                       max_hypotheses=args.hypotheses_per_step or None)
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),

@@ -9,12 +9,20 @@ HELP = "serve the viser page for a run folder"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=Path, metavar="RUN_DIR",
-                        help="run folder written by `estimate --out` or run_demo.py (holds frames/)")
-    parser.add_argument("--port", type=int, default=8080,
-                        help="port to serve on; the next free one is used (and said) if it is taken")
-    parser.add_argument("--host", default="127.0.0.1",
-                        help="address to bind; 127.0.0.1 keeps the page local, 0.0.0.0 shares it on the network")
+    parser.add_argument(
+        "run_dir",
+        type=Path,
+        metavar="RUN_DIR",
+        help="run folder written by `estimate --out` or run_demo.py (holds frames/)",
+    )
+    parser.add_argument(
+        "--port", type=int, default=8080, help="port to serve on; the next free one is used (and said) if it is taken"
+    )
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind; 127.0.0.1 keeps the page local, 0.0.0.0 shares it on the network",
+    )
     parser.add_argument("--no-robot", action="store_true", help="do not load the Panda model")
 
 

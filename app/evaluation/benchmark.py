@@ -41,9 +41,9 @@ class BenchSpec:
 
 
 BENCHMARKS = (
-    BenchSpec("lmo-like", "lmo-like", 5, 8, 1001, 200,
+    BenchSpec("lmo-like", "lmo-like", 5, 7, 1001, 200,
               {"ppf": 0.527, "ppf+zephyr": 0.598, "sift+zephyr": 0.011, "both+zephyr": 0.595}),
-    BenchSpec("ycbv-like", "ycbv-like", 6, 10, 2002, 300,
+    BenchSpec("ycbv-like", "ycbv-like", 7, 10, 2002, 300,
               {"ppf": 0.344, "ppf+zephyr": 0.458, "sift+zephyr": 0.390, "both+zephyr": 0.516}),
 )
 QUICK = {"scenes": 1, "images_per_scene": 2}
@@ -52,8 +52,10 @@ TABLE1 = ("ppf", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted",
 ABLATION_EXTRA = ("sift", "ppf+oracle")
 """Methods run only for the hypothesis ablation (generator ranking, per-source oracle)."""
 STAGES = ("sift", "ppf", "projection", "scoring", "icp")
-PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {"ref_step": 5}, {"ref_step": 3})
-PPF_SWEEP_QUICK = ({"ref_step": 20}, {"ref_step": 5})
+PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {})
+"""PPF settings of the time-accuracy plot; {} = the defaults (ref_step 5), whose hypotheses the
+main runs already cached."""
+PPF_SWEEP_QUICK = ({"ref_step": 20}, {})
 
 
 # ------------------------------------------------------------------------- hypothesis cache
@@ -189,22 +191,15 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
 
     With `limit`, only the first `limit` target images are run and evaluated.
     """
-    from app.evaluation.ar import evaluate
-    from app.evaluation.runner import run_bop, stages_path
+    from app.evaluation.runner import run_bop
 
     try:
         summary = run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
                           limit=limit, get_object=get_object, progress=progress)
-        rep = evaluate(_subset_dataset(ds_dir, limit), out_csv, progress=False)
+        return _evaluate_run(_subset_dataset(ds_dir, limit), out_csv, method, summary.n_failed)
     except (ImportError, NotImplementedError, AppError) as e:
         # A stage not built yet or missing weights: report it in the table, run the rest.
         return {"method": method, "error": f"{type(e).__name__}: {e}"}
-    return {
-        "method": method,
-        "AR": rep["AR"], "AR_VSD": rep["AR_VSD"], "AR_MSSD": rep["AR_MSSD"], "AR_MSPD": rep["AR_MSPD"],
-        "time_per_image": rep["time_per_image"], "n_targets": rep["n_targets"], "per_object": rep["per_object"],
-        "n_failed": summary.n_failed, "stages": _stage_breakdown(stages_path(out_csv)), "csv": str(out_csv),
-    }
 
 
 def _subset_dataset(ds_dir: Path, limit: int | None):
@@ -236,22 +231,30 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int) -> lis
 
     ds = BopDataset(ds_dir)
     scorer = None
+    method = "both+zephyr"
     if isinstance(estimator, CachedEstimator):
         from app.scoring.network import load_scorer
 
-        scorer = load_scorer()
+        try:
+            scorer = load_scorer()
+        except AppError:  # no weights yet: colour by the hand-written score instead
+            method = "both+handcrafted"
     written = []
     for t in ds.targets("test")[:n]:
         frame = ds.load_frame("test", t.scene_id, t.im_id)
         obj = get_object(t.obj_id)
-        est = estimator(frame, obj, "both+zephyr", scorer=scorer)
+        try:
+            est = estimator(frame, obj, method, scorer=scorer)
+        except ImportError:
+            method = "ppf"
+            est = estimator(frame, obj, method, scorer=scorer)
         if est is None:
             continue
         ok = np.isfinite(est.hypothesis_scores)
         pts = obj.model.points
         if len(pts) == 0 or not ok.any():
             continue
-        path = out_dir / f"{ds_dir.name}_s{t.scene_id}_i{t.im_id}_o{t.obj_id}.png"
+        path = out_dir / f"{ds_dir.name}_s{t.scene_id}_i{t.im_id}_o{t.obj_id}_{method.replace('+', '-')}.png"
         hypotheses_overlay(frame.rgb, frame.K, pts, est.hypotheses.T_cam_obj[ok], est.hypothesis_scores[ok],
                            chosen_T=est.T_cam_obj, top_k=10, out_path=path)
         written.append(path.name)
@@ -286,43 +289,79 @@ def run_benchmark(
     sweep: tuple | None = None,
     sweep_images: int | None = None,
     n_pictures: int = 3,
+    time_budget_s: float | None = None,
+    chunk_images: int = 5,
     progress: bool = True,
 ) -> dict:
-    """Everything above; returns the report dict (also written as report.json / report.md)."""
+    """Everything above; returns the report dict (also written as report.json / report.md).
+
+    Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
+    (shared fairly between the benchmarks) every method has been run on the same first images
+    when time is up; the report then says on how many targets it was measured. Everything is
+    resumable: a rerun continues where the last one stopped.
+    """
+    from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
+    from app.evaluation.runner import run_bop
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     datasets_dir = Path(datasets_dir) if datasets_dir else out / "datasets"
     sweep = sweep if sweep is not None else (PPF_SWEEP_QUICK if quick else PPF_SWEEP)
-    sweep_images = sweep_images if sweep_images is not None else (1 if quick else 8)
+    sweep_images = sweep_images if sweep_images is not None else (1 if quick else 2)
     t0 = time.perf_counter()
+    deadline = t0 + time_budget_s if time_budget_s else None
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
                     + (" --quick" if quick else "")}
-    for spec in benchmarks:
+    for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
-        from app.bop import BopDataset
-
         targets = BopDataset(ds_dir).targets("test")
-        n_targets = len(targets)
+        images = sorted({(t.scene_id, t.im_id) for t in targets})
         run_dir = out / "runs" / spec.name
         est = estimator if estimator is not None else CachedEstimator(out / "cache" / spec.name)
         lib = ds_dir / "library"
         get = get_object or _library_getter(ds_dir, sorted({t.obj_id for t in targets}), progress)
-        res: dict = {"dataset": str(ds_dir), "n_targets": n_targets, "min_targets": spec.min_targets,
+        bench_deadline = None
+        if deadline is not None:
+            now = time.perf_counter()
+            bench_deadline = now + 0.85 * max(deadline - now, 0.0) / (len(benchmarks) - i_spec)
+        errors: dict[str, str] = {}
+        failed: dict[str, int] = {m: 0 for m in methods}
+        k = 0
+        while k < len(images):
+            k = min(k + chunk_images, len(images))
+            for m in methods:
+                if m in errors:
+                    continue
+                try:
+                    s_ = run_bop(ds_dir, m, run_dir / f"{m}.csv", library_dir=lib, estimator=est, limit=k,
+                                 get_object=get, progress=progress)
+                    failed[m] += s_.n_failed
+                except (ImportError, NotImplementedError, AppError) as e:
+                    errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
+            if bench_deadline is not None and time.perf_counter() > bench_deadline:
+                break
+        limit = None if k >= len(images) else k
+        sub = _subset_dataset(ds_dir, limit)
+        n_eval = len(sub.targets("test"))
+        res: dict = {"dataset": str(ds_dir), "n_targets": n_eval, "n_targets_dataset": len(targets),
+                     "n_images": k, "n_images_dataset": len(images), "min_targets": spec.min_targets,
                      "paper": spec.paper, "methods": {}}
         for m in methods:
-            res["methods"][m] = run_method(ds_dir, m, run_dir / f"{m}.csv", est, lib, get_object=get, progress=progress)
+            if m in errors:
+                res["methods"][m] = {"method": m, "error": errors[m]}
+            else:
+                res["methods"][m] = _evaluate_run(sub, run_dir / f"{m}.csv", m, failed[m])
         # Time-accuracy over PPF settings (Figure 4), on the first images.
         res["ppf_sweep"] = []
         for st in sweep:
-            tag = "_".join(f"{k}{v}" for k, v in st.items())
+            tag = "_".join(f"{k_}{v}" for k_, v in st.items()) or "default"
             cfg = EstimatorConfig(ppf_settings=dict(st))
-            row = {"settings": st}
+            row = {"settings": st or {"ref_step": "5 (default)"}}
             for m in ("ppf", "ppf+zephyr"):
                 r = run_method(ds_dir, m, run_dir / "sweep" / f"{m}_{tag}.csv", est, lib, config=cfg,
                                limit=sweep_images, get_object=get, progress=progress)
-                row[m] = {k: r.get(k) for k in ("AR", "time_per_image", "error")}
+                row[m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
             res["ppf_sweep"].append(row)
         try:
             res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures)
@@ -330,10 +369,27 @@ def run_benchmark(
             res["pictures"] = []
             res["pictures_error"] = str(e)
         report["benchmarks"][spec.name] = res
-        atomic_write_json(out / "report.json", to_jsonable(report))  # partial report after each benchmark
+        report["seconds"] = time.perf_counter() - t0
+        _write_report(out, report)  # a complete report after each benchmark
     report["seconds"] = time.perf_counter() - t0
-    plot = _plot_sweep(report, out / "ppf_time_accuracy.png")
-    report["plot"] = plot
+    return _write_report(out, report)
+
+
+def _evaluate_run(ds, csv: Path, method: str, n_failed: int) -> dict:
+    from app.evaluation.ar import evaluate
+    from app.evaluation.runner import stages_path
+
+    rep = evaluate(ds, csv, progress=False)
+    return {
+        "method": method,
+        "AR": rep["AR"], "AR_VSD": rep["AR_VSD"], "AR_MSSD": rep["AR_MSSD"], "AR_MSPD": rep["AR_MSPD"],
+        "time_per_image": rep["time_per_image"], "n_targets": rep["n_targets"], "per_object": rep["per_object"],
+        "n_failed": n_failed, "stages": _stage_breakdown(stages_path(csv)), "csv": str(csv),
+    }
+
+
+def _write_report(out: Path, report: dict) -> dict:
+    report["plot"] = _plot_sweep(report, out / "ppf_time_accuracy.png")
     report = to_jsonable(report)
     atomic_write_json(out / "report.json", report)
     atomic_write_text(out / "report.md", report_markdown(report))
@@ -392,8 +448,11 @@ def report_markdown(report: dict) -> str:
          "seconds per image on the shared 2-core CPU.", ""]
     for n in names:
         r = report["benchmarks"][n]
-        flag = "" if r["n_targets"] >= r["min_targets"] else f" (below the required {r['min_targets']}: quick mode)"
-        L.append(f"- `{n}`: {r['n_targets']} targets{flag}, dataset `{r['dataset']}`")
+        why = "quick mode" if report["quick"] else "time budget"
+        flag = "" if r["n_targets"] >= r["min_targets"] else f" — below the required {r['min_targets']} ({why})"
+        L.append(f"- `{n}`: measured on {r['n_targets']} targets in the first {r.get('n_images', '?')} images "
+                 f"(dataset: {r.get('n_targets_dataset', r['n_targets'])} targets, {r.get('n_images_dataset', '?')} "
+                 f"images){flag}; `{r['dataset']}`")
     L += ["", "## Table 1 analogue (AR)", "",
           "| method | " + " | ".join(f"{n} AR | {n} s/img | paper (real)" for n in names) + " |",
           "|---|" + "---|---|---|" * len(names)]
@@ -406,9 +465,13 @@ def report_markdown(report: dict) -> str:
             else:
                 cells += [_fmt(r.get("AR")), _fmt(r.get("time_per_image"), 2), _fmt(report["benchmarks"][n]["paper"].get(m))]
         L.append(f"| {m} | " + " | ".join(cells) + " |")
-    errs = [(n, m, r["error"]) for n in names for m, r in report["benchmarks"][n]["methods"].items() if "error" in r]
+    errs: dict[str, list[str]] = {}
+    for n in names:
+        for m, r in report["benchmarks"][n]["methods"].items():
+            if "error" in r:
+                errs.setdefault(r["error"], []).append(f"{n} {m}")
     if errs:
-        L += ["", "Not run: " + "; ".join(f"{n} {m}: {e}" for n, m, e in errs)]
+        L += [""] + [f"Not run ({', '.join(who)}): {e}" for e, who in errs.items()]
     L += ["", "### AR components", "", "| benchmark | method | AR_VSD | AR_MSSD | AR_MSPD | failed targets |",
           "|---|---|---|---|---|---|"]
     for n in names:
@@ -428,13 +491,18 @@ def report_markdown(report: dict) -> str:
               f"| PPF | {ar('ppf')} | {ar('ppf+zephyr')} | — | {ar('ppf+oracle')} |",
               f"| SIFT | {ar('sift')} | {ar('sift+zephyr')} | — | — |",
               f"| both | — | {ar('both+zephyr')} | {ar('both+handcrafted')} | {ar('both+oracle')} |", ""]
-    L += ["## Stage time breakdown (both+ZePHyR, mean seconds per image)", "",
-          "| benchmark | " + " | ".join(STAGES) + " | total | hypotheses/img |", "|---|" + "---|" * (len(STAGES) + 2)]
+    L += ["## Stage time breakdown (mean seconds per image)", "",
+          "| benchmark | method | " + " | ".join(STAGES) + " | total | hypotheses/img |",
+          "|---|---|" + "---|" * (len(STAGES) + 2)]
     for n in names:
-        st = report["benchmarks"][n]["methods"].get("both+zephyr", {}).get("stages") or {}
-        if st:
-            L.append(f"| {n} | " + " | ".join(_fmt(st.get(s), 3) for s in STAGES)
-                     + f" | {_fmt(st.get('total'), 3)} | {_fmt(st.get('hypotheses_per_image'), 0)} |")
+        for m in ("both+zephyr", "both+handcrafted"):  # the first that ran
+            st = report["benchmarks"][n]["methods"].get(m, {}).get("stages") or {}
+            if st:
+                L.append(f"| {n} | {m} | " + " | ".join(_fmt(st.get(s), 3) for s in STAGES)
+                         + f" | {_fmt(st.get('total'), 3)} | {_fmt(st.get('hypotheses_per_image'), 0)} |")
+                break
+    L += ["", "Stages: `ppf`/`sift` hypothesis generation, `projection` point differences (ZePHyR), `scoring` the "
+          "rating (network or hand-written score), `icp` refinement; total is the image's wall time."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
           "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",
           "## Time vs accuracy over PPF settings", ""]
@@ -452,7 +520,8 @@ def report_markdown(report: dict) -> str:
         L += [f"![time vs accuracy]({report['plot']})", ""]
     pics = [(n, p) for n in names for p in report["benchmarks"][n].get("pictures", [])]
     if pics:
-        L += ["## Hypotheses coloured by score (both+ZePHyR; filled: the final pose)", ""]
+        L += ["## Hypotheses coloured by score (top 10, red = best; filled: the final pose; the file name says "
+              "which rating)", ""]
         L += [f"![{p}](pictures/{p})" for _, p in pics]
         L.append("")
     return "\n".join(L)

@@ -93,7 +93,9 @@ class ObjectLibrary:
         if not self.root.is_dir():
             return []
         return sorted(
-            p.name for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
+            p.name
+            for p in self.root.iterdir()
+            if p.is_dir() and not p.name.startswith(".") and (p / "manifest.json").is_file()
         )
 
     def __contains__(self, name: str) -> bool:

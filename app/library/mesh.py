@@ -61,8 +61,7 @@ def load_mesh(path: str | Path, units: str = "m"):
         raise AppError(f"mesh file {path} does not exist; give the path of an OBJ, PLY or GLB file")
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise AppError(
-            f"mesh file {path} has an unsupported extension {path.suffix!r}; "
-            f"use one of {', '.join(MESH_SUFFIXES)}"
+            f"mesh file {path} has an unsupported extension {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}"
         )
     try:
         loaded = trimesh.load(str(path), force="mesh", process=True)

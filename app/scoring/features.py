@@ -12,10 +12,12 @@ in front of the observed surface); norm_cos: n' . n_obs (0 where the observed no
 undefined, since those normals are stored as zeros).
 
 Speed (target: 1100 hypotheses x 1000 points <= 0.03 s): everything hypothesis-independent is
-precomputed once, the observation in `prepare_observation` (one (H*W, 8) lookup table, so one
-row gather fetches depth, normal and HSV of a pixel) and the model in `model_tensors` (points,
-normals, HSV). Per batch, x', n' and the projection are small GEMMs with K folded into R,
-written straight into the output channels; there is no Python loop over hypotheses or points.
+precomputed once, the observation in `prepare_observation` (two (H, W, 4) float lookup tables,
+[depth, normal] and [HSV, 0], read with 4-channel `cv2.remap` at the nearest pixel) and the model
+in `model_tensors` (points, normals, HSV). Per block of hypotheses, z, u z, v z and R n are
+(b,3)@(3,N) GEMMs with K folded into R; every channel is computed batched over the block into
+reused buffers and interleaved into the output with `cv2.merge`. The only Python loop is over
+blocks of `chunk` hypotheses (for cache locality), never over hypotheses or points.
 
 Off-image and behind-camera points: by default (`off_image="clamp"`) their pixel is clamped to
 the image border and they are fed like every other point, as the reference feeds all points.
@@ -36,7 +38,6 @@ from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
-_TABLE_ROWS = ("depth", "nx", "ny", "nz", "h", "s", "v")
 DEFAULT_CHUNK = 128
 """Hypotheses per inner block: (128, N) float temporaries stay in cache (L2/L3), which made the
 whole computation ~2x faster than one pass over all hypotheses (docs/notes/features.md)."""
@@ -57,9 +58,11 @@ class Observation:
     rgb: np.ndarray
     """(H, W, 3) float32 RGB in [0, 1], unblurred (augmentations start from it and redo the HSV,
     so they compose)."""
-    table: torch.Tensor
-    """(7, H*W) float32 planes [depth, nx, ny, nz, h, s, v]: 1-D gathers from a plane are the
-    fastest lookups torch has on a CPU (several times faster than gathering 2-D rows)."""
+    lut_geom: np.ndarray
+    """(H, W, 4) float32 [depth, nx, ny, nz]: looked up with `cv2.remap` (nearest pixel,
+    border replicated), 4-channel float remaps being the fastest gather on a CPU here."""
+    lut_color: np.ndarray
+    """(H, W, 4) float32 [h, s, v, 0]."""
     blur: bool = True
 
     @property
@@ -136,17 +139,19 @@ def observation_from_arrays(
     normals = np.ascontiguousarray(normals, dtype=np.float32)
     hsv = image_hsv(rgb01, blur=blur)
     h, w = depth.shape
-    table = np.empty((len(_TABLE_ROWS), h * w), dtype=np.float32)
-    table[0] = depth.reshape(-1)
-    table[1:4] = normals.reshape(-1, 3).T
-    table[4:7] = hsv.reshape(-1, 3).T
+    lut_geom = np.empty((h, w, 4), dtype=np.float32)
+    lut_geom[..., 0] = depth
+    lut_geom[..., 1:] = normals
+    lut_color = np.zeros((h, w, 4), dtype=np.float32)
+    lut_color[..., :3] = hsv
     return Observation(
         depth=torch.from_numpy(depth),
         normals=torch.from_numpy(normals),
         hsv=torch.from_numpy(np.ascontiguousarray(hsv)),
         K=K,
         rgb=rgb01,
-        table=torch.from_numpy(table),
+        lut_geom=lut_geom,
+        lut_color=lut_color,
         blur=blur,
     )
 
@@ -206,8 +211,9 @@ def _poses_tensor(hyps: PoseHypotheses | np.ndarray | torch.Tensor) -> torch.Ten
 class _Workspace:
     """Scratch buffers for one block of hypotheses, reused across blocks and calls.
 
-    Reuse matters: a fresh multi-megabyte tensor page-faults on first touch, which cost as much
-    as the arithmetic. Kept per thread so concurrent callers do not share buffers.
+    Reuse matters: a fresh multi-megabyte tensor page-faults on first touch, and blocks small
+    enough to stay in cache made the whole computation several times faster. Kept per thread
+    so concurrent callers do not share buffers.
     """
 
     def __init__(self, b: int, n: int):
@@ -215,8 +221,8 @@ class _Workspace:
         self.z = torch.empty(b, n)
         self.uv = torch.empty(2, b, n)
         self.t1 = torch.empty(b, n)
-        self.t2 = torch.empty(b, n)
-        self.idx = torch.empty(b * n, dtype=torch.int32)
+        self.geom = np.empty((b, n, 4), dtype=np.float32)
+        self.color = np.empty((b, n, 4), dtype=np.float32)
         self.cf = torch.empty(N_CHANNELS, b, n)
 
 
@@ -240,8 +246,9 @@ def _prepare_poses(obs: Observation, T: torch.Tensor):
     return R, KR, Kt
 
 
-def _project_block(obs, mt, KR, Kt, ws: _Workspace, b: int):
-    """z (b,N), float (u, v) (2,b,N) and nothing else; all into workspace buffers."""
+def _project_block(mt: ModelTensors, KR, Kt, ws: _Workspace, b: int):
+    """z (b,N) and float (u, v) (2,b,N), into workspace buffers. Points at or behind the
+    camera get z clamped to 1e-6 for the division (their u, v are then far off the image)."""
     P = mt.points_T
     z, uv = ws.z[:b], ws.uv[:, :b]
     torch.addmm(Kt[:, 2:3], KR[:, 2, :], P, out=z)
@@ -251,20 +258,39 @@ def _project_block(obs, mt, KR, Kt, ws: _Workspace, b: int):
     return z, uv
 
 
-def _pixel_index(obs, uv: torch.Tensor, z: torch.Tensor, ws: _Workspace, b: int, need_mask: bool):
-    """Round (u, v) to the integer pixel (centres at integers), clamp to the image and return
-    the flat index (b*N,) int32 and, when asked, the in-image mask (in front of the camera)."""
+def _in_image(obs: Observation, uv: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """(b, N) bool: the nearest pixel is inside the image and the point is in front."""
     w, h = obs.width, obs.height
-    uv.round_()
-    in_image = None
-    if need_mask:
-        in_image = (uv[0] >= 0) & (uv[0] <= w - 1) & (uv[1] >= 0) & (uv[1] <= h - 1) & (z > 1e-6)
-    uv[0].clamp_(0, w - 1)
-    uv[1].clamp_(0, h - 1)
-    flat = torch.add(uv[0], uv[1], alpha=w, out=ws.t1[:b])  # exact in float32 below 2^24 pixels
-    idx = ws.idx[: b * uv.shape[2]]
-    idx.copy_(flat.view(-1))
-    return idx, in_image
+    return (uv[0] > -0.5) & (uv[0] < w - 0.5) & (uv[1] > -0.5) & (uv[1] < h - 0.5) & (z > 1e-6)
+
+
+def _lookup(lut: np.ndarray, uv: torch.Tensor, dst: np.ndarray) -> np.ndarray:
+    """Nearest-pixel lookup of a (H, W, 4) table at float (u, v) (2, b, N) -> dst (b, N, 4).
+
+    `cv2.remap` rounds to the nearest pixel (centres at integers, as OpenCV projects) and
+    replicates the border, i.e. clamps off-image points to the image edge. Coordinates are
+    clamped first so huge values (points near the camera plane) cannot overflow its casts.
+    """
+    import cv2
+
+    h, w = lut.shape[:2]
+    u = uv[0].clamp(-1.0, float(w)).numpy()
+    v = uv[1].clamp(-1.0, float(h)).numpy()
+    out = cv2.remap(lut, u, v, cv2.INTER_NEAREST, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+    if not np.shares_memory(out, dst):  # OpenCV reallocated (should not happen); keep our buffer
+        dst[...] = out
+    return dst
+
+
+def _merge_into(cf: torch.Tensor, out_block: torch.Tensor) -> None:
+    """(C, b, N) planes -> (b, N, C) interleaved. `cv2.merge` was 3-4x faster than torch's
+    permuted copy for this shape (docs/notes/features.md)."""
+    import cv2
+
+    dst = out_block.numpy()
+    res = cv2.merge([p.numpy() for p in cf], dst)
+    if not np.shares_memory(res, dst):
+        out_block.copy_(cf.permute(1, 2, 0))
 
 
 def point_differences_full(
@@ -275,19 +301,24 @@ def point_differences_full(
     model_colors: np.ndarray | None = None,
     need_mask: bool = True,
     chunk: int = DEFAULT_CHUNK,
+    out: torch.Tensor | None = None,
 ) -> PointDifferences:
     """The 7 feature channels with the validity masks (see the module docstring).
 
     Works through the hypotheses in blocks of `chunk` (a batched loop over blocks, not over
     hypotheses) so the temporaries stay in cache; the result is one contiguous (M, N, 7) tensor.
     `need_mask=False` skips the masks (the scorer does not use them) and returns them as None.
+    `out`: an (M, N, 7) float32 contiguous tensor to write into (saves the allocation).
     """
     if off_image not in ("clamp", "zero"):
         raise ValueError(f"off_image must be 'clamp' or 'zero', got {off_image!r}")
     mt = model_tensors(model, colors=model_colors)
     T = _poses_tensor(hyps)
     m, n = T.shape[0], mt.points_T.shape[1]
-    out = torch.empty((m, n, N_CHANNELS), dtype=torch.float32)
+    if out is None:
+        out = torch.empty((m, n, N_CHANNELS), dtype=torch.float32)
+    elif out.shape != (m, n, N_CHANNELS) or out.dtype != torch.float32 or not out.is_contiguous():
+        raise ValueError(f"out must be a contiguous float32 tensor of shape {(m, n, N_CHANNELS)}")
     need_mask = need_mask or off_image == "zero"
     valid_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
     in_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
@@ -295,44 +326,41 @@ def point_differences_full(
         return PointDifferences(out, valid_all, in_all)
     with torch.no_grad():
         R_all, KR_all, Kt_all = _prepare_poses(obs, T)
-        tab = obs.table
         NT, hm = mt.normals_T, mt.hsv
         ws = _workspace(min(chunk, m), n)
         for s in range(0, m, chunk):
             e = min(m, s + chunk)
             b = e - s
             R = R_all[s:e]
-            z, uv = _project_block(obs, mt, KR_all[s:e], Kt_all[s:e], ws, b)
-            cf, t1, t2 = ws.cf[:, :b], ws.t1[:b], ws.t2[:b]
-            # u, v normalised per hypothesis: mean and variance from sums (std_mean along the
-            # last dim was ~10x slower than two reductions here).
+            z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
+            cf, t1 = ws.cf[:, :b], ws.t1[:b]
+            in_image = _in_image(obs, uv, z) if need_mask else None
+            # Lookups at the nearest pixel (before u, v are overwritten by their normalisation).
+            geom = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))
+            color = torch.from_numpy(_lookup(obs.lut_color, uv, ws.color[:b]))
+            # u, v normalised per hypothesis: mean and variance from two plain reductions
+            # (std_mean along the last dim was ~10x slower here).
             mean = uv.mean(dim=2, keepdim=True)
             var = torch.square(uv, out=cf[0:2]).mean(dim=2, keepdim=True).sub_(mean.square())
             inv = var.clamp_min_(1e-12).rsqrt_()
             torch.addcmul(-mean * inv, uv, inv, out=cf[0:2])
-            idx, in_image = _pixel_index(obs, uv, z, ws, b, need_mask)
-            # Lookups: one 1-D gather per observation plane, straight into the output channels.
-            for c, k in ((2, 4), (3, 5), (4, 6), (5, 0), (6, 1)):
-                torch.index_select(tab[k], 0, idx, out=cf[c].view(-1))
-            if need_mask:
-                valid_all[s:e] = in_image & (cf[5] > 0)
-                in_all[s:e] = in_image
             # Hue: circular difference in [0, 0.5]; S, V: model minus observation.
-            hd = torch.sub(hm[:, 0], cf[2], out=cf[2]).abs_()
+            hd = torch.sub(hm[:, 0], color[..., 0], out=cf[2]).abs_()
             torch.minimum(hd, torch.neg(hd, out=t1).add_(1.0), out=cf[2])
-            torch.sub(hm[:, 1], cf[3], out=cf[3])
-            torch.sub(hm[:, 2], cf[4], out=cf[4])
-            torch.sub(z, cf[5], out=cf[5])  # D_diff = x'_z - d_obs (missing depth: d_obs = 0)
+            torch.sub(hm[:, 1], color[..., 1], out=cf[3])
+            torch.sub(hm[:, 2], color[..., 2], out=cf[4])
+            d_obs = geom[..., 0]
+            torch.sub(z, d_obs, out=cf[5])  # D_diff = x'_z - d_obs (missing depth: d_obs = 0)
             # norm_cos = (R n) . n_obs, one component at a time; zero observed normals give 0.
-            cos = cf[6]
-            cos.mul_(torch.mm(R[:, 0, :], NT, out=t1))
-            torch.index_select(tab[2], 0, idx, out=t2.view(-1))
-            cos.addcmul_(torch.mm(R[:, 1, :], NT, out=t1), t2)
-            torch.index_select(tab[3], 0, idx, out=t2.view(-1))
-            cos.addcmul_(torch.mm(R[:, 2, :], NT, out=t1), t2)
+            cos = torch.mm(R[:, 0, :], NT, out=cf[6]).mul_(geom[..., 1])
+            cos.addcmul_(torch.mm(R[:, 1, :], NT, out=t1), geom[..., 2])
+            cos.addcmul_(torch.mm(R[:, 2, :], NT, out=t1), geom[..., 3])
+            if need_mask:
+                valid_all[s:e] = in_image & (d_obs > 0)
+                in_all[s:e] = in_image
             if off_image == "zero":
                 cf[2:].masked_fill_(~in_image, 0.0)
-            out[s:e].copy_(cf.permute(1, 2, 0))
+            _merge_into(cf, out[s:e])
     return PointDifferences(out, valid_all, in_all)
 
 
@@ -344,10 +372,11 @@ def point_differences(
     return_valid: bool = False,
     model_colors: np.ndarray | None = None,
     chunk: int = DEFAULT_CHUNK,
+    out: torch.Tensor | None = None,
 ):
     """(M, N, 7) float32 point differences; with `return_valid`, also the (M, N) validity mask."""
     pd = point_differences_full(
-        obs, model, hyps, off_image=off_image, model_colors=model_colors, need_mask=return_valid, chunk=chunk
+        obs, model, hyps, off_image=off_image, model_colors=model_colors, need_mask=return_valid, chunk=chunk, out=out
     )
     return (pd.features, pd.valid) if return_valid else pd.features
 
@@ -378,9 +407,9 @@ def free_space_violation(
         for s in range(0, m, chunk):
             e = min(m, s + chunk)
             b = e - s
-            z, uv = _project_block(obs, mt, KR_all[s:e], Kt_all[s:e], ws, b)
-            idx, in_image = _pixel_index(obs, uv, z, ws, b, True)
-            d_obs = torch.index_select(obs.table[0], 0, idx, out=ws.t2[:b].view(-1)).view(b, n)
+            z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
+            in_image = _in_image(obs, uv, z)
+            d_obs = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))[..., 0]
             bad = in_image & (d_obs > 0) & (z < d_obs - margin)
             share[s:e] = bad.sum(dim=1).float() / n
     return share

@@ -32,6 +32,7 @@ preallocated buffers so memory stays flat and no large allocation page-faults pe
 
 from __future__ import annotations
 
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -158,9 +159,66 @@ def model_grouping(points: np.ndarray | torch.Tensor, radius_scale: float = 1.0)
         return _grouping_from_positions(p, SA1[1] * radius_scale, SA2[1] * radius_scale)
 
 
+@dataclass(frozen=True)
+class ViewGroupings:
+    """Groupings of one object precomputed for V viewing directions (registration-time work).
+
+    For each direction the model points are projected orthographically onto the image plane of
+    a camera looking along it, normalised per axis like the features' (u, v), and sampled and
+    grouped exactly as the paper's network does on (u, v). A hypothesis then uses the grouping
+    of the direction nearest to its own viewing direction: image-plane neighbourhoods (front
+    and back surfaces that overlap in the image fall in one group, as in the exact network) at
+    the cost of one shared `index_select` per direction.
+    """
+
+    directions: torch.Tensor
+    """(V, 3) unit viewing directions (camera optical axis) in the object frame."""
+    grouping: Grouping
+    """Indices with leading dimension V."""
+
+    def assign(self, T_cam_obj: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """(M,) index of the nearest precomputed direction for each pose (M, 4, 4)."""
+        T = torch.as_tensor(np.asarray(T_cam_obj), dtype=torch.float32)
+        axis = T[:, 2, :3]  # R^T e_z: the optical axis in the object frame
+        return (axis @ self.directions.T).argmax(1)
+
+    def select(self, view: int) -> Grouping:
+        g = self.grouping
+        return Grouping(*(t[view : view + 1] for t in (g.c1, g.n1, g.c2, g.n2)))
+
+    def per_hypothesis(self, T_cam_obj) -> Grouping:
+        """A (M, ...) grouping, one row per hypothesis (for training)."""
+        v = self.assign(T_cam_obj)
+        g = self.grouping
+        return Grouping(g.c1[v], g.n1[v], g.c2[v], g.n2[v])
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(1.0 - z * z)
+    phi = np.pi * (1.0 + 5**0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+
+
+def view_groupings(points: np.ndarray | torch.Tensor, n_views: int = 42) -> ViewGroupings:
+    """Precompute groupings of the model points for `n_views` directions (see ViewGroupings)."""
+    p = torch.as_tensor(np.asarray(points, dtype=np.float32))
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
+        raise ValueError(f"model points must have shape (N, 3), got {tuple(p.shape)}")
+    d = torch.as_tensor(fibonacci_directions(n_views), dtype=torch.float32)
+    helper = torch.where(d[:, :1].abs() < 0.9, torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]]))
+    a = torch.nn.functional.normalize(torch.cross(d, helper, dim=1), dim=1)
+    b = torch.cross(d, a, dim=1)
+    uv = torch.stack([p @ a.T, p @ b.T], -1).transpose(0, 1).contiguous()  # (V, N, 2)
+    uv = (uv - uv.mean(1, keepdim=True)) / uv.std(1, keepdim=True, correction=0).clamp_min(1e-9)
+    with torch.no_grad():
+        return ViewGroupings(d, _grouping_from_positions(uv, SA1[1], SA2[1]))
+
+
 def reference_grouping(features: torch.Tensor, which: int = 0) -> Grouping:
     """A shared grouping from the (u, v) of one hypothesis, for callers without model points."""
-    return Grouping(*(t for t in exact_grouping(features[which : which + 1])))
+    return exact_grouping(features[which : which + 1])
 
 
 # --------------------------------------------------------------------------------- the network
@@ -288,11 +346,16 @@ class ZephyrScorer(nn.Module):
         grouping: Grouping | None = None,
         exact: bool = False,
         chunk: int = 8,
+        poses: np.ndarray | None = None,
+        views: "ViewGroupings | None" = None,
     ) -> torch.Tensor:
         """Scores (M,) float32 of M hypotheses, in eval mode, chunked to keep memory flat.
 
-        Grouping: `grouping` if given; else `model_points` (the object's ObjectModel.points,
-        in the order point_differences used) give the shared per-object grouping (cached);
+        Grouping: `grouping` if given; else with `poses` ((M, 4, 4) T_cam_obj of the
+        hypotheses) and `views` or `model_points`, the precomputed per-view grouping of the
+        nearest viewing direction (the default the network is trained with); else
+        `model_points` (the object's ObjectModel.points, in the order point_differences used)
+        give one shared model-space grouping (cached);
         else `exact=True` groups per hypothesis (slow reference); else the grouping of the
         first hypothesis's (u, v) is shared by all (when the caller has no model points).
         """
@@ -307,28 +370,43 @@ class ZephyrScorer(nn.Module):
                 return torch.zeros(0, device=dev)
             if self.variant == "pointnet" or exact:
                 return torch.cat([self.forward(x[s : s + 64]) for s in range(0, x.shape[0], 64)])
+            if grouping is None and poses is not None and (views is not None or model_points is not None):
+                views = views if views is not None else self._cached_grouping(model_points, views=True)
+                return self._score_by_view(x, views, poses, chunk)
             if grouping is None:
                 grouping = self._cached_grouping(model_points) if model_points is not None else None
             if grouping is None:
                 grouping = reference_grouping(x)
             if not grouping.shared:
-                return torch.cat([self.forward(x[s : s + 64], grouping.__class__(
-                    *(t[s : s + 64] for t in (grouping.c1, grouping.n1, grouping.c2, grouping.n2))
-                )) for s in range(0, x.shape[0], 64)])
+                parts = (grouping.c1, grouping.n1, grouping.c2, grouping.n2)
+                return torch.cat([self.forward(x[s : s + 64], Grouping(*(t[s : s + 64] for t in parts)))
+                                  for s in range(0, x.shape[0], 64)])
             if int(grouping.n1.max()) >= x.shape[1]:
                 raise ValueError("grouping indices exceed the number of points; wrong model_points?")
             return self._fast(x.contiguous(), grouping.to(dev), chunk)
         finally:
             self.train(was_training)
 
-    def _cached_grouping(self, points: np.ndarray) -> Grouping:
-        key = (points.shape, hash(np.ascontiguousarray(points, dtype=np.float32).tobytes()))
+    def _cached_grouping(self, points: np.ndarray, views: bool = False):
+        key = (views, points.shape, hash(np.ascontiguousarray(points, dtype=np.float32).tobytes()))
         cache = self.__dict__.setdefault("_grouping_cache", {})
         if key not in cache:
             if len(cache) > 64:
                 cache.clear()
-            cache[key] = model_grouping(points)
+            cache[key] = view_groupings(points) if views else model_grouping(points)
         return cache[key]
+
+    def _score_by_view(self, x: torch.Tensor, views: ViewGroupings, poses, chunk: int) -> torch.Tensor:
+        """Fast path per viewing-direction bin: each bin's hypotheses share one grouping."""
+        if len(poses) != x.shape[0]:
+            raise ValueError(f"{len(poses)} poses for {x.shape[0]} hypotheses")
+        v = views.assign(poses)
+        out = torch.empty(x.shape[0], device=x.device)
+        for view in torch.unique(v).tolist():
+            sel = (v == view).nonzero()[:, 0]
+            out[sel] = self._fast(x.index_select(0, sel.to(x.device)).contiguous(),
+                                  views.select(view).to(x.device), chunk)
+        return out
 
     def _fast(self, x: torch.Tensor, grp: Grouping, chunk: int) -> torch.Tensor:
         M, N, C = x.shape
@@ -439,7 +517,7 @@ def load_scorer(path: str | Path | None = None, device: str | torch.device | Non
         blob = torch.load(path, map_location="cpu", weights_only=True)
         net = ZephyrScorer(in_channels=int(blob["in_channels"]), variant=str(blob["variant"]))
         net.load_state_dict(blob["state_dict"])
-    except (KeyError, RuntimeError, ValueError, OSError, EOFError) as e:
+    except (KeyError, RuntimeError, ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
         raise AppError(f"{path} is not a saved ZePHyR scorer ({e}); re-train or re-download it") from None
     net.meta = dict(blob.get("meta", {}))
     if device == "auto":

@@ -26,7 +26,7 @@ import torch
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel
-from app.scoring.network import Grouping, ZephyrScorer, model_grouping, save_scorer
+from app.scoring.network import Grouping, ViewGroupings, ZephyrScorer, model_grouping, save_scorer, view_groupings
 from app.scoring.training_data import Sample
 
 LOG_EPS = 1e-6
@@ -48,6 +48,9 @@ class TrainConfig:
     joint_jitter: float = 0.5
     joint_jitter_p: float = 0.5
     depth_noise_m: float = 0.001
+    grouping: str = "views"
+    """"views": per-hypothesis grouping from the nearest precomputed viewing direction (the
+    fast inference default); "model": one model-space grouping shared by all hypotheses."""
     max_hypotheses: int | None = None
     """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
     notes: dict = field(default_factory=dict)
@@ -64,25 +67,38 @@ class PreparedSample:
     model: ObjectModel
     """The sample's model restricted to its point subset (the points the features use)."""
     grouping: Grouping
+    """Shared model-space grouping (cfg.grouping == "model")."""
+    views: ViewGroupings
+    """Per-view groupings (cfg.grouping == "views")."""
     errors: torch.Tensor
+
+    def step_grouping(self, cfg: "TrainConfig", hyp_idx: np.ndarray | None) -> Grouping:
+        if cfg.grouping == "model":
+            return self.grouping
+        T = self.sample.T_hyps if hyp_idx is None else self.sample.T_hyps[hyp_idx]
+        return self.views.per_hypothesis(T)
 
 
 def prepare(samples: list[Sample], models: dict[str, ObjectModel]) -> list[PreparedSample]:
+    """Samples with their object's point subset and groupings.
+
+    One point subset per object (that of its first sample), so the groupings, the costly part
+    (FPS over 42 viewing directions), are computed once per object, as at registration.
+    """
     from app.core.types import replace
 
     out = []
-    sub_cache: dict[tuple, tuple[ObjectModel, Grouping]] = {}
+    sub_cache: dict[str, tuple[ObjectModel, Grouping, ViewGroupings]] = {}
     for s in samples:
         if s.obj not in models:
             raise AppError(f"sample of {s.obj!r} has no object model in its cache; rebuild the cache")
-        key = (s.obj, s.point_idx.tobytes())
-        if key not in sub_cache:
+        if s.obj not in sub_cache:
             m = models[s.obj]
             idx = s.point_idx
             sm = replace(m, points=m.points[idx], normals=m.normals[idx], colors=m.colors[idx])
-            sub_cache[key] = (sm, model_grouping(sm.points))
-        sm, g = sub_cache[key]
-        out.append(PreparedSample(s, sm, g, torch.as_tensor(s.errors, dtype=torch.float32)))
+            sub_cache[s.obj] = (sm, model_grouping(sm.points), view_groupings(sm.points))
+        sm, g, v = sub_cache[s.obj]
+        out.append(PreparedSample(s, sm, g, v, torch.as_tensor(s.errors, dtype=torch.float32)))
     return out
 
 
@@ -132,8 +148,10 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
         f = sample_features(ps, cfg, None)
         if net.variant == "pointnet":
             s = net.score(f)
-        else:
+        elif cfg.grouping == "model":
             s = net.score(f, grouping=ps.grouping)
+        else:
+            s = net.score(f, views=ps.views, poses=ps.sample.T_hyps)
         e = ps.errors
         i = int(torch.argmax(s))
         top1.append(float(e[i]))
@@ -174,7 +192,7 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
             hi = _choose_hyps(len(ps.errors), cfg.max_hypotheses, rng)
             f = sample_features(ps, cfg, rng, hi)
             e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
-            s = net(f, None if cfg.variant == "pointnet" else ps.grouping)
+            s = net(f, None if cfg.variant == "pointnet" else ps.step_grouping(cfg, hi))
             loss = dsac_loss(s, e)
             opt.zero_grad(set_to_none=True)
             loss.backward()

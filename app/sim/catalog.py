@@ -225,6 +225,30 @@ def _spec_key(spec: ObjectSpec) -> str:
     return hashlib.sha1(raw.encode()).hexdigest()[:10]
 
 
+def check_mesh_file(path: Path) -> None:
+    """Cheap validation of a mesh file (exists, non-empty, right signature, OBJ has v and f
+    records), so a bad file in a folder fails before any rendering starts."""
+    path = Path(path)
+    if not path.is_file():
+        raise AppError(f"mesh file {path} is missing; check the objects folder")
+    size = path.stat().st_size
+    ext = path.suffix.lower()
+    with open(path, "rb") as f:
+        head = f.read(4096)
+        data = head + f.read() if ext == ".obj" else head
+    ok = size > 0
+    if ext == ".obj":
+        ok = ok and b"\nv " in b"\n" + data and b"\nf " in data and b"\x00" not in head
+    elif ext == ".ply":
+        ok = ok and head.startswith(b"ply")
+    elif ext == ".glb":
+        ok = ok and head.startswith(b"glTF")
+    elif ext == ".stl":
+        ok = ok and size >= 84
+    if not ok:
+        raise AppError(f"mesh {path} is corrupt or empty (not a valid {ext[1:].upper()} file); fix or remove it")
+
+
 def _load_mesh(path: Path):
     import trimesh
 
@@ -259,7 +283,7 @@ def materialize(spec: ObjectSpec, cache_dir: Path | str | None = None) -> Path:
     """
     if spec.source == "folder" and np.allclose(spec.params.get("scale", [1, 1, 1]), 1.0):
         path = Path(spec.params["path"])
-        _load_mesh(path)  # validate: a clear error now beats a PyBullet crash later
+        check_mesh_file(path)  # the full parse (app.sim.world.load_asset) raises on deeper damage
         return path
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     target = cache / f"{spec.name}-{_spec_key(spec)}"

@@ -63,7 +63,7 @@ def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], textu
 
 
 def table_mesh(variant: int, cache_dir: Path | None = None) -> Path:
-    """One of N_TABLE_VARIANTS seeded table-top textures on a 1.2 m square (cached)."""
+    """One of N_TABLE_VARIANTS seeded table-top textures on a 3 m square (cached)."""
     import os
     import shutil
     import tempfile
@@ -71,7 +71,7 @@ def table_mesh(variant: int, cache_dir: Path | None = None) -> Path:
     from app.sim.procedural import _palette, _value_noise
 
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    target = cache / f"table_v1_{variant}"
+    target = cache / f"table_v2_{variant}"
     obj = target / "table.obj"
     if obj.is_file():
         return obj
@@ -88,7 +88,7 @@ def table_mesh(variant: int, cache_dir: Path | None = None) -> Path:
     tex = (base[0][None, None] * (1 - 0.35 * w[..., None]) + base[1][None, None] * 0.35 * w[..., None]).astype(np.uint8)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".table.", dir=cache))
-    write_quad_obj(tmp, "table", (1.2, 1.2), tex, uv_repeat=4.0)
+    write_quad_obj(tmp, "table", (3.0, 3.0), tex, uv_repeat=10.0)
     try:
         os.replace(tmp, target)
     except OSError:
@@ -97,7 +97,7 @@ def table_mesh(variant: int, cache_dir: Path | None = None) -> Path:
 
 
 def add_table(world, rng: np.random.Generator | None = None, cache_dir: Path | None = None, variant: int | None = None) -> int:
-    """A static table top at z = 0 (infinite plane collision, 1.2 m textured visual)."""
+    """A static table top at z = 0 (infinite plane collision, 3 m textured visual)."""
     if variant is None:
         variant = int((rng or np.random.default_rng(0)).integers(N_TABLE_VARIANTS))
     return world.add_object(table_mesh(variant, cache_dir), np.eye(4), static=True, plane_collision=True,

@@ -70,8 +70,8 @@ def _ycbv_targets(_d):
     return [s for s in list_objects("test") if s.textured or s.name == "test_box_plain_0"]
 
 
-def _train_distractors(_d):
-    return list_objects("train")
+def _train_distractors(d):
+    return list_objects("train", objects_dir=d)
 
 
 def _train_targets(d):
@@ -79,8 +79,8 @@ def _train_targets(d):
 
 
 PRESETS: dict[str, Preset] = {
-    "lmo-like": Preset("lmo-like", _lmo_targets, _train_distractors, (5, 8), (2, 4), region=0.18,
-                       radius=(0.5, 1.0), elevation_deg=(25.0, 65.0),
+    "lmo-like": Preset("lmo-like", _lmo_targets, _train_distractors, (6, 9), (2, 4), region=0.14,
+                       radius=(0.5, 1.0), elevation_deg=(20.0, 55.0),
                        description="untextured/low-texture test objects, heavy occlusion, distractors"),
     "ycbv-like": Preset("ycbv-like", _ycbv_targets, _train_distractors, (3, 6), (0, 2), region=0.25,
                         description="textured test objects incl. symmetric cans and boxes"),
@@ -153,12 +153,11 @@ def _board_image(board) -> tuple[np.ndarray, tuple[float, float], dict, np.ndarr
 
 # ----------------------------------------------------------------------------- writing
 def _write_models(root: Path, used: dict[int, ObjectSpec], cache_dir: Path | None) -> None:
+    import trimesh
     from scipy.spatial.distance import pdist
 
     from app.bop import io as bop_io
     from app.sim.world import load_asset
-
-    import trimesh
 
     info, objects = {}, {}
     for obj_id, spec in sorted(used.items()):
@@ -186,7 +185,7 @@ def _write_image(scene_dir: Path, im_id: int, rgb, depth, masks: list, visibs: l
 
     bop_io.save_image(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
     bop_io.save_depth(scene_dir / "depth" / f"{im_id:06d}.png", depth, DEPTH_SCALE)
-    for gt_id, (m, v) in enumerate(zip(masks, visibs)):
+    for gt_id, (m, v) in enumerate(zip(masks, visibs, strict=True)):
         bop_io.save_mask(scene_dir / "mask" / f"{im_id:06d}_{gt_id:06d}.png", m)
         bop_io.save_mask(scene_dir / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", v)
 
@@ -251,6 +250,13 @@ def synthesize(
     if not pool:
         raise AppError(f"preset {preset}: no objects to place; check --objects")
     obj_id_of = {s.name: i + 1 for i, s in enumerate(pool)}
+    # Validate every object before anything is written: a bad mesh in a folder fails fast,
+    # even if this run's scenes would not have drawn it.
+    from app.sim.catalog import check_mesh_file
+
+    for s in pool + distractor_pool:
+        if s.source == "folder":
+            check_mesh_file(Path(s.params["path"]))
     # Validate (and cache) every mesh before anything is written: a bad mesh fails fast.
     t_start = time.perf_counter()
     c_start = time.process_time()

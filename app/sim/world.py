@@ -10,9 +10,10 @@ Cameras follow OpenCV (x right, y down, z forward): `render(camera, T_world_cam)
 Two renderers, same outputs (rgb uint8, depth float32 metres, seg int32 body id or -1):
 - 'tiny': PyBullet's CPU `ER_TINY_RENDERER`; renders any body (also robots loaded by others
   through `.client`). Metric depth from the z-buffer: far*near / (far - (far - near) * z).
-- 'raycast': Open3D ray casting of the meshes we added, with texture lookup, Lambert + Phong
-  shading and ray-cast shadows; exact depth and segmentation, and faster at 640x480 (see
-  docs/notes/sim.md). Falls back to 'tiny' when a body it does not know is in the world.
+- 'raycast': Open3D ray casting of the meshes we added, with mip-mapped texture lookup,
+  Lambert + Phong shading and ray-cast shadows; exact depth and segmentation, but ~3x slower
+  than 'tiny' at 640x480 on our CPUs (docs/notes/sim.md), so 'tiny' is the default. Falls back
+  to 'tiny' when a body it does not know (e.g. a robot) is in the world.
 """
 
 from __future__ import annotations
@@ -143,11 +144,18 @@ def load_asset(path: str) -> MeshAsset:
 
 
 def projection_matrix_gl(camera: CameraIntrinsics, near: float, far: float) -> np.ndarray:
-    """OpenGL projection of pinhole K (pixel centres at integers, row 0 at the top)."""
+    """OpenGL projection of pinhole K for PyBullet (OpenCV pixel centres at integers, row 0 at the top).
+
+    The textbook matrix (GL pixel centres at half integers) put PyBullet's tiny-renderer image
+    half a pixel off in x and y; matching its depth against an Open3D ray cast of the same mesh
+    gave the correction: use (cx - 0.5, cy + 0.5) in the textbook formula (median depth error
+    0.0 mm with it, 0.2 mm at 640x480 and 0.9 mm at 160x120 without).
+    """
     W, H = camera.width, camera.height
+    cx_gl, cy_gl = camera.cx - 0.5, camera.cy + 0.5
     return np.array([
-        [2 * camera.fx / W, 0.0, 1.0 - (2 * camera.cx + 1) / W, 0.0],
-        [0.0, 2 * camera.fy / H, (2 * camera.cy + 1) / H - 1.0, 0.0],
+        [2 * camera.fx / W, 0.0, 1.0 - (2 * cx_gl + 1) / W, 0.0],
+        [0.0, 2 * camera.fy / H, (2 * cy_gl + 1) / H - 1.0, 0.0],
         [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
         [0.0, 0.0, -1.0, 0.0],
     ])
@@ -296,7 +304,7 @@ class SimWorld:
         camera: CameraIntrinsics,
         T_world_cam: np.ndarray,
         lighting: Lighting | None = None,
-        backend: str = "raycast",
+        backend: str = "tiny",
         near: float = 0.02,
         far: float = 5.0,
     ) -> Render:

@@ -11,9 +11,7 @@ import numpy as np
 # Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
 # red = high score, blue = low).
 _STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
-_STOP_RGB = np.array(
-    [[0, 0, 255], [0, 200, 255], [0, 220, 0], [255, 220, 0], [255, 0, 0]], dtype=np.float64
-)
+_STOP_RGB = np.array([[0, 0, 255], [0, 200, 255], [0, 220, 0], [255, 220, 0], [255, 0, 0]], dtype=np.float64)
 
 
 def normalise_scores(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
@@ -55,8 +53,9 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.stack([u, v], axis=-1), front
 
 
-def backproject_colored(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int = 1,
-                        max_points: int | None = None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def backproject_colored(
+    rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int = 1, max_points: int | None = None, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth + RGB -> (N, 3) camera-frame points and (N, 3) uint8 colours of valid pixels."""
     d = depth[::stride, ::stride]
     vs, us = np.nonzero(d > 0)

@@ -3,8 +3,8 @@
 Each of the top-k hypotheses is drawn as the outline of the model's projected silhouette,
 coloured by its score (red = highest, blue = lowest); the chosen pose is filled. The projection
 of all hypotheses is one vectorised numpy expression; OpenCV then turns each hypothesis's
-projected points into a silhouette (points splatted into a mask, dilated by about one model-point
-spacing so the surface closes, outer contour) - a convex hull is available for speed but hides
+projected points into a silhouette (points splatted into a mask, closed over about one model-point
+spacing so the surface has no holes, outer contour) - a convex hull is available for speed but hides
 concave shapes such as a mug's handle.
 """
 
@@ -29,8 +29,9 @@ def _point_spacing(points: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
-def _silhouette_contours(uv: np.ndarray, valid: np.ndarray, radius_px: float, shape: tuple[int, int],
-                         hull: bool) -> list[np.ndarray]:
+def _silhouette_contours(
+    uv: np.ndarray, valid: np.ndarray, radius_px: float, shape: tuple[int, int], hull: bool
+) -> list[np.ndarray]:
     """Outer contours (OpenCV int32 (P,1,2) arrays) of one hypothesis's projected points."""
     import cv2
 
@@ -55,14 +56,20 @@ def _silhouette_contours(uv: np.ndarray, valid: np.ndarray, radius_px: float, sh
     x1, y1 = ui.max(axis=0) + pad + 1
     mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
     mask[ui[:, 1] - y0, ui[:, 0] - x0] = 255
+    # Closing (dilate then erode) bridges the gaps between neighbouring splats but keeps the
+    # outline on the outermost points instead of a point spacing outside them.
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    mask = cv2.morphologyEx(cv2.dilate(mask, k), cv2.MORPH_CLOSE, k)
+    mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    small = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * (r // 3) + 1, 2 * (r // 3) + 1))
+    mask = cv2.dilate(mask, small)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     # Keep the blobs that matter (drop specks from stray points).
     areas = np.array([cv2.contourArea(c) for c in contours]) if contours else np.zeros(0)
     if len(areas) == 0:
         return []
-    big = [c + np.array([x0, y0], dtype=np.int32) for c, a in zip(contours, areas) if a >= 0.05 * areas.max()]
+    big = [
+        c + np.array([x0, y0], dtype=np.int32) for c, a in zip(contours, areas, strict=True) if a >= 0.05 * areas.max()
+    ]
     return big
 
 
@@ -74,7 +81,7 @@ def _draw_colorbar(img: np.ndarray) -> None:
     bh, bw = max(20, min(100, h // 4)), max(4, w // 80)
     x0, y0 = w - bw - 6, 6
     cols = score_colors(np.linspace(1.0, 0.0, bh))  # top = high
-    img[y0:y0 + bh, x0:x0 + bw] = cols[:, None, :]
+    img[y0 : y0 + bh, x0 : x0 + bw] = cols[:, None, :]
     cv2.rectangle(img, (x0 - 1, y0 - 1), (x0 + bw, y0 + bh), (255, 255, 255), 1)
 
 
@@ -139,7 +146,7 @@ def hypotheses_overlay(
         cam = transform_points(sel_T, pts)  # (k, N, 3)
         uv, front = project(cam, K)
         z = np.where(front, cam[..., 2], np.inf)
-        radius = 0.75 * spacing * K[0, 0] / np.maximum(np.median(np.where(front, z, np.nan), axis=1), 1e-3)
+        radius = 1.5 * spacing * K[0, 0] / np.maximum(np.median(np.where(front, z, np.nan), axis=1), 1e-3)
         radius = np.nan_to_num(radius, nan=2.0)
         # Lowest first, so the best-scored outlines end on top.
         for i in range(len(order) - 1, -1, -1):
@@ -151,7 +158,9 @@ def hypotheses_overlay(
         cam = transform_points(np.asarray(chosen_T, dtype=np.float64).reshape(4, 4), pts)
         uv, front = project(cam, K)
         zmed = float(np.median(cam[front, 2])) if front.any() else 1.0
-        contours = _silhouette_contours(uv, front, 0.75 * spacing * K[0, 0] / max(zmed, 1e-3), (h, w), outline == "hull")
+        contours = _silhouette_contours(
+            uv, front, 1.5 * spacing * K[0, 0] / max(zmed, 1e-3), (h, w), outline == "hull"
+        )
         if contours:
             fill = np.zeros((h, w), np.uint8)
             cv2.drawContours(fill, contours, -1, 255, -1)

@@ -127,8 +127,15 @@ def log_frame(rec, frame: RGBDFrame, frame_index: int, T_world_cam: np.ndarray |
     T = np.eye(4) if T_world_cam is None else np.asarray(T_world_cam, dtype=np.float64)
     rec.log("world/cam", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
     cam = frame.camera
-    rec.log("world/cam/image", rr.Pinhole(image_from_camera=frame.K, resolution=[cam.width, cam.height],
-                                          camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1))
+    rec.log(
+        "world/cam/image",
+        rr.Pinhole(
+            image_from_camera=frame.K,
+            resolution=[cam.width, cam.height],
+            camera_xyz=rr.ViewCoordinates.RDF,
+            image_plane_distance=0.1,
+        ),
+    )
     rec.log("world/cam/image/rgb", rr.Image(frame.rgb))
     rec.log("world/cam/image/depth", rr.DepthImage(frame.depth, meter=1.0))
     pts, cols = backproject_colored(frame.rgb, frame.depth, frame.K, max_points=MAX_CLOUD_POINTS)
@@ -140,8 +147,16 @@ def _bbox(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (lo + hi) / 2, (hi - lo) / 2
 
 
-def _log_hyp_set(rec, model: ObjectModel, T: np.ndarray, scores: np.ndarray, idx: np.ndarray,
-                 sources: np.ndarray, sub: np.ndarray, label_prefix: str) -> None:
+def _log_hyp_set(
+    rec,
+    model: ObjectModel,
+    T: np.ndarray,
+    scores: np.ndarray,
+    idx: np.ndarray,
+    sources: np.ndarray,
+    sub: np.ndarray,
+    label_prefix: str,
+) -> None:
     rr = _rr()
     from scipy.spatial.transform import Rotation
 
@@ -151,17 +166,35 @@ def _log_hyp_set(rec, model: ObjectModel, T: np.ndarray, scores: np.ndarray, idx
     centers = transform_points(Ts, c_obj[None])[:, 0]
     quats = Rotation.from_matrix(Ts[:, :3, :3]).as_quat()  # xyzw
     labels = [f"#{i} {label_prefix}{scores[i]:.3g} {SOURCE_NAMES.get(int(sources[i]), '?')}" for i in idx]
-    rec.log("world/cam/hypotheses/boxes", rr.Boxes3D(
-        centers=centers, half_sizes=np.repeat(half[None], len(idx), axis=0),
-        quaternions=[rr.Quaternion(xyzw=q) for q in quats], colors=cols, labels=labels, show_labels=False,
-        radii=0.0008))
+    rec.log(
+        "world/cam/hypotheses/boxes",
+        rr.Boxes3D(
+            centers=centers,
+            half_sizes=np.repeat(half[None], len(idx), axis=0),
+            quaternions=[rr.Quaternion(xyzw=q) for q in quats],
+            colors=cols,
+            labels=labels,
+            show_labels=False,
+            radii=0.0008,
+        ),
+    )
     P = transform_points(Ts, sub).reshape(-1, 3)
     rec.log("world/cam/hypotheses/points", rr.Points3D(P, colors=np.repeat(cols, len(sub), axis=0), radii=0.0012))
 
 
-def log_estimate(rec, frame: RGBDFrame, model: ObjectModel, estimate: PoseEstimate, frame_index: int,
-                 gt: np.ndarray | None = None, *, T_world_cam: np.ndarray | None = None, top_k: int = 50,
-                 overlay: bool = True, seed: int = 0) -> None:
+def log_estimate(
+    rec,
+    frame: RGBDFrame,
+    model: ObjectModel,
+    estimate: PoseEstimate,
+    frame_index: int,
+    gt: np.ndarray | None = None,
+    *,
+    T_world_cam: np.ndarray | None = None,
+    top_k: int = 50,
+    overlay: bool = True,
+    seed: int = 0,
+) -> None:
     """Log one estimate through its stages (observation, hypotheses, scored, chosen)."""
     rr = _rr()
     log_frame(rec, frame, frame_index, T_world_cam)
@@ -185,21 +218,28 @@ def log_estimate(rec, frame: RGBDFrame, model: ObjectModel, estimate: PoseEstima
         if overlay:
             from app.viewers.pictures import hypotheses_overlay
 
-            img = hypotheses_overlay(frame.rgb, frame.K, pts, hyps.T_cam_obj, s, chosen_T=estimate.T_cam_obj,
-                                     top_k=min(top_k, 20))
+            img = hypotheses_overlay(
+                frame.rgb, frame.K, pts, hyps.T_cam_obj, s, chosen_T=estimate.T_cam_obj, top_k=min(top_k, 20)
+            )
             rec.log("overlay/hypotheses", rr.Image(img))
     # Stage 3: chosen + refined, and the ground truth.
     _set_time(rec, frame_index, "chosen")
     colors = model.colors if model.has_color and model.colors.max() > 0 else np.full_like(model.colors, 0.7)
-    rec.log("world/cam/chosen", rr.Points3D(transform_points(estimate.T_cam_obj, pts),
-                                            colors=(colors * 255).astype(np.uint8), radii=0.002))
-    lines = [f"# {estimate.obj_name}: scene {frame.scene_id}, image {frame.im_id}",
-             f"- hypotheses: {M}, chosen #{estimate.chosen_index}, score {estimate.score:.4g}"]
+    rec.log(
+        "world/cam/chosen",
+        rr.Points3D(transform_points(estimate.T_cam_obj, pts), colors=(colors * 255).astype(np.uint8), radii=0.002),
+    )
+    lines = [
+        f"# {estimate.obj_name}: scene {frame.scene_id}, image {frame.im_id}",
+        f"- hypotheses: {M}, chosen #{estimate.chosen_index}, score {estimate.score:.4g}",
+    ]
     if gt is not None:
         rec.log("world/cam/gt", rr.Points3D(transform_points(gt, pts), colors=[0, 230, 0], radii=0.0012))
         e = pose_errors(estimate.T_cam_obj, np.asarray(gt), pts)
-        lines.append(f"- error vs GT: {e['rot_deg']:.2f} deg, {e['trans_mm']:.1f} mm, ADD {e['add_mm']:.1f} mm, "
-                     f"ADD-S {e['adds_mm']:.1f} mm")
+        lines.append(
+            f"- error vs GT: {e['rot_deg']:.2f} deg, {e['trans_mm']:.1f} mm, ADD {e['add_mm']:.1f} mm, "
+            f"ADD-S {e['adds_mm']:.1f} mm"
+        )
         for k in ("rot_deg", "trans_mm", "add_mm"):
             rec.log(f"errors/{k}", rr.Scalars(float(e[k])))
     for name, t in estimate.timings_s.items():
@@ -209,11 +249,20 @@ def log_estimate(rec, frame: RGBDFrame, model: ObjectModel, estimate: PoseEstima
     rec.log("summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
 
 
-def log_grasp_trial(rec, trial_index: int, *, T_world_grasp: np.ndarray, width: float,
-                    success: bool | None = None, ee_trajectory: np.ndarray | None = None,
-                    object_trajectory: np.ndarray | None = None, candidates_T_world: np.ndarray | None = None,
-                    candidate_widths: np.ndarray | None = None, label: str = "",
-                    frame_index: int | None = None) -> None:
+def log_grasp_trial(
+    rec,
+    trial_index: int,
+    *,
+    T_world_grasp: np.ndarray,
+    width: float,
+    success: bool | None = None,
+    ee_trajectory: np.ndarray | None = None,
+    object_trajectory: np.ndarray | None = None,
+    candidates_T_world: np.ndarray | None = None,
+    candidate_widths: np.ndarray | None = None,
+    label: str = "",
+    frame_index: int | None = None,
+) -> None:
     """Log one grasp trial: the chosen grasp glyph, other candidates, the end-effector path
     ((T,4,4) poses or (T,3) positions, one `step` each) and the object's path, and the outcome.
     """
@@ -227,8 +276,10 @@ def log_grasp_trial(rec, trial_index: int, *, T_world_grasp: np.ndarray, width: 
     rec.log("world/grasp/chosen", rr.LineStrips3D(seg, colors=color, radii=0.002))
     if candidates_T_world is not None and len(candidates_T_world):
         w = np.full(len(candidates_T_world), width) if candidate_widths is None else np.asarray(candidate_widths)
-        rec.log("world/grasp/candidates", rr.LineStrips3D(grasp_segments_batch(candidates_T_world, w),
-                                                          colors=[150, 150, 150], radii=0.0008))
+        rec.log(
+            "world/grasp/candidates",
+            rr.LineStrips3D(grasp_segments_batch(candidates_T_world, w), colors=[150, 150, 150], radii=0.0008),
+        )
 
     def positions(traj):
         traj = np.asarray(traj, dtype=np.float64)
@@ -241,11 +292,21 @@ def log_grasp_trial(rec, trial_index: int, *, T_world_grasp: np.ndarray, width: 
         # One send_columns call per trajectory instead of a Python loop of log() calls.
         steps = rr.TimeColumn("step", sequence=np.arange(len(p)))
         trial = rr.TimeColumn("trial", sequence=np.full(len(p), int(trial_index)))
-        rec.send_columns("world/grasp/ee", indexes=[trial, steps],
-                         columns=rr.Points3D.columns(positions=p, radii=np.full(len(p), 0.006)))
+        rec.send_columns(
+            "world/grasp/ee",
+            indexes=[trial, steps],
+            columns=rr.Points3D.columns(positions=p, radii=np.full(len(p), 0.006)),
+        )
         if obj_p is not None and len(obj_p) == len(p):
-            rec.send_columns("world/grasp/object", indexes=[trial, steps],
-                             columns=rr.Points3D.columns(positions=obj_p, radii=np.full(len(p), 0.01)))
+            rec.send_columns(
+                "world/grasp/object",
+                indexes=[trial, steps],
+                columns=rr.Points3D.columns(positions=obj_p, radii=np.full(len(p), 0.01)),
+            )
     outcome = {True: "success", False: "failure", None: "outcome unknown"}[None if success is None else bool(success)]
-    rec.log("world/grasp/log", rr.TextLog(f"trial {trial_index}: {outcome}{' - ' + label if label else ''}",
-                                          level="INFO" if success else "WARN"))
+    rec.log(
+        "world/grasp/log",
+        rr.TextLog(
+            f"trial {trial_index}: {outcome}{' - ' + label if label else ''}", level="INFO" if success else "WARN"
+        ),
+    )

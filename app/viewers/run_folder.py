@@ -245,7 +245,9 @@ def load_run_frame(folder: str | Path) -> RunFrame:
     folder = Path(folder)
     meta_path, arr_path = folder / "meta.json", folder / "arrays.npz"
     if not meta_path.is_file() or not arr_path.is_file():
-        raise AppError(f"{folder} is not a run frame (needs meta.json and arrays.npz); re-run the estimate that wrote it")
+        raise AppError(
+            f"{folder} is not a run frame (needs meta.json and arrays.npz); re-run the estimate that wrote it"
+        )
     try:
         meta = json.loads(meta_path.read_text())
     except (OSError, json.JSONDecodeError) as e:
@@ -253,7 +255,9 @@ def load_run_frame(folder: str | Path) -> RunFrame:
     if meta.get("format") != FORMAT:
         raise AppError(f"{meta_path} is not a {FORMAT} file (format={meta.get('format')!r})")
     if int(meta.get("version", 0)) > VERSION:
-        raise AppError(f"{meta_path} has version {meta.get('version')}, newer than this viewer ({VERSION}); update the app")
+        raise AppError(
+            f"{meta_path} has version {meta.get('version')}, newer than this viewer ({VERSION}); update the app"
+        )
     try:
         with np.load(arr_path, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
@@ -280,10 +284,15 @@ def load_run_frame(folder: str | Path) -> RunFrame:
             timings_s=dict(meta.get("timings_s", {})),
         )
     except (KeyError, ValueError, OSError) as e:
-        raise AppError(f"{folder} is incomplete or corrupt ({type(e).__name__}: {e}); re-run the estimate that wrote it") from None
+        raise AppError(
+            f"{folder} is incomplete or corrupt ({type(e).__name__}: {e}); re-run the estimate that wrote it"
+        ) from None
     grasps = []
     if "grasp_T_obj" in a:
-        grasps = [Grasp(T, float(w), float(q)) for T, w, q in zip(a["grasp_T_obj"], a["grasp_width"], a["grasp_quality"])]
+        grasps = [
+            Grasp(T, float(w), float(q))
+            for T, w, q in zip(a["grasp_T_obj"], a["grasp_width"], a["grasp_quality"], strict=True)
+        ]
     executed = None
     success = None
     if "exec_T_obj_grasp" in a and meta.get("executed"):
@@ -314,7 +323,9 @@ def load_run(run_dir: str | Path) -> Run:
     """
     run_dir = Path(run_dir)
     if not run_dir.exists():
-        raise AppError(f"run folder {run_dir} does not exist; pass the folder written by `estimate --out` or run_demo.py")
+        raise AppError(
+            f"run folder {run_dir} does not exist; pass the folder written by `estimate --out` or run_demo.py"
+        )
     if not run_dir.is_dir():
         raise AppError(f"{run_dir} is a file, not a run folder; pass the folder that holds frames/")
     if (run_dir / "meta.json").is_file():

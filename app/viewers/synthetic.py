@@ -51,19 +51,27 @@ def _rotvec_to_R(rv: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(rv).as_matrix()
 
 
-def _box_model(n_per_face: int, rng: np.random.Generator) -> ObjectModel:
+def _box_model(spacing: float, rng: np.random.Generator) -> ObjectModel:
+    """Points on a jittered grid of `spacing` on each face, like the 7 mm voxel sampling."""
     half = BOX_SIZE / 2
     pts, nrm, col = [], [], []
     for axis in range(3):
+        a, b = [i for i in range(3) if i != axis]
+        ga = np.arange(-half[a] + spacing / 2, half[a], spacing)
+        gb = np.arange(-half[b] + spacing / 2, half[b], spacing)
+        A, B = np.meshgrid(ga, gb, indexing="ij")
+        n_face = A.size
         for sign in (-1.0, 1.0):
             face = 2 * axis + (sign > 0)
-            p = rng.uniform(-half, half, size=(n_per_face, 3))
+            p = np.zeros((n_face, 3))
+            p[:, a], p[:, b] = A.ravel(), B.ravel()
+            p[:, [a, b]] += rng.uniform(-0.15, 0.15, size=(n_face, 2)) * spacing
             p[:, axis] = sign * half[axis]
-            n = np.zeros((n_per_face, 3))
+            n = np.zeros((n_face, 3))
             n[:, axis] = sign
             pts.append(p)
             nrm.append(n)
-            col.append(np.repeat(FACE_RGB[face][None] / 255.0, n_per_face, axis=0))
+            col.append(np.repeat(FACE_RGB[face][None] / 255.0, n_face, axis=0))
     return ObjectModel(
         name="synthetic_box",
         points=np.concatenate(pts).astype(np.float32),
@@ -108,8 +116,9 @@ def _render(T_world_cam: np.ndarray, T_world_obj: np.ndarray, cam: CameraIntrins
     return rgb, depth
 
 
-def make_synthetic_frame(width: int = 160, height: int = 120, n_hyps: int = 30, seed: int = 0, scene_id: int = 0,
-                         im_id: int = 0) -> dict:
+def make_synthetic_frame(
+    width: int = 160, height: int = 120, n_hyps: int = 30, seed: int = 0, scene_id: int = 0, im_id: int = 0
+) -> dict:
     """Everything `save_run_frame` takes, for one synthetic image (a dict of its arguments)."""
     rng = np.random.default_rng(seed)
     cam = CameraIntrinsics.from_fov(width, height, 45.0)
@@ -119,7 +128,7 @@ def make_synthetic_frame(width: int = 160, height: int = 120, n_hyps: int = 30, 
     T_world_cam = _look_at([0.5 + 0.45, -0.35, 0.45], T_world_obj[:3, 3])
     rgb, depth = _render(T_world_cam, T_world_obj, cam)
     frame = RGBDFrame(rgb, depth, cam, scene_id, im_id)
-    model = _box_model(150, rng)
+    model = _box_model(0.007, rng)
     gt = np.linalg.inv(T_world_cam) @ T_world_obj
     # Hypotheses: GT perturbed by growing noise; the scorer's rating falls with the error.
     mag = np.linspace(0.0, 1.0, n_hyps)
@@ -140,8 +149,15 @@ def make_synthetic_frame(width: int = 160, height: int = 120, n_hyps: int = 30, 
     chosen = int(np.argmax(rating))
     refined = T[chosen].copy()
     refined[:3, 3] = 0.5 * (refined[:3, 3] + gt[:3, 3])
-    est = PoseEstimate("synthetic_box", refined, float(rating[chosen]), hyps, rating, chosen,
-                       {"ppf": 0.1, "sift": 0.05, "features": 0.02, "scoring": 0.03, "icp": 0.01})
+    est = PoseEstimate(
+        "synthetic_box",
+        refined,
+        float(rating[chosen]),
+        hyps,
+        rating,
+        chosen,
+        {"ppf": 0.1, "sift": 0.05, "features": 0.02, "scoring": 0.03, "icp": 0.01},
+    )
     # Grasps: top-down pinches across the 5 cm side, rotated about the approach axis by 180 deg.
     grasps = []
     for k, dx in enumerate((-0.02, 0.0, 0.02)):
@@ -152,13 +168,22 @@ def make_synthetic_frame(width: int = 160, height: int = 120, n_hyps: int = 30, 
             G[:3, 3] = [dx, 0.0, BOX_SIZE[2] / 2 - 0.02]
             grasps.append(Grasp(G, 0.06, 0.9 - 0.1 * k))
     traj = PANDA_HOME[None] + np.linspace(0, 1, 20)[:, None] * np.array([0.3, 0.4, 0, 0.3, 0, -0.2, 0, -0.03, -0.03])
-    return dict(frame=frame, model=model, estimate=est, gt_T_cam_obj=gt, grasps=grasps,
-                executed_grasp=grasps[0], T_world_cam=T_world_cam, executed_success=True,
-                joint_trajectory=traj)
+    return dict(
+        frame=frame,
+        model=model,
+        estimate=est,
+        gt_T_cam_obj=gt,
+        grasps=grasps,
+        executed_grasp=grasps[0],
+        T_world_cam=T_world_cam,
+        executed_success=True,
+        joint_trajectory=traj,
+    )
 
 
-def make_synthetic_run(run_dir: str | Path, n_frames: int = 2, width: int = 160, height: int = 120,
-                       n_hyps: int = 30, seed: int = 0) -> Path:
+def make_synthetic_run(
+    run_dir: str | Path, n_frames: int = 2, width: int = 160, height: int = 120, n_hyps: int = 30, seed: int = 0
+) -> Path:
     """Write `n_frames` synthetic frames into `run_dir` (see `app.viewers.run_folder`)."""
     from app.viewers.run_folder import save_run_frame
 

@@ -225,33 +225,75 @@ class _Page:
                 T_world_cam[:3, :3] = _R_DISPLAY_CAM
             self.T_world_cam = T_world_cam
             if rf.T_world_cam is not None:  # a robot world: z = 0 is the floor / table plane
-                self._add("grid", scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1,
-                                                 position=(0.0, 0.0, -0.001)))
+                self._add(
+                    "grid", scene.add_grid("/grid", width=2.0, height=2.0, cell_size=0.1, position=(0.0, 0.0, -0.001))
+                )
             else:
                 self._remove("grid")
-            self._add("cam", scene.add_frame("/cam", wxyz=_wxyz(T_world_cam[:3, :3]), position=T_world_cam[:3, 3],
-                                             show_axes=True, axes_length=0.05, axes_radius=0.002))
+            self._add(
+                "cam",
+                scene.add_frame(
+                    "/cam",
+                    wxyz=_wxyz(T_world_cam[:3, :3]),
+                    position=T_world_cam[:3, 3],
+                    show_axes=True,
+                    axes_length=0.05,
+                    axes_radius=0.002,
+                ),
+            )
             pts, cols = backproject_colored(rf.frame.rgb, rf.frame.depth, K, max_points=MAX_CLOUD_POINTS)
-            self._add("cloud", scene.add_point_cloud("/cam/cloud", pts.astype(np.float32), cols, point_size=0.003,
-                                                     point_shape="rounded"))
+            self._add(
+                "cloud",
+                scene.add_point_cloud(
+                    "/cam/cloud", pts.astype(np.float32), cols, point_size=0.003, point_shape="rounded"
+                ),
+            )
             cam = rf.frame.camera
             fov = 2 * np.arctan2(cam.height / 2, cam.fy)
             depth_med = float(np.median(rf.frame.depth[rf.frame.depth > 0])) if (rf.frame.depth > 0).any() else 1.0
-            self._add("frustum", scene.add_camera_frustum("/cam/frustum", fov=fov, aspect=cam.width / cam.height,
-                                                          scale=0.12 * depth_med, image=rf.frame.rgb, thickness=0.002))
+            self._add(
+                "frustum",
+                scene.add_camera_frustum(
+                    "/cam/frustum",
+                    fov=fov,
+                    aspect=cam.width / cam.height,
+                    scale=0.12 * depth_med,
+                    image=rf.frame.rgb,
+                    thickness=0.002,
+                ),
+            )
             self.hull_v, self.hull_f = _hull(rf)
             rng = np.random.default_rng(0)
             mpts = rf.model.points
-            self.sub = mpts if len(mpts) <= MAX_HYP_POINTS else mpts[rng.choice(len(mpts), MAX_HYP_POINTS, replace=False)]
-            colors = rf.model.colors if rf.model.has_color and rf.model.colors.max() > 0 else np.full_like(rf.model.colors, 0.7)
+            self.sub = (
+                mpts if len(mpts) <= MAX_HYP_POINTS else mpts[rng.choice(len(mpts), MAX_HYP_POINTS, replace=False)]
+            )
+            colors = (
+                rf.model.colors
+                if rf.model.has_color and rf.model.colors.max() > 0
+                else np.full_like(rf.model.colors, 0.7)
+            )
             T = est.T_cam_obj
-            self._add("chosen", scene.add_point_cloud("/cam/chosen", mpts, (colors * 255).astype(np.uint8),
-                                                      point_size=0.004, point_shape="circle",
-                                                      wxyz=_wxyz(T[:3, :3]), position=T[:3, 3]))
+            self._add(
+                "chosen",
+                scene.add_point_cloud(
+                    "/cam/chosen",
+                    mpts,
+                    (colors * 255).astype(np.uint8),
+                    point_size=0.004,
+                    point_shape="circle",
+                    wxyz=_wxyz(T[:3, :3]),
+                    position=T[:3, 3],
+                ),
+            )
             if rf.gt_T_cam_obj is not None:
                 G = rf.gt_T_cam_obj
-                self._add("gt", scene.add_point_cloud("/cam/gt", mpts, GT_COLOR, point_size=0.0025,
-                                                      wxyz=_wxyz(G[:3, :3]), position=G[:3, 3]))
+                self._add(
+                    "gt",
+                    scene.add_point_cloud(
+                        "/cam/gt", mpts, GT_COLOR, point_size=0.0025, wxyz=_wxyz(G[:3, :3]), position=G[:3, 3]
+                    ),
+                )
             else:
                 self._remove("gt")
             self._add_grasps(rf)
@@ -296,15 +338,21 @@ class _Page:
             seg = grasp_segments_batch(Tg, np.array([g.width for g in rf.grasps]))
             q = np.array([g.quality for g in rf.grasps])
             col = np.repeat(score_colors(q, 0.0, 1.0), 5, axis=0)
-            self._add("grasps", scene.add_line_segments("/cam/grasps", seg.astype(np.float32),
-                                                        np.repeat(col[:, None], 2, axis=1), thickness=0.002))
+            self._add(
+                "grasps",
+                scene.add_line_segments(
+                    "/cam/grasps", seg.astype(np.float32), np.repeat(col[:, None], 2, axis=1), thickness=0.002
+                ),
+            )
         else:
             self._remove("grasps")
         if rf.executed_grasp is not None:
             Tg = T_cam_obj @ rf.executed_grasp.T_obj_grasp
             seg = grasp_segments_batch(Tg[None], np.array([rf.executed_grasp.width]))
-            self._add("executed", scene.add_line_segments("/cam/executed", seg.astype(np.float32), EXECUTED_COLOR,
-                                                          thickness=0.005))
+            self._add(
+                "executed",
+                scene.add_line_segments("/cam/executed", seg.astype(np.float32), EXECUTED_COLOR, thickness=0.005),
+            )
         else:
             self._remove("executed")
 
@@ -326,11 +374,22 @@ class _Page:
             elif self.dd_style.value == "mesh":
                 # Lower scores more transparent, so the good ones read first.
                 t = (rf.estimate.hypothesis_scores[idx] - self.lo) / max(self.hi - self.lo, 1e-9)
-                self._add("hyps", scene.add_batched_meshes_simple(
-                    "/cam/hyps", self.hull_v, self.hull_f, batched_wxyzs=_wxyz(T[:, :3, :3]),
-                    batched_positions=T[:, :3, 3], batched_colors=cols,
-                    batched_opacities=(0.25 + 0.5 * t).astype(np.float32), opacity=1.0, side="double",
-                    flat_shading=True, lod="off"))
+                self._add(
+                    "hyps",
+                    scene.add_batched_meshes_simple(
+                        "/cam/hyps",
+                        self.hull_v,
+                        self.hull_f,
+                        batched_wxyzs=_wxyz(T[:, :3, :3]),
+                        batched_positions=T[:, :3, 3],
+                        batched_colors=cols,
+                        batched_opacities=(0.25 + 0.5 * t).astype(np.float32),
+                        opacity=1.0,
+                        side="double",
+                        flat_shading=True,
+                        lod="off",
+                    ),
+                )
             else:
                 P = transform_points(T, self.sub).reshape(-1, 3).astype(np.float32)
                 C = np.repeat(cols, len(self.sub), axis=0)
@@ -350,8 +409,17 @@ class _Page:
             rank = int(min(self.sl_sel.value, M - 1))
             i = int(self.order[rank])
             T = est.hypotheses.T_cam_obj[i]
-            self._add("selected", self.server.scene.add_point_cloud(
-                "/cam/selected", self.sub, SELECTED_COLOR, point_size=0.004, wxyz=_wxyz(T[:3, :3]), position=T[:3, 3]))
+            self._add(
+                "selected",
+                self.server.scene.add_point_cloud(
+                    "/cam/selected",
+                    self.sub,
+                    SELECTED_COLOR,
+                    point_size=0.004,
+                    wxyz=_wxyz(T[:3, :3]),
+                    position=T[:3, 3],
+                ),
+            )
             lines = [
                 f"**Hypothesis #{i}** (rank {rank + 1} of {M}{', chosen' if i == est.chosen_index else ''})",
                 f"- scorer score: `{est.hypothesis_scores[i]:.4g}`",
@@ -360,8 +428,10 @@ class _Page:
             ]
             if rf.gt_T_cam_obj is not None:
                 e = pose_errors(T, rf.gt_T_cam_obj, rf.model.points)
-                lines.append(f"- error vs GT: {e['rot_deg']:.1f} deg, {e['trans_mm']:.1f} mm, "
-                             f"ADD {e['add_mm']:.1f} mm, ADD-S {e['adds_mm']:.1f} mm")
+                lines.append(
+                    f"- error vs GT: {e['rot_deg']:.1f} deg, {e['trans_mm']:.1f} mm, "
+                    f"ADD {e['add_mm']:.1f} mm, ADD-S {e['adds_mm']:.1f} mm"
+                )
             else:
                 lines.append("- error vs GT: no ground truth in this run")
             self.md_sel.content = "\n".join(lines)
@@ -386,7 +456,9 @@ class _Page:
         ]
         if rf.gt_T_cam_obj is not None:
             e = pose_errors(est.T_cam_obj, rf.gt_T_cam_obj, rf.model.points)
-            lines.append(f"Chosen + refined vs GT: {e['rot_deg']:.1f} deg, {e['trans_mm']:.1f} mm, ADD {e['add_mm']:.1f} mm")
+            lines.append(
+                f"Chosen + refined vs GT: {e['rot_deg']:.1f} deg, {e['trans_mm']:.1f} mm, ADD {e['add_mm']:.1f} mm"
+            )
         if est.timings_s:
             lines.append("Timings: " + ", ".join(f"{k} {v:.3f} s" for k, v in est.timings_s.items()))
         if rf.executed_grasp is not None:
@@ -401,7 +473,9 @@ class _Page:
             if key in self.cb:
                 h.visible = bool(self.cb[key].value)
         if self.robot is not None:
-            self.robot.show_visual = bool(self.cb["robot"].value) and self.rf is not None and self.rf.T_world_cam is not None
+            self.robot.show_visual = (
+                bool(self.cb["robot"].value) and self.rf is not None and self.rf.T_world_cam is not None
+            )
 
     def _set_initial_camera(self) -> None:
         rf = self.rf
@@ -422,8 +496,15 @@ class _Page:
             client.camera.look_at = tuple(target)
 
 
-def serve(run_dir: str | Path, port: int = 8080, host: str = "127.0.0.1", block: bool = True, *,
-          load_robot: bool = True, verbose: bool = True) -> ViewerPage:
+def serve(
+    run_dir: str | Path,
+    port: int = 8080,
+    host: str = "127.0.0.1",
+    block: bool = True,
+    *,
+    load_robot: bool = True,
+    verbose: bool = True,
+) -> ViewerPage:
     """Serve the page of `run_dir` on http://host:port/ (the next free port if that one is taken).
 
     With `block=True` runs until Ctrl-C; otherwise returns the running `ViewerPage` (call
@@ -457,8 +538,11 @@ def serve(run_dir: str | Path, port: int = 8080, host: str = "127.0.0.1", block:
     if verbose:
         for n in notes[1:] if notes and notes[0].startswith("port ") else notes:
             print(f"viewer: {n}", flush=True)
-        print(f"viewer: {len(run.frames)} frame(s) from {run.path} at {vp.url}" +
-              ("" if host in ("127.0.0.1", "localhost") else " (reachable from the network)"), flush=True)
+        print(
+            f"viewer: {len(run.frames)} frame(s) from {run.path} at {vp.url}"
+            + ("" if host in ("127.0.0.1", "localhost") else " (reachable from the network)"),
+            flush=True,
+        )
     if block:
         if verbose:
             print("viewer: press Ctrl-C to stop", flush=True)

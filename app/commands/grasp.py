@@ -1,0 +1,69 @@
+"""`grasp`: rehearse grasps of a library object in simulated cluttered scenes with the Panda.
+
+Each trial drops the object and distractors on a table, renders the camera image, takes the
+object's pose (estimated with both+ZePHyR, PPF-only, or ground truth), plans a reachable,
+collision-free grasp from the library's annotations in the robot frame and executes it in
+PyBullet (DIRECT). Prints a markdown summary; `--json` writes the contract keys `trials`,
+`successes`, `success_rate`, `time_per_trial_s` and `per_trial` (pose error and outcome).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from app.core.errors import AppError
+
+HELP = "rehearse grasps of an object in simulated cluttered scenes"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--library", type=Path, required=True, help="object library folder")
+    parser.add_argument("--object", required=True, help="object name in the library")
+    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (one trial each)")
+    parser.add_argument("--pose-source", choices=("estimated", "gt", "ppf"), default="estimated",
+                        help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--distractors", type=int, nargs=2, default=(2, 4), metavar=("MIN", "MAX"),
+                        help="clutter objects besides the target per scene")
+    parser.add_argument("--camera-eye", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="camera position in the robot base frame, metres (default 1.05 -0.3 0.55)")
+    parser.add_argument("--camera-target", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="point the camera looks at, base frame (default 0.5 0 0.03)")
+    parser.add_argument("--hull-grasps", action="store_true",
+                        help="annotate grasps on the convex hull (the simulator's collision shape) "
+                             "instead of using the library's grasps")
+    parser.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("T_MM", "R_DEG"),
+                        help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
+                             "to measure how much pose error the grasps tolerate")
+    parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
+    parser.add_argument("--markdown", type=Path, default=None, help="write the markdown summary here")
+    parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the trials")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from grasping.trials import run_trials, summary_markdown
+
+    if args.scenes < 1:
+        raise AppError(f"--scenes must be at least 1, got {args.scenes}")
+    if not Path(args.library).is_dir():
+        raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
+    summary = run_trials(
+        library_dir=args.library, object_name=args.object, n_scenes=args.scenes, pose_source=args.pose_source,
+        seed=args.seed, distractors=tuple(args.distractors), camera_eye=args.camera_eye,
+        camera_target=args.camera_target, hull_grasps=args.hull_grasps, record=args.record,
+        pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]), progress=not args.quiet,
+    )
+    md = summary_markdown(summary)
+    print(md)
+    from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
+
+    if args.json:
+        atomic_write_json(args.json, to_jsonable(summary))
+    if args.markdown:
+        atomic_write_text(args.markdown, md)
+    if summary.get("record_note"):
+        print(summary["record_note"], file=sys.stderr)
+    return 0

@@ -1,0 +1,172 @@
+"""Scorer studies: the cost of the inference shortcuts, and the paper's ablations.
+
+    python -m app.scoring.ablations test-cache --out runs/scorer/test_cache --images 96
+    python -m app.scoring.ablations shortcuts --weights assets/scorer/zephyr_scorer.pt \
+        --data runs/scorer/test_cache --json runs/scorer/shortcuts.json
+    python -m app.scoring.ablations variants --train runs/scorer/cache/gen_... \
+        --test runs/scorer/test_cache --epochs 8 --json runs/scorer/ablations.json
+
+`test-cache` renders scenes of HELD-OUT procedural objects (seeds from TEST_SEED_BASE, never
+used in training). `shortcuts` compares, on the same images and weights: the exact network
+(per-hypothesis FPS + ball query on (u, v)), the shared per-object grouping (model-space FPS +
+ball query, the default fast path), the grouping of the first hypothesis's (u, v), and bfloat16
+for the widest matmul: rank correlation of the scores with the exact network's, agreement of
+the top-1 choice, and the top-1 pose error of each. `variants` trains small models (PointNet vs
+PointNet++, without colour / depth / normals / coordinates) with the same data and seed and
+reports their top-1 error and recall on the held-out objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    ra = np.argsort(np.argsort(a))
+    rb = np.argsort(np.argsort(b))
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _load(folder: Path):
+    from app.scoring.train import prepare
+    from app.scoring.training_data import load_objects, load_samples
+
+    return prepare(load_samples(Path(folder)), load_objects(Path(folder)))
+
+
+def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
+    from app.scoring.network import load_scorer, model_grouping, reference_grouping
+    from app.scoring.train import TrainConfig, sample_features
+
+    net = load_scorer(weights)
+    cfg = TrainConfig()
+    data_ = _load(data)[:max_samples]
+    rows = {k: {"top1_err": [], "rho": [], "agree": [], "s": 0.0}
+            for k in ("exact", "model_grouping", "first_hyp_grouping", "model_grouping_bf16")}
+    for ps in data_:
+        f = sample_features(ps, cfg, None)
+        e = ps.errors.numpy()
+        out = {}
+        t = time.perf_counter()
+        out["exact"] = net.score(f, exact=True).numpy()
+        rows["exact"]["s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        out["model_grouping"] = net.score(f, grouping=model_grouping(ps.model.points)).numpy()
+        rows["model_grouping"]["s"] += time.perf_counter() - t
+        t = time.perf_counter()
+        out["first_hyp_grouping"] = net.score(f, grouping=reference_grouping(f)).numpy()
+        rows["first_hyp_grouping"]["s"] += time.perf_counter() - t
+        net.low_precision = True
+        t = time.perf_counter()
+        out["model_grouping_bf16"] = net.score(f, grouping=ps.grouping).numpy()
+        rows["model_grouping_bf16"]["s"] += time.perf_counter() - t
+        net.low_precision = False
+        for k, s in out.items():
+            rows[k]["top1_err"].append(float(e[int(np.argmax(s))]))
+            rows[k]["rho"].append(_spearman(s, out["exact"]))
+            rows[k]["agree"].append(float(np.argmax(s) == np.argmax(out["exact"])))
+    n = len(data_)
+    res = {"data": str(data), "weights": str(weights or "shipped"), "samples": n,
+           "hypotheses_per_sample": int(len(data_[0].errors)) if n else 0,
+           "oracle_top1_err_mm": float(np.mean([ps.errors.min() for ps in data_]) * 1000)}
+    for k, r in rows.items():
+        res[k] = {"top1_err_mm": float(np.mean(r["top1_err"]) * 1000),
+                  "median_top1_err_mm": float(np.median(r["top1_err"]) * 1000),
+                  "recall_0.1d": float(np.mean([x < 0.1 * ps.model.diameter for x, ps in zip(r["top1_err"], data_)])),
+                  "spearman_vs_exact": float(np.nanmean(r["rho"])),
+                  "top1_agreement_vs_exact": float(np.mean(r["agree"])),
+                  "scoring_s_total": r["s"]}
+    return res
+
+
+VARIANTS = {
+    "pointnet2 (full)": {},
+    "pointnet (no grouping)": {"variant": "pointnet"},
+    "no colour": {"drop_channels": (2, 3, 4)},
+    "no depth": {"drop_channels": (5,)},
+    "no normals": {"drop_channels": (6,)},
+    "no coordinates": {"drop_channels": (0, 1)},
+}
+
+
+def variants(train_dir: Path, test_dir: Path, epochs: int, seed: int, names: list[str] | None,
+             hyps_per_step: int, threads: int, max_train: int | None = None) -> dict:
+    from app.scoring.train import TrainConfig, evaluate, train
+
+    data = _load(train_dir)
+    tr = [p for p in data if not p.sample.is_val][:max_train]
+    va = [p for p in data if p.sample.is_val]
+    test = _load(test_dir)
+    out = {"train": str(train_dir), "test": str(test_dir), "epochs": epochs, "seed": seed,
+           "n_train": len(tr), "n_val": len(va), "n_test": len(test), "results": {}}
+    for name, kw in VARIANTS.items():
+        if names and name.split(" ")[0] not in names and name not in names:
+            continue
+        cfg = TrainConfig(epochs=epochs, seed=seed, threads=threads, max_hypotheses=hyps_per_step, **kw)
+        t = time.perf_counter()
+        net, log = train(tr, va, cfg, progress=False)
+        ev = evaluate(net, test, cfg)
+        out["results"][name] = {"test_top1_err_mm": ev["val_error_m"] * 1000,
+                                "test_median_top1_err_mm": ev["val_median_error_m"] * 1000,
+                                "test_recall_0.1d": ev["val_recall_0.1d"],
+                                "test_oracle_err_mm": ev["val_oracle_error_m"] * 1000,
+                                "val_err_mm (seen objects)": min(r["val_error_m"] for r in log) * 1000,
+                                "train_s": time.perf_counter() - t}
+        print(name, json.dumps(out["results"][name]), flush=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from app.core.io import atomic_write_json
+
+    p = argparse.ArgumentParser(prog="python -m app.scoring.ablations", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("test-cache", help="render scenes of held-out (test) objects")
+    a.add_argument("--out", type=Path, required=True)
+    a.add_argument("--images", type=int, default=96)
+    a.add_argument("--objects", type=int, default=8)
+    a.add_argument("--hypotheses-per-image", type=int, default=96)
+    a.add_argument("--points", type=int, default=600)
+    a.add_argument("--seed", type=int, default=1)
+    b = sub.add_parser("shortcuts", help="accuracy cost of the inference shortcuts")
+    b.add_argument("--weights", type=Path, default=None)
+    b.add_argument("--data", type=Path, required=True)
+    b.add_argument("--max-samples", type=int, default=40)
+    b.add_argument("--json", type=Path, default=None)
+    c = sub.add_parser("variants", help="train and test the ablation variants")
+    c.add_argument("--train", type=Path, required=True)
+    c.add_argument("--test", type=Path, required=True)
+    c.add_argument("--epochs", type=int, default=8)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--only", nargs="*", default=None)
+    c.add_argument("--hypotheses-per-step", type=int, default=32)
+    c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--max-train", type=int, default=None, help="use only the first N training samples")
+    c.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    torch.set_num_threads(getattr(args, "threads", 1))
+    if args.cmd == "test-cache":
+        from app.scoring.training_data import TEST_SEED_BASE, generate_cache
+
+        generate_cache(args.out, args.images, args.seed, args.hypotheses_per_image, args.points,
+                       n_objects=args.objects, val_fraction=0.0, seed_base=TEST_SEED_BASE)
+        return 0
+    res = shortcuts(args.weights, args.data, args.max_samples) if args.cmd == "shortcuts" else variants(
+        args.train, args.test, args.epochs, args.seed, args.only, args.hypotheses_per_step, args.threads,
+        args.max_train)
+    print(json.dumps(res, indent=2))
+    if args.json:
+        atomic_write_json(args.json, res)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,89 @@
+"""TSDF fusion (fails on an empty or colourless mesh), depth masking, mesh cleaning and texture."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reconstruction.board import load_board
+from reconstruction.fusion import FusionBox, TsdfFusion, backproject, mask_depth
+from reconstruction.mesh import ObjectMesh, bake_texture, boundary_vertices, fill_small_holes, write_obj
+from reconstruction.synthetic import ScanCamera, ScanRenderer, orbit_poses, procedural_object
+
+SPEC = load_board({"type": "charuco", "squares_x": 5, "squares_y": 7, "square_length": 0.055,
+                   "marker_length": 0.04, "dictionary": "DICT_6X6_250"})
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Six noiseless 320x240 frames of the procedural box, with their true poses."""
+    mesh = procedural_object("box", seed=1)
+    cam = ScanCamera(320, 240, 50.0)
+    r = ScanRenderer(mesh, SPEC, cam, supersample=1)
+    poses = orbit_poses(6, target_z=0.06, seed=1)
+    rng = np.random.default_rng(0)
+    return mesh, cam.K, poses, [r.render(T, rng, noise=False) for T in poses]
+
+
+def test_voxel_block_grid_gives_a_coloured_non_empty_mesh(frames):
+    """The check the issue asks for: ScalableTSDFVolume returned empty meshes in open3d 0.20."""
+    mesh, K, poses, imgs = frames
+    fusion = TsdfFusion(voxel_size=0.003)
+    for (rgb, depth), T in zip(imgs, poses):
+        fusion.integrate(rgb, depth, K, np.linalg.inv(T))
+    v, f, c = fusion.extract_mesh(weight_threshold=1.0)
+    assert len(f) > 1000, "empty mesh"
+    assert c.shape == v.shape and c.std() > 0.05, "colourless mesh"
+    top = v[(v[:, 2] > 0.15) & (np.abs(v[:, 0]) < 0.05) & (np.abs(v[:, 1]) < 0.03)]
+    assert len(top) and abs(np.median(top[:, 2]) - 0.16) < 0.002, "box top at the wrong height"
+    # colours: the fused top agrees with the true vertex colours nearby
+    true_c = np.asarray(mesh.visual.vertex_colors)[:, :3] / 255.0
+    assert 0.0 < c.mean() < 1.0 and abs(c.mean() - true_c.mean()) < 0.15
+
+
+def test_mask_depth_matches_full_backprojection(frames):
+    _, K, poses, imgs = frames
+    depth = imgs[0][1]
+    box = FusionBox(np.array([-0.07, -0.05, -0.01]), np.array([0.07, 0.05, 0.2]))
+    got = mask_depth(depth, K, poses[0], box)
+    p, flat = backproject(depth, K)
+    q = p @ poses[0][:3, :3].T + poses[0][:3, 3]
+    inside = np.all((q >= box.lo) & (q <= box.hi), axis=1)
+    ref = np.zeros(depth.size, np.float32)
+    ref[flat[inside]] = depth.reshape(-1)[flat[inside]]
+    assert np.array_equal(got, ref.reshape(depth.shape)) and (got > 0).sum() > 500
+
+
+def test_fill_small_holes_closes_only_small_holes():
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    f = np.asarray(m.faces)[3:]  # a small hole where three faces were removed
+    v = np.asarray(m.vertices)
+    assert len(boundary_vertices(f)) > 0
+    v2, f2, _ = fill_small_holes(v, f, None, hole_size=0.03)
+    assert len(boundary_vertices(f2)) == 0 and len(v2) == len(v) + 1
+    open_bottom = f[~(v[f][:, :, 2] < -0.03).any(1)]  # a large opening: left alone
+    v3, f3, _ = fill_small_holes(v, open_bottom, None, hole_size=0.01)
+    assert len(f3) == len(open_bottom)
+
+
+def test_baked_texture_opens_in_trimesh(tmp_path):
+    import trimesh
+
+    src = procedural_object("can", seed=2)
+    v, f = np.asarray(src.vertices), np.asarray(src.faces)
+    c = np.asarray(src.visual.vertex_colors)[:, :3] / 255.0
+    face_uv, tex = bake_texture(v, f, v, f, c, cell=6)
+    assert face_uv.shape == (len(f), 3, 2) and tex.dtype == np.uint8
+    assert (face_uv >= 0).all() and (face_uv <= 1).all()
+    om = ObjectMesh(v, f, c, np.asarray(src.vertex_normals), np.eye(4), face_uv, tex)
+    write_obj(tmp_path / "mesh.obj", om)
+    loaded = trimesh.load(tmp_path / "mesh.obj", force="mesh")
+    assert loaded.visual.kind == "texture"
+    # texture colours at the face centres reproduce the vertex colours
+    centre_uv = face_uv.mean(1)
+    H, W = tex.shape[:2]
+    px = tex[np.clip(((1 - centre_uv[:, 1]) * H).astype(int), 0, H - 1),
+             np.clip((centre_uv[:, 0] * W).astype(int), 0, W - 1)] / 255.0
+    assert np.abs(px - c[f].mean(1)).mean() < 0.05

@@ -1,0 +1,97 @@
+"""Scorer training: the DSAC loss, pose errors, hypotheses, one step, the train command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from app.core.types import ObjectModel, Symmetries
+from app.scoring.network import ZephyrScorer, load_scorer, model_grouping
+from app.scoring.train import dsac_loss
+from app.scoring.training_data import perturbed_poses, pose_errors
+
+
+def test_dsac_loss_is_expected_log_error():
+    s = torch.tensor([0.0, 1.0, 2.0])
+    e = torch.tensor([0.1, 0.01, 0.001])
+    p = torch.softmax(s, 0)
+    assert torch.isclose(dsac_loss(s, e), (p * torch.log(e + 1e-6)).sum())
+    # scoring the best hypothesis higher lowers the loss
+    assert dsac_loss(torch.tensor([0.0, 0.0, 5.0]), e) < dsac_loss(torch.tensor([5.0, 0.0, 0.0]), e)
+
+
+def test_one_training_step_reduces_the_loss():
+    torch.manual_seed(0)
+    net = ZephyrScorer()
+    net.drop.p = 0.0  # deterministic forward for the comparison
+    x = torch.randn(16, 256, 7)
+    x[:4, :, 2:] *= 0.05  # the low-error hypotheses have small differences
+    e = torch.cat([torch.full((4,), 0.002), torch.full((12,), 0.05)])
+    grp = model_grouping(torch.randn(256, 3))
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    net.train()
+    before = dsac_loss(net(x, grp), e)
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    with torch.no_grad():
+        after = dsac_loss(net(x, grp), e)
+    assert after < before - 1e-4, (float(before), float(after))
+
+
+def _model(sym: bool) -> ObjectModel:
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(300, 3)).astype(np.float32) * 0.03
+    n = p / np.linalg.norm(p, axis=1, keepdims=True)
+    syms = Symmetries(continuous_axes=np.array([[0.0, 0.0, 1.0]]), continuous_offsets=np.zeros((1, 3))) if sym else Symmetries()
+    return ObjectModel("m", p, n.astype(np.float32), np.full_like(p, 0.5), 0.2, symmetries=syms)
+
+
+def test_perturbed_poses_and_errors():
+    rng = np.random.default_rng(0)
+    T_gt = np.eye(4)
+    T_gt[:3, 3] = [0.0, 0.0, 0.6]
+    T = perturbed_poses(T_gt, 64, 0.2, rng)
+    assert T.shape == (64, 4, 4)
+    assert np.allclose(np.linalg.det(T[:, :3, :3]), 1.0, atol=1e-6)
+    m = _model(False)
+    e = pose_errors(m, T, T_gt)
+    assert e[0] < 0.003  # the ground-truth-like hypothesis
+    assert np.median(e) > 0.01 and e.max() > 0.05  # a spread from near to far
+    assert pose_errors(m, T_gt[None], T_gt)[0] < 1e-9
+    es = pose_errors(_model(True), T, T_gt)
+    assert (es <= e + 1e-9).all()  # ADD-S never exceeds ADD
+
+
+def test_train_command_end_to_end(tmp_path):
+    from app.commands import train as cmd
+
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    out = tmp_path / "w.pt"
+    args = parser.parse_args(["--generate", "6", "--n-objects", "2", "--epochs", "2", "--out", str(out),
+                              "--hypotheses-per-image", "12", "--hypotheses-per-step", "8", "--points", "128",
+                              "--threads", "1", "--quiet", "--seed", "3"])
+    assert cmd.run(args) == 0
+    log = json.loads((tmp_path / "w.pt.log.json").read_text())
+    assert len(log["epochs"]) == 2 and all("val_error_m" in r for r in log["epochs"])
+    assert (tmp_path / "w.pt.ckpt" / "last.pt").is_file()
+    net = load_scorer(out)
+    assert net.meta["selected_epoch"] in (1, 2)
+    assert net.score(torch.randn(5, 128, 7)).shape == (5,)
+
+
+def test_train_command_rejects_bad_arguments(tmp_path):
+    from app.commands import train as cmd
+    from app.core.errors import AppError
+
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    with pytest.raises(AppError, match="exactly one"):
+        cmd.run(parser.parse_args(["--out", str(tmp_path / "w.pt")]))
+    with pytest.raises(AppError, match=".pt"):
+        cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.bin")]))
