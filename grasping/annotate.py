@@ -158,7 +158,9 @@ def annotate_grasps(
 
     # 3. collision of the hand boxes with the object's surface points
     pts, _ = trimesh.sample.sample_surface_even(mesh, n_collision_points, seed=int(rng.integers(2**31)))
-    pts = np.concatenate([pts, mesh.vertices[rng.choice(len(mesh.vertices), min(len(mesh.vertices), 300), replace=False)]])
+    pts = np.concatenate(
+        [pts, mesh.vertices[rng.choice(len(mesh.vertices), min(len(mesh.vertices), 300), replace=False)]]
+    )
     opening = hand.opening_for(w)
     free = np.zeros(len(R), dtype=bool)
     chunk = max(1, 3_000_000 // max(len(pts), 1))
@@ -177,7 +179,9 @@ def annotate_grasps(
     T[:, :3, :3] = R[idx]
     T[:, :3, 3] = origin[idx]
     T[:, 3, 3] = 1.0
-    grasps = [Grasp(T_obj_grasp=T[i], width=float(w[j]), quality=float(np.clip(quality[j], 0, 1))) for i, j in enumerate(idx)]
+    grasps = [
+        Grasp(T_obj_grasp=T[i], width=float(w[j]), quality=float(np.clip(quality[j], 0, 1))) for i, j in enumerate(idx)
+    ]
     if manual_grasps:
         grasps = sorted(manual_grasps + grasps, key=lambda g: -g.quality)
     return grasps

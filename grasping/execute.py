@@ -248,8 +248,11 @@ def plan_grasp(
     )
     if len(T_c) == 0:
         outcome = "unreachable" if n_geometric else "no_feasible_grasp"
-        msg = ("every grasp is out of the arm's reach" if n_geometric
-               else "every grasp approaches from below or puts the hand into the table, the object or the clutter")
+        msg = (
+            "every grasp is out of the arm's reach"
+            if n_geometric
+            else "every grasp approaches from below or puts the hand into the table, the object or the clutter"
+        )
         return PlanResult(None, outcome, n_grasps=len(grasps), message=msg)
 
     T_true = _body_pose(client, target_body)
@@ -309,7 +312,9 @@ def plan_grasp(
     if result is not None:
         return PlanResult(result, None, **common)
     if n_reach == 0:
-        return PlanResult(None, "unreachable", message=f"none of the {n_tried} best grasps has an IK solution", **common)
+        return PlanResult(
+            None, "unreachable", message=f"none of the {n_tried} best grasps has an IK solution", **common
+        )
     why = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()) if k != "ik")
     return PlanResult(None, "no_feasible_grasp", message=f"{n_reach} reachable grasps all collide ({why})", **common)
 
@@ -318,8 +323,9 @@ def _contacts(client: int, a: int, b: int, link: int) -> bool:
     return len(p.getContactPoints(a, b, linkIndexA=link, physicsClientId=client)) > 0
 
 
-def execute_plan(panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = ExecConfig(),
-                 trace: dict | None = None) -> tuple[str, float]:
+def execute_plan(
+    panda: Panda, target_body: int, plan: Plan, cfg: ExecConfig = ExecConfig(), trace: dict | None = None
+) -> tuple[str, float]:
     """Run the physics: home -> pre-grasp -> approach -> close -> lift -> shake -> hold.
 
     Returns (outcome, height gained by the object in metres). When `trace` is a dict it receives
@@ -389,7 +395,16 @@ def rehearse_grasp(
     ranked in the world ('candidates') and the trajectories of `execute_plan`."""
     t0 = time.perf_counter()
     pr = plan_grasp(
-        panda, target_body, T_world_obj_est, grasps, obstacles, plan_cfg, T_obj_body, table_z, target_points, obstacle_points
+        panda,
+        target_body,
+        T_world_obj_est,
+        grasps,
+        obstacles,
+        plan_cfg,
+        T_obj_body,
+        table_z,
+        target_points,
+        obstacle_points,
     )
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)

@@ -42,7 +42,9 @@ def opening_for(width: float | np.ndarray, clearance: float = 0.02) -> np.ndarra
     return np.minimum(MAX_OPENING, np.asarray(width, dtype=np.float64) + clearance)
 
 
-def hand_collides(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003) -> np.ndarray:
+def hand_collides(
+    points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003
+) -> np.ndarray:
     """(M,) True where the hand of grasp m (R (M,3,3) columns x,y,z; origin (M,3); opening (M,))
     has any of `points` (N, 3), expressed in the same frame, inside its palm, wrist or fingers.
 

@@ -19,7 +19,11 @@ from app.core.types import Grasp
 def save_grasps(path: str | Path, grasps: list[Grasp]) -> None:
     """Write grasps atomically."""
     data = [
-        {"T_obj_grasp": np.asarray(g.T_obj_grasp, dtype=float).tolist(), "width": float(g.width), "quality": float(g.quality)}
+        {
+            "T_obj_grasp": np.asarray(g.T_obj_grasp, dtype=float).tolist(),
+            "width": float(g.width),
+            "quality": float(g.quality),
+        }
         for g in grasps
     ]
     atomic_write_json(Path(path), data)

@@ -66,7 +66,9 @@ class Panda:
         self.lower = np.array([i[8] for i in info])
         self.upper = np.array([i[9] for i in info])
         for j in FINGER_JOINTS:
-            p.changeDynamics(self.body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.1, physicsClientId=client)
+            p.changeDynamics(
+                self.body, j, lateralFriction=FINGER_FRICTION, spinningFriction=0.1, physicsClientId=client
+            )
         self.reset(Q_HOME, opening=hand.MAX_OPENING)
 
     # --- state -------------------------------------------------------------------------------
@@ -107,14 +109,26 @@ class Panda:
             self.reset(q)
             if k < 2:  # null-space rounds pick a branch near home within the limits
                 sol = p.calculateInverseKinematics(
-                    self.body, EE_LINK, pos, quat,
-                    lowerLimits=list(self.lower) + [0.0, 0.0], upperLimits=list(self.upper) + [0.04, 0.04],
-                    jointRanges=list(rng) + [0.04, 0.04], restPoses=list(Q_HOME) + [0.02, 0.02],
-                    maxNumIterations=100, residualThreshold=1e-6, physicsClientId=self.client,
+                    self.body,
+                    EE_LINK,
+                    pos,
+                    quat,
+                    lowerLimits=list(self.lower) + [0.0, 0.0],
+                    upperLimits=list(self.upper) + [0.04, 0.04],
+                    jointRanges=list(rng) + [0.04, 0.04],
+                    restPoses=list(Q_HOME) + [0.02, 0.02],
+                    maxNumIterations=100,
+                    residualThreshold=1e-6,
+                    physicsClientId=self.client,
                 )
             else:  # plain damped least squares from there is more accurate
                 sol = p.calculateInverseKinematics(
-                    self.body, EE_LINK, pos, quat, maxNumIterations=100, residualThreshold=1e-7,
+                    self.body,
+                    EE_LINK,
+                    pos,
+                    quat,
+                    maxNumIterations=100,
+                    residualThreshold=1e-7,
                     physicsClientId=self.client,
                 )
             q = np.clip(np.array(sol[:7]), self.lower, self.upper)
@@ -136,24 +150,31 @@ class Panda:
         for b in bodies:
             pts = p.getClosestPoints(self.body, b, distance=max(margin, 0.0) + 1e-4, physicsClientId=self.client)
             if any(c[8] < margin and c[3] > 0 for c in pts):
-                import os
-                if os.environ.get("GRASP_DEBUG"):
-                    print("collide", b, [(c[3], c[4], round(c[8], 4)) for c in pts if c[8] < margin and c[3] > 0][:4])
                 return True
         return False
 
     # --- control -----------------------------------------------------------------------------
     def command_arm(self, q: np.ndarray) -> None:
         p.setJointMotorControlArray(
-            self.body, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(map(float, q)),
-            forces=list(ARM_FORCES), positionGains=[0.3] * 7, physicsClientId=self.client,
+            self.body,
+            ARM_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=list(map(float, q)),
+            forces=list(ARM_FORCES),
+            positionGains=[0.3] * 7,
+            physicsClientId=self.client,
         )
 
     def command_gripper(self, opening: float, force: float = GRIP_FORCE) -> None:
         half = float(np.clip(opening / 2.0, 0.0, 0.04))
         p.setJointMotorControlArray(
-            self.body, FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=[half, half],
-            forces=[force, force], positionGains=[0.2, 0.2], physicsClientId=self.client,
+            self.body,
+            FINGER_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=[half, half],
+            forces=[force, force],
+            positionGains=[0.2, 0.2],
+            physicsClientId=self.client,
         )
 
     def follow(self, waypoints: np.ndarray, steps: int, on_step=None, every: int = 10) -> None:

@@ -92,8 +92,14 @@ def _scene_spec(obj):
                 f"object '{obj.name}': the simulator needs an OBJ mesh but the library holds {path.name}; "
                 "register the object from an OBJ file"
             ) from None
-    return ObjectSpec(name=obj.name, source="folder", textured=True, params={"path": str(path.resolve()), "scale": [1.0, 1.0, 1.0]},
-                      split="test", mass=mass)
+    return ObjectSpec(
+        name=obj.name,
+        source="folder",
+        textured=True,
+        params={"path": str(path.resolve()), "scale": [1.0, 1.0, 1.0]},
+        split="test",
+        mass=mass,
+    )
 
 
 def _distractor_pool(target_name: str):
@@ -114,10 +120,20 @@ def pose_errors(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> dict:
     }
 
 
-def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: CellConfig = CellConfig(),
-              scorer=None, plan_cfg: PlanConfig | None = None, exec_cfg: ExecConfig | None = None,
-              trace: bool = False, pose_noise: tuple[float, float] = (0.0, 0.0),
-              hull_points: np.ndarray | None = None) -> TrialRecord:
+def run_trial(
+    obj,
+    grasps,
+    scene_index: int,
+    seed: int,
+    pose_source: str,
+    cell: CellConfig = CellConfig(),
+    scorer=None,
+    plan_cfg: PlanConfig | None = None,
+    exec_cfg: ExecConfig | None = None,
+    trace: bool = False,
+    pose_noise: tuple[float, float] = (0.0, 0.0),
+    hull_points: np.ndarray | None = None,
+) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
 
     `pose_noise` (metres, degrees): Gaussian noise added to the pose before planning (per-axis
@@ -158,42 +174,74 @@ def run_trial(obj, grasps, scene_index: int, seed: int, pose_source: str, cell: 
         else:
             from app.estimation.estimator import EstimatorConfig, estimate_pose
 
-            est = estimate_pose(frame, obj, SOURCE_METHOD[pose_source], scorer=scorer,
-                                config=EstimatorConfig(seed=seed + scene_index))
+            est = estimate_pose(
+                frame, obj, SOURCE_METHOD[pose_source], scorer=scorer, config=EstimatorConfig(seed=seed + scene_index)
+            )
             T_cam_obj = None if est is None else est.T_cam_obj
         estimate_s = time.perf_counter() - t_est
         if T_cam_obj is not None and (pose_noise[0] > 0 or pose_noise[1] > 0):
             T_cam_obj = perturb_pose(T_cam_obj, obj.model.points.mean(axis=0), pose_noise, rng)
         errors = pose_errors(obj.model, T_cam_obj, T_cam_obj_gt)
-        base = dict(scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s,
-                    n_distractors=len(scene.objects) - 1)
+        base = dict(
+            scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s, n_distractors=len(scene.objects) - 1
+        )
         if T_cam_obj is None:
-            return TrialRecord(outcome="no_estimate", success=False, total_s=time.perf_counter() - t0,
-                               message="the estimator returned no pose", **base)
+            return TrialRecord(
+                outcome="no_estimate",
+                success=False,
+                total_s=time.perf_counter() - t0,
+                message="the estimator returned no pose",
+                **base,
+            )
 
         # the robot arrives after the picture; grasps move by T_base_cam @ T_cam_obj
         panda = Panda(world.client, cell.T_world_base)
         T_base_obj = cell.T_base_cam @ T_cam_obj
         T_world_obj_est = cell.T_world_base @ T_base_obj
         T_obj_body = invert_T(world.object_pose(target)) @ _link_pose(world, target)
-        obstacles = [o.body for o in scene.objects if o.body != target] + ([scene.table_body] if scene.table_body >= 0 else [])
+        obstacles = [o.body for o in scene.objects if o.body != target] + (
+            [scene.table_body] if scene.table_body >= 0 else []
+        )
         t_pts = time.perf_counter()
         target_pts, cloud = planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points)
         t_pts = time.perf_counter() - t_pts
         tr: dict | None = {} if trace else None
-        res = rehearse_grasp(panda, target, T_world_obj_est, grasps, obstacles, plan_cfg or PlanConfig(),
-                             exec_cfg or ExecConfig(), T_obj_body, trace=tr,
-                             table_z=0.0 if scene.table_body >= 0 else None,
-                             target_points=target_pts, obstacle_points=cloud)
-        return TrialRecord(outcome=res.outcome, success=res.success, lifted_m=res.lifted_m,
-                           time_s=t_pts + res.plan_s + res.exec_s,
-                           total_s=time.perf_counter() - t0, grasp_index=res.grasp_index, n_reachable=res.n_reachable,
-                           n_collision_free=res.n_collision_free, message=res.message, trace=tr or {}, **base)
+        res = rehearse_grasp(
+            panda,
+            target,
+            T_world_obj_est,
+            grasps,
+            obstacles,
+            plan_cfg or PlanConfig(),
+            exec_cfg or ExecConfig(),
+            T_obj_body,
+            trace=tr,
+            table_z=0.0 if scene.table_body >= 0 else None,
+            target_points=target_pts,
+            obstacle_points=cloud,
+        )
+        return TrialRecord(
+            outcome=res.outcome,
+            success=res.success,
+            lifted_m=res.lifted_m,
+            time_s=t_pts + res.plan_s + res.exec_s,
+            total_s=time.perf_counter() - t0,
+            grasp_index=res.grasp_index,
+            n_reachable=res.n_reachable,
+            n_collision_free=res.n_collision_free,
+            message=res.message,
+            trace=tr or {},
+            **base,
+        )
 
 
-def planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points=None, crop: float = 0.3):
+def planning_points(
+    obj, frame, T_world_cam, T_world_obj_est, hull_points=None, crop: float = 0.3, table_clearance: float = 0.015
+):
     """What the planner knows of the scene, world frame: (target points at the estimated pose,
     observed depth points that are neither table nor the estimated target, within `crop` m).
+    Points lower than `table_clearance` count as table: depth noise (~4 mm at 0.8 m) puts many
+    table points a few millimetres up, where the fingertips go.
 
     `hull_points` (object frame) stand in for the target's shape where given (the simulator's
     bodies are convex hulls); otherwise the model points.
@@ -208,7 +256,7 @@ def planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points=None, 
     cloud_cam, _ = depth_to_points(frame.depth, frame.K, stride=3)
     cloud = transform_points(T_world_cam, cloud_cam.astype(np.float64))
     centre = T_world_obj_est[:3, 3]
-    keep = (cloud[:, 2] > 0.006) & (np.linalg.norm(cloud - centre, axis=1) < crop)
+    keep = (cloud[:, 2] > table_clearance) & (np.linalg.norm(cloud - centre, axis=1) < crop)
     cloud = cloud[keep]
     if len(cloud):
         d, _ = cKDTree(target).query(cloud, distance_upper_bound=0.012)
@@ -247,8 +295,14 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
     by_err = []
     for lo, hi in bins:
         rows = [r for r in records if r.pose_error.get("add_m") is not None and lo <= r.pose_error["add_m"] < hi]
-        by_err.append({"add_from_m": lo, "add_to_m": None if not np.isfinite(hi) else hi, "trials": len(rows),
-                       "successes": sum(r.success for r in rows)})
+        by_err.append(
+            {
+                "add_from_m": lo,
+                "add_to_m": None if not np.isfinite(hi) else hi,
+                "trials": len(rows),
+                "successes": sum(r.success for r in rows),
+            }
+        )
     med = lambda xs: float(np.median(xs)) if len(xs) else None  # noqa: E731
     return {
         "object": object_name,
@@ -258,7 +312,7 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
         "success_rate": float(succ / n) if n else 0.0,
         "time_per_trial_s": med([r.time_s for r in records]),
         "time_per_trial_note": "median wall time of grasp planning + execution (PyBullet DIRECT); "
-                               "total_per_trial_s adds scene building, rendering and pose estimation",
+        "total_per_trial_s adds scene building, rendering and pose estimation",
         "total_per_trial_s": med([r.total_s for r in records]),
         "estimate_s": med([r.estimate_s for r in records]),
         "outcomes": counts,
@@ -284,12 +338,18 @@ def summary_markdown(s: dict) -> str:
     for b in s["success_by_pose_error"]:
         hi = f"{b['add_to_m'] * 100:.0f} cm" if b["add_to_m"] is not None else "inf"
         lines.append(f"| {b['add_from_m'] * 100:.0f} cm - {hi} | {b['trials']} | {b['successes']} |")
-    lines += ["", "| scene | outcome | ADD(-S) mm | te mm | re deg | lifted cm | time s |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        "| scene | outcome | ADD(-S) mm | te mm | re deg | lifted cm | time s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in s["per_trial"]:
         e = r["pose_error"]
         f = lambda v, k=1: "-" if v is None else f"{v * k:.1f}"  # noqa: E731
-        lines.append(f"| {r['scene']} | {r['outcome']} | {f(e['add_m'], 1000)} | {f(e['te_m'], 1000)} | {f(e['re_deg'])} | "
-                     f"{r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |")
+        lines.append(
+            f"| {r['scene']} | {r['outcome']} | {f(e['add_m'], 1000)} | {f(e['te_m'], 1000)} | {f(e['re_deg'])} | "
+            f"{r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -312,11 +372,22 @@ def hull_grasps(obj, seed: int = 0) -> list:
     return annotate_grasps(obj.mesh.convex_hull, seed=seed)
 
 
-def run_trials(library_dir, object_name: str, n_scenes: int, pose_source: str, seed: int = 0,
-               distractors: tuple[int, int] = (2, 4), camera_eye=None, camera_target=None,
-               hull_grasps: bool = False, record: Path | None = None, progress: bool = True,
-               plan_cfg: PlanConfig | None = None, exec_cfg: ExecConfig | None = None,
-               pose_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
+def run_trials(
+    library_dir,
+    object_name: str,
+    n_scenes: int,
+    pose_source: str,
+    seed: int = 0,
+    distractors: tuple[int, int] = (2, 4),
+    camera_eye=None,
+    camera_target=None,
+    grasp_set: str = "both",
+    record: Path | None = None,
+    progress: bool = True,
+    plan_cfg: PlanConfig | None = None,
+    exec_cfg: ExecConfig | None = None,
+    pose_noise: tuple[float, float] = (0.0, 0.0),
+) -> dict:
     """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
     from app.library.library import ObjectLibrary
 
@@ -324,7 +395,11 @@ def run_trials(library_dir, object_name: str, n_scenes: int, pose_source: str, s
         raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
     lib = ObjectLibrary(library_dir)
     obj = lib.load(object_name)
-    grasps = globals()["hull_grasps"](obj, seed) if hull_grasps else obj.grasps
+    if grasp_set not in ("library", "hull", "both"):
+        raise AppError(f"grasp set must be library, hull or both, got {grasp_set!r}")
+    grasps = [] if grasp_set == "hull" else list(obj.grasps)
+    if grasp_set != "library":
+        grasps = sorted(grasps + hull_grasps(obj, seed), key=lambda g: -g.quality)
     if not grasps:
         raise AppError(
             f"object '{object_name}' has no feasible grasp: nothing on it fits the Panda's 8 cm opening "
@@ -356,20 +431,38 @@ def run_trials(library_dir, object_name: str, n_scenes: int, pose_source: str, s
     records = []
     try:
         for i in tqdm(range(n_scenes), desc=f"grasp {object_name} ({pose_source})", disable=not progress):
-            r = run_trial(obj, grasps, i, seed, pose_source, cell, scorer, plan_cfg, exec_cfg, trace=rec is not None,
-                          pose_noise=pose_noise, hull_points=hull_pts)
+            r = run_trial(
+                obj,
+                grasps,
+                i,
+                seed,
+                pose_source,
+                cell,
+                scorer,
+                plan_cfg,
+                exec_cfg,
+                trace=rec is not None,
+                pose_noise=pose_noise,
+                hull_points=hull_pts,
+            )
             records.append(r)
             if rec is not None and r.trace.get("T_world_grasp") is not None:
                 rerun_log.log_grasp_trial(
-                    rec, i, T_world_grasp=r.trace["T_world_grasp"], width=float(r.trace["width"]), success=r.success,
-                    ee_trajectory=r.trace.get("ee"), object_trajectory=r.trace.get("object"),
-                    candidates_T_world=r.trace.get("candidates"), label=r.outcome,
+                    rec,
+                    i,
+                    T_world_grasp=r.trace["T_world_grasp"],
+                    width=float(r.trace["width"]),
+                    success=r.success,
+                    ee_trajectory=r.trace.get("ee"),
+                    object_trajectory=r.trace.get("object"),
+                    candidates_T_world=r.trace.get("candidates"),
+                    label=r.outcome,
                 )
     finally:
         if rec is not None:
             rerun_log.close(rec)
     summary = summarize(records, pose_source, object_name)
-    summary["grasps"] = "convex hull" if hull_grasps else "library"
+    summary["grasps"] = grasp_set
     summary["pose_noise"] = {"translation_std_m": float(pose_noise[0]), "rotation_std_deg": float(pose_noise[1])}
     summary["n_grasps"] = len(grasps)
     summary["cell"] = {"T_base_cam": cell.T_base_cam.tolist(), "base_xy": list(cell.base_xy)}

@@ -118,7 +118,7 @@ def mask_depth(depth: np.ndarray, K: np.ndarray, T_up_cam: np.ndarray, box: Fusi
 class TsdfFusion:
     """Colour TSDF in a sparse voxel block grid; `integrate` frames, then `extract_mesh`."""
 
-    def __init__(self, voxel_size: float = 0.002, trunc_voxels: float = 5.0, block_count: int = 40000,
+    def __init__(self, voxel_size: float = 0.002, trunc_voxels: float = 3.0, block_count: int = 40000,
                  depth_max: float = 3.0) -> None:
         import open3d as o3d
         import open3d.core as o3c

@@ -36,6 +36,33 @@ def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
     return out
 
 
+def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
+    """The GT model of a simulated scan scene, placed in the board-up frame (trimesh, metres)."""
+    import trimesh
+
+    from reconstruction.board import T_up_board, load_board
+
+    scene_dir = Path(scene_dir)
+    gt = json.loads((scene_dir / "scene_gt.json").read_text())
+    cams = json.loads((scene_dir / "scene_camera.json").read_text())
+    key = sorted(gt, key=int)[0]
+    inst = next(g for g in gt[key] if int(g["obj_id"]) == obj_id)
+    T_cam_obj = np.eye(4)
+    T_cam_obj[:3, :3] = np.asarray(inst["cam_R_m2c"]).reshape(3, 3)
+    T_cam_obj[:3, 3] = np.asarray(inst["cam_t_m2c"]) / 1000.0
+    T_cam_world = np.eye(4)
+    T_cam_world[:3, :3] = np.asarray(cams[key]["cam_R_w2c"]).reshape(3, 3)
+    T_cam_world[:3, 3] = np.asarray(cams[key]["cam_t_w2c"]) / 1000.0
+    T_world_board = np.asarray(json.loads((scene_dir / "gt" / "board_pose.json").read_text())["T_world_board"])
+    spec = load_board(scene_dir / "board.json")
+    T_up_obj = T_up_board(spec) @ np.linalg.inv(T_world_board) @ np.linalg.inv(T_cam_world) @ T_cam_obj
+    model = scene_dir.parent.parent / "models" / f"obj_{obj_id:06d}.ply"
+    mesh = trimesh.load(model, force="mesh")
+    mesh.apply_scale(0.001)
+    mesh.apply_transform(T_up_obj)
+    return mesh, spec
+
+
 def main(argv=None) -> int:
     import trimesh
 
@@ -50,7 +77,20 @@ def main(argv=None) -> int:
     ap.add_argument("--ycb-objects", nargs="*", default=[])
     ap.add_argument("--board", type=Path, default=DEFAULT_BOARD)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--bop-scenes", nargs="*", type=Path, default=[],
+                    help="simulated scan scenes (DATASET/test/000000) from `synth --preset scan`")
     args = ap.parse_args(argv)
+    if args.bop_scenes:
+        results = {}
+        for sd in args.bop_scenes:
+            true_mesh, bspec = true_mesh_of_bop_scene(sd)
+            res = _measure_one(sd, true_mesh, bspec)
+            results[str(sd)] = res
+            print(json.dumps({str(sd): {k: res[k] for k in ("gt_camera_pose_error", "chamfer_mm",
+                                                            "colour_mae_rgb", "true_size_m")}}, indent=1), flush=True)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "measure_bop.json").write_text(json.dumps(results, indent=2))
+        return 0
     spec = load_board(args.board)
     args.out.mkdir(parents=True, exist_ok=True)
     meshes = {k: procedural_object(k, seed=args.seed + i) for i, k in enumerate(args.objects)}

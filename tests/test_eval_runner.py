@@ -1,5 +1,7 @@
 """The `bop` runner with a stub estimator: rows, times, resume, interruption safety."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -26,6 +28,7 @@ class StubEstimator:
         if self.interrupt_after is not None and len(self.calls) >= self.interrupt_after:
             raise KeyboardInterrupt
         self.calls.append((frame.scene_id, frame.im_id, obj))
+        time.sleep(0.002)  # so the CSV's 4-decimal time of an image is never 0
         if (frame.im_id, obj) == self.fail_on:
             return None
         T = gt_T_cam_obj

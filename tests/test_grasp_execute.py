@@ -22,8 +22,13 @@ def box_scene(extents, xy, yaw=0.0):
     table = p.createMultiBody(0, col, basePosition=[0.2, 0, TABLE_TOP / 2], physicsClientId=cid)
     ext = np.asarray(extents, dtype=float)
     col = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(ext / 2), physicsClientId=cid)
-    box = p.createMultiBody(0.2, col, basePosition=[xy[0], xy[1], TABLE_TOP + ext[2] / 2],
-                            baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]), physicsClientId=cid)
+    box = p.createMultiBody(
+        0.2,
+        col,
+        basePosition=[xy[0], xy[1], TABLE_TOP + ext[2] / 2],
+        baseOrientation=p.getQuaternionFromEuler([0, 0, yaw]),
+        physicsClientId=cid,
+    )
     p.changeDynamics(box, -1, lateralFriction=1.0, physicsClientId=cid)
     T_world_base = np.eye(4)
     T_world_base[:3, 3] = [-0.5, 0.0, TABLE_TOP]
@@ -80,7 +85,9 @@ def test_object_out_of_reach_is_unreachable_not_failed(box_grasps):
         far[:3, 3] = [25.0, -40.0, 3.0]  # a pose far outside the workspace: same answer, no crash
         assert rehearse_grasp(panda, box, far, box_grasps, [table]).outcome == "unreachable"
         # planning leaves the true object where it was
-        assert np.allclose(pq_to_pose(*p.getBasePositionAndOrientation(box, physicsClientId=cid))[:3, 3], T_box[:3, 3], atol=1e-6)
+        assert np.allclose(
+            pq_to_pose(*p.getBasePositionAndOrientation(box, physicsClientId=cid))[:3, 3], T_box[:3, 3], atol=1e-6
+        )
     finally:
         p.disconnect(cid)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,7 +22,9 @@ def can_library(tmp_path_factory):
     from app.sim.catalog import ObjectSpec, materialize
 
     cache = tmp_path_factory.mktemp("cache")
-    spec = ObjectSpec("small_can", "procedural", True, params={"kind": "can", "seed": 5, "style": "bands"}, split="test")
+    spec = ObjectSpec(
+        "small_can", "procedural", True, params={"kind": "can", "seed": 5, "style": "bands"}, split="test"
+    )
     src = materialize(spec, cache)
     lib = tmp_path_factory.mktemp("lib")
     d = lib / "small_can"
@@ -35,19 +36,43 @@ def can_library(tmp_path_factory):
     if min(mesh.extents) > 0.07:
         pytest.skip("procedural can came out wider than the hand")
     pts, face = trimesh.sample.sample_surface(mesh, 500, seed=0)
-    np.savez(d / "points.npz", points=pts.astype(np.float32), normals=mesh.face_normals[face].astype(np.float32),
-             colors=np.zeros((500, 3), np.float32))
+    np.savez(
+        d / "points.npz",
+        points=pts.astype(np.float32),
+        normals=mesh.face_normals[face].astype(np.float32),
+        colors=np.zeros((500, 3), np.float32),
+    )
     diameter = float(np.linalg.norm(mesh.extents))
-    (d / "manifest.json").write_text(json.dumps({"name": "small_can", "mesh_file": src.name, "diameter": diameter,
-                                                 "symmetries": {}, "has_color": True}))
+    (d / "manifest.json").write_text(
+        json.dumps(
+            {"name": "small_can", "mesh_file": src.name, "diameter": diameter, "symmetries": {}, "has_color": True}
+        )
+    )
     save_grasps(d / "grasps.json", annotate_grasps(mesh, seed=0))
     return lib
 
 
 def test_gt_trial_in_clutter_succeeds_and_summary_has_contract_keys(can_library, tmp_path):
     out = tmp_path / "s.json"
-    rc = main(["grasp", "--library", str(can_library), "--object", "small_can", "--scenes", "1",
-               "--pose-source", "gt", "--distractors", "1", "1", "--json", str(out), "--quiet"])
+    rc = main(
+        [
+            "grasp",
+            "--library",
+            str(can_library),
+            "--object",
+            "small_can",
+            "--scenes",
+            "1",
+            "--pose-source",
+            "gt",
+            "--distractors",
+            "1",
+            "1",
+            "--json",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert rc == 0
     s = json.loads(out.read_text())
     assert all(k in s for k in CONTRACT)
@@ -61,7 +86,10 @@ def test_gt_trial_in_clutter_succeeds_and_summary_has_contract_keys(can_library,
 def test_grasp_command_bad_input(can_library, tmp_path, capsys):
     assert main(["grasp", "--library", str(tmp_path / "nope"), "--object", "x", "--scenes", "1"]) == 2
     assert "does not exist" in capsys.readouterr().err
-    assert main(["grasp", "--library", str(can_library), "--object", "missing", "--scenes", "1", "--pose-source", "gt"]) == 2
+    assert (
+        main(["grasp", "--library", str(can_library), "--object", "missing", "--scenes", "1", "--pose-source", "gt"])
+        == 2
+    )
     assert "not in the library" in capsys.readouterr().err
     # the same object without its grasp file: a message, not a traceback
     lib2 = tmp_path / "lib2"
@@ -71,7 +99,24 @@ def test_grasp_command_bad_input(can_library, tmp_path, capsys):
     assert "grasps.json is missing" in capsys.readouterr().err
     # an object with no feasible grasp (an empty list)
     save_grasps(lib2 / "small_can" / "grasps.json", [])
-    assert main(["grasp", "--library", str(lib2), "--object", "small_can", "--scenes", "1", "--pose-source", "gt"]) == 2
+    assert (
+        main(
+            [
+                "grasp",
+                "--library",
+                str(lib2),
+                "--object",
+                "small_can",
+                "--scenes",
+                "1",
+                "--pose-source",
+                "gt",
+                "--grasps",
+                "library",
+            ]
+        )
+        == 2
+    )
     assert "no feasible grasp" in capsys.readouterr().err
 
 
@@ -79,8 +124,11 @@ def test_summary_counts_unreachable_apart():
     from grasping.trials import TrialRecord, summarize, summary_markdown
 
     err = {"add_m": 0.004, "te_m": 0.003, "re_deg": 1.0}
-    recs = [TrialRecord(0, 0, "success", True, err, 0.15, 1.0), TrialRecord(1, 0, "unreachable", False, err),
-            TrialRecord(2, 0, "dropped", False, {"add_m": 0.03, "te_m": 0.02, "re_deg": 9.0}, 0.0, 2.0)]
+    recs = [
+        TrialRecord(0, 0, "success", True, err, 0.15, 1.0),
+        TrialRecord(1, 0, "unreachable", False, err),
+        TrialRecord(2, 0, "dropped", False, {"add_m": 0.03, "te_m": 0.02, "re_deg": 9.0}, 0.0, 2.0),
+    ]
     s = summarize(recs, "gt", "thing")
     assert s["trials"] == 3 and s["successes"] == 1 and s["outcomes"]["unreachable"] == 1
     assert s["success_rate_of_attempts"] == pytest.approx(0.5)

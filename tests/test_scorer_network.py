@@ -128,3 +128,31 @@ def test_shipped_weights_load_and_score_on_cpu():
     x = _features(20, 500)
     s = net.score(x, model_points=np.random.default_rng(0).normal(size=(500, 3)))
     assert s.shape == (20,) and torch.isfinite(s).all()
+
+
+def test_view_groupings_match_the_training_forward_and_the_exact_statistics():
+    from app.geometry.transforms import random_rotation
+    from app.scoring.network import exact_grouping, view_groupings
+
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(400, 3)).astype(np.float32) * [0.05, 0.03, 0.02]
+    T = np.repeat(np.eye(4)[None], 24, 0)
+    T[:, :3, :3] = random_rotation(rng, 24)
+    T[:, 2, 3] = 0.6
+    views = view_groupings(pts)
+    # features whose (u, v) are the orthographic projection under each pose
+    cam = np.einsum("mij,nj->mni", T[:, :3, :3], pts)
+    uv = cam[..., :2]
+    uv = (uv - uv.mean(1, keepdims=True)) / uv.std(1, keepdims=True)
+    x = torch.cat([torch.as_tensor(uv, dtype=torch.float32), torch.randn(24, 400, 5)], -1)
+    fast = net.score(x, views=views, poses=T)
+    with torch.no_grad():
+        ref = net(x, views.per_hypothesis(T))
+    assert torch.allclose(fast, ref, atol=1e-5)
+    # the precomputed balls hold about as many distinct points as the exact (u, v) balls
+    uniq = lambda n: np.mean([len(set(r.tolist())) for r in n.reshape(-1, n.shape[-1])])  # noqa: E731
+    exact_n = uniq(exact_grouping(x).n1)
+    view_n = uniq(views.per_hypothesis(T).n1)
+    assert 0.6 * exact_n < view_n < 1.5 * exact_n, (exact_n, view_n)

@@ -26,6 +26,7 @@ def test_test_objects_never_in_training_lists():
     # Procedural seeds are disjoint too (same seed + kind + style would be the same object).
     seeds = lambda specs: {(s.params["kind"], s.params["seed"]) for s in specs if s.source == "procedural"}  # noqa: E731
     assert not seeds(train) & seeds(test)
+    assert catalog.is_test_procedural("can", 10000, "label") and not catalog.is_test_procedural("can", 20000, "label")
     # The duck's mesh is not reachable from any training spec.
     assert not any("duck" in str(s.params.get("file", "")) + str(s.params.get("path", "")) for s in train)
     # The train preset draws only training objects.

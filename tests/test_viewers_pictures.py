@@ -65,3 +65,18 @@ def test_overlay_rejects_mismatched_inputs(synth):
         hypotheses_overlay(f.rgb, f.K, synth["model"].points, np.eye(4)[None], np.zeros(2))
     with pytest.raises(ValueError, match="uint8"):
         hypotheses_overlay(f.rgb.astype(float), f.K, synth["model"].points, np.eye(4)[None], np.zeros(1))
+
+
+def test_gripper_glyph_follows_the_grasp_frame():
+    """Fingers at x = +-width/2 reaching just past the origin along +z (approach), moved by the pose."""
+    from app.viewers._common import FINGER_Z, grasp_segments_batch
+
+    T = np.eye(4)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]  # 90 deg about z: fingers now along world y
+    T[:3, 3] = [0.1, 0.2, 0.3]
+    seg = grasp_segments_batch(T[None], np.array([0.06]))
+    assert seg.shape == (5, 2, 3)
+    left, right = seg[0], seg[1]
+    assert np.allclose(left[:, 1], 0.2 - 0.03) and np.allclose(right[:, 1], 0.2 + 0.03)
+    assert np.allclose(left[:, 2], 0.3 + np.array(FINGER_Z))
+    assert seg[3, 1, 2] < seg[3, 0, 2] < 0.3  # the wrist stem points back along -z

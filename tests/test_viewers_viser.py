@@ -6,6 +6,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -38,47 +39,20 @@ def run_dir(tmp_path_factory):
     return make_synthetic_run(tmp_path_factory.mktemp("run"), n_frames=2, width=160, height=120, n_hyps=30)
 
 
-def _screenshot(url: str, shot: Path, profile: Path, timeout_s: float) -> str:
-    """One headless Chromium screenshot; returns its stderr. A hung Chromium (its process group,
-    which this test started) is killed after `timeout_s`."""
-    import signal
-
-    profile.mkdir(parents=True, exist_ok=True)
-    cmd = [
-        "nice",
-        "-n",
-        "10",
-        CHROMIUM,
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--no-first-run",
-        f"--user-data-dir={profile}",
-        "--window-size=800,600",
-        "--virtual-time-budget=15000",
-        f"--screenshot={shot}",
-        url,
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        _, err = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        _, err = proc.communicate()
-        err = f"chromium timed out after {timeout_s} s\n" + err
-    return err
+FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--window-size=800,600",
+]
 
 
-def _check_screenshot(shot: Path) -> str | None:
+def _check_screenshot(img: np.ndarray) -> str | None:
     """None when the picture shows a rendered scene and a filled panel, else what is wrong."""
-    from PIL import Image
-
-    if not shot.is_file():
-        return "no screenshot written"
-    img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int32)
     if img.shape[:2] != (600, 800):
         return f"screenshot has shape {img.shape}"
     flat = img.reshape(-1, 3)
@@ -90,37 +64,101 @@ def _check_screenshot(shot: Path) -> str | None:
     drawn = 1.0 - (canvas > 245).all(axis=-1).mean()
     if drawn < 0.15:
         return f"only {drawn:.0%} of the 3D canvas is drawn"
-    # ... including the scene cloud's checkered table (two grey levels, not the white grid).
+    # ... including the scene cloud's checkered table (grey levels, not the white grid).
     grey = (np.abs(canvas - canvas.mean(axis=-1, keepdims=True)).max(axis=-1) < 8) & (canvas.mean(axis=-1) < 215)
     if grey.mean() < 0.02:
         return f"the scene cloud is missing ({grey.mean():.1%} grey table pixels)"
     return None
 
 
+def _cdp_screenshot(url: str, shot: Path, profile: Path, wait_text: str, timeout_s: float = 90.0) -> str | None:
+    """Open `url` in headless Chromium, wait in real time until the page shows `wait_text` and
+    the screenshot passes `_check_screenshot`, save it; returns the last problem or None.
+
+    Driven over the DevTools protocol (websockets is installed with viser) rather than with
+    `--virtual-time-budget --screenshot`: virtual time runs ahead of a loaded machine, and viser's
+    client retries (closing the half-open socket) every virtual second, so on a busy 2-core box
+    the page often screenshots disconnected.
+    """
+    import base64
+    import json
+    import signal
+    import urllib.request
+
+    from PIL import Image
+    from websockets.sync.client import connect
+
+    profile.mkdir(parents=True, exist_ok=True)
+    cmd = ["nice", "-n", "10", CHROMIUM, *FLAGS, f"--user-data-dir={profile}", "--remote-debugging-port=0"]
+    proc = subprocess.Popen(
+        [*cmd, "about:blank"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    t0 = time.monotonic()
+    problem = "chromium did not start"
+
+    def left() -> float:
+        return timeout_s - (time.monotonic() - t0)
+
+    try:
+        port_file = profile / "DevToolsActivePort"
+        while not (port_file.is_file() and port_file.read_text().strip()):
+            if left() < 0 or proc.poll() is not None:
+                return problem
+            time.sleep(0.2)
+        port = int(port_file.read_text().split()[0])
+        targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=20).read())
+        target = next(t for t in targets if t["type"] == "page")
+        with connect(target["webSocketDebuggerUrl"], max_size=64 * 2**20, open_timeout=20) as ws:
+            ids = iter(range(1, 1 << 30))
+
+            def call(method: str, **params):
+                i = next(ids)
+                ws.send(json.dumps({"id": i, "method": method, "params": params}))
+                while True:
+                    msg = json.loads(ws.recv(timeout=max(1.0, left())))
+                    if msg.get("id") == i:
+                        if "error" in msg:
+                            raise RuntimeError(f"{method}: {msg['error']}")
+                        return msg["result"]
+
+            call("Emulation.setDeviceMetricsOverride", width=800, height=600, deviceScaleFactor=1, mobile=False)
+            call("Page.navigate", url=url)
+            problem = f"the page never showed {wait_text!r}"
+            while left() > 0:
+                r = call(
+                    "Runtime.evaluate", expression="document.body ? document.body.innerText : ''", returnByValue=True
+                )
+                if wait_text in r["result"].get("value", ""):
+                    break
+                time.sleep(0.5)
+            else:
+                return problem
+            while left() > 0:  # the scene fades in and software WebGL is slow: poll until drawn
+                time.sleep(1.0)
+                data = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
+                shot.write_bytes(data)
+                img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int32)
+                problem = _check_screenshot(img)
+                if problem is None:
+                    return None
+            return problem
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the Chromium process group this test started
+        proc.wait()
+
+
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs Debian's chromium)")
 def test_page_renders_in_headless_chromium(run_dir, tmp_path):
-    """Headless Chromium's virtual time can run viser's 5 s connect timeout out before a loaded
-    machine opens the websocket, so one retry is allowed; both attempts must connect and draw."""
     page = serve(run_dir, port=_free_port(), block=False, verbose=False)
     connected = []
     page.server.on_client_connect(lambda client: connected.append(client.client_id))
-    problems = []
     try:
-        for attempt in range(2):
-            shot = Path(os.environ.get(SHOT_ENV, tmp_path / f"viewer{attempt}.png"))
-            shot.unlink(missing_ok=True)
-            n_before = len(connected)
-            err = _screenshot(page.url, shot, tmp_path / f"profile{attempt}", timeout_s=75)
-            problem = _check_screenshot(shot)
-            if problem is None and len(connected) == n_before:
-                problem = "the page never connected to the viser server"
-            if problem is None:
-                break
-            problems.append(f"attempt {attempt}: {problem}; chromium: {err[-500:]}")
-        else:
-            pytest.fail("\n".join(problems))
+        shot = Path(os.environ.get(SHOT_ENV, tmp_path / "viewer.png"))
+        problem = _cdp_screenshot(page.url, shot, tmp_path / "profile", wait_text="Hypothesis #")
     finally:
         page.stop()
+    assert connected, "the page never connected to the viser server"
+    assert problem is None, problem
 
 
 def test_port_in_use_moves_to_the_next_free_port(run_dir, capsys):

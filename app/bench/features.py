@@ -4,7 +4,9 @@ Target (issue 4): 1100 hypotheses <= 0.03 s. The frame is 640x480 (a plane at 0.
 textured noise) and the model 1000 points on a 5 cm sphere; hypotheses are random rotations
 with translations scattered by 5 cm around the object, like the PPF/SIFT output of one image.
 The timed call is `point_differences` exactly as the estimator calls it (fresh output tensor);
-the observation is prepared once, outside the timing, and reported separately.
+the observation is prepared once, outside the timing, and reported separately. `features_cpu_s`
+is the CPU time of the same calls: on the shared 2-core machine it separates the work from the
+time spent waiting for a core.
 """
 
 from __future__ import annotations
@@ -25,13 +27,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chunk", type=int, default=None, help="hypotheses per inner block (default: the module's)")
 
 
-def _median_time(fn, repeats: int) -> float:
+def _median_time(fn, repeats: int, cpu: list | None = None) -> float:
+    """Median wall time; the median CPU time of this process is appended to `cpu` when given
+    (on a shared machine it shows the work apart from the waiting)."""
     fn()  # warm-up: first call allocates the workspace and caches the model tensors
-    ts = []
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    if cpu is not None:
+        cpu.append(float(np.median(cs)))
     return float(np.median(ts))
 
 
@@ -77,6 +84,7 @@ def run(args: argparse.Namespace) -> dict:
     obs = F.prepare_observation(frame)
     out: dict = {
         "features_s": {},
+        "features_cpu_s": {},
         "features_with_mask_s": {},
         "free_space_s": {},
         "handcrafted_s": {},
@@ -91,13 +99,17 @@ def run(args: argparse.Namespace) -> dict:
             "handcrafted_s": lambda h=h: handcrafted_scores(obs, model, h),
         }
         for key, fn in calls.items():
-            out[key][str(m)] = _median_time(fn, args.repeats)
+            cpu: list = []
+            out[key][str(m)] = _median_time(fn, args.repeats, cpu)
+            if key == "features_s":
+                out["features_cpu_s"][str(m)] = cpu[0]
     out["target_features_1100_s"] = 0.03
     out["setup"] = {
         "points": args.points,
         "image": [args.width, args.height],
         "chunk": chunk,
         "torch_threads": torch.get_num_threads(),
+        "feature_threads": F.DEFAULT_THREADS,
         "repeats": args.repeats,
         "seed": args.seed,
         "load_average_1min": os.getloadavg()[0],

@@ -1,8 +1,9 @@
 """`bench scoring`: features and scorer time for 100 and 1100 hypotheses x 1000 points.
 
 Reports medians over `--repeats` runs of: `features_s` (app.scoring.features.point_differences
-on a rendered 640x480 scene), `scoring_s` (the shipped scorer's fast path, the grouping shared
-per object and computed once, as at registration: `grouping_once_s`), `exact_scoring_s` for
+on a rendered 640x480 scene), `scoring_s` (the shipped scorer's fast path: groupings precomputed
+once per object for 42 viewing directions, as at registration: `grouping_once_s`; each
+hypothesis uses its nearest direction's), `exact_scoring_s` for
 100 hypotheses (per-hypothesis FPS + ball query, the paper's network), and `gemm_s`: a dense
 square float32 matrix multiply with the same number of multiply-adds as the network
 (`network_gmac`), timed in the same run with the same threads, the yardstick of the target
@@ -55,7 +56,7 @@ def run(args: argparse.Namespace) -> dict:
     from app.core.types import replace
     from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.scoring.features import point_differences, prepare_observation
-    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, load_scorer, model_grouping
+    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, load_scorer, view_groupings
     from app.scoring.training_data import perturbed_poses
 
     torch.set_num_threads(max(1, args.threads))
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> dict:
         net = ZephyrScorer().eval()
         weights = "random init (no shipped weights yet)"
     t = time.perf_counter()
-    grouping = model_grouping(model.points)
+    views = view_groupings(model.points)
     grouping_s = time.perf_counter() - t
     out: dict = {"threads": args.threads, "points": n, "repeats": args.repeats, "weights": weights,
                  "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}}
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> dict:
         T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
         out["features_s"][str(m)] = _median_time(lambda: point_differences(obs, model, T), args.repeats)
         feats[m] = point_differences(obs, model, T)
-        out["scoring_s"][str(m)] = _median_time(lambda: net.score(feats[m], grouping=grouping), args.repeats)
+        out["scoring_s"][str(m)] = _median_time(lambda: net.score(feats[m], views=views, poses=T), args.repeats)
     if not args.no_exact:
         out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
     macs = network_macs_per_hypothesis(n) * 1100

@@ -22,21 +22,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--library", type=Path, required=True, help="object library folder")
     parser.add_argument("--object", required=True, help="object name in the library")
     parser.add_argument("--scenes", type=int, default=10, help="number of scenes (one trial each)")
-    parser.add_argument("--pose-source", choices=("estimated", "gt", "ppf"), default="estimated",
-                        help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth")
+    parser.add_argument(
+        "--pose-source",
+        choices=("estimated", "gt", "ppf"),
+        default="estimated",
+        help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--distractors", type=int, nargs=2, default=(2, 4), metavar=("MIN", "MAX"),
-                        help="clutter objects besides the target per scene")
-    parser.add_argument("--camera-eye", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                        help="camera position in the robot base frame, metres (default 1.05 -0.3 0.55)")
-    parser.add_argument("--camera-target", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                        help="point the camera looks at, base frame (default 0.5 0 0.03)")
-    parser.add_argument("--hull-grasps", action="store_true",
-                        help="annotate grasps on the convex hull (the simulator's collision shape) "
-                             "instead of using the library's grasps")
-    parser.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("T_MM", "R_DEG"),
-                        help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
-                             "to measure how much pose error the grasps tolerate")
+    parser.add_argument(
+        "--distractors",
+        type=int,
+        nargs=2,
+        default=(2, 4),
+        metavar=("MIN", "MAX"),
+        help="clutter objects besides the target per scene",
+    )
+    parser.add_argument(
+        "--camera-eye",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="camera position in the robot base frame, metres (default 1.05 -0.3 0.55)",
+    )
+    parser.add_argument(
+        "--camera-target",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="point the camera looks at, base frame (default 0.5 0 0.03)",
+    )
+    parser.add_argument(
+        "--grasps",
+        choices=("library", "hull", "both"),
+        default="both",
+        help="library: the object's annotations; hull: annotated on the convex hull, the "
+        "simulator's collision shape; both (default): the union, the planner keeps what fits",
+    )
+    parser.add_argument(
+        "--pose-noise",
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=("T_MM", "R_DEG"),
+        help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
+        "to measure how much pose error the grasps tolerate",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
     parser.add_argument("--markdown", type=Path, default=None, help="write the markdown summary here")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the trials")
@@ -51,10 +83,18 @@ def run(args: argparse.Namespace) -> int:
     if not Path(args.library).is_dir():
         raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
     summary = run_trials(
-        library_dir=args.library, object_name=args.object, n_scenes=args.scenes, pose_source=args.pose_source,
-        seed=args.seed, distractors=tuple(args.distractors), camera_eye=args.camera_eye,
-        camera_target=args.camera_target, hull_grasps=args.hull_grasps, record=args.record,
-        pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]), progress=not args.quiet,
+        library_dir=args.library,
+        object_name=args.object,
+        n_scenes=args.scenes,
+        pose_source=args.pose_source,
+        seed=args.seed,
+        distractors=tuple(args.distractors),
+        camera_eye=args.camera_eye,
+        camera_target=args.camera_target,
+        grasp_set=args.grasps,
+        record=args.record,
+        pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]),
+        progress=not args.quiet,
     )
     md = summary_markdown(summary)
     print(md)

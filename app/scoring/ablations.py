@@ -8,9 +8,9 @@
 
 `test-cache` renders scenes of HELD-OUT procedural objects (seeds from TEST_SEED_BASE, never
 used in training). `shortcuts` compares, on the same images and weights: the exact network
-(per-hypothesis FPS + ball query on (u, v)), the shared per-object grouping (model-space FPS +
-ball query, the default fast path), the grouping of the first hypothesis's (u, v), and bfloat16
-for the widest matmul: rank correlation of the scores with the exact network's, agreement of
+(per-hypothesis FPS + ball query on (u, v)), the per-view grouping (42 precomputed viewing
+directions, the default fast path), one shared model-space grouping, the grouping of the first
+hypothesis's (u, v), and bfloat16 for the widest matmul: rank correlation of the scores with the exact network's, agreement of
 the top-1 choice, and the top-1 pose error of each. `variants` trains small models (PointNet vs
 PointNet++, without colour / depth / normals / coordinates) with the same data and seed and
 reports their top-1 error and recall on the held-out objects.
@@ -49,41 +49,45 @@ def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
     net = load_scorer(weights)
     cfg = TrainConfig()
     data_ = _load(data)[:max_samples]
-    rows = {k: {"top1_err": [], "rho": [], "agree": [], "s": 0.0}
-            for k in ("exact", "model_grouping", "first_hyp_grouping", "model_grouping_bf16")}
+    ways = {
+        "exact": lambda f, ps: net.score(f, exact=True),
+        "view_grouping (default)": lambda f, ps: net.score(f, views=ps.views, poses=ps.sample.T_hyps),
+        "view_grouping_bf16": lambda f, ps: net.score(f, views=ps.views, poses=ps.sample.T_hyps),
+        "model_grouping": lambda f, ps: net.score(f, grouping=model_grouping(ps.model.points)),
+        "first_hyp_grouping": lambda f, ps: net.score(f, grouping=reference_grouping(f)),
+    }
+    rows = {k: {"top1_err": [], "rho": [], "agree": [], "s": 0.0} for k in ways}
     for ps in data_:
         f = sample_features(ps, cfg, None)
         e = ps.errors.numpy()
         out = {}
-        t = time.perf_counter()
-        out["exact"] = net.score(f, exact=True).numpy()
-        rows["exact"]["s"] += time.perf_counter() - t
-        t = time.perf_counter()
-        out["model_grouping"] = net.score(f, grouping=model_grouping(ps.model.points)).numpy()
-        rows["model_grouping"]["s"] += time.perf_counter() - t
-        t = time.perf_counter()
-        out["first_hyp_grouping"] = net.score(f, grouping=reference_grouping(f)).numpy()
-        rows["first_hyp_grouping"]["s"] += time.perf_counter() - t
-        net.low_precision = True
-        t = time.perf_counter()
-        out["model_grouping_bf16"] = net.score(f, grouping=ps.grouping).numpy()
-        rows["model_grouping_bf16"]["s"] += time.perf_counter() - t
+        for k, fn in ways.items():
+            net.low_precision = k.endswith("bf16")
+            t = time.perf_counter()
+            out[k] = fn(f, ps).numpy()
+            rows[k]["s"] += time.perf_counter() - t
         net.low_precision = False
         for k, s in out.items():
             rows[k]["top1_err"].append(float(e[int(np.argmax(s))]))
             rows[k]["rho"].append(_spearman(s, out["exact"]))
             rows[k]["agree"].append(float(np.argmax(s) == np.argmax(out["exact"])))
     n = len(data_)
-    res = {"data": str(data), "weights": str(weights or "shipped"), "samples": n,
-           "hypotheses_per_sample": int(len(data_[0].errors)) if n else 0,
-           "oracle_top1_err_mm": float(np.mean([ps.errors.min() for ps in data_]) * 1000)}
+    res = {
+        "data": str(data),
+        "weights": str(weights or "shipped"),
+        "samples": n,
+        "hypotheses_per_sample": int(len(data_[0].errors)) if n else 0,
+        "oracle_top1_err_mm": float(np.mean([ps.errors.min() for ps in data_]) * 1000),
+    }
     for k, r in rows.items():
-        res[k] = {"top1_err_mm": float(np.mean(r["top1_err"]) * 1000),
-                  "median_top1_err_mm": float(np.median(r["top1_err"]) * 1000),
-                  "recall_0.1d": float(np.mean([x < 0.1 * ps.model.diameter for x, ps in zip(r["top1_err"], data_)])),
-                  "spearman_vs_exact": float(np.nanmean(r["rho"])),
-                  "top1_agreement_vs_exact": float(np.mean(r["agree"])),
-                  "scoring_s_total": r["s"]}
+        res[k] = {
+            "top1_err_mm": float(np.mean(r["top1_err"]) * 1000),
+            "median_top1_err_mm": float(np.median(r["top1_err"]) * 1000),
+            "recall_0.1d": float(np.mean([x < 0.1 * ps.model.diameter for x, ps in zip(r["top1_err"], data_)])),
+            "spearman_vs_exact": float(np.nanmean(r["rho"])),
+            "top1_agreement_vs_exact": float(np.mean(r["agree"])),
+            "scoring_s_total": r["s"],
+        }
     return res
 
 
@@ -94,19 +98,36 @@ VARIANTS = {
     "no depth": {"drop_channels": (5,)},
     "no normals": {"drop_channels": (6,)},
     "no coordinates": {"drop_channels": (0, 1)},
+    "concatenation (no differences)": {"concat": True},
 }
 
 
-def variants(train_dir: Path, test_dir: Path, epochs: int, seed: int, names: list[str] | None,
-             hyps_per_step: int, threads: int, max_train: int | None = None) -> dict:
+def variants(
+    train_dir: Path,
+    test_dir: Path,
+    epochs: int,
+    seed: int,
+    names: list[str] | None,
+    hyps_per_step: int,
+    threads: int,
+    max_train: int | None = None,
+) -> dict:
     from app.scoring.train import TrainConfig, evaluate, train
 
     data = _load(train_dir)
     tr = [p for p in data if not p.sample.is_val][:max_train]
     va = [p for p in data if p.sample.is_val]
     test = _load(test_dir)
-    out = {"train": str(train_dir), "test": str(test_dir), "epochs": epochs, "seed": seed,
-           "n_train": len(tr), "n_val": len(va), "n_test": len(test), "results": {}}
+    out = {
+        "train": str(train_dir),
+        "test": str(test_dir),
+        "epochs": epochs,
+        "seed": seed,
+        "n_train": len(tr),
+        "n_val": len(va),
+        "n_test": len(test),
+        "results": {},
+    }
     for name, kw in VARIANTS.items():
         if names and name.split(" ")[0] not in names and name not in names:
             continue
@@ -114,12 +135,14 @@ def variants(train_dir: Path, test_dir: Path, epochs: int, seed: int, names: lis
         t = time.perf_counter()
         net, log = train(tr, va, cfg, progress=False)
         ev = evaluate(net, test, cfg)
-        out["results"][name] = {"test_top1_err_mm": ev["val_error_m"] * 1000,
-                                "test_median_top1_err_mm": ev["val_median_error_m"] * 1000,
-                                "test_recall_0.1d": ev["val_recall_0.1d"],
-                                "test_oracle_err_mm": ev["val_oracle_error_m"] * 1000,
-                                "val_err_mm (seen objects)": min(r["val_error_m"] for r in log) * 1000,
-                                "train_s": time.perf_counter() - t}
+        out["results"][name] = {
+            "test_top1_err_mm": ev["val_error_m"] * 1000,
+            "test_median_top1_err_mm": ev["val_median_error_m"] * 1000,
+            "test_recall_0.1d": ev["val_recall_0.1d"],
+            "test_oracle_err_mm": ev["val_oracle_error_m"] * 1000,
+            "val_err_mm (seen objects)": min(r["val_error_m"] for r in log) * 1000,
+            "train_s": time.perf_counter() - t,
+        }
         print(name, json.dumps(out["results"][name]), flush=True)
     return out
 
@@ -156,12 +179,31 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "test-cache":
         from app.scoring.training_data import TEST_SEED_BASE, generate_cache
 
-        generate_cache(args.out, args.images, args.seed, args.hypotheses_per_image, args.points,
-                       n_objects=args.objects, val_fraction=0.0, seed_base=TEST_SEED_BASE)
+        generate_cache(
+            args.out,
+            args.images,
+            args.seed,
+            args.hypotheses_per_image,
+            args.points,
+            n_objects=args.objects,
+            val_fraction=0.0,
+            seed_base=TEST_SEED_BASE,
+        )
         return 0
-    res = shortcuts(args.weights, args.data, args.max_samples) if args.cmd == "shortcuts" else variants(
-        args.train, args.test, args.epochs, args.seed, args.only, args.hypotheses_per_step, args.threads,
-        args.max_train)
+    res = (
+        shortcuts(args.weights, args.data, args.max_samples)
+        if args.cmd == "shortcuts"
+        else variants(
+            args.train,
+            args.test,
+            args.epochs,
+            args.seed,
+            args.only,
+            args.hypotheses_per_step,
+            args.threads,
+            args.max_train,
+        )
+    )
     print(json.dumps(res, indent=2))
     if args.json:
         atomic_write_json(args.json, res)

@@ -28,6 +28,7 @@ drop points.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from dataclasses import dataclass
 
@@ -38,6 +39,8 @@ from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
+DEFAULT_THREADS = 1
+"""Threads for the feature kernels (see `_threads`); pass `threads=None` to keep the caller's."""
 DEFAULT_CHUNK = 128
 """Hypotheses per inner block: (128, N) float temporaries stay in cache (L2/L3), which made the
 whole computation ~2x faster than one pass over all hypotheses (docs/notes/features.md)."""
@@ -229,6 +232,34 @@ class _Workspace:
 _local = threading.local()
 
 
+@contextlib.contextmanager
+def _threads(n: int | None):
+    """Run torch and OpenCV with `n` threads inside the block (None: leave them alone).
+
+    The feature kernels are short passes over cache-sized blocks: on the 2-core machine two
+    torch threads spent more time in their barriers than in the work as soon as anything else
+    ran (1100 hypotheses: 4.6 s with 2 threads vs 0.12 s with 1 under a load of 14; see
+    docs/notes/features.md), so the default is one thread.
+    """
+    if n is None:
+        yield
+        return
+    import cv2
+
+    t_old, c_old = torch.get_num_threads(), cv2.getNumThreads()
+    if t_old != n:
+        torch.set_num_threads(n)
+    if c_old != n:
+        cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        if t_old != n:
+            torch.set_num_threads(t_old)
+        if c_old != n:
+            cv2.setNumThreads(c_old)
+
+
 def _workspace(b: int, n: int) -> _Workspace:
     ws = getattr(_local, "ws", None)
     if ws is None or ws.shape[0] < b or ws.shape[1] != n:
@@ -302,6 +333,7 @@ def point_differences_full(
     need_mask: bool = True,
     chunk: int = DEFAULT_CHUNK,
     out: torch.Tensor | None = None,
+    threads: int | None = DEFAULT_THREADS,
 ) -> PointDifferences:
     """The 7 feature channels with the validity masks (see the module docstring).
 
@@ -324,7 +356,7 @@ def point_differences_full(
     in_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
     if m == 0:
         return PointDifferences(out, valid_all, in_all)
-    with torch.no_grad():
+    with torch.no_grad(), _threads(threads):
         R_all, KR_all, Kt_all = _prepare_poses(obs, T)
         NT, hm = mt.normals_T, mt.hsv
         ws = _workspace(min(chunk, m), n)
@@ -373,10 +405,19 @@ def point_differences(
     model_colors: np.ndarray | None = None,
     chunk: int = DEFAULT_CHUNK,
     out: torch.Tensor | None = None,
+    threads: int | None = DEFAULT_THREADS,
 ):
     """(M, N, 7) float32 point differences; with `return_valid`, also the (M, N) validity mask."""
     pd = point_differences_full(
-        obs, model, hyps, off_image=off_image, model_colors=model_colors, need_mask=return_valid, chunk=chunk, out=out
+        obs,
+        model,
+        hyps,
+        off_image=off_image,
+        model_colors=model_colors,
+        need_mask=return_valid,
+        chunk=chunk,
+        out=out,
+        threads=threads,
     )
     return (pd.features, pd.valid) if return_valid else pd.features
 
@@ -388,6 +429,7 @@ def free_space_violation(
     hyps: PoseHypotheses | np.ndarray | torch.Tensor,
     margin: float = 0.02,
     chunk: int = DEFAULT_CHUNK,
+    threads: int | None = DEFAULT_THREADS,
 ) -> torch.Tensor:
     """(M,) share of model points more than `margin` metres in front of the observed surface.
 
@@ -401,7 +443,7 @@ def free_space_violation(
     share = torch.zeros(m)
     if m == 0:
         return share
-    with torch.no_grad():
+    with torch.no_grad(), _threads(threads):
         _, KR_all, Kt_all = _prepare_poses(obs, T)
         ws = _workspace(min(chunk, m), n)
         for s in range(0, m, chunk):

@@ -16,7 +16,14 @@ import numpy as np
 import torch
 
 from app.core.types import ObjectModel, PoseHypotheses
-from app.scoring.features import Observation, model_tensors, point_differences_full
+from app.scoring.features import (
+    DEFAULT_CHUNK,
+    DEFAULT_THREADS,
+    Observation,
+    _threads,
+    model_tensors,
+    point_differences_full,
+)
 
 
 def handcrafted_scores(
@@ -28,23 +35,26 @@ def handcrafted_scores(
     color_sigma: float = 0.2,
     margin: float = 0.02,
     free_space_weight: float = 1.0,
+    threads: int | None = DEFAULT_THREADS,
 ) -> np.ndarray:
     """(M,) float64 scores, higher is better (about [-1, 1])."""
-    pd = point_differences_full(obs, model, hyps, need_mask=True)
+    pd = point_differences_full(obs, model, hyps, need_mask=True, threads=threads)
     f, valid = pd.features, pd.valid
     if f.shape[0] == 0:
         return np.zeros(0)
-    with torch.no_grad():
-        d = f[..., 5]
-        inlier = valid & (d.abs() < depth_tol) & (f[..., 6] > cos_min)
-        if model.has_color:
-            sat = model_tensors(model).hsv[:, 1]  # (N,)
-            h = 2.0 * f[..., 2] * sat  # hue difference in [0, 1], weighted by saturation
-            dist2 = h.square() + f[..., 3].square() + f[..., 4].square()
-            w = torch.exp(-0.5 * dist2 / (color_sigma**2))
-            agree = (inlier.float() * w).mean(dim=1)
-        else:
-            agree = inlier.float().mean(dim=1)
-        free = ((d < -margin) & valid).float().mean(dim=1)
-        score = agree - free_space_weight * free
+    sat = model_tensors(model).hsv[:, 1] if model.has_color else None  # (N,)
+    score = torch.empty(f.shape[0])
+    with torch.no_grad(), _threads(threads):
+        for s in range(0, f.shape[0], DEFAULT_CHUNK):  # blocks of hypotheses stay in cache
+            fb, vb = f[s : s + DEFAULT_CHUNK], valid[s : s + DEFAULT_CHUNK]
+            d = fb[..., 5]
+            inlier = vb & (d.abs() < depth_tol) & (fb[..., 6] > cos_min)
+            if sat is not None:
+                h = 2.0 * fb[..., 2] * sat  # hue difference in [0, 1], weighted by saturation
+                dist2 = h.square_() + fb[..., 3].square() + fb[..., 4].square()
+                agree = (torch.exp_(dist2.mul_(-0.5 / color_sigma**2)) * inlier).mean(dim=1)
+            else:
+                agree = inlier.float().mean(dim=1)
+            free = ((d < -margin) & vb).float().mean(dim=1)
+            score[s : s + DEFAULT_CHUNK] = agree - free_space_weight * free
     return score.double().numpy()

@@ -43,6 +43,9 @@ class TrainConfig:
     variant: str = "pointnet2"
     drop_channels: tuple[int, ...] = ()
     """Ablations: feature channels set to zero (0-1 coords, 2-4 colour, 5 depth, 6 normals)."""
+    concat: bool = False
+    """Ablation: feed model and observation values side by side instead of their differences
+    (16 channels: u, v, HSV model, HSV observed, z model, depth observed, n' model, n observed)."""
     augment: bool = True
     color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.05)
     joint_jitter: float = 0.5
@@ -126,9 +129,38 @@ def sample_features(ps: PreparedSample, cfg: TrainConfig, rng: np.random.Generat
     obs = observation_from_arrays(rgb, depth, s.K)
     T = s.T_hyps if hyp_idx is None else s.T_hyps[hyp_idx]
     f = point_differences(obs, ps.model, T, model_colors=colors)
+    if cfg.concat:
+        f = concat_features(obs, ps.model, T, f, colors)
     if cfg.drop_channels:
         f[..., list(cfg.drop_channels)] = 0.0
     return f
+
+
+CONCAT_CHANNELS = 16
+
+
+def concat_features(obs, model: ObjectModel, T: np.ndarray, diff: torch.Tensor, colors=None) -> torch.Tensor:
+    """The concatenation ablation's input (see TrainConfig.concat): the same integer-pixel
+    lookup as the features (clamped to the border), values side by side instead of differenced."""
+    from app.scoring.features import rgb_to_hsv
+
+    Tt = torch.as_tensor(np.asarray(T), dtype=torch.float32)
+    p = torch.as_tensor(model.points, dtype=torch.float32)
+    nm = torch.as_tensor(model.normals, dtype=torch.float32)
+    R, t = Tt[:, :3, :3], Tt[:, :3, 3]
+    x = torch.einsum("mij,nj->mni", R, p) + t[:, None]
+    n_model = torch.einsum("mij,nj->mni", R, nm)
+    K = np.asarray(obs.K)
+    z = x[..., 2].clamp_min(1e-6)
+    h, w = obs.depth.shape
+    u = torch.round(x[..., 0] / z * float(K[0, 0]) + float(K[0, 2])).clamp(0, w - 1).long()
+    v = torch.round(x[..., 1] / z * float(K[1, 1]) + float(K[1, 2])).clamp(0, h - 1).long()
+    d_obs = obs.depth[v, u]
+    n_obs = obs.normals[v, u]
+    hsv_obs = obs.hsv[v, u]
+    m = Tt.shape[0]
+    hsv_m = torch.as_tensor(rgb_to_hsv(model.colors if colors is None else colors))[None].expand(m, -1, -1)
+    return torch.cat([diff[..., :2], hsv_m, hsv_obs, x[..., 2:3], d_obs[..., None], n_model, n_obs], -1).contiguous()
 
 
 def _choose_hyps(n: int, k: int | None, rng: np.random.Generator) -> np.ndarray | None:
@@ -176,7 +208,7 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
     torch.set_num_threads(max(1, cfg.threads))
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    net = ZephyrScorer(in_channels=in_channels, variant=cfg.variant)
+    net = ZephyrScorer(in_channels=CONCAT_CHANNELS if cfg.concat else in_channels, variant=cfg.variant)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ms = sorted({max(1, int(round(f * cfg.epochs))) for f in cfg.milestones})
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=ms, gamma=0.1)

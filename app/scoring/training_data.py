@@ -34,9 +34,20 @@ from app.core.types import ObjectModel, Symmetries
 TRAIN_SEED_BASE = 100_000
 """Procedural objects with seeds from here are training objects (disjoint from TEST_SEED_BASE)."""
 TEST_SEED_BASE = 200_000
-KIND_STYLES = [("box", "label"), ("can", "label"), ("bottle", "pattern"), ("mug", "noise"),
-               ("blob", "pattern"), ("box", "lowtex"), ("can", "plain"), ("blob", "noise"),
-               ("box", "pattern"), ("can", "bands"), ("bottle", "lowtex"), ("mug", "label")]
+KIND_STYLES = [
+    ("box", "label"),
+    ("can", "label"),
+    ("bottle", "pattern"),
+    ("mug", "noise"),
+    ("blob", "pattern"),
+    ("box", "lowtex"),
+    ("can", "plain"),
+    ("blob", "noise"),
+    ("box", "pattern"),
+    ("can", "bands"),
+    ("bottle", "lowtex"),
+    ("mug", "label"),
+]
 CACHE_VERSION = 1
 
 
@@ -71,8 +82,15 @@ def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
         po = generate(kind, seed_base + i, style)
         sp = sample_model_points(po.mesh, seed=i)
         name = f"{kind}_{style}_{seed_base + i}"
-        model = ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(po.mesh),
-                            symmetries=_symmetries(po.visual_symmetry), has_color=sp.has_color)
+        model = ObjectModel(
+            name,
+            sp.points,
+            sp.normals,
+            sp.colors,
+            mesh_diameter(po.mesh),
+            symmetries=_symmetries(po.visual_symmetry),
+            has_color=sp.has_color,
+        )
         out.append(TrainObject(name, model, po.mesh))
     return out
 
@@ -92,8 +110,21 @@ def mesh_objects(folder: Path) -> list[TrainObject]:
         mesh = load_mesh(p)
         sp = sample_model_points(mesh, seed=i)
         name = p.parent.name if p.stem == "mesh" else p.stem
-        out.append(TrainObject(name, ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(mesh),
-                                                 has_color=sp.has_color, mesh_path=str(p)), mesh))
+        out.append(
+            TrainObject(
+                name,
+                ObjectModel(
+                    name,
+                    sp.points,
+                    sp.normals,
+                    sp.colors,
+                    mesh_diameter(mesh),
+                    has_color=sp.has_color,
+                    mesh_path=str(p),
+                ),
+                mesh,
+            )
+        )
     return out
 
 
@@ -114,8 +145,11 @@ def perturbed_poses(T_gt: np.ndarray, n: int, diameter: float, rng: np.random.Ge
     ax = rng.normal(size=(n, 3))
     ax /= np.linalg.norm(ax, axis=1, keepdims=True)
     kind = rng.integers(0, 3, n)
-    ang = np.where(kind == 0, np.abs(rng.normal(0, np.deg2rad(5), n)),
-                   np.where(kind == 1, np.abs(rng.normal(0, np.deg2rad(30), n)), rng.uniform(0, np.pi, n)))
+    ang = np.where(
+        kind == 0,
+        np.abs(rng.normal(0, np.deg2rad(5), n)),
+        np.where(kind == 1, np.abs(rng.normal(0, np.deg2rad(30), n)), rng.uniform(0, np.pi, n)),
+    )
     s = np.exp(rng.uniform(np.log(0.002), np.log(0.3 * diameter + 0.01), n))
     dt = rng.normal(size=(n, 3)) * s[:, None]
     ang[0] = np.deg2rad(0.5)
@@ -166,9 +200,17 @@ def save_object(obj: TrainObject, folder: Path) -> None:
 
     m = obj.model
     buf = io.BytesIO()
-    np.savez(buf, points=m.points, normals=m.normals, colors=m.colors, diameter=m.diameter,
-             sym_discrete=m.symmetries.discrete, sym_axes=m.symmetries.continuous_axes,
-             sym_offsets=m.symmetries.continuous_offsets, has_color=m.has_color)
+    np.savez(
+        buf,
+        points=m.points,
+        normals=m.normals,
+        colors=m.colors,
+        diameter=m.diameter,
+        sym_discrete=m.symmetries.discrete,
+        sym_axes=m.symmetries.continuous_axes,
+        sym_offsets=m.symmetries.continuous_offsets,
+        has_color=m.has_color,
+    )
     atomic_write_bytes(folder / "objects" / f"{obj.name}.npz", buf.getvalue())
 
 
@@ -176,9 +218,15 @@ def load_objects(folder: Path) -> dict[str, ObjectModel]:
     out = {}
     for p in sorted((folder / "objects").glob("*.npz")):
         z = np.load(p)
-        out[p.stem] = ObjectModel(p.stem, z["points"], z["normals"], z["colors"], float(z["diameter"]),
-                                  symmetries=Symmetries(z["sym_discrete"], z["sym_axes"], z["sym_offsets"]),
-                                  has_color=bool(z["has_color"]))
+        out[p.stem] = ObjectModel(
+            p.stem,
+            z["points"],
+            z["normals"],
+            z["colors"],
+            float(z["diameter"]),
+            symmetries=Symmetries(z["sym_discrete"], z["sym_axes"], z["sym_offsets"]),
+            has_color=bool(z["has_color"]),
+        )
     return out
 
 
@@ -187,8 +235,19 @@ def save_sample(s: Sample, folder: Path, index: int) -> None:
     import io
 
     buf = io.BytesIO()
-    np.savez_compressed(buf, rgb=s.rgb, depth=s.depth, K=s.K, T_hyps=s.T_hyps, errors=s.errors, T_gt=s.T_gt,
-                        obj=s.obj, point_idx=s.point_idx, image_key=s.image_key, is_val=s.is_val)
+    np.savez_compressed(
+        buf,
+        rgb=s.rgb,
+        depth=s.depth,
+        K=s.K,
+        T_hyps=s.T_hyps,
+        errors=s.errors,
+        T_gt=s.T_gt,
+        obj=s.obj,
+        point_idx=s.point_idx,
+        image_key=s.image_key,
+        is_val=s.is_val,
+    )
     atomic_write_bytes(folder / "samples" / f"{index:06d}.npz", buf.getvalue())
 
 
@@ -196,8 +255,20 @@ def load_samples(folder: Path) -> list[Sample]:
     out = []
     for p in sorted((folder / "samples").glob("*.npz")):
         z = np.load(p)
-        out.append(Sample(z["rgb"], z["depth"], z["K"], z["T_hyps"], z["errors"], z["T_gt"], str(z["obj"]),
-                          z["point_idx"], str(z["image_key"]), bool(z["is_val"])))
+        out.append(
+            Sample(
+                z["rgb"],
+                z["depth"],
+                z["K"],
+                z["T_hyps"],
+                z["errors"],
+                z["T_gt"],
+                str(z["obj"]),
+                z["point_idx"],
+                str(z["image_key"]),
+                bool(z["is_val"]),
+            )
+        )
     return out
 
 
@@ -207,10 +278,19 @@ def _point_subset(n_model: int, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.sort(rng.choice(n_model, n, replace=False))
 
 
-def generate_cache(out: Path, n_images: int, seed: int, hyps_per_image: int, points: int,
-                   objects_dir: Path | None = None, n_objects: int = 24, val_fraction: float = 0.15,
-                   seed_base: int = TRAIN_SEED_BASE, size: tuple[int, int] = (320, 240),
-                   progress: bool = True) -> Path:
+def generate_cache(
+    out: Path,
+    n_images: int,
+    seed: int,
+    hyps_per_image: int,
+    points: int,
+    objects_dir: Path | None = None,
+    n_objects: int = 24,
+    val_fraction: float = 0.15,
+    seed_base: int = TRAIN_SEED_BASE,
+    size: tuple[int, int] = (320, 240),
+    progress: bool = True,
+) -> Path:
     """Render n_images scenes (one target object each) and write a sample cache to `out`."""
     from tqdm import tqdm
 
@@ -231,29 +311,67 @@ def generate_cache(out: Path, n_images: int, seed: int, hyps_per_image: int, poi
             o = objs[assign[i]]
             k = per_obj.get(o.name, 0)
             per_obj[o.name] = k + 1
-            is_val = k >= n_per[assign[i]] - max(1, round(val_fraction * n_per[assign[i]])) if n_per[assign[i]] > 1 else False
-            sc = render_scene(o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1],
-                              n_distractors=int(rng.integers(1, 5)), distance=float(rng.uniform(0.35, 0.75)),
-                              depth_noise=float(rng.uniform(0.0, 0.002)))
+            is_val = (
+                k >= n_per[assign[i]] - max(1, round(val_fraction * n_per[assign[i]]))
+                if n_per[assign[i]] > 1
+                else False
+            )
+            sc = render_scene(
+                o.mesh,
+                seed=int(rng.integers(2**31)),
+                width=size[0],
+                height=size[1],
+                n_distractors=int(rng.integers(1, 5)),
+                distance=float(rng.uniform(0.35, 0.75)),
+                depth_noise=float(rng.uniform(0.0, 0.002)),
+            )
             if sc.visible_fraction < 0.1:
-                sc = render_scene(o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1],
-                                  n_distractors=1, distance=0.5)
+                sc = render_scene(
+                    o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1], n_distractors=1, distance=0.5
+                )
             T = perturbed_poses(sc.T_cam_obj, hyps_per_image, o.model.diameter, rng)
             err = pose_errors(o.model, T, sc.T_cam_obj)
-            s = Sample(sc.frame.rgb, sc.frame.depth, sc.frame.K, T, err.astype(np.float32), sc.T_cam_obj, o.name,
-                       _point_subset(len(o.model.points), points, rng), f"gen/{i}", bool(is_val))
+            s = Sample(
+                sc.frame.rgb,
+                sc.frame.depth,
+                sc.frame.K,
+                T,
+                err.astype(np.float32),
+                sc.T_cam_obj,
+                o.name,
+                _point_subset(len(o.model.points), points, rng),
+                f"gen/{i}",
+                bool(is_val),
+            )
             save_sample(s, tmp, i)
-        atomic_write_json(tmp / "cache.json", {
-            "version": CACHE_VERSION, "kind": "generated", "n_images": n_images, "seed": seed,
-            "hypotheses_per_image": hyps_per_image, "points": points, "objects": [o.name for o in objs],
-            "objects_source": str(objects_dir) if objects_dir else f"app.sim.procedural seeds {seed_base}+",
-            "val_fraction": val_fraction, "image_size": list(size),
-        })
+        atomic_write_json(
+            tmp / "cache.json",
+            {
+                "version": CACHE_VERSION,
+                "kind": "generated",
+                "n_images": n_images,
+                "seed": seed,
+                "hypotheses_per_image": hyps_per_image,
+                "points": points,
+                "objects": [o.name for o in objs],
+                "objects_source": str(objects_dir) if objects_dir else f"app.sim.procedural seeds {seed_base}+",
+                "val_fraction": val_fraction,
+                "image_size": list(size),
+            },
+        )
     return Path(out)
 
 
-def cache_from_bop(root: Path, out: Path, seed: int, hyps_per_image: int, points: int,
-                   max_images: int | None = None, val_fraction: float = 0.15, progress: bool = True) -> Path:
+def cache_from_bop(
+    root: Path,
+    out: Path,
+    seed: int,
+    hyps_per_image: int,
+    points: int,
+    max_images: int | None = None,
+    val_fraction: float = 0.15,
+    progress: bool = True,
+) -> Path:
     """Samples from a BOP dataset of training objects (every GT instance with >= 10 % visible)."""
     from tqdm import tqdm
 
@@ -294,27 +412,55 @@ def cache_from_bop(root: Path, out: Path, seed: int, hyps_per_image: int, points
             if g.obj_id not in models:
                 mesh = ds.load_model_mesh(g.obj_id)
                 sp = sample_model_points(mesh, seed=g.obj_id)
-                models[g.obj_id] = ObjectModel(name, sp.points, sp.normals, sp.colors, ds.diameter(g.obj_id),
-                                               symmetries=ds.symmetries(g.obj_id), has_color=sp.has_color)
+                models[g.obj_id] = ObjectModel(
+                    name,
+                    sp.points,
+                    sp.normals,
+                    sp.colors,
+                    ds.diameter(g.obj_id),
+                    symmetries=ds.symmetries(g.obj_id),
+                    has_color=sp.has_color,
+                )
                 save_object(TrainObject(name, models[g.obj_id]), tmp)
             m = models[g.obj_id]
             fr = ds.load_frame(split, sid, im)
             T = perturbed_poses(g.T_cam_obj, hyps_per_image, m.diameter, rng)
             err = pose_errors(m, T, g.T_cam_obj)
-            s = Sample(fr.rgb, fr.depth, fr.K, T, err.astype(np.float32), g.T_cam_obj, name,
-                       _point_subset(len(m.points), points, rng), f"{sid}/{im}", rng.random() < val_fraction)
+            s = Sample(
+                fr.rgb,
+                fr.depth,
+                fr.K,
+                T,
+                err.astype(np.float32),
+                g.T_cam_obj,
+                name,
+                _point_subset(len(m.points), points, rng),
+                f"{sid}/{im}",
+                rng.random() < val_fraction,
+            )
             save_sample(s, tmp, n)
             n += 1
         if n == 0:
             raise AppError(f"no usable training instances in {root} (all hidden, or no training objects)")
-        atomic_write_json(tmp / "cache.json", {"version": CACHE_VERSION, "kind": "bop", "source": str(root),
-                                               "split": split, "n_samples": n, "seed": seed,
-                                               "hypotheses_per_image": hyps_per_image, "points": points})
+        atomic_write_json(
+            tmp / "cache.json",
+            {
+                "version": CACHE_VERSION,
+                "kind": "bop",
+                "source": str(root),
+                "split": split,
+                "n_samples": n,
+                "seed": seed,
+                "hypotheses_per_image": hyps_per_image,
+                "points": points,
+            },
+        )
     return Path(out)
 
 
-def open_data(path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int,
-              progress: bool = True) -> tuple[list[Sample], dict[str, ObjectModel], dict]:
+def open_data(
+    path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int, progress: bool = True
+) -> tuple[list[Sample], dict[str, ObjectModel], dict]:
     """A cache folder as is, or a BOP dataset converted once into `cache_root/NAME`."""
     path = Path(path)
     if not path.is_dir():

@@ -215,6 +215,13 @@ def is_training_object(name: str) -> bool:
     return not any(s.name == name and s.split == "test" for s in _builtin_specs())
 
 
+def is_test_procedural(kind: str, seed: int, style: str) -> bool:
+    """True when `app.sim.procedural.generate(kind, seed, style)` would make a catalogue TEST
+    object (for code that generates procedural objects itself, e.g. training-data builders)."""
+    return any(s.source == "procedural" and s.split == "test" and s.params == {"kind": kind, "seed": seed, "style": style}
+               for s in _builtin_specs())
+
+
 def default_cache_dir() -> Path:
     base = os.environ.get("ZEPHYR_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "zephyr")
     return Path(base) / "sim_objects"

@@ -1,8 +1,9 @@
 """`synthesize(preset, out_dir, ...)`: simulated scenes written as a BOP dataset.
 
 Presets (Python objects, not files):
-- `lmo-like`: the plain / low-texture TEST objects and the duck, 5-8 per scene, packed tightly
-  (heavy occlusion) with 2-4 unannotated training-object distractors, lower cameras.
+- `lmo-like`: the plain / low-texture TEST objects and the duck, 6-9 per scene, packed tightly
+  with 3-5 unannotated training-object distractors (as LM-O's clutter is unannotated) and low
+  cameras (elevation 15-45 deg): mean visible fraction ~0.76, a quarter under 0.5.
 - `ycbv-like`: the textured TEST objects (printed cans, boxes, a bottle, a mug, a blob, the
   duck), incl. symmetric ones (a banded can, a plain box) whose symmetries go to models_info.
 - `train`: TRAINING objects only (procedural train set, pybullet_data train objects and, with
@@ -79,8 +80,8 @@ def _train_targets(d):
 
 
 PRESETS: dict[str, Preset] = {
-    "lmo-like": Preset("lmo-like", _lmo_targets, _train_distractors, (6, 9), (2, 4), region=0.14,
-                       radius=(0.5, 1.0), elevation_deg=(20.0, 55.0),
+    "lmo-like": Preset("lmo-like", _lmo_targets, _train_distractors, (6, 9), (3, 5), region=0.14,
+                       radius=(0.5, 1.0), elevation_deg=(15.0, 45.0),
                        description="untextured/low-texture test objects, heavy occlusion, distractors"),
     "ycbv-like": Preset("ycbv-like", _ycbv_targets, _train_distractors, (3, 6), (0, 2), region=0.25,
                         description="textured test objects incl. symmetric cans and boxes"),

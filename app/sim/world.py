@@ -52,6 +52,10 @@ class Render:
     seg: np.ndarray
     """(H, W) int32 PyBullet body id, -1 for background."""
 
+    def __iter__(self):
+        """`rgb, depth, seg = world.render(...)` works too."""
+        return iter((self.rgb, self.depth, self.seg))
+
 
 @dataclass
 class MeshAsset:

@@ -102,22 +102,27 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> dict
     return {k: (v[0] if single else v) for k, v in out.items()}
 
 
-def gripper_glyph_segments(width: float, finger_len: float = 0.05, stem_len: float = 0.05) -> np.ndarray:
+FINGER_Z = (-0.0466, 0.0072)
+"""Finger extent along the approach axis in the grasp frame (grasping.hand.FINGER_Z)."""
+
+
+def gripper_glyph_segments(width: float, stem_len: float = 0.06) -> np.ndarray:
     """Franka hand glyph as (5, 2, 3) line segments in the grasp frame.
 
-    The grasp frame has its origin between the fingertips (PyBullet's `panda_grasptarget`),
-    approach along +z and fingers along +-x, so the fingers run from z = -finger_len to 0 at
-    x = +-width/2, joined by a palm bar, with a stem behind the palm pointing back along -z.
+    The grasp frame (grasping/hand.py, contract) has its origin between the finger pads,
+    approach along +z and fingers closing along +-x; the fingers span FINGER_Z along z at
+    x = +-width/2, joined by a palm bar at their base, with a wrist stem behind it along -z and
+    a short bar across the fingertips' line at the origin so the grasp point reads.
     """
     h = max(float(width), 0.005) / 2.0
-    zb = -finger_len
+    zb, zt = FINGER_Z
     return np.array(
         [
-            [[-h, 0, zb], [-h, 0, 0]],  # left finger
-            [[h, 0, zb], [h, 0, 0]],  # right finger
+            [[-h, 0, zb], [-h, 0, zt]],  # left finger
+            [[h, 0, zb], [h, 0, zt]],  # right finger
             [[-h, 0, zb], [h, 0, zb]],  # palm
-            [[0, 0, zb], [0, 0, zb - stem_len]],  # stem (wrist)
-            [[-h, 0, 0], [-h * 0.6, 0, 0]],  # short tip marker so the opening reads
+            [[0, 0, zb], [0, 0, zb - stem_len]],  # wrist
+            [[-0.3 * h, 0, 0], [0.3 * h, 0, 0]],  # grasp point
         ],
         dtype=np.float64,
     )

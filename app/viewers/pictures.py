@@ -158,9 +158,7 @@ def hypotheses_overlay(
         cam = transform_points(np.asarray(chosen_T, dtype=np.float64).reshape(4, 4), pts)
         uv, front = project(cam, K)
         zmed = float(np.median(cam[front, 2])) if front.any() else 1.0
-        contours = _silhouette_contours(
-            uv, front, 1.5 * spacing * K[0, 0] / max(zmed, 1e-3), (h, w), outline == "hull"
-        )
+        contours = _silhouette_contours(uv, front, 1.5 * spacing * K[0, 0] / max(zmed, 1e-3), (h, w), outline == "hull")
         if contours:
             fill = np.zeros((h, w), np.uint8)
             cv2.drawContours(fill, contours, -1, 255, -1)

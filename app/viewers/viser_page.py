@@ -54,7 +54,11 @@ EXECUTED_COLOR = (255, 0, 255)
 
 def port_is_free(host: str, port: int) -> bool:
     """True when nothing listens on (host, port); binds without SO_REUSEADDR."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    try:
+        family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
+    except socket.gaierror as e:
+        raise AppError(f"cannot resolve host {host!r} ({e}); pass --host 127.0.0.1 or a local address") from None
+    with socket.socket(family, socket.SOCK_STREAM) as s:
         try:
             s.bind((host, port))
         except OSError:
@@ -486,7 +490,7 @@ class _Page:
         up = np.array([0.0, 0.0, 1.0])
         a = np.deg2rad(40.0)
         Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        eye = target + 1.5 * (Rz @ (T[:3, 3] - target)) + 0.1 * up
+        eye = target + 1.1 * (Rz @ (T[:3, 3] - target)) + 0.08 * up
         ic = self.server.initial_camera
         ic.position = tuple(eye)
         ic.look_at = tuple(target)
