@@ -258,9 +258,9 @@ def board_image(spec: BoardSpec, px_per_metre: float) -> np.ndarray:
     if spec.type == "charuco":
         # Squares that hold no marker are black: classify each square by the marker centres.
         s = spec.square_length
-        for r, c in zip(*np.nonzero(charuco_black_squares(spec))):
+        for r, c in zip(*np.nonzero(charuco_black_squares(spec)), strict=False):
             img[px(r * s):px((r + 1) * s), px(c * s):px((c + 1) * s)] = 0
-    for mid, cs in zip(ids, corners):
+    for mid, cs in zip(ids, corners, strict=False):
         x0, y0 = cs[:, 0].min(), cs[:, 1].min()
         x1, y1 = cs[:, 0].max(), cs[:, 1].max()
         c0, c1, r0, r1 = px(x0), px(x1), px(y0), px(y1)

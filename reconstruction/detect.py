@@ -90,7 +90,7 @@ class BoardDetector:
                                                   cv2.aruco.RefineParameters())
         ids, corners = marker_object_corners(spec)
         self._marker_ids = ids
-        self._marker_obj = dict(zip(ids.tolist(), corners))
+        self._marker_obj = dict(zip(ids.tolist(), corners, strict=False))
         self._charuco_obj = charuco_object_corners(spec)
         self._black = charuco_black_squares(spec) if spec.type == "charuco" else None
         # A plain Board with the same marker layout: its matchImagePoints pairs marker corners

@@ -56,7 +56,7 @@ def object_footprint(depths: list[np.ndarray], Ks: list[np.ndarray], T_up_cams: 
     nx, ny = (np.ceil(2 * board_half / cell)).astype(int)
     votes = np.zeros((nx, ny), np.int32)
     zmax = np.zeros((nx, ny), np.float32)
-    for depth, K, T in zip(depths, Ks, T_up_cams):
+    for depth, K, T in zip(depths, Ks, T_up_cams, strict=False):
         p, _ = backproject(depth, K, stride)
         q = p @ T[:3, :3].T + T[:3, 3]
         keep = (np.abs(q[:, 0]) < board_half[0]) & (np.abs(q[:, 1]) < board_half[1]) \
@@ -91,7 +91,7 @@ def mask_depth(depth: np.ndarray, K: np.ndarray, T_up_cam: np.ndarray, box: Fusi
     """
     H, W = depth.shape
     out = np.zeros_like(depth, dtype=np.float32)
-    corners = np.array(np.meshgrid(*zip(box.lo, box.hi), indexing="ij")).reshape(3, -1).T
+    corners = np.array(np.meshgrid(*zip(box.lo, box.hi, strict=False), indexing="ij")).reshape(3, -1).T
     T_cam_up = np.linalg.inv(T_up_cam)
     pc = corners @ T_cam_up[:3, :3].T + T_cam_up[:3, 3]
     if (pc[:, 2] <= 1e-3).any():  # the box reaches behind the camera: examine the whole image

@@ -91,7 +91,6 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
 
     Raises AppError when nothing is left after the crop (an empty crop).
     """
-    import open3d as o3d
 
     if not len(f):
         raise AppError("empty crop: the fused volume holds no surface; check that the object is on "
@@ -244,7 +243,7 @@ def write_obj(path: Path, mesh: ObjectMesh, texture_name: str = "mesh_texture.pn
     if has_tex:
         ft = np.arange(1, 3 * len(mesh.faces) + 1).reshape(-1, 3)
         lines.append("".join(f"f {a}/{ta}/{a} {b}/{tb}/{b} {c}/{tc}/{c}\n"
-                             for (a, b, c), (ta, tb, tc) in zip(fv.tolist(), ft.tolist())))
+                             for (a, b, c), (ta, tb, tc) in zip(fv.tolist(), ft.tolist(), strict=False)))
     else:
         lines.append("".join(f"f {a}//{a} {b}//{b} {c}//{c}\n" for a, b, c in fv.tolist()))
     mtl = "newmtl material0\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\n"

@@ -132,7 +132,7 @@ def load_frame(folder: ScanFolder, k: int) -> tuple[np.ndarray, np.ndarray]:
 def depth_scale_ratio(poses: list[FramePose], depths: list[np.ndarray]) -> float | None:
     """Median of measured depth / board-predicted depth at the board corners (1 = consistent)."""
     ratios = []
-    for p, d in zip(poses, depths):
+    for p, d in zip(poses, depths, strict=False):
         if not p.accepted or not len(p.corners_px):
             continue
         z_pred = (p.corners_board @ p.T_cam_board[:3, :3].T + p.T_cam_board[:3, 3])[:, 2]

@@ -51,7 +51,7 @@ def orbit_poses(n: int, distance=(0.45, 0.65), elevation_deg=(35.0, 70.0), targe
     r = rng.uniform(*distance, n)
     eyes = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
     targets = np.stack([rng.normal(0, 0.01, n), rng.normal(0, 0.01, n), np.full(n, target_z)], 1)
-    return np.stack([look_at(e, t) for e, t in zip(eyes, targets)])
+    return np.stack([look_at(e, t) for e, t in zip(eyes, targets, strict=False)])
 
 
 def procedural_object(kind: str, seed: int = 0):

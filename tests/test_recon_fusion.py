@@ -29,7 +29,7 @@ def test_voxel_block_grid_gives_a_coloured_non_empty_mesh(frames):
     """The check the issue asks for: ScalableTSDFVolume returned empty meshes in open3d 0.20."""
     mesh, K, poses, imgs = frames
     fusion = TsdfFusion(voxel_size=0.003)
-    for (rgb, depth), T in zip(imgs, poses):
+    for (rgb, depth), T in zip(imgs, poses, strict=False):
         fusion.integrate(rgb, depth, K, np.linalg.inv(T))
     v, f, c = fusion.extract_mesh(weight_threshold=1.0)
     assert len(f) > 1000, "empty mesh"

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> dict:
     for _ in range(max(1, args.repeats)):
         fusion = TsdfFusion(args.voxel_mm / 1000.0)
         t = time.perf_counter()
-        for (rgb, depth), T in zip(frames, T_up_cams):
+        for (rgb, depth), T in zip(frames, T_up_cams, strict=False):
             fusion.integrate(rgb, mask_depth(depth, K, T, box), K, np.linalg.inv(T))
         dt = time.perf_counter() - t
         per_frame.append(dt / len(frames))

@@ -64,6 +64,7 @@ class EvalObject:
 
 
 def _prepare_object(key, mesh, name: str, symmetries: Symmetries, use_sift: bool, use_opencv: bool, seed: int, timings: dict):
+    """Model points, PPF / SIFT / OpenCV models of one object (timed into `timings`)."""
     from app.evaluation.metrics import symmetry_transforms
     from app.hypotheses.opencv_ppf import train_opencv_ppf
     from app.hypotheses.ppf import build_ppf_model
@@ -89,7 +90,7 @@ def _prepare_object(key, mesh, name: str, symmetries: Symmetries, use_sift: bool
     return ob
 
 
-def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, use_opencv: bool, timings: dict):
+def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
     """Objects and an iterator of (frame, [(object, T_gt)]) for the built-in clutter scenes."""
     from app.library.mesh import load_mesh
     from app.library.register import symmetries_from_bop
@@ -99,9 +100,10 @@ def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, use
     textured = preset == "ycbv-like"
     specs = [s for s in list_objects("test", textured=textured) if s.source == "procedural"]
     objs = []
-    for s in specs:
+    for i, s in enumerate(specs):
         mesh = load_mesh(materialize(s))
-        objs.append(_prepare_object(s.name, mesh, s.name, symmetries_from_bop(s.symmetries or {}), use_sift, use_opencv, seed, timings))
+        use_ocv = i < opencv_objects
+        objs.append(_prepare_object(s.name, mesh, s.name, symmetries_from_bop(s.symmetries or {}), use_sift, use_ocv, seed, timings))
 
     def frames():
         n, i = 0, 0
@@ -115,7 +117,7 @@ def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, use
     return objs, frames()
 
 
-def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sift: bool, use_opencv: bool, timings: dict):
+def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
     from app.bop.dataset import BopDataset
 
     ds = BopDataset(root)
@@ -123,7 +125,8 @@ def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sif
 
     def obj(oid):
         if oid not in cache:
-            cache[oid] = _prepare_object(oid, ds.load_model_mesh(oid), f"obj_{oid:06d}", ds.symmetries(oid), use_sift, use_opencv, seed, timings)
+            use_ocv = len(cache) < opencv_objects
+            cache[oid] = _prepare_object(oid, ds.load_model_mesh(oid), f"obj_{oid:06d}", ds.symmetries(oid), use_sift, use_ocv, seed, timings)
         return cache[oid]
 
     def frames():
@@ -145,6 +148,7 @@ def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sif
 
 def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf_settings: dict | None = None) -> dict:
     from tqdm import tqdm
+    """Run the generators on every target of `frames`; summary + per-target rows."""
 
     from app.hypotheses._scene import scene_cloud
     from app.hypotheses.opencv_ppf import opencv_ppf_hypotheses
@@ -199,6 +203,17 @@ def summarise(rows: list[dict]) -> dict:
         vals = [r[k] for r in rows if k in r]
         if vals:
             out[f"median_{k}"] = float(np.median(vals))
+    sub = [r for r in rows if "opencv_oracle" in r]
+    if sub:  # paired comparison on the targets where OpenCV ran
+        out["opencv_subset"] = {
+            "n_targets": len(sub),
+            "ours_ppf_oracle_recall": float(np.mean([r["ppf_oracle"] for r in sub])),
+            "ours_ppf_top1_recall": float(np.mean([r["ppf_top1"] for r in sub])),
+            "opencv_oracle_recall": float(np.mean([r["opencv_oracle"] for r in sub])),
+            "opencv_top1_recall": float(np.mean([r["opencv_top1"] for r in sub])),
+            "ours_median_s": float(np.median([r["ppf_s"] for r in sub])),
+            "opencv_median_s": float(np.median([r["opencv_s"] for r in sub])),
+        }
     ranks = [r["ppf_rank"] for r in rows if r["ppf_rank"] >= 0]
     if ranks:
         out["ppf_median_rank_of_first_correct"] = float(np.median(ranks))
@@ -215,16 +230,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-targets", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-sift", action="store_true")
-    p.add_argument("--no-opencv", action="store_true")
+    p.add_argument("--opencv-objects", type=int, default=3,
+                   help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     timings: dict = {}
     use_sift = not a.no_sift and (a.dataset is not None or a.preset == "ycbv-like")
     if a.preset:
-        _, frames = _preset_frames(a.preset, a.min_targets, a.seed, use_sift, not a.no_opencv, timings)
+        _, frames = _preset_frames(a.preset, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
     else:
-        _, frames = _dataset_frames(a.dataset, a.split, a.min_targets, a.seed, use_sift, not a.no_opencv, timings)
-    res = evaluate(frames, use_sift, not a.no_opencv)
+        _, frames = _dataset_frames(a.dataset, a.split, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
+    res = evaluate(frames, use_sift, a.opencv_objects > 0)
     res["source"] = a.preset or str(a.dataset)
     res["model_build_median_s"] = {k: float(np.median(v)) for k, v in timings.items()}
     rows = res.pop("rows")

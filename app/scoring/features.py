@@ -40,7 +40,7 @@ from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
 DEFAULT_THREADS = 1
-"""Threads for the feature kernels (see `_threads`); pass `threads=None` to keep the caller's."""
+"""Threads for the feature kernels (see `limit_threads`); pass `threads=None` to keep the caller's."""
 DEFAULT_CHUNK = 128
 """Hypotheses per inner block: (128, N) float temporaries stay in cache (L2/L3), which made the
 whole computation ~2x faster than one pass over all hypotheses (docs/notes/features.md)."""
@@ -204,7 +204,7 @@ def model_tensors(model: ObjectModel, colors: np.ndarray | None = None) -> Model
 
 def _poses_tensor(hyps: PoseHypotheses | np.ndarray | torch.Tensor) -> torch.Tensor:
     T = hyps.T_cam_obj if isinstance(hyps, PoseHypotheses) else hyps
-    T = torch.as_tensor(np.asarray(T) if not isinstance(T, torch.Tensor) else T, dtype=torch.float32)
+    T = torch.as_tensor(np.asarray(T) if not isinstance(T, torch.Tensor) else T.detach().cpu(), dtype=torch.float32)
     if T.ndim == 2:
         T = T[None]
     return T
@@ -233,7 +233,7 @@ _local = threading.local()
 
 
 @contextlib.contextmanager
-def _threads(n: int | None):
+def limit_threads(n: int | None):
     """Run torch and OpenCV with `n` threads inside the block (None: leave them alone).
 
     The feature kernels are short passes over cache-sized blocks: on the 2-core machine two
@@ -356,7 +356,7 @@ def point_differences_full(
     in_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
     if m == 0:
         return PointDifferences(out, valid_all, in_all)
-    with torch.no_grad(), _threads(threads):
+    with torch.no_grad(), limit_threads(threads):
         R_all, KR_all, Kt_all = _prepare_poses(obs, T)
         NT, hm = mt.normals_T, mt.hsv
         ws = _workspace(min(chunk, m), n)
@@ -443,7 +443,7 @@ def free_space_violation(
     share = torch.zeros(m)
     if m == 0:
         return share
-    with torch.no_grad(), _threads(threads):
+    with torch.no_grad(), limit_threads(threads):
         _, KR_all, Kt_all = _prepare_poses(obs, T)
         ws = _workspace(min(chunk, m), n)
         for s in range(0, m, chunk):

@@ -20,7 +20,7 @@ from app.scoring.features import (
     DEFAULT_CHUNK,
     DEFAULT_THREADS,
     Observation,
-    _threads,
+    limit_threads,
     model_tensors,
     point_differences_full,
 )
@@ -44,7 +44,7 @@ def handcrafted_scores(
         return np.zeros(0)
     sat = model_tensors(model).hsv[:, 1] if model.has_color else None  # (N,)
     score = torch.empty(f.shape[0])
-    with torch.no_grad(), _threads(threads):
+    with torch.no_grad(), limit_threads(threads):
         for s in range(0, f.shape[0], DEFAULT_CHUNK):  # blocks of hypotheses stay in cache
             fb, vb = f[s : s + DEFAULT_CHUNK], valid[s : s + DEFAULT_CHUNK]
             d = fb[..., 5]
