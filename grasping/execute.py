@@ -128,7 +128,7 @@ def _set_body_pose(client: int, body: int, T: np.ndarray) -> None:
     p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
 
 
-def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: float) -> np.ndarray:
+def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: float, min_hits: int = 1) -> np.ndarray:
     """(C,) True where the open hand at poses T (C,4,4) holds none of `points` (N,3), chunked."""
     free = np.ones(len(T), dtype=bool)
     if len(points) == 0 or len(T) == 0:
@@ -136,7 +136,7 @@ def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: 
     chunk = max(1, 2_000_000 // len(points))
     for s in range(0, len(T), chunk):
         sl = slice(s, s + chunk)
-        free[sl] = ~hand.hand_collides(points, T[sl, :3, :3], T[sl, :3, 3], opening[sl], margin)
+        free[sl] = ~hand.hand_collides(points, T[sl, :3, :3], T[sl, :3, 3], opening[sl], margin, min_hits)
     return free
 
 
@@ -200,7 +200,7 @@ def rank_grasps(
             sel = np.flatnonzero(ok)
             Tb = T[sel].copy()
             Tb[:, :3, 3] -= Tb[:, :3, 2] * cfg.pregrasp_offset * back
-            ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin)
+            ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin, 3)
     n_geometric = int(ok.sum())
     ok &= reach < cfg.max_reach
     order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]

@@ -43,13 +43,14 @@ def opening_for(width: float | np.ndarray, clearance: float = 0.02) -> np.ndarra
 
 
 def hand_collides(
-    points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003
+    points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003, min_hits: int = 1
 ) -> np.ndarray:
     """(M,) True where the hand of grasp m (R (M,3,3) columns x,y,z; origin (M,3); opening (M,))
     has any of `points` (N, 3), expressed in the same frame, inside its palm, wrist or fingers.
 
     One GEMM puts every point in every grasp frame ((N, 3) @ (3, 3M)); the box tests then run on
-    (N, M) float32 coordinate planes.
+    (N, M) float32 coordinate planes. `min_hits` > 1 makes the test robust to stray points of a
+    noisy depth cloud.
     """
     m = len(R)
     P = np.asarray(points, dtype=np.float32)
@@ -64,7 +65,7 @@ def hand_collides(
     half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
     finger = (y < FINGER_HALF_WIDTH + margin) & (z > FINGER_Z[0] - margin) & (z < FINGER_Z[1] + margin)
     finger &= (x > half - margin) & (x < half + FINGER_THICKNESS + margin)
-    return (hit | finger).any(axis=0)
+    return (hit | finger).sum(axis=0) >= min_hits
 
 
 def hand_corners(opening: np.ndarray) -> np.ndarray:

@@ -259,7 +259,9 @@ def planning_points(
     keep = (cloud[:, 2] > table_clearance) & (np.linalg.norm(cloud - centre, axis=1) < crop)
     cloud = cloud[keep]
     if len(cloud):
-        d, _ = cKDTree(target).query(cloud, distance_upper_bound=0.012)
+        # the observed target lies on the real surface, which can sit deep inside the hull
+        near = np.concatenate([target, transform_points(T_world_obj_est, np.asarray(obj.model.points, np.float64))])
+        d, _ = cKDTree(near).query(cloud, distance_upper_bound=0.012)
         cloud = cloud[~np.isfinite(d)]
     return target.astype(np.float32), cloud.astype(np.float32)
 
@@ -387,6 +389,7 @@ def run_trials(
     plan_cfg: PlanConfig | None = None,
     exec_cfg: ExecConfig | None = None,
     pose_noise: tuple[float, float] = (0.0, 0.0),
+    scorer_path: Path | None = None,
 ) -> dict:
     """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
     from app.library.library import ObjectLibrary
@@ -416,7 +419,7 @@ def run_trials(
     if pose_source == "estimated":
         from app.scoring.network import load_scorer
 
-        scorer = load_scorer()
+        scorer = load_scorer(scorer_path)
     rec, record_note = None, ""
     if record is not None:
         try:

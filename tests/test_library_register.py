@@ -182,3 +182,23 @@ def test_cli_register_prints_step_times(box_obj, tmp_path, capsys):
     assert "registered 'box'" in out and "points" in out and "total" in out and "no training" in out
     rc = main(["register", str(box_obj), "--name", "box", "--library", str(tmp_path), "--quiet"])
     assert rc == 2 and "--force" in capsys.readouterr().err
+
+
+def test_grasps_file_is_validated_and_stored(box_obj, tmp_path):
+    from app.core.types import Grasp
+    from grasping.io import save_grasps
+
+    T = np.eye(4)
+    T[2, 3] = 0.1
+    save_grasps(tmp_path / "g.json", [Grasp(T, 0.05, 0.9), Grasp(np.eye(4), 0.04, 0.5)])
+    register_object(
+        box_obj, "box", tmp_path / "lib", grasps_file=tmp_path / "g.json", progress=False, skip=("ppf", "sift")
+    )
+    grasps = ObjectLibrary(tmp_path / "lib").load("box").grasps
+    assert len(grasps) == 2 and grasps[0].width == pytest.approx(0.05) and grasps[0].T_obj_grasp[2, 3] == 0.1
+    (tmp_path / "bad.json").write_text('{"not": "a list"}')
+    with pytest.raises(AppError, match="list of grasps"):
+        register_object(
+            box_obj, "box2", tmp_path / "lib", grasps_file=tmp_path / "bad.json", progress=False, skip=("ppf", "sift")
+        )
+    assert ObjectLibrary(tmp_path / "lib").names() == ["box"]

@@ -71,9 +71,10 @@ def test_fill_small_holes_closes_only_small_holes():
 def test_baked_texture_opens_in_trimesh(tmp_path):
     import trimesh
 
-    src = procedural_object("can", seed=2)
+    src = trimesh.creation.cylinder(radius=0.03, height=0.1, sections=48)
     v, f = np.asarray(src.vertices), np.asarray(src.faces)
-    c = np.asarray(src.visual.vertex_colors)[:, :3] / 255.0
+    c = np.stack([0.5 + 0.5 * np.cos(3 * np.arctan2(v[:, 1], v[:, 0])), (v[:, 2] + 0.05) * 10,
+                  np.full(len(v), 0.3)], 1).clip(0, 1)
     face_uv, tex = bake_texture(v, f, v, f, c, cell=6)
     assert face_uv.shape == (len(f), 3, 2) and tex.dtype == np.uint8
     assert (face_uv >= 0).all() and (face_uv <= 1).all()

@@ -25,6 +25,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--chunk", type=int, default=None, help="hypotheses per inner block (default: the module's)")
+    parser.add_argument(
+        "--feature-threads",
+        type=int,
+        default=None,
+        help="threads inside the feature kernels (default: the module's, 1)",
+    )
 
 
 def _median_time(fn, repeats: int, cpu: list | None = None) -> float:
@@ -78,6 +84,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     chunk = args.chunk or F.DEFAULT_CHUNK
+    ft = args.feature_threads or F.DEFAULT_THREADS
     counts = [int(c) for c in str(args.counts).split(",") if c.strip()]
     frame, model, hyps_all = make_inputs(args.points, max(counts), args.width, args.height, args.seed)
     prep = _median_time(lambda: F.prepare_observation(frame), args.repeats)
@@ -93,10 +100,12 @@ def run(args: argparse.Namespace) -> dict:
     for m in counts:
         h = hyps_all.subset(np.arange(m))
         calls = {
-            "features_s": lambda h=h: F.point_differences(obs, model, h, chunk=chunk),
-            "features_with_mask_s": lambda h=h: F.point_differences(obs, model, h, return_valid=True, chunk=chunk),
-            "free_space_s": lambda h=h: F.free_space_violation(obs, model, h, chunk=chunk),
-            "handcrafted_s": lambda h=h: handcrafted_scores(obs, model, h),
+            "features_s": lambda h=h: F.point_differences(obs, model, h, chunk=chunk, threads=ft),
+            "features_with_mask_s": lambda h=h: F.point_differences(
+                obs, model, h, return_valid=True, chunk=chunk, threads=ft
+            ),
+            "free_space_s": lambda h=h: F.free_space_violation(obs, model, h, chunk=chunk, threads=ft),
+            "handcrafted_s": lambda h=h: handcrafted_scores(obs, model, h, threads=ft),
         }
         for key, fn in calls.items():
             cpu: list = []
@@ -109,7 +118,7 @@ def run(args: argparse.Namespace) -> dict:
         "image": [args.width, args.height],
         "chunk": chunk,
         "torch_threads": torch.get_num_threads(),
-        "feature_threads": F.DEFAULT_THREADS,
+        "feature_threads": ft,
         "repeats": args.repeats,
         "seed": args.seed,
         "load_average_1min": os.getloadavg()[0],

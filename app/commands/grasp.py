@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--scorer",
+        type=Path,
+        default=None,
+        help="scorer weights for --pose-source estimated (default: the shipped ones)",
+    )
+    parser.add_argument(
         "--distractors",
         type=int,
         nargs=2,
@@ -92,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
         camera_eye=args.camera_eye,
         camera_target=args.camera_target,
         grasp_set=args.grasps,
+        scorer_path=args.scorer,
         record=args.record,
         pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]),
         progress=not args.quiet,

@@ -100,9 +100,10 @@ def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, ope
     textured = preset == "ycbv-like"
     specs = [s for s in list_objects("test", textured=textured) if s.source == "procedural"]
     objs = []
+    ocv_idx = set(np.linspace(0, len(specs) - 1, opencv_objects).round().astype(int).tolist()) if opencv_objects else set()
     for i, s in enumerate(specs):
         mesh = load_mesh(materialize(s))
-        use_ocv = i < opencv_objects
+        use_ocv = i in ocv_idx  # spread over the kinds (the list is grouped by kind)
         objs.append(_prepare_object(s.name, mesh, s.name, symmetries_from_bop(s.symmetries or {}), use_sift, use_ocv, seed, timings))
 
     def frames():
@@ -147,8 +148,8 @@ def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sif
 
 
 def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf_settings: dict | None = None) -> dict:
-    from tqdm import tqdm
     """Run the generators on every target of `frames`; summary + per-target rows."""
+    from tqdm import tqdm
 
     from app.hypotheses._scene import scene_cloud
     from app.hypotheses.opencv_ppf import opencv_ppf_hypotheses

@@ -515,6 +515,7 @@ def rescore_poses(
     front_tol: float,
     normal_cos: float,
     front_weight: float = 1.0,
+    exclude: np.ndarray | None = None,
 ) -> np.ndarray:
     """Share of camera-visible model points explained by the depth image minus the share in front.
 
@@ -522,6 +523,8 @@ def rescore_poses(
     is explained when the observed depth there is within `fit_tol` and the observed normal agrees
     (cos >= `normal_cos`); it violates free space when it lies more than `front_tol` in front of
     the observed surface. Poses showing fewer than 5 % of the model points score 0.
+    `exclude` (H, W) marks pixels that cannot explain a model point (the removed table plane):
+    without it a box sunk into the table with one face flush to it fits perfectly.
     """
     if len(T) == 0:
         return np.zeros(0)
@@ -544,6 +547,8 @@ def rescore_poses(
     diff = z - d_obs
     cos = np.einsum("mdn,mnd->mn", n, n_obs)
     fit = valid & (np.abs(diff) < fit_tol) & (cos >= normal_cos)
+    if exclude is not None:
+        fit &= ~exclude[vc, uc]
     front = valid & (diff < -front_tol)
     n_vis = vis.sum(1)
     denom = np.maximum(n_vis, 1)
@@ -575,8 +580,10 @@ def ppf_hypotheses(
         scene = scene_cloud(frame, stride=st.depth_stride)
     t1 = time.perf_counter()
     pts, nrm = scene.points, scene.normals
+    plane = None
     if st.remove_plane and len(pts) > 100:
-        pts, nrm = _remove_plane(pts, nrm, ppf.diameter * (st.scene_sampling or ppf.sampling), st.seed)
+        plane = find_plane(pts, ppf.diameter * (st.scene_sampling or ppf.sampling), st.seed)
+        pts, nrm = _remove_plane(pts, nrm, 0.0, st.seed, plane)
     vox = (st.scene_sampling or ppf.sampling) * ppf.diameter
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)
     # deterministic shuffle so that every k-th reference point covers the image evenly
@@ -600,6 +607,7 @@ def ppf_hypotheses(
     fit = rescore_poses(
         frame, scene.normal_image, model, Tc,
         max(0.005, st.fit_tol * ppf.diameter), st.front_tol, st.normal_cos, st.front_weight,
+        exclude=plane_pixel_mask(frame, plane),
     )
     score = fit + 1e-3 * support / max(1.0, float(support.max(initial=1.0)))
     order = np.argsort(-score, kind="stable")[:top_k]
@@ -608,22 +616,43 @@ def ppf_hypotheses(
     return PoseHypotheses(Tc[order], score[order], np.full(len(order), SOURCE_PPF, dtype=np.int8))
 
 
-def _remove_plane(pts: np.ndarray, nrm: np.ndarray, voxel: float, seed: int):
-    """Drop the dominant plane (RANSAC on a voxel-downsampled copy) if it is large."""
+def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2) -> np.ndarray | None:
+    """Dominant plane (a, b, c, d), unit normal, by RANSAC on a voxel-downsampled copy, or None.
+
+    None when the plane holds fewer than `min_share` of the points (no table in view).
+    """
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
     small = pc.voxel_down_sample(max(voxel, 0.005))
     if len(small.points) < 50:
-        return pts, nrm
+        return None
     plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
-    if len(inl) < 0.2 * len(small.points):
+    if len(inl) < min_share * len(small.points):
+        return None
+    plane = np.asarray(plane, dtype=np.float64)
+    return plane / np.linalg.norm(plane[:3])
+
+
+def _remove_plane(pts: np.ndarray, nrm: np.ndarray, voxel: float, seed: int, plane: np.ndarray | None = None):
+    """Drop the points within 8 mm of the dominant plane (if there is one)."""
+    if plane is None:
+        plane = find_plane(pts, voxel, seed)
+    if plane is None:
         return pts, nrm
-    a = np.asarray(plane[:3])
-    dist = np.abs(pts @ a + plane[3]) / np.linalg.norm(a)
-    keep = dist > 0.008
+    keep = np.abs(pts @ plane[:3] + plane[3]) > 0.008
     return pts[keep], nrm[keep]
+
+
+def plane_pixel_mask(frame: RGBDFrame, plane: np.ndarray | None) -> np.ndarray | None:
+    """(H, W) bool: pixels whose back-projected point lies within 8 mm of `plane`."""
+    if plane is None:
+        return None
+    from app.geometry.depth import backproject
+
+    P = backproject(frame.depth, frame.K)
+    return (frame.depth > 0) & (np.abs(P @ plane[:3].astype(np.float32) + np.float32(plane[3])) < 0.008)
 
 
 def settings_dict(**overrides) -> dict:

@@ -64,7 +64,8 @@ def load_mesh(path: str | Path, units: str = "m"):
             f"mesh file {path} has an unsupported extension {path.suffix!r}; use one of {', '.join(MESH_SUFFIXES)}"
         )
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=True)
+        with np.errstate(invalid="ignore"):  # trimesh casts NaN UVs of some files while merging
+            loaded = trimesh.load(str(path), force="mesh", process=True)
     except Exception as e:  # trimesh raises many types for corrupt files
         raise AppError(f"cannot read mesh {path}: {type(e).__name__}: {e}; check the file is a valid mesh") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(getattr(loaded, "faces", ())) == 0:

@@ -191,7 +191,7 @@ def register_object(
         if not sp.has_color:
             msg = (
                 f"mesh {mesh_path} has no texture or vertex colours; the colour channels of this "
-                "object will be zero and texture-based (SIFT) hypotheses unavailable"
+                "object will be zero and it gets no SIFT (texture) hypotheses"
             )
             log.warning(msg)
             report.warnings.append(msg)
@@ -216,29 +216,28 @@ def register_object(
             np.savez(tmp / "points.npz", points=model.points, normals=model.normals, colors=model.colors)
             done("save")
 
-            build_ppf = _optional_import("app.hypotheses.ppf", "build_ppf_model")
+            build_ppf = None if "ppf" in skip else _optional_import("app.hypotheses.ppf", "build_ppf_model")
             if "ppf" in skip:
-                report.skipped["ppf"] = "skipped on request"
+                report.skipped["ppf"] = "on request"
             elif build_ppf is None:
                 report.skipped["ppf"] = "app.hypotheses.ppf.build_ppf_model is not built yet"
             else:
                 build_ppf(model, seed=seed).save(tmp / "ppf.npz")
             done("ppf")
 
-            build_sift = _optional_import("app.hypotheses.sift", "build_sift_model")
+            build_sift = None if "sift" in skip else _optional_import("app.hypotheses.sift", "build_sift_model")
             if "sift" in skip:
-                report.skipped["sift"] = "skipped on request"
+                report.skipped["sift"] = "on request"
             elif build_sift is None:
                 report.skipped["sift"] = "app.hypotheses.sift.build_sift_model is not built yet"
-            elif not sp.has_color:
-                report.skipped["sift"] = "the mesh has no colour, so there is nothing for SIFT to match"
-            else:
+            else:  # an untextured mesh gives an empty SIFT model with a note (the stage's rule)
                 build_sift(mesh, model, seed=seed).save(tmp / "sift.npz")
             done("sift")
 
-            save_grasps = _optional_import("grasping.io", "save_grasps")
-            if "grasps" in skip and grasps_file is None:
-                report.skipped["grasps"] = "skipped on request"
+            skip_grasps = "grasps" in skip and grasps_file is None
+            save_grasps = None if skip_grasps else _optional_import("grasping.io", "save_grasps")
+            if skip_grasps:
+                report.skipped["grasps"] = "on request"
             elif grasps_file is not None:
                 load_grasps = _optional_import("grasping.io", "load_grasps")
                 if load_grasps is not None:  # validate through the owner's reader

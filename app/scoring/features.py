@@ -42,8 +42,9 @@ N_CHANNELS = len(CHANNELS)
 DEFAULT_THREADS = 1
 """Threads for the feature kernels (see `limit_threads`); pass `threads=None` to keep the caller's."""
 DEFAULT_CHUNK = 128
-"""Hypotheses per inner block: (128, N) float temporaries stay in cache (L2/L3), which made the
-whole computation ~2x faster than one pass over all hypotheses (docs/notes/features.md)."""
+"""Hypotheses per inner block: keeps the reused scratch memory at ~10 MB for N = 1000 (one block
+of 1100 needs ~85 MB) with (128, N) temporaries that fit the L3 cache. Under the shared
+machine's load, block sizes 64..1100 measured the same CPU time (docs/notes/features.md)."""
 
 
 @dataclass(frozen=True)
@@ -140,7 +141,8 @@ def observation_from_arrays(
     if normals is None:
         normals = normals_from_depth(depth, K)
     normals = np.ascontiguousarray(normals, dtype=np.float32)
-    hsv = image_hsv(rgb01, blur=blur)
+    with limit_threads(DEFAULT_THREADS):
+        hsv = image_hsv(rgb01, blur=blur)
     h, w = depth.shape
     lut_geom = np.empty((h, w, 4), dtype=np.float32)
     lut_geom[..., 0] = depth
@@ -214,9 +216,8 @@ def _poses_tensor(hyps: PoseHypotheses | np.ndarray | torch.Tensor) -> torch.Ten
 class _Workspace:
     """Scratch buffers for one block of hypotheses, reused across blocks and calls.
 
-    Reuse matters: a fresh multi-megabyte tensor page-faults on first touch, and blocks small
-    enough to stay in cache made the whole computation several times faster. Kept per thread
-    so concurrent callers do not share buffers.
+    Reuse avoids a fresh multi-megabyte allocation (and its first-touch page faults) per block.
+    Kept per thread so concurrent callers do not share buffers.
     """
 
     def __init__(self, b: int, n: int):
@@ -352,8 +353,10 @@ def point_differences_full(
     elif out.shape != (m, n, N_CHANNELS) or out.dtype != torch.float32 or not out.is_contiguous():
         raise ValueError(f"out must be a contiguous float32 tensor of shape {(m, n, N_CHANNELS)}")
     need_mask = need_mask or off_image == "zero"
-    valid_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
-    in_all = torch.zeros((m, n), dtype=torch.bool) if need_mask else None
+    # Every block fills its rows, so `empty` (a parallel fill of `zeros` outside the thread
+    # limit stalled for ~25 ms under load).
+    valid_all = torch.empty((m, n), dtype=torch.bool) if need_mask else None
+    in_all = torch.empty((m, n), dtype=torch.bool) if need_mask else None
     if m == 0:
         return PointDifferences(out, valid_all, in_all)
     with torch.no_grad(), limit_threads(threads):

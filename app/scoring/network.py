@@ -125,6 +125,25 @@ class Grouping:
         return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)))
 
 
+def _compact_rows(n: torch.Tensor) -> torch.Tensor:
+    """Neighbour lists (..., K) with duplicates dropped, padded with duplicates, cut to the
+    longest unique count. Exact for max pooling at inference (max is idempotent): the ball
+    query pads with the nearest point, so most of the K slots repeat it (measured: ~6 distinct
+    of 32 at r = 0.2 with 600 points)."""
+    v, _ = torch.sort(n, dim=-1)
+    dup = torch.zeros_like(v, dtype=torch.bool)
+    dup[..., 1:] = v[..., 1:] == v[..., :-1]
+    order = torch.argsort(dup.to(torch.int8), dim=-1, stable=True)
+    v = torch.gather(v, -1, order)
+    k = int((~dup).sum(-1).max())
+    return v[..., :k].contiguous()
+
+
+def compact_grouping(g: Grouping) -> Grouping:
+    """The same grouping with duplicate neighbours removed (inference only; see _compact_rows)."""
+    return Grouping(g.c1, _compact_rows(g.n1), g.c2, _compact_rows(g.n2))
+
+
 def _grouping_from_positions(pos: torch.Tensor, r1: float, r2: float) -> Grouping:
     S1, _, K1, _ = SA1
     S2, _, K2, _ = SA2
@@ -155,7 +174,7 @@ def model_grouping(points: np.ndarray | torch.Tensor, radius_scale: float = 1.0)
     p = p - p.mean(0)
     scale = float(torch.sqrt((p**2).sum(1).mean() / 3.0).clamp_min(1e-9))
     p = (p / scale)[None]
-    with torch.no_grad():
+    with torch.no_grad(), _single_threaded_ops():
         return _grouping_from_positions(p, SA1[1] * radius_scale, SA2[1] * radius_scale)
 
 
@@ -182,7 +201,12 @@ class ViewGroupings:
         axis = T[:, 2, :3]  # R^T e_z: the optical axis in the object frame
         return (axis @ self.directions.T).argmax(1)
 
-    def select(self, view: int) -> Grouping:
+    def select(self, view: int, compact: bool = False) -> Grouping:
+        if compact:
+            cache = self.__dict__.setdefault("_compact", {})
+            if view not in cache:
+                cache[view] = compact_grouping(self.select(view))
+            return cache[view]
         g = self.grouping
         return Grouping(*(t[view : view + 1] for t in (g.c1, g.n1, g.c2, g.n2)))
 
@@ -212,7 +236,7 @@ def view_groupings(points: np.ndarray | torch.Tensor, n_views: int = 42) -> View
     b = torch.cross(d, a, dim=1)
     uv = torch.stack([p @ a.T, p @ b.T], -1).transpose(0, 1).contiguous()  # (V, N, 2)
     uv = (uv - uv.mean(1, keepdim=True)) / uv.std(1, keepdim=True, correction=0).clamp_min(1e-9)
-    with torch.no_grad():
+    with torch.no_grad(), _single_threaded_ops():  # 128 tiny sequential steps: barriers cost more
         return ViewGroupings(d, _grouping_from_positions(uv, SA1[1], SA2[1]))
 
 
@@ -383,7 +407,11 @@ class ZephyrScorer(nn.Module):
                                   for s in range(0, x.shape[0], 64)])
             if int(grouping.n1.max()) >= x.shape[1]:
                 raise ValueError("grouping indices exceed the number of points; wrong model_points?")
-            return self._fast(x.contiguous(), grouping.to(dev), chunk)
+            x = x.contiguous()
+            n = _workers(x)
+            parts = [x[i * len(x) // n : (i + 1) * len(x) // n] for i in range(n)]
+            g = compact_grouping(grouping).to(dev)
+            return torch.cat(self._fast_many([(p, g) for p in parts if len(p)], chunk))
         finally:
             self.train(was_training)
 
@@ -402,11 +430,32 @@ class ZephyrScorer(nn.Module):
             raise ValueError(f"{len(poses)} poses for {x.shape[0]} hypotheses")
         v = views.assign(poses)
         out = torch.empty(x.shape[0], device=x.device)
-        for view in torch.unique(v).tolist():
-            sel = (v == view).nonzero()[:, 0]
-            out[sel] = self._fast(x.index_select(0, sel.to(x.device)).contiguous(),
-                                  views.select(view).to(x.device), chunk)
+        sels = [(v == view).nonzero()[:, 0].to(x.device) for view in torch.unique(v).tolist()]
+        jobs = [(x.index_select(0, sel).contiguous(), views.select(int(v[sel[0]]), compact=True).to(x.device))
+                for sel in sels]
+        for sel, res in zip(sels, self._fast_many(jobs, chunk)):
+            out[sel] = res
         return out
+
+    def _fast_many(self, jobs: list, chunk: int) -> list[torch.Tensor]:
+        """Run `_fast` on several (features, grouping) jobs.
+
+        On a CPU with n > 1 torch threads the jobs go to n Python threads, each running its
+        ops single-threaded (torch releases the GIL inside ops). The fast path is hundreds of
+        small ops; with intra-op parallelism each one ends in a barrier, and on a shared,
+        oversubscribed CPU one descheduled thread stalls every barrier (measured: 22 s instead
+        of 1.1 s for 1100 hypotheses under a load of 17 on 2 cores). Job-level threads have no
+        barriers. torch's thread count is set to 1 for the duration and restored.
+        """
+        if not jobs:
+            return []
+        n = _workers(jobs[0][0])
+        if n <= 1 or len(jobs) == 1:
+            return [self._fast(x, g, chunk) for x, g in jobs]
+        from concurrent.futures import ThreadPoolExecutor
+
+        with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
+            return list(ex.map(lambda j: self._fast(j[0], j[1], chunk), jobs))
 
     def _fast(self, x: torch.Tensor, grp: Grouping, chunk: int) -> torch.Tensor:
         M, N, C = x.shape
@@ -470,6 +519,21 @@ class ZephyrScorer(nn.Module):
             h = torch.addmm(b8, h, W8t).relu_()
             out[s : s + b] = torch.addmm(b9, h, W9t)[:, 0]
         return out
+
+
+def _workers(x: torch.Tensor) -> int:
+    return 1 if x.device.type != "cpu" else max(1, min(torch.get_num_threads(), 8))
+
+
+class _single_threaded_ops:
+    """Context: torch intra-op threads = 1, restored on exit."""
+
+    def __enter__(self):
+        self.n = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.n)
 
 
 def _bf16_ok() -> bool:
