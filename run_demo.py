@@ -1,48 +1,129 @@
 #!/usr/bin/env python
-"""Scan-to-grasp demo (work in progress: runs the stages that exist today and says which don't)."""
+"""Scan-to-grasp demo: scan a novel object, register it, find it in clutter, grasp it.
+
+Default run (nothing external needed): the PyBullet duck, which the scorer never saw in
+training, is scanned on the ChArUco board in simulation, fused into a textured mesh,
+registered (no training), found in several cluttered scenes by both+ZePHyR, and grasped by a
+simulated Franka Panda from the estimated pose. Everything lands in one run folder:
+`summary.json`, `summary.md`, `scan/` (mesh + report), `library/`, `pictures/`, `run.rrd`,
+`frames/` (for `python -m app view RUN_DIR`).
+
+Your own data: `--scan-dir DIR --board board.json` (real scan frames), `--mesh FILE` (skip
+scanning), `--scene-dir DIR` (your cluttered frames, one BOP scene folder).
+"""
 
 from __future__ import annotations
 
-import importlib
+import argparse
 import sys
 import time
-
-STAGES = [
-    ("simulated world", "app.sim.synth"),
-    ("scanning", "reconstruction.scan"),
-    ("registration", "app.library.register"),
-    ("hypotheses", "app.hypotheses.ppf"),
-    ("scorer", "app.scoring.network"),
-    ("grasping", "grasping.trials"),
-    ("viewers", "app.viewers.viser_page"),
-]
+from pathlib import Path
 
 
-def main() -> int:
-    import numpy as np
-    import trimesh
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-YYYYmmdd-HHMMSS)")
+    p.add_argument("--quick", action="store_true", help="a one-minute version: fewer scan frames and scenes")
+    p.add_argument("--view", action="store_true", help="serve the viser page when done (127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--object", default="duck", help="simulated object to scan (a test object of the catalogue)")
+    p.add_argument("--name", default=None, help="name in the object library (default: --object or the mesh name)")
+    p.add_argument("--scan-dir", type=Path, default=None, help="your scan folder (BOP scene folder with the board)")
+    p.add_argument("--board", type=Path, default=None, help="board definition JSON (with --scan-dir)")
+    p.add_argument("--mesh", type=Path, default=None, help="use this mesh instead of scanning")
+    p.add_argument("--scene-dir", type=Path, default=None, help="your cluttered frames (one BOP scene folder)")
+    p.add_argument("--scenes", type=int, default=None, help="number of simulated cluttered scenes")
+    p.add_argument("--frames", type=int, default=None, help="number of simulated scan frames")
+    p.add_argument("--method", default="both+zephyr")
+    p.add_argument("--min-fit", type=float, default=0.3, help="with --scene-dir: the least share of visible surface "
+                   "on the observed depth for a pose to count as found")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="replace an existing --out folder")
+    return p.parse_args(argv)
 
-    from app.core.types import CameraIntrinsics
-    from app.geometry.raycast import TexturedRenderer
-    from app.geometry.transforms import look_at, invert_T
 
-    t0 = time.time()
-    mesh = trimesh.creation.box((0.08, 0.06, 0.1))
-    mesh.visual.vertex_colors = np.tile([200, 60, 40, 255], (len(mesh.vertices), 1))
-    cam = CameraIntrinsics.from_fov(320, 240, 45)
-    T_cam_obj = invert_T(look_at([0.3, -0.3, 0.4], [0, 0, 0]))
-    rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, cam.width, cam.height, T_cam_obj)
-    print(f"rendered a 320x240 RGB-D view of a box: {(depth > 0).sum()} object pixels, "
-          f"median depth {np.median(depth[depth > 0]):.3f} m ({time.time() - t0:.2f} s)")
-    missing = []
-    for name, module in STAGES:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError:
-            missing.append(name)
-    if missing:
-        print("not built yet: " + ", ".join(missing))
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from app.core.errors import AppError
+
+    try:
+        run_dir = run(args)
+    except AppError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: the run folder was not completed and has been removed", file=sys.stderr)
+        return 130
+    if args.view:
+        from app.viewers.viser_page import serve
+
+        serve(run_dir, port=args.port, host="127.0.0.1", block=True)
     return 0
+
+
+def run(args) -> Path:
+    from app.core.errors import AppError
+    from app.core.io import atomic_dir
+    from app.demo import stages
+    from app.demo.report import write_outputs
+
+    if args.scan_dir is not None and not args.scan_dir.is_dir():
+        raise AppError(f"scan folder {args.scan_dir} does not exist")
+    if args.mesh is not None:
+        stages.check_mesh_file(args.mesh)
+    if args.scene_dir is not None and not args.scene_dir.is_dir():
+        raise AppError(f"scene folder {args.scene_dir} does not exist")
+    quick = args.quick
+    n_scenes = args.scenes if args.scenes is not None else (2 if quick else 8)
+    n_frames = args.frames if args.frames is not None else (16 if quick else 36)
+    out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    name = args.name or (args.mesh.stem if args.mesh is not None and args.scan_dir is None else args.object)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+
+    # Everything is written into a temporary sibling and renamed at the end: an interrupted
+    # run leaves nothing that looks complete.
+    with atomic_dir(out, overwrite=args.force) as tmp:
+        print(f"[1/4] scan ({'your mesh' if args.mesh else 'your scan' if args.scan_dir else 'simulated, ' + args.object})")
+        t = time.perf_counter()
+        if args.mesh is not None:
+            scan = stages.ScanOutcome(args.mesh.resolve(), {"source": "mesh", "mesh": str(args.mesh)})
+        else:
+            scan_dir = args.scan_dir
+            if scan_dir is None:
+                scan_dir = stages.simulate_scan(tmp / "work" / "scan_data", args.object, n_frames, args.seed, 640, 480)
+                timings["scan_render"] = time.perf_counter() - t
+            t_rec = time.perf_counter()
+            scan = stages.reconstruct_scan(scan_dir, args.board, tmp / "scan")
+            timings["scan_reconstruct"] = time.perf_counter() - t_rec
+        timings["scan"] = time.perf_counter() - t
+
+        print(f"[2/4] register '{name}' (no training)")
+        t = time.perf_counter()
+        obj, reg = stages.register(scan.mesh_path, name, tmp / "library")
+        timings["register"] = time.perf_counter() - t
+        print(f"      registered in {reg.timings_s.get('total', timings['register']):.1f} s "
+              f"({reg.n_points} points, diameter {reg.diameter * 1000:.0f} mm)")
+
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer() if "zephyr" in args.method else None
+        t = time.perf_counter()
+        if args.scene_dir is not None:
+            print(f"[3/4] estimate in your frames ({args.scene_dir})")
+            scenes = stages.user_scenes(args.scene_dir, obj, scorer, args.method, args.min_fit)
+            print("[4/4] grasp: skipped (your frames have no simulated robot cell)")
+        else:
+            print(f"[3/4] estimate + [4/4] grasp in {n_scenes} cluttered scenes")
+            scenes = stages.simulated_scenes(obj, obj.grasps, n_scenes, args.seed, scorer, args.method)
+        timings["scenes"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t_all
+        summary = write_outputs(tmp, args, obj, scan, reg, scenes, timings)
+    final = Path(out)
+    from app.demo.report import print_summary
+
+    print_summary(summary, final)
+    return final
 
 
 if __name__ == "__main__":

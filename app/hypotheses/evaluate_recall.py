@@ -23,10 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from app.core.io import atomic_write_json
-from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame, Symmetries
+from app.core.types import ObjectModel, RGBDFrame, Symmetries
 
 
-def mssd_batch(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray, syms: np.ndarray, diameter: float, thr: float) -> np.ndarray:
+def mssd_batch(
+    T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray, syms: np.ndarray, diameter: float, thr: float
+) -> np.ndarray:
     """MSSD (metres) of each (M, 4, 4) hypothesis; inf where it is surely above `thr` x diameter.
 
     Exact BOP MSSD (min over symmetries of the max point distance) for the hypotheses whose
@@ -63,14 +65,16 @@ class EvalObject:
     ocv: object = None
 
 
-def _prepare_object(key, mesh, name: str, symmetries: Symmetries, use_sift: bool, use_opencv: bool, seed: int, timings: dict):
+def _prepare_object(
+    key, mesh, name: str, symmetries: Symmetries, use_sift: bool, use_opencv: bool, seed: int, timings: dict
+):
     """Model points, PPF / SIFT / OpenCV models of one object (timed into `timings`)."""
+    from app.core.types import replace
     from app.evaluation.metrics import symmetry_transforms
     from app.hypotheses.opencv_ppf import train_opencv_ppf
     from app.hypotheses.ppf import build_ppf_model
     from app.hypotheses.scenes import object_model_from_mesh
     from app.hypotheses.sift import build_sift_model
-    from app.core.types import replace
 
     model = replace(object_model_from_mesh(mesh, name=name, seed=seed), symmetries=symmetries)
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -92,19 +96,25 @@ def _prepare_object(key, mesh, name: str, symmetries: Symmetries, use_sift: bool
 
 def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
     """Objects and an iterator of (frame, [(object, T_gt)]) for the built-in clutter scenes."""
+    from app.hypotheses.scenes import render_clutter
     from app.library.mesh import load_mesh
     from app.library.register import symmetries_from_bop
     from app.sim.catalog import list_objects, materialize
-    from app.hypotheses.scenes import render_clutter
 
     textured = preset == "ycbv-like"
     specs = [s for s in list_objects("test", textured=textured) if s.source == "procedural"]
     objs = []
-    ocv_idx = set(np.linspace(0, len(specs) - 1, opencv_objects).round().astype(int).tolist()) if opencv_objects else set()
+    ocv_idx = (
+        set(np.linspace(0, len(specs) - 1, opencv_objects).round().astype(int).tolist()) if opencv_objects else set()
+    )
     for i, s in enumerate(specs):
         mesh = load_mesh(materialize(s))
         use_ocv = i in ocv_idx  # spread over the kinds (the list is grouped by kind)
-        objs.append(_prepare_object(s.name, mesh, s.name, symmetries_from_bop(s.symmetries or {}), use_sift, use_ocv, seed, timings))
+        objs.append(
+            _prepare_object(
+                s.name, mesh, s.name, symmetries_from_bop(s.symmetries or {}), use_sift, use_ocv, seed, timings
+            )
+        )
 
     def frames():
         n, i = 0, 0
@@ -118,7 +128,9 @@ def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, ope
     return objs, frames()
 
 
-def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
+def _dataset_frames(
+    root: Path, split: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict
+):
     from app.bop.dataset import BopDataset
 
     ds = BopDataset(root)
@@ -127,7 +139,9 @@ def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sif
     def obj(oid):
         if oid not in cache:
             use_ocv = len(cache) < opencv_objects
-            cache[oid] = _prepare_object(oid, ds.load_model_mesh(oid), f"obj_{oid:06d}", ds.symmetries(oid), use_sift, use_ocv, seed, timings)
+            cache[oid] = _prepare_object(
+                oid, ds.load_model_mesh(oid), f"obj_{oid:06d}", ds.symmetries(oid), use_sift, use_ocv, seed, timings
+            )
         return cache[oid]
 
     def frames():
@@ -140,7 +154,11 @@ def _dataset_frames(root: Path, split: str, min_targets: int, seed: int, use_sif
                 continue
             seen.add((t.scene_id, t.im_id))
             frame = ds.load_frame(split, t.scene_id, t.im_id)
-            tg = [(obj(g.obj_id), g.T_cam_obj) for g in ds.gt(split, t.scene_id, t.im_id) if g.visib_fract is None or g.visib_fract >= 0.1]
+            tg = [
+                (obj(g.obj_id), g.T_cam_obj)
+                for g in ds.gt(split, t.scene_id, t.im_id)
+                if g.visib_fract is None or g.visib_fract >= 0.1
+            ]
             n += len(tg)
             yield frame, tg
 
@@ -231,8 +249,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-targets", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-sift", action="store_true")
-    p.add_argument("--opencv-objects", type=int, default=3,
-                   help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)")
+    p.add_argument(
+        "--opencv-objects",
+        type=int,
+        default=3,
+        help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)",
+    )
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     timings: dict = {}

@@ -116,7 +116,9 @@ def refine_pose(
     return IcpResult(np.asarray(final.transformation).copy(), float(final.fitness), rmse, converged)
 
 
-def refine_poses(frame: RGBDFrame, model: ObjectModel, T_cam_obj: np.ndarray, top_k: int | None = None, **options) -> list[IcpResult]:
+def refine_poses(
+    frame: RGBDFrame, model: ObjectModel, T_cam_obj: np.ndarray, top_k: int | None = None, **options
+) -> list[IcpResult]:
     """`refine_pose` for each of the first `top_k` poses of (M, 4, 4) `T_cam_obj` (all by default).
 
     One Open3D ICP per pose (each a compiled call; only the short list of finalists is refined).

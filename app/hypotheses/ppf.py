@@ -223,11 +223,22 @@ class PPFModel:
         try:
             z = np.load(path)
             if int(z["version"]) != FORMAT_VERSION:
-                raise AppError(f"{path} has PPF format {int(z['version'])}, expected {FORMAT_VERSION}; re-register the object")
+                raise AppError(
+                    f"{path} has PPF format {int(z['version'])}, expected {FORMAT_VERSION}; re-register the object"
+                )
             p = z["params"]
             return cls(
-                z["points"], z["normals"], z["keys"], z["ref_index"], z["alpha_bin"],
-                float(p[0]), float(p[1]), int(p[2]), int(p[3]), float(p[4]), float(p[5]),
+                z["points"],
+                z["normals"],
+                z["keys"],
+                z["ref_index"],
+                z["alpha_bin"],
+                float(p[0]),
+                float(p[1]),
+                int(p[2]),
+                int(p[3]),
+                float(p[4]),
+                float(p[5]),
             )
         except (KeyError, ValueError, OSError) as e:
             raise AppError(f"{path} is not a valid PPF model ({e}); re-register the object") from None
@@ -297,8 +308,17 @@ def build_ppf_model(
         keys, ref, alpha = keys[keep], ref[keep], alpha[keep]
     order = np.argsort(keys, kind="stable")
     return PPFModel(
-        pts, nrm, keys[order], ref[order], alpha[order],
-        diam, q.dist_step, n_angle, n_alpha, sampling, time.perf_counter() - t0,
+        pts,
+        nrm,
+        keys[order],
+        ref[order],
+        alpha[order],
+        diam,
+        q.dist_step,
+        n_angle,
+        n_alpha,
+        sampling,
+        time.perf_counter() - t0,
     )
 
 
@@ -315,8 +335,10 @@ class PPFSettings:
     """Every k-th downsampled scene point is a reference point (Drost: 1/5)."""
     scene_sampling: float | None = None
     """Scene voxel, x diameter (default: the model's sampling step)."""
-    neighbour_margin: float = 0.1
-    """Also look up the neighbouring bin of a feature value within this fraction of a bin edge."""
+    neighbour_margin: float = 0.0
+    """Also look up the neighbouring bin of a feature value within this fraction of a bin edge
+    (Vidal 2018). Off by default: on 30 lmo-like targets 0.1 gave oracle recall 0.97 vs 1.0 and
+    1.6x the time (docs/notes/hypotheses.md)."""
     remove_plane: bool = True
     """Remove the dominant plane (table) before voting, when it holds >= 20 % of the points."""
     peaks_per_ref: int = 3
@@ -597,16 +619,20 @@ def ppf_hypotheses(
     r, m, al, v = _vote(sub, ppf, st, prof)
     t3 = time.perf_counter()
     if len(v) > st.max_poses:
-        keep = np.argpartition(v, -st.max_poses)[-st.max_poses:]
+        keep = np.argpartition(v, -st.max_poses)[-st.max_poses :]
         r, m, al, v = r[keep], m[keep], al[keep], v[keep]
     T = _peak_poses(sub, ppf, r, m, al)
-    Tc, support = cluster_poses(
-        T, v, ppf.center, st.cluster_dist * ppf.diameter, st.cluster_angle_deg, st.max_clusters
-    )
+    Tc, support = cluster_poses(T, v, ppf.center, st.cluster_dist * ppf.diameter, st.cluster_angle_deg, st.max_clusters)
     t4 = time.perf_counter()
     fit = rescore_poses(
-        frame, scene.normal_image, model, Tc,
-        max(0.005, st.fit_tol * ppf.diameter), st.front_tol, st.normal_cos, st.front_weight,
+        frame,
+        scene.normal_image,
+        model,
+        Tc,
+        max(0.005, st.fit_tol * ppf.diameter),
+        st.front_tol,
+        st.normal_cos,
+        st.front_weight,
         exclude=plane_pixel_mask(frame, plane),
     )
     score = fit + 1e-3 * support / max(1.0, float(support.max(initial=1.0)))

@@ -136,8 +136,15 @@ class SiftModel:
                 raise AppError(f"{path} has SIFT format {int(z['version'])}, expected {FORMAT_VERSION}; re-register")
             p = z["params"]
             return cls(
-                z["descriptors"], z["points"], z["normals"], z["tangents"], z["view"],
-                float(p[0]), int(p[1]), str(z["note"]), float(p[2]),
+                z["descriptors"],
+                z["points"],
+                z["normals"],
+                z["tangents"],
+                z["view"],
+                float(p[0]),
+                int(p[1]),
+                str(z["note"]),
+                float(p[2]),
             )
         except (KeyError, ValueError, OSError) as e:
             raise AppError(f"{path} is not a valid SIFT model ({e}); re-register the object") from None
@@ -262,8 +269,15 @@ def build_sift_model(
     if not out["d"]:
         return SiftModel.empty(model.diameter, "no SIFT keypoints on the rendered views (texture too plain)")
     return SiftModel(
-        np.concatenate(out["d"]), np.concatenate(out["p"]), np.concatenate(out["n"]), np.concatenate(out["t"]),
-        np.concatenate(out["v"]), float(model.diameter), int(n_views), "", time.perf_counter() - t0,
+        np.concatenate(out["d"]),
+        np.concatenate(out["p"]),
+        np.concatenate(out["n"]),
+        np.concatenate(out["t"]),
+        np.concatenate(out["v"]),
+        float(model.diameter),
+        int(n_views),
+        "",
+        time.perf_counter() - t0,
     )
 
 
@@ -313,7 +327,10 @@ def sift_hypotheses(
         dist[i, : len(ms)] = [m.distance for m in ms]
     t3 = time.perf_counter()
     best = idx[:, 0]
-    far = np.linalg.norm(sift.points[np.maximum(idx, 0)] - sift.points[best][:, None], axis=2) > distinct_dist * sift.diameter
+    far = (
+        np.linalg.norm(sift.points[np.maximum(idx, 0)] - sift.points[best][:, None], axis=2)
+        > distinct_dist * sift.diameter
+    )
     far[:, 0] = False
     far &= idx >= 0
     has = far.any(1)

@@ -1,0 +1,124 @@
+"""The demo's run folder: summary.json (**contract**), summary.md, pictures, run.rrd, frames/."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
+
+
+def _median(values):
+    v = [x for x in values if x is not None]
+    return float(np.median(v)) if v else None
+
+
+def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
+    errs = [s.pose_error for s in scenes]
+    with_gt = [e for e in errs if e.get("mssd_recall") is not None]
+    grasps = [s.grasp for s in scenes if s.grasp]
+    attempted = [g for g in grasps if g.get("outcome") not in (None, "no_estimate", "unreachable", "no_feasible_grasp")]
+    found = sum(s.estimate is not None for s in scenes)
+    return to_jsonable({
+        "object": obj.name,
+        "method": args.method,
+        "scan": {
+            "source": "mesh" if args.mesh else ("user" if args.scan_dir else "simulated"),
+            "mesh": str(Path("scan") / "mesh.obj") if not args.mesh else str(args.mesh),
+            "chamfer_mm": scan.chamfer_mm,
+            "frames": scan.report.get("frames"),
+            "camera_pose_error": scan.report.get("gt_camera_pose_error"),
+            "reprojection_error_px": (scan.report.get("reprojection_error_px") or {}).get("median"),
+            "seconds": scan.seconds,
+        },
+        "register_s": float(reg.timings_s.get("total", timings.get("register", 0.0))),
+        "register_steps_s": reg.timings_s,
+        "model": {"points": reg.n_points, "diameter_m": reg.diameter, "has_color": reg.has_color},
+        "pose": {
+            "scenes": len(scenes),
+            "found": found,
+            "mssd_recall": float(np.mean([e["mssd_recall"] for e in with_gt])) if with_gt else None,
+            "mssd_recall_at_0.1d": (float(np.mean([e["mssd_mm"] is not None and e["mssd_mm"] < 100 * obj.model.diameter
+                                                    for e in with_gt])) if with_gt else None),
+            "median_mssd_mm": _median([e.get("mssd_mm") for e in with_gt]),
+            "median_te_mm": _median([e.get("te_mm") for e in with_gt]),
+            "median_re_deg": _median([e.get("re_deg") for e in with_gt]),
+            "per_scene": [{"scene": s.scene, **s.pose_error,
+                           "score": (s.estimate.score if s.estimate is not None else None),
+                           "timings_s": (s.estimate.timings_s if s.estimate is not None else None)} for s in scenes],
+        },
+        "grasp": {
+            "trials": len(grasps),
+            "attempted": len(attempted),
+            "successes": int(sum(g["success"] for g in grasps)),
+            "success_rate": (float(np.mean([g["success"] for g in grasps])) if grasps else None),
+            "per_scene": [{"scene": s.scene, **s.grasp} for s in scenes if s.grasp],
+        },
+        "timings_s": timings,
+        "complete": True,
+    })
+
+
+def summary_markdown(s: dict) -> str:
+    def f(x, fmt="{:.2f}"):
+        return "n/a" if x is None else fmt.format(x)
+
+    ch = s["scan"]["chamfer_mm"] or {}
+    lines = [
+        f"# Scan-to-grasp demo: {s['object']}",
+        "",
+        "| stage | result |",
+        "|---|---|",
+        f"| scan | {s['scan']['source']}; Chamfer {f(ch.get('scan_to_true'))} / {f(ch.get('true_to_scan'))} mm "
+        f"(scan->true / true->scan); reprojection {f(s['scan']['reprojection_error_px'])} px |",
+        f"| register | {f(s['register_s'], '{:.1f}')} s, {s['model']['points']} points, no training |",
+        f"| pose ({s['method']}) | found in {s['pose']['found']}/{s['pose']['scenes']} scenes; MSSD recall "
+        f"{f(s['pose']['mssd_recall'])}; median MSSD {f(s['pose']['median_mssd_mm'], '{:.1f}')} mm, "
+        f"te {f(s['pose']['median_te_mm'], '{:.1f}')} mm, re {f(s['pose']['median_re_deg'], '{:.1f}')} deg |",
+        f"| grasp | {s['grasp']['successes']}/{s['grasp']['trials']} lifted (success rate {f(s['grasp']['success_rate'])}) |",
+        "",
+        "| timing | seconds |",
+        "|---|---|",
+    ]
+    lines += [f"| {k} | {v:.1f} |" for k, v in s["timings_s"].items()]
+    lines += ["", "| scene | MSSD mm | te mm | re deg | grasp |", "|---|---|---|---|---|"]
+    grasp_by_scene = {g["scene"]: g for g in s["grasp"]["per_scene"]}
+    for p in s["pose"]["per_scene"]:
+        g = grasp_by_scene.get(p["scene"], {})
+        lines.append(f"| {p['scene']} | {f(p.get('mssd_mm'), '{:.1f}')} | {f(p.get('te_mm'), '{:.1f}')} | "
+                     f"{f(p.get('re_deg'), '{:.1f}')} | {g.get('outcome', '-')} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
+    """Pictures, run frames for the viewer, the rerun recording, then the summary."""
+    from app.viewers import rerun_log
+    from app.viewers.pictures import hypotheses_overlay
+    from app.viewers.run_folder import save_run_frame
+
+    run_dir = Path(run_dir)
+    (run_dir / "pictures").mkdir(exist_ok=True)
+    rec = rerun_log.open_recording(run_dir / "run.rrd", "zephyr-demo")
+    try:
+        for i, s in enumerate(scenes):
+            if s.estimate is None or s.frame is None:
+                continue
+            est = s.estimate
+            hypotheses_overlay(s.frame.rgb, s.frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
+                               chosen_T=est.T_cam_obj, out_path=run_dir / "pictures" / f"scene_{s.scene:03d}.png")
+            save_run_frame(run_dir, s.frame, obj.model, est, gt_T_cam_obj=s.T_cam_obj_gt, T_world_cam=s.T_world_cam,
+                           name=f"scene_{s.scene:03d}")
+            rerun_log.log_estimate(rec, s.frame, obj.model, est, frame_index=i, gt=s.T_cam_obj_gt, T_world_cam=s.T_world_cam)
+    finally:
+        rerun_log.close(rec)
+    summary = build_summary(args, obj, scan, reg, scenes, timings)
+    atomic_write_text(run_dir / "summary.md", summary_markdown(summary))
+    atomic_write_json(run_dir / "summary.json", summary)
+    return summary
+
+
+def print_summary(summary: dict, run_dir: Path) -> None:
+    print()
+    print(summary_markdown(summary))
+    print(f"run folder: {run_dir}  (view: python -m app view {run_dir}; recording: {run_dir / 'run.rrd'})")

@@ -1,0 +1,226 @@
+"""The scan-to-grasp demo's stages, each a plain function over plain data.
+
+scan -> register -> (scenes: estimate + grasp) -> summary. `run_demo.py` chains them and owns
+the run folder; nothing here knows about the command line.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+
+MESH_FORMATS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
+BOP_THRESHOLDS = np.arange(0.05, 0.51, 0.05)
+
+
+@dataclass
+class ScanOutcome:
+    mesh_path: Path
+    report: dict
+    chamfer_mm: dict | None = None
+    """{'scan_to_true', 'true_to_scan', 'mean'} in mm, where the true mesh is known (simulation)."""
+    seconds: float = 0.0
+
+
+@dataclass
+class SceneOutcome:
+    scene: int
+    estimate: object | None
+    frame: object
+    T_cam_obj_gt: np.ndarray | None
+    pose_error: dict
+    grasp: dict = field(default_factory=dict)
+    T_world_cam: np.ndarray | None = None
+
+
+# ----------------------------------------------------------------------------- scan
+def check_mesh_file(path: Path) -> Path:
+    path = Path(path)
+    if not path.is_file():
+        raise AppError(f"mesh file {path} does not exist")
+    if path.suffix.lower() not in MESH_FORMATS:
+        raise AppError(f"unknown mesh format '{path.suffix}' for {path}; use one of {', '.join(MESH_FORMATS)}")
+    return path
+
+
+def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: int, height: int) -> Path:
+    """Render a scan of `object_name` on the default ChArUco board; returns the scene folder."""
+    from app.sim.synth import synthesize
+
+    synthesize("scan", work, scenes=1, images_per_scene=frames, seed=seed, width=width, height=height,
+               scan_object=object_name, progress=True)
+    scene = work / "test" / "000000"
+    if not scene.is_dir():  # the preset's split name may differ
+        scene = next(p for p in sorted(work.glob("*/000000")) if p.is_dir())
+    return scene
+
+
+def reconstruct_scan(scan_dir: Path, board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
+    from reconstruction.board import load_board
+    from reconstruction.scan import ScanOptions, reconstruct, write_outputs
+
+    t0 = time.perf_counter()
+    scan_dir = Path(scan_dir)
+    if not scan_dir.is_dir():
+        raise AppError(f"scan folder {scan_dir} does not exist")
+    if board is None:
+        if not (scan_dir / "board.json").is_file():
+            raise AppError(f"{scan_dir} has no board.json; pass --board board.json (the board you printed)")
+        board = scan_dir / "board.json"
+    spec = load_board(board)
+    result = reconstruct(scan_dir, spec, ScanOptions(voxel_size=voxel), progress=True)
+    write_outputs(result, out_dir, overwrite=True)
+    chamfer = scan_chamfer_mm(scan_dir, result) if (scan_dir / "scene_gt.json").is_file() else None
+    return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0)
+
+
+def scan_chamfer_mm(scan_dir: Path, result, n: int = 20000, seed: int = 0) -> dict | None:
+    """Chamfer distance between the scanned mesh and the simulated object, both in the world frame.
+
+    The simulated world frame is the board-up frame, so the scan's `T_up_obj` places the mesh;
+    the true object's pose comes from the scan's ground truth (first frame).
+    """
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    from app.bop import io as bio
+    from app.sim.synth import load_objects_json
+
+    root = scan_dir.parent.parent
+    try:
+        objects = load_objects_json(root)
+        gt = bio.load_scene_gt(scan_dir / "scene_gt.json")
+        cam_gt = json.loads((scan_dir / "scene_camera_gt.json").read_text())
+    except (AppError, OSError, KeyError):
+        return None
+    im_id = sorted(gt)[0]
+    g = gt[im_id][0]
+    entry = cam_gt[str(im_id)]
+    T_world_cam = np.asarray(entry["T_world_cam"] if isinstance(entry, dict) else entry, dtype=np.float64)
+    T_world_obj = T_world_cam @ g["T_cam_obj"]
+    true_mesh = bio.load_ply_model(root / "models" / f"obj_{g['obj_id']:06d}.ply")
+    rng = np.random.default_rng(seed)
+    true_pts = trimesh.sample.sample_surface(true_mesh, n, seed=int(rng.integers(1 << 31)))[0]
+    true_pts = true_pts @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
+    m = result.mesh
+    scan = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    scan_pts = trimesh.sample.sample_surface(scan, n, seed=int(rng.integers(1 << 31)))[0]
+    scan_pts = scan_pts @ m.T_up_obj[:3, :3].T + m.T_up_obj[:3, 3]
+    a = cKDTree(true_pts).query(scan_pts)[0]
+    b = cKDTree(scan_pts).query(true_pts)[0]
+    del objects
+    return {"scan_to_true": float(a.mean() * 1000), "true_to_scan": float(b.mean() * 1000),
+            "mean": float((a.mean() + b.mean()) / 2 * 1000)}
+
+
+# ----------------------------------------------------------------------------- register
+def register(mesh_path: Path, name: str, library: Path):
+    from app.library.library import ObjectLibrary
+    from app.library.register import register_object
+
+    report = register_object(mesh_path, name, library, force=True, progress=True)
+    return ObjectLibrary(library).load(name), report
+
+
+# ----------------------------------------------------------------------------- pose quality
+def mssd_recall(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> tuple[float | None, float]:
+    """(MSSD in metres, recall over the BOP thresholds 0.05..0.5 x diameter) of one estimate."""
+    if T_est is None:
+        return None, 0.0
+    from app.evaluation.metrics import mssd, symmetry_transforms
+
+    e = mssd(T_est, T_gt, model.points.astype(np.float64), symmetry_transforms(model.symmetries))
+    return e, float(np.mean(e < BOP_THRESHOLDS * model.diameter))
+
+
+def pose_error_dict(model, T_est, T_gt) -> dict:
+    from app.geometry.transforms import rotation_error_deg
+
+    if T_est is None or T_gt is None:
+        return {"mssd_mm": None, "mssd_recall": 0.0 if T_gt is not None else None, "te_mm": None, "re_deg": None}
+    e, rec = mssd_recall(model, T_est, T_gt)
+    return {"mssd_mm": e * 1000, "mssd_recall": rec,
+            "te_mm": float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]) * 1000),
+            "re_deg": float(rotation_error_deg(T_est[:3, :3], T_gt[:3, :3]))}
+
+
+def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
+    """Share of camera-facing model points whose depth agrees with the observation within `tol`."""
+    from app.geometry.depth import project
+    from app.geometry.transforms import rotate_vectors, transform_points
+
+    p = transform_points(T_cam_obj, model.points)
+    n = rotate_vectors(T_cam_obj, model.normals)
+    uv = np.round(project(p, frame.K)).astype(int)
+    h, w = frame.depth.shape
+    ok = (p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    ok &= np.sum(n * p, axis=1) < 0
+    if not ok.any():
+        return 0.0
+    d = frame.depth[uv[ok, 1], uv[ok, 0]]
+    return float(np.mean((d > 0) & (np.abs(d - p[ok, 2]) < tol)))
+
+
+# ----------------------------------------------------------------------------- scenes
+def simulated_scenes(obj, grasps, n_scenes: int, seed: int, scorer, method: str = "both+zephyr",
+                     grasp: bool = True, recorder=None, progress: bool = True) -> list[SceneOutcome]:
+    """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose."""
+    from tqdm import tqdm
+
+    from grasping.trials import CellConfig, run_trial
+
+    outcomes = []
+    for i in tqdm(range(n_scenes), desc="scenes: estimate + grasp", disable=not progress):
+        seen = {}
+
+        def observe(frame, estimate, T_cam_obj_gt, T_world_cam, _seen=seen):
+            _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
+
+        rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, observe=observe,
+                        execute=grasp, method=method)
+        est = seen.get("estimate")
+        T_est = est.T_cam_obj if est is not None else None
+        err = pose_error_dict(obj.model, T_est, seen.get("gt"))
+        g = {"outcome": rec.outcome, "success": bool(rec.success), "lifted_m": rec.lifted_m, "time_s": rec.time_s,
+             "message": rec.message}
+        outcomes.append(SceneOutcome(i, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam")))
+    return outcomes
+
+
+def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progress: bool = True) -> list[SceneOutcome]:
+    """The user's own cluttered frames (one BOP scene folder): estimate in each."""
+    from tqdm import tqdm
+
+    from app.bop import io as bio
+    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.estimation import estimate_pose
+
+    scene_dir = Path(scene_dir)
+    if not (scene_dir / "scene_camera.json").is_file():
+        raise AppError(f"{scene_dir} is not a BOP scene folder (no scene_camera.json with cam_K and depth_scale)")
+    cams = bio.load_scene_camera(scene_dir / "scene_camera.json")
+    outcomes = []
+    for im_id in tqdm(sorted(cams), desc="scene frames: estimate", disable=not progress):
+        rgb_path = next((p for p in (scene_dir / "rgb" / f"{im_id:06d}{e}" for e in (".png", ".jpg")) if p.is_file()), None)
+        if rgb_path is None:
+            raise AppError(f"{scene_dir}/rgb has no image {im_id:06d}.png/.jpg")
+        rgb = bio.load_rgb(rgb_path)
+        depth = bio.load_depth(scene_dir / "depth" / f"{im_id:06d}.png", cams[im_id]["depth_scale"])
+        if depth.shape != rgb.shape[:2]:
+            raise AppError(f"{scene_dir}: image {im_id}: depth {depth.shape[::-1]} and rgb {rgb.shape[1::-1]} differ in size")
+        h, w = depth.shape
+        frame = RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cams[im_id]["K"], w, h), scene_id=0, im_id=im_id)
+        est = estimate_pose(frame, obj, method, scorer=scorer)
+        if est is not None and fit_share(frame, obj.model, est.T_cam_obj) < min_fit:
+            est = None
+        outcomes.append(SceneOutcome(im_id, est, frame, None, pose_error_dict(obj.model, None, None)))
+    if all(o.estimate is None for o in outcomes):
+        raise AppError(f"object '{obj.name}' was not found in any frame of {scene_dir} "
+                       f"(no pose with at least {min_fit:.0%} of its visible surface on the observed depth)")
+    return outcomes

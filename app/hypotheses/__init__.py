@@ -1,0 +1,9 @@
+"""Pose hypotheses: our vectorised PPF (Drost 2010 + Vidal 2018), SIFT single-match poses, ICP.
+
+Public entry points (docs/design.md):
+`build_ppf_model`, `PPFModel`, `ppf_hypotheses` (app.hypotheses.ppf);
+`build_sift_model`, `SiftModel`, `sift_hypotheses` (app.hypotheses.sift);
+`refine_pose`, `refine_poses`, `IcpResult` (app.hypotheses.icp).
+Imported lazily by the callers (`from app.hypotheses.ppf import ...`) so that importing the
+package does not pull in OpenCV or Open3D.
+"""
