@@ -133,6 +133,7 @@ def run_trial(
     trace: bool = False,
     pose_noise: tuple[float, float] = (0.0, 0.0),
     hull_points: np.ndarray | None = None,
+    method: str | None = None,
 ) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
 
@@ -175,7 +176,12 @@ def run_trial(
             from app.estimation.estimator import EstimatorConfig, estimate_pose
 
             est = estimate_pose(
-                frame, obj, SOURCE_METHOD[pose_source], scorer=scorer, config=EstimatorConfig(seed=seed + scene_index)
+                frame,
+                obj,
+                method if (method and pose_source == "estimated") else SOURCE_METHOD[pose_source],
+                scorer=scorer,
+                config=EstimatorConfig(seed=seed + scene_index),
+                gt_T_cam_obj=T_cam_obj_gt,  # used by the oracle methods only
             )
             T_cam_obj = None if est is None else est.T_cam_obj
         estimate_s = time.perf_counter() - t_est
@@ -236,12 +242,21 @@ def run_trial(
 
 
 def planning_points(
-    obj, frame, T_world_cam, T_world_obj_est, hull_points=None, crop: float = 0.3, table_clearance: float = 0.015
+    obj,
+    frame,
+    T_world_cam,
+    T_world_obj_est,
+    hull_points=None,
+    crop: float = 0.3,
+    table_clearance: float = 0.015,
+    target_radius: float = 0.02,
 ):
     """What the planner knows of the scene, world frame: (target points at the estimated pose,
     observed depth points that are neither table nor the estimated target, within `crop` m).
     Points lower than `table_clearance` count as table: depth noise (~4 mm at 0.8 m) puts many
-    table points a few millimetres up, where the fingertips go.
+    table points a few millimetres up, where the fingertips go. Points within `target_radius` of
+    the estimated object count as the object: with a pose error of a centimetre or two the
+    object's own surface would otherwise block every grasp of it.
 
     `hull_points` (object frame) stand in for the target's shape where given (the simulator's
     bodies are convex hulls); otherwise the model points.
@@ -261,7 +276,7 @@ def planning_points(
     if len(cloud):
         # the observed target lies on the real surface, which can sit deep inside the hull
         near = np.concatenate([target, transform_points(T_world_obj_est, np.asarray(obj.model.points, np.float64))])
-        d, _ = cKDTree(near).query(cloud, distance_upper_bound=0.012)
+        d, _ = cKDTree(near).query(cloud, distance_upper_bound=target_radius)
         cloud = cloud[~np.isfinite(d)]
     return target.astype(np.float32), cloud.astype(np.float32)
 
@@ -390,6 +405,7 @@ def run_trials(
     exec_cfg: ExecConfig | None = None,
     pose_noise: tuple[float, float] = (0.0, 0.0),
     scorer_path: Path | None = None,
+    method: str | None = None,
 ) -> dict:
     """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
     from app.library.library import ObjectLibrary
@@ -416,7 +432,9 @@ def run_trials(
     cell = CellConfig(**cell_kw)
     hull_pts = convex_hull_points(obj.mesh, seed)
     scorer = None
-    if pose_source == "estimated":
+    if method is not None and pose_source != "estimated":
+        raise AppError("--method applies to --pose-source estimated only")
+    if pose_source == "estimated" and (method or SOURCE_METHOD["estimated"]).endswith("+zephyr"):
         from app.scoring.network import load_scorer
 
         scorer = load_scorer(scorer_path)
@@ -447,6 +465,7 @@ def run_trials(
                 trace=rec is not None,
                 pose_noise=pose_noise,
                 hull_points=hull_pts,
+                method=method,
             )
             records.append(r)
             if rec is not None and r.trace.get("T_world_grasp") is not None:
@@ -466,6 +485,9 @@ def run_trials(
             rerun_log.close(rec)
     summary = summarize(records, pose_source, object_name)
     summary["grasps"] = grasp_set
+    summary["method"] = (
+        (method or SOURCE_METHOD["estimated"]) if pose_source == "estimated" else SOURCE_METHOD.get(pose_source, "gt")
+    )
     summary["pose_noise"] = {"translation_std_m": float(pose_noise[0]), "rotation_std_deg": float(pose_noise[1])}
     summary["n_grasps"] = len(grasps)
     summary["cell"] = {"T_base_cam": cell.T_base_cam.tolist(), "base_xy": list(cell.base_xy)}

@@ -82,9 +82,10 @@ def run(args: argparse.Namespace) -> dict:
     feats = {}
     for m in (100, 1100):
         T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
-        out["features_s"][str(m)] = _median_time(lambda: point_differences(obs, model, T), args.repeats)
+        out["features_s"][str(m)] = _median_time(lambda T=T: point_differences(obs, model, T), args.repeats)
         feats[m] = point_differences(obs, model, T)
-        out["scoring_s"][str(m)] = _median_time(lambda: net.score(feats[m], views=views, poses=T), args.repeats)
+        out["scoring_s"][str(m)] = _median_time(lambda m=m, T=T: net.score(feats[m], views=views, poses=T),
+                                                args.repeats)
     if not args.no_exact:
         out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
     macs = network_macs_per_hypothesis(n) * 1100

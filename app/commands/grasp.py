@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
+        "--method",
+        default=None,
+        help="estimator method for --pose-source estimated (default both+zephyr; e.g. "
+        "both+oracle, the best generated hypothesis, for failure analysis)",
+    )
+    parser.add_argument(
         "--scorer",
         type=Path,
         default=None,
@@ -99,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
         camera_target=args.camera_target,
         grasp_set=args.grasps,
         scorer_path=args.scorer,
+        method=args.method,
         record=args.record,
         pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]),
         progress=not args.quiet,

@@ -40,6 +40,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hypotheses-per-step", type=int, default=32,
                         help="random subset (GT-like always in) used per step; 0 = all")
     parser.add_argument("--points", type=int, default=600, help="model points per hypothesis")
+    parser.add_argument("--ppf", type=int, default=0, metavar="K",
+                        help="with --generate: replace the last K perturbed hypotheses of each image by the "
+                             "top-K PPF hypotheses (app.hypotheses.ppf)")
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.scoring.train import TrainConfig, prepare, train
-    from app.scoring.training_data import generate_cache, load_objects, load_samples, open_data
+    from app.scoring.training_data import add_ppf_hypotheses, generate_cache, load_objects, load_samples, open_data
 
     if (args.data is None) == (args.generate is None):
         raise AppError("give exactly one of --data DIR... or --generate N")
@@ -76,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
             generate_cache(folder, args.generate, args.seed, args.hypotheses_per_image, args.points,
                            objects_dir=args.objects, n_objects=args.n_objects, val_fraction=args.val_fraction,
                            progress=not args.quiet)
+        if args.ppf > 0:
+            base, folder = folder, folder.with_name(folder.name + f"_ppf{args.ppf}")
+            if not (folder / "cache.json").is_file():
+                add_ppf_hypotheses(base, folder, args.ppf, progress=not args.quiet)
         import json
 
         samples, models = load_samples(folder), load_objects(folder)

@@ -83,7 +83,7 @@ def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
         res[k] = {
             "top1_err_mm": float(np.mean(r["top1_err"]) * 1000),
             "median_top1_err_mm": float(np.median(r["top1_err"]) * 1000),
-            "recall_0.1d": float(np.mean([x < 0.1 * ps.model.diameter for x, ps in zip(r["top1_err"], data_)])),
+            "recall_0.1d": float(np.mean([x < 0.1 * ps.model.diameter for x, ps in zip(r["top1_err"], data_, strict=True)])),
             "spearman_vs_exact": float(np.nanmean(r["rho"])),
             "top1_agreement_vs_exact": float(np.mean(r["agree"])),
             "scoring_s_total": r["s"],

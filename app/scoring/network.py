@@ -180,26 +180,39 @@ def model_grouping(points: np.ndarray | torch.Tensor, radius_scale: float = 1.0)
 
 @dataclass(frozen=True)
 class ViewGroupings:
-    """Groupings of one object precomputed for V viewing directions (registration-time work).
+    """Groupings of one object precomputed for V viewing directions x A in-plane angles
+    (registration-time work).
 
-    For each direction the model points are projected orthographically onto the image plane of
-    a camera looking along it, normalised per axis like the features' (u, v), and sampled and
-    grouped exactly as the paper's network does on (u, v). A hypothesis then uses the grouping
-    of the direction nearest to its own viewing direction: image-plane neighbourhoods (front
-    and back surfaces that overlap in the image fall in one group, as in the exact network) at
-    the cost of one shared `index_select` per direction.
+    For each (direction, angle) the model points are projected orthographically onto the image
+    plane of a camera looking along the direction with its x axis at that angle, normalised per
+    image axis like the features' (u, v) (per-axis normalisation is why the in-plane angle
+    matters), and sampled and grouped exactly as the paper's network does on (u, v). A
+    hypothesis uses the grouping of the bin nearest to its own camera orientation: image-plane
+    neighbourhoods (front and back surfaces that overlap in the image share a group, as in the
+    exact network) at the cost of one shared `index_select` per bin.
     """
 
     directions: torch.Tensor
     """(V, 3) unit viewing directions (camera optical axis) in the object frame."""
+    basis: torch.Tensor
+    """(V, 2, 3) reference in-plane axes (a0, b0) of each direction."""
+    n_angles: int
+    """In-plane angle bins over [0, pi) (a 180 degree turn leaves the grouping unchanged)."""
     grouping: Grouping
-    """Indices with leading dimension V."""
+    """Indices with leading dimension V * n_angles (bin = view * n_angles + angle)."""
 
     def assign(self, T_cam_obj: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """(M,) index of the nearest precomputed direction for each pose (M, 4, 4)."""
+        """(M,) bin of each pose (M, 4, 4): nearest direction, then nearest in-plane angle."""
         T = torch.as_tensor(np.asarray(T_cam_obj), dtype=torch.float32)
         axis = T[:, 2, :3]  # R^T e_z: the optical axis in the object frame
-        return (axis @ self.directions.T).argmax(1)
+        view = (axis @ self.directions.T).argmax(1)
+        if self.n_angles == 1:
+            return view
+        ex = T[:, 0, :3]  # the camera's x axis in the object frame
+        bas = self.basis[view]
+        theta = torch.atan2((ex * bas[:, 1]).sum(1), (ex * bas[:, 0]).sum(1)) % np.pi
+        ang = torch.round(theta / (np.pi / self.n_angles)).long() % self.n_angles
+        return view * self.n_angles + ang
 
     def select(self, view: int, compact: bool = False) -> Grouping:
         if compact:
@@ -225,19 +238,25 @@ def fibonacci_directions(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
 
 
-def view_groupings(points: np.ndarray | torch.Tensor, n_views: int = 42) -> ViewGroupings:
-    """Precompute groupings of the model points for `n_views` directions (see ViewGroupings)."""
+def view_groupings(points: np.ndarray | torch.Tensor, n_views: int = 42, n_angles: int = 1) -> ViewGroupings:
+    """Precompute groupings of the model points for `n_views` directions x `n_angles` in-plane
+    angles (see ViewGroupings). The shipped weights were trained with n_angles = 1."""
     p = torch.as_tensor(np.asarray(points, dtype=np.float32))
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
         raise ValueError(f"model points must have shape (N, 3), got {tuple(p.shape)}")
     d = torch.as_tensor(fibonacci_directions(n_views), dtype=torch.float32)
     helper = torch.where(d[:, :1].abs() < 0.9, torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]]))
-    a = torch.nn.functional.normalize(torch.cross(d, helper, dim=1), dim=1)
-    b = torch.cross(d, a, dim=1)
-    uv = torch.stack([p @ a.T, p @ b.T], -1).transpose(0, 1).contiguous()  # (V, N, 2)
+    a0 = torch.nn.functional.normalize(torch.cross(d, helper, dim=1), dim=1)
+    b0 = torch.cross(d, a0, dim=1)
+    th = torch.arange(n_angles, dtype=torch.float32) * (np.pi / n_angles)
+    a = torch.cos(th)[None, :, None] * a0[:, None] + torch.sin(th)[None, :, None] * b0[:, None]  # (V, A, 3)
+    b = torch.cross(d[:, None].expand_as(a), a, dim=2)
+    a, b = a.reshape(-1, 3), b.reshape(-1, 3)
+    uv = torch.stack([p @ a.T, p @ b.T], -1).transpose(0, 1).contiguous()  # (V*A, N, 2)
     uv = (uv - uv.mean(1, keepdim=True)) / uv.std(1, keepdim=True, correction=0).clamp_min(1e-9)
     with torch.no_grad(), _single_threaded_ops():  # 128 tiny sequential steps: barriers cost more
-        return ViewGroupings(d, _grouping_from_positions(uv, SA1[1], SA2[1]))
+        g = _grouping_from_positions(uv, SA1[1], SA2[1])
+    return ViewGroupings(d, torch.stack([a0, b0], 1), n_angles, g)
 
 
 def reference_grouping(features: torch.Tensor, which: int = 0) -> Grouping:
@@ -248,7 +267,7 @@ def reference_grouping(features: torch.Tensor, which: int = 0) -> Grouping:
 # --------------------------------------------------------------------------------- the network
 def _mlp(channels: list[int]) -> nn.ModuleList:
     layers = nn.ModuleList()
-    for cin, cout in zip(channels[:-1], channels[1:]):
+    for cin, cout in zip(channels[:-1], channels[1:], strict=True):
         lin = nn.Linear(cin, cout)
         nn.init.zeros_(lin.bias)  # followed by BatchNorm: a bias is redundant (see _apply_cf)
         layers.append(nn.ModuleDict({"lin": lin, "bn": nn.BatchNorm1d(cout)}))
@@ -433,7 +452,7 @@ class ZephyrScorer(nn.Module):
         sels = [(v == view).nonzero()[:, 0].to(x.device) for view in torch.unique(v).tolist()]
         jobs = [(x.index_select(0, sel).contiguous(), views.select(int(v[sel[0]]), compact=True).to(x.device))
                 for sel in sels]
-        for sel, res in zip(sels, self._fast_many(jobs, chunk)):
+        for sel, res in zip(sels, self._fast_many(jobs, chunk), strict=True):
             out[sel] = res
         return out
 
@@ -459,10 +478,10 @@ class ZephyrScorer(nn.Module):
 
     def _fast(self, x: torch.Tensor, grp: Grouping, chunk: int) -> torch.Tensor:
         M, N, C = x.shape
-        (W1, b1), (W2, b2) = (_fold(l) for l in self.sa1)
-        (W3, b3), (W4, b4) = (_fold(l) for l in self.sa2)
-        (W5, b5), (W6, b6) = (_fold(l) for l in self.sa3)
-        (W7, b7), (W8, b8) = (_fold(l, use_bias=True) for l in self.fc)
+        (W1, b1), (W2, b2) = (_fold(layer) for layer in self.sa1)
+        (W3, b3), (W4, b4) = (_fold(layer) for layer in self.sa2)
+        (W5, b5), (W6, b6) = (_fold(layer) for layer in self.sa3)
+        (W7, b7), (W8, b8) = (_fold(layer, use_bias=True) for layer in self.fc)
         W9, b9 = self.out.weight, self.out.bias
         k = N_COORDS
         c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)

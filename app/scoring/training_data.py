@@ -195,8 +195,9 @@ class Sample:
 
 
 def save_object(obj: TrainObject, folder: Path) -> None:
-    from app.core.io import atomic_write_bytes
     import io
+
+    from app.core.io import atomic_write_bytes
 
     m = obj.model
     buf = io.BytesIO()
@@ -231,8 +232,9 @@ def load_objects(folder: Path) -> dict[str, ObjectModel]:
 
 
 def save_sample(s: Sample, folder: Path, index: int) -> None:
-    from app.core.io import atomic_write_bytes
     import io
+
+    from app.core.io import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez_compressed(
@@ -474,3 +476,40 @@ def open_data(
         path = target
     meta = json.loads((path / "cache.json").read_text())
     return load_samples(path), load_objects(path), meta
+
+
+def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) -> Path:
+    """A copy of cache `src` whose samples keep their first H - n_ppf hypotheses (the
+    ground-truth-like one and perturbed ones) and get the top n_ppf PPF hypotheses
+    (app.hypotheses.ppf, the estimator's generator) instead of the rest: plausible wrong poses
+    (flipped, slid along a face) that random perturbations rarely make."""
+    from tqdm import tqdm
+
+    from app.core.io import atomic_dir, atomic_write_json
+    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.hypotheses.ppf import build_ppf_model, ppf_hypotheses
+
+    src, out = Path(src), Path(out)
+    models = load_objects(src)
+    samples = load_samples(src)
+    meta = json.loads((src / "cache.json").read_text())
+    ppf_models = {}
+    n_added = []
+    with atomic_dir(out, overwrite=True) as tmp:
+        for name, m in models.items():
+            save_object(TrainObject(name, m), tmp)
+        for i, s in enumerate(tqdm(samples, desc="PPF hypotheses", disable=not progress)):
+            m = models[s.obj]
+            if s.obj not in ppf_models:
+                ppf_models[s.obj] = build_ppf_model(m)
+            h, w = s.depth.shape
+            frame = RGBDFrame(s.rgb, s.depth, CameraIntrinsics.from_K(s.K, w, h))
+            hyps = ppf_hypotheses(frame, ppf_models[s.obj], m, top_k=n_ppf)
+            keep = len(s.T_hyps) - len(hyps)
+            T = np.concatenate([s.T_hyps[:keep], hyps.T_cam_obj]) if len(hyps) else s.T_hyps
+            err = pose_errors(m, T, s.T_gt).astype(np.float32)
+            n_added.append(len(hyps))
+            save_sample(Sample(s.rgb, s.depth, s.K, T, err, s.T_gt, s.obj, s.point_idx, s.image_key, s.is_val), tmp, i)
+        atomic_write_json(tmp / "cache.json", {**meta, "ppf_hypotheses_per_image": n_ppf, "derived_from": str(src),
+                                               "mean_ppf_added": float(np.mean(n_added)) if n_added else 0.0})
+    return out
