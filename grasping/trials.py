@@ -33,8 +33,9 @@ class CellConfig:
     """The robot cell: where the base stands and where the camera looks from (base frame)."""
 
     base_xy: tuple[float, float] = (-0.5, 0.0)
-    camera_eye_base: tuple[float, float, float] = (1.05, -0.3, 0.55)
-    """Camera position in the robot base frame (metres): across the table from the robot."""
+    camera_eye_base: tuple[float, float, float] = (0.85, -0.2, 0.42)
+    """Camera position in the robot base frame (metres): across the table from the robot, 0.56 m
+    from the clutter (at 0.8 m the estimator often found no correct hypothesis; see the note)."""
     camera_target_base: tuple[float, float, float] = (0.5, 0.0, 0.03)
     width: int = 640
     height: int = 480

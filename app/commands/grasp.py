@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs=3,
         default=None,
         metavar=("X", "Y", "Z"),
-        help="camera position in the robot base frame, metres (default 1.05 -0.3 0.55)",
+        help="camera position in the robot base frame, metres (default 0.85 -0.2 0.42)",
     )
     parser.add_argument(
         "--camera-target",

@@ -6,7 +6,6 @@ the run folder; nothing here knows about the command line.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -80,43 +79,22 @@ def reconstruct_scan(scan_dir: Path, board, out_dir: Path, voxel: float = 0.002)
     return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0)
 
 
-def scan_chamfer_mm(scan_dir: Path, result, n: int = 20000, seed: int = 0) -> dict | None:
-    """Chamfer distance between the scanned mesh and the simulated object, both in the world frame.
+def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
+    """Chamfer (mm, both directions) and colour error of the scan against the simulated object.
 
-    The simulated world frame is the board-up frame, so the scan's `T_up_obj` places the mesh;
-    the true object's pose comes from the scan's ground truth (first frame).
+    Uses `reconstruction.evaluate` (board-up frame, the unseen bottom left out of completeness).
     """
-    import trimesh
-    from scipy.spatial import cKDTree
+    from reconstruction.evaluate import reconstruction_errors
+    from reconstruction.measure import true_mesh_of_bop_scene
 
-    from app.bop import io as bio
-    from app.sim.synth import load_objects_json
-
-    root = scan_dir.parent.parent
     try:
-        objects = load_objects_json(root)
-        gt = bio.load_scene_gt(scan_dir / "scene_gt.json")
-        cam_gt = json.loads((scan_dir / "scene_camera_gt.json").read_text())
-    except (AppError, OSError, KeyError):
+        true_mesh, _ = true_mesh_of_bop_scene(scan_dir)
+    except (OSError, KeyError, StopIteration, ValueError):
         return None
-    im_id = sorted(gt)[0]
-    g = gt[im_id][0]
-    entry = cam_gt[str(im_id)]
-    T_world_cam = np.asarray(entry["T_world_cam"] if isinstance(entry, dict) else entry, dtype=np.float64)
-    T_world_obj = T_world_cam @ g["T_cam_obj"]
-    true_mesh = bio.load_ply_model(root / "models" / f"obj_{g['obj_id']:06d}.ply")
-    rng = np.random.default_rng(seed)
-    true_pts = trimesh.sample.sample_surface(true_mesh, n, seed=int(rng.integers(1 << 31)))[0]
-    true_pts = true_pts @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
     m = result.mesh
-    scan = trimesh.Trimesh(m.vertices, m.faces, process=False)
-    scan_pts = trimesh.sample.sample_surface(scan, n, seed=int(rng.integers(1 << 31)))[0]
-    scan_pts = scan_pts @ m.T_up_obj[:3, :3].T + m.T_up_obj[:3, 3]
-    a = cKDTree(true_pts).query(scan_pts)[0]
-    b = cKDTree(scan_pts).query(true_pts)[0]
-    del objects
-    return {"scan_to_true": float(a.mean() * 1000), "true_to_scan": float(b.mean() * 1000),
-            "mean": float((a.mean() + b.mean()) / 2 * 1000)}
+    e = reconstruction_errors(m.vertices + m.T_up_obj[:3, 3], m.faces, m.vertex_colors, true_mesh)
+    return {"scan_to_true": e["chamfer_rec_to_true_mm"]["mean"], "true_to_scan": e["chamfer_true_to_rec_mm"]["mean"],
+            "mean": e["chamfer_mm"], "colour_mae_rgb": e["colour_mae_rgb"]}
 
 
 # ----------------------------------------------------------------------------- register

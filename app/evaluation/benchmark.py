@@ -416,7 +416,8 @@ def _plot_sweep(report: dict, path: Path) -> str | None:
     if not drawn:
         plt.close(fig)
         return None
-    ax.set_xlabel("time per image [s] (2-core CPU, shared)")
+    ax.set_xscale("log")
+    ax.set_xlabel("time per image [s], log scale (2-core CPU, shared)")
     ax.set_ylabel("AR (BOP 2019)")
     ax.set_title("Time vs accuracy over PPF settings (ref_step)")
     ax.grid(True, alpha=0.3)
