@@ -207,17 +207,17 @@ def rank_grasps(
     return T[order], widths[order], idx[order], score[order], n_geometric
 
 
-_HOME_CACHE: dict[int, np.ndarray] = {}
+_HOME_CACHE: dict[str, np.ndarray] = {}
 
 
 def _home_grasp_in_base(panda: Panda) -> np.ndarray:
-    key = id(panda)
-    if key not in _HOME_CACHE:
+    """T_base_grasp at the home pose: the same for every Panda, so computed once."""
+    if "T" not in _HOME_CACHE:
         q = panda.joints()
         panda.reset(Q_HOME)
-        _HOME_CACHE[key] = np.linalg.inv(panda.T_world_base) @ panda.grasp_pose()
+        _HOME_CACHE["T"] = np.linalg.inv(panda.T_world_base) @ panda.grasp_pose()
         panda.reset(q)
-    return _HOME_CACHE[key]
+    return _HOME_CACHE["T"]
 
 
 def plan_grasp(
