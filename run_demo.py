@@ -115,7 +115,7 @@ def run(args) -> Path:
             print("[4/4] grasp: skipped (your frames have no simulated robot cell)")
         else:
             print(f"[3/4] estimate + [4/4] grasp in {n_scenes} cluttered scenes")
-            scenes = stages.simulated_scenes(obj, obj.grasps, n_scenes, args.seed, scorer, args.method)
+            scenes = stages.simulated_scenes(obj, n_scenes, args.seed, scorer, args.method)
         timings["scenes"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_all
         summary = write_outputs(tmp, args, obj, scan, reg, scenes, timings)

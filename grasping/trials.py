@@ -135,8 +135,13 @@ def run_trial(
     pose_noise: tuple[float, float] = (0.0, 0.0),
     hull_points: np.ndarray | None = None,
     method: str | None = None,
+    observe=None,
 ) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
+
+    `observe`, when given, is called once the pose is known as
+    `observe(frame, estimate_or_None, T_cam_obj_gt, T_world_cam)`, so a caller (the demo) can
+    keep the observation and the rated hypotheses for pictures and recordings.
 
     `pose_noise` (metres, degrees): Gaussian noise added to the pose before planning (per-axis
     translation std, rotation angle std about a random axis through the model's centre), for
@@ -186,6 +191,8 @@ def run_trial(
             )
             T_cam_obj = None if est is None else est.T_cam_obj
         estimate_s = time.perf_counter() - t_est
+        if observe is not None:
+            observe(frame, None if pose_source == "gt" else est, T_cam_obj_gt, T_world_cam)
         if T_cam_obj is not None and (pose_noise[0] > 0 or pose_noise[1] > 0):
             T_cam_obj = perturb_pose(T_cam_obj, obj.model.points.mean(axis=0), pose_noise, rng)
         errors = pose_errors(obj.model, T_cam_obj, T_cam_obj_gt)

@@ -146,13 +146,21 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
 
 
 # ----------------------------------------------------------------------------- scenes
-def simulated_scenes(obj, grasps, n_scenes: int, seed: int, scorer, method: str = "both+zephyr",
-                     grasp: bool = True, recorder=None, progress: bool = True) -> list[SceneOutcome]:
-    """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose."""
+def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr",
+                     progress: bool = True) -> list[SceneOutcome]:
+    """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
+
+    Grasps: the library's annotations plus those on the convex hull (the simulator's collision
+    shape), as `python -m app grasp` does by default.
+    """
     from tqdm import tqdm
 
-    from grasping.trials import CellConfig, run_trial
+    from grasping.trials import CellConfig, convex_hull_points, hull_grasps, run_trial
 
+    grasps = sorted(list(obj.grasps) + hull_grasps(obj, seed), key=lambda g: -g.quality)
+    if not grasps:
+        raise AppError(f"object '{obj.name}' has no feasible grasp for the Panda's 8 cm opening")
+    hull_pts = convex_hull_points(obj.mesh, seed)
     outcomes = []
     for i in tqdm(range(n_scenes), desc="scenes: estimate + grasp", disable=not progress):
         seen = {}
@@ -160,8 +168,8 @@ def simulated_scenes(obj, grasps, n_scenes: int, seed: int, scorer, method: str 
         def observe(frame, estimate, T_cam_obj_gt, T_world_cam, _seen=seen):
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
-        rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, observe=observe,
-                        execute=grasp, method=method)
+        rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, hull_points=hull_pts,
+                        method=method, observe=observe)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
