@@ -115,7 +115,13 @@ def run(args) -> Path:
             print("[4/4] grasp: skipped (your frames have no simulated robot cell)")
         else:
             print(f"[3/4] estimate + [4/4] grasp in {n_scenes} cluttered scenes")
-            scenes = stages.simulated_scenes(obj, n_scenes, args.seed, scorer, args.method)
+            sim_spec = None
+            if scan.T_true_scan is not None:  # the simulator drops the real object, not its scan
+                from app.sim.catalog import get_object
+
+                sim_spec = get_object(args.object)
+            scenes = stages.simulated_scenes(obj, n_scenes, args.seed, scorer, args.method,
+                                             sim_spec=sim_spec, T_sim_obj=scan.T_true_scan)
         timings["scenes"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_all
         summary = write_outputs(tmp, args, obj, scan, reg, scenes, timings)

@@ -136,12 +136,19 @@ def run_trial(
     hull_points: np.ndarray | None = None,
     method: str | None = None,
     observe=None,
+    sim_spec=None,
+    T_sim_obj: np.ndarray | None = None,
 ) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
 
     `observe`, when given, is called once the pose is known as
     `observe(frame, estimate_or_None, T_cam_obj_gt, T_world_cam)`, so a caller (the demo) can
     keep the observation and the rated hypotheses for pictures and recordings.
+
+    `sim_spec` puts another body than the library's mesh into the scene (the demo: the real
+    object, while the library holds its scan); `T_sim_obj` is then the pose of the library
+    object's frame in that body's mesh frame, so ground truth and grasps stay in the library's
+    frame.
 
     `pose_noise` (metres, degrees): Gaussian noise added to the pose before planning (per-axis
     translation std, rotation angle std about a random axis through the model's centre), for
@@ -161,7 +168,7 @@ def run_trial(
     k = int(rng.integers(cell.n_distractors[0], cell.n_distractors[1] + 1))
     distractors = [pool[i] for i in rng.choice(len(pool), size=min(k, len(pool)), replace=False)]
     with SimWorld() as world:
-        scene = build_clutter_scene(world, _scene_spec(obj), distractors, rng)
+        scene = build_clutter_scene(world, sim_spec if sim_spec is not None else _scene_spec(obj), distractors, rng)
         targets = scene.targets
         if not targets:
             raise AppError(f"scene {scene_index}: the target rolled off the table; try another --seed")
@@ -172,7 +179,7 @@ def run_trial(
         render = world.render(camera, T_world_cam, lighting=sensor.sample_lighting(rng))
         rgb, depth = sensor.apply(render.rgb, render.depth, rng, fx=camera.fx)
         frame = RGBDFrame(rgb=rgb, depth=depth.astype(np.float32), camera=camera, scene_id=scene_index)
-        T_world_obj_true = world.object_pose(target)
+        T_world_obj_true = world.object_pose(target) @ (np.eye(4) if T_sim_obj is None else T_sim_obj)
         T_cam_obj_gt = invert_T(T_world_cam) @ T_world_obj_true
 
         t_est = time.perf_counter()
@@ -212,7 +219,7 @@ def run_trial(
         panda = Panda(world.client, cell.T_world_base)
         T_base_obj = cell.T_base_cam @ T_cam_obj
         T_world_obj_est = cell.T_world_base @ T_base_obj
-        T_obj_body = invert_T(world.object_pose(target)) @ _link_pose(world, target)
+        T_obj_body = invert_T(T_world_obj_true) @ _link_pose(world, target)
         obstacles = [o.body for o in scene.objects if o.body != target] + (
             [scene.table_body] if scene.table_body >= 0 else []
         )

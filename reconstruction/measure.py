@@ -36,10 +36,9 @@ def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
     return out
 
 
-def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
-    """The GT model of a simulated scan scene, placed in the board-up frame (trimesh, metres)."""
-    import trimesh
-
+def true_pose_of_bop_scene(scene_dir: Path, obj_id: int = 1):
+    """(T_up_obj, model PLY path, board spec): the GT object's pose in the board-up frame of a
+    simulated scan scene."""
     from reconstruction.board import T_up_board, load_board
 
     scene_dir = Path(scene_dir)
@@ -56,7 +55,14 @@ def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
     T_world_board = np.asarray(json.loads((scene_dir / "gt" / "board_pose.json").read_text())["T_world_board"])
     spec = load_board(scene_dir / "board.json")
     T_up_obj = T_up_board(spec) @ np.linalg.inv(T_world_board) @ np.linalg.inv(T_cam_world) @ T_cam_obj
-    model = scene_dir.parent.parent / "models" / f"obj_{obj_id:06d}.ply"
+    return T_up_obj, scene_dir.parent.parent / "models" / f"obj_{obj_id:06d}.ply", spec
+
+
+def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
+    """The GT model of a simulated scan scene, placed in the board-up frame (trimesh, metres)."""
+    import trimesh
+
+    T_up_obj, model, spec = true_pose_of_bop_scene(scene_dir, obj_id)
     mesh = trimesh.load(model, force="mesh")
     mesh.apply_scale(0.001)
     mesh.apply_transform(T_up_obj)

@@ -25,6 +25,8 @@ class ScanOutcome:
     chamfer_mm: dict | None = None
     """{'scan_to_true', 'true_to_scan', 'mean'} in mm, where the true mesh is known (simulation)."""
     seconds: float = 0.0
+    T_true_scan: np.ndarray | None = None
+    """Pose of the scanned mesh's frame in the true object's frame (simulated scans only)."""
 
 
 @dataclass
@@ -75,8 +77,14 @@ def reconstruct_scan(scan_dir: Path, board, out_dir: Path, voxel: float = 0.002)
     spec = load_board(board)
     result = reconstruct(scan_dir, spec, ScanOptions(voxel_size=voxel), progress=True)
     write_outputs(result, out_dir, overwrite=True)
-    chamfer = scan_chamfer_mm(scan_dir, result) if (scan_dir / "scene_gt.json").is_file() else None
-    return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0)
+    chamfer, T_true_scan = None, None
+    if (scan_dir / "scene_gt.json").is_file() and (scan_dir / "gt" / "board_pose.json").is_file():
+        from reconstruction.measure import true_pose_of_bop_scene
+
+        chamfer = scan_chamfer_mm(scan_dir, result)
+        T_up_true, _, _ = true_pose_of_bop_scene(scan_dir)
+        T_true_scan = np.linalg.inv(T_up_true) @ result.mesh.T_up_obj
+    return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0, T_true_scan)
 
 
 def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
@@ -146,9 +154,12 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
 
 
 # ----------------------------------------------------------------------------- scenes
-def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr",
-                     progress: bool = True) -> list[SceneOutcome]:
+def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr", sim_spec=None,
+                     T_sim_obj: np.ndarray | None = None, progress: bool = True) -> list[SceneOutcome]:
     """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
+
+    `sim_spec` / `T_sim_obj`: the body the simulator drops (the real object behind a scan) and
+    the pose of the library object's frame in it; default: the library mesh itself.
 
     Grasps: the library's annotations plus those on the convex hull (the simulator's collision
     shape), as `python -m app grasp` does by default.
@@ -169,7 +180,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
         rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, hull_points=hull_pts,
-                        method=method, observe=observe)
+                        method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
