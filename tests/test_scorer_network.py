@@ -65,7 +65,7 @@ def test_output_invariant_to_point_order(variant):
     assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
 
 
-def test_fixed_grouping_invariant_to_point_order():
+def test_shared_grouping_invariant_to_point_order():
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
     pts = np.random.default_rng(0).normal(size=(500, 3)).astype(np.float32)

@@ -3,6 +3,8 @@
     python -m app.scoring.ablations test-cache --out runs/scorer/test_cache --images 96
     python -m app.scoring.ablations shortcuts --weights assets/scorer/zephyr_scorer.pt \
         --data runs/scorer/test_cache --json runs/scorer/shortcuts.json
+    python -m app.scoring.ablations ppf-cache --src runs/scorer/test_cache --out runs/scorer/test_cache_ppf48
+    python -m app.scoring.ablations ppf-test --data runs/scorer/test_cache_ppf48
     python -m app.scoring.ablations variants --train runs/scorer/cache/gen_... \
         --test runs/scorer/test_cache --epochs 8 --json runs/scorer/ablations.json
 
@@ -91,6 +93,31 @@ def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
     return res
 
 
+def ppf_test(weights: Path | None, data: Path, first: int = 48) -> dict:
+    """Scorer vs PPF's own ranking on a cache made by `add_ppf_hypotheses`: only the PPF
+    hypotheses (indices `first`:) are rated, so no ground-truth-like pose is there to find."""
+    from app.scoring.features import observation_from_arrays, point_differences
+    from app.scoring.network import load_scorer
+
+    net = load_scorer(weights)
+    r = {"scorer": [], "ppf_top1": [], "oracle": []}
+    diam = []
+    for ps in _load(data):
+        T, e = ps.sample.T_hyps[first:], ps.errors.numpy()[first:]
+        if len(T) == 0:
+            continue
+        obs = observation_from_arrays(ps.sample.rgb, ps.sample.depth, ps.sample.K)
+        s = net.score(point_differences(obs, ps.model, T), views=ps.views, poses=T).numpy()
+        r["scorer"].append(e[int(np.argmax(s))])
+        r["ppf_top1"].append(e[0])
+        r["oracle"].append(e.min())
+        diam.append(ps.model.diameter)
+    d = np.array(diam)
+    return {"data": str(data), "weights": str(weights or "shipped"), "images": len(d),
+            **{k: {"mean_mm": float(np.mean(v) * 1000), "median_mm": float(np.median(v) * 1000),
+                   "recall_0.1d": float(np.mean(np.array(v) < 0.1 * d))} for k, v in r.items()}}
+
+
 VARIANTS = {
     "pointnet2 (full)": {},
     "pointnet (no grouping)": {"variant": "pointnet"},
@@ -164,6 +191,14 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--data", type=Path, required=True)
     b.add_argument("--max-samples", type=int, default=40)
     b.add_argument("--json", type=Path, default=None)
+    e = sub.add_parser("ppf-test", help="scorer vs PPF's own ranking, PPF hypotheses only")
+    e.add_argument("--weights", type=Path, default=None)
+    e.add_argument("--data", type=Path, required=True, help="a cache made by add_ppf_hypotheses")
+    e.add_argument("--json", type=Path, default=None)
+    d = sub.add_parser("ppf-cache", help="add top-K PPF hypotheses to a cache")
+    d.add_argument("--src", type=Path, required=True)
+    d.add_argument("--out", type=Path, required=True)
+    d.add_argument("--k", type=int, default=48)
     c = sub.add_parser("variants", help="train and test the ablation variants")
     c.add_argument("--train", type=Path, required=True)
     c.add_argument("--test", type=Path, required=True)
@@ -189,6 +224,17 @@ def main(argv: list[str] | None = None) -> int:
             val_fraction=0.0,
             seed_base=TEST_SEED_BASE,
         )
+        return 0
+    if args.cmd == "ppf-cache":
+        from app.scoring.training_data import add_ppf_hypotheses
+
+        add_ppf_hypotheses(args.src, args.out, args.k)
+        return 0
+    if args.cmd == "ppf-test":
+        res = ppf_test(args.weights, args.data)
+        print(json.dumps(res, indent=2))
+        if args.json:
+            atomic_write_json(args.json, res)
         return 0
     res = (
         shortcuts(args.weights, args.data, args.max_samples)

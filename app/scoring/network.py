@@ -394,13 +394,14 @@ class ZephyrScorer(nn.Module):
     ) -> torch.Tensor:
         """Scores (M,) float32 of M hypotheses, in eval mode, chunked to keep memory flat.
 
-        Grouping: `grouping` if given; else with `poses` ((M, 4, 4) T_cam_obj of the
-        hypotheses) and `views` or `model_points`, the precomputed per-view grouping of the
-        nearest viewing direction (the default the network is trained with); else
-        `model_points` (the object's ObjectModel.points, in the order point_differences used)
-        give one shared model-space grouping (cached);
-        else `exact=True` groups per hypothesis (slow reference); else the grouping of the
-        first hypothesis's (u, v) is shared by all (when the caller has no model points).
+        Grouping (see docs/notes/scorer.md for the measured accuracy of each):
+        `grouping` if given; else `exact=True`: per-hypothesis FPS + ball query (the paper's
+        network, slow on a CPU); else with `poses` ((M, 4, 4) T_cam_obj of the hypotheses) and
+        `views` or `model_points` (the object's ObjectModel.points, in the order
+        point_differences used): the precomputed per-view grouping of each hypothesis's
+        nearest viewing direction (cached per object; what the network is trained with: pass
+        poses); else the grouping of the first hypothesis's own (u, v), shared by all (better
+        measured than one model-space grouping, which holds too few distinct neighbours).
         """
         was_training = self.training
         self.eval()
@@ -416,8 +417,6 @@ class ZephyrScorer(nn.Module):
             if grouping is None and poses is not None and (views is not None or model_points is not None):
                 views = views if views is not None else self._cached_grouping(model_points, views=True)
                 return self._score_by_view(x, views, poses, chunk)
-            if grouping is None:
-                grouping = self._cached_grouping(model_points) if model_points is not None else None
             if grouping is None:
                 grouping = reference_grouping(x)
             if not grouping.shared:
@@ -449,9 +448,10 @@ class ZephyrScorer(nn.Module):
             raise ValueError(f"{len(poses)} poses for {x.shape[0]} hypotheses")
         v = views.assign(poses)
         out = torch.empty(x.shape[0], device=x.device)
-        sels = [(v == view).nonzero()[:, 0].to(x.device) for view in torch.unique(v).tolist()]
-        jobs = [(x.index_select(0, sel).contiguous(), views.select(int(v[sel[0]]), compact=True).to(x.device))
-                for sel in sels]
+        bins = torch.unique(v).tolist()
+        sels = [(v == b).nonzero()[:, 0].to(x.device) for b in bins]
+        jobs = [(x.index_select(0, sel).contiguous(), views.select(b, compact=True).to(x.device))
+                for b, sel in zip(bins, sels, strict=True)]
         for sel, res in zip(sels, self._fast_many(jobs, chunk), strict=True):
             out[sel] = res
         return out
