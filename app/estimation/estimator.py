@@ -89,7 +89,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         feats = point_differences(obs, obj.model, hyps)
         timings["projection"] = time.perf_counter() - t
         t = time.perf_counter()
-        scores = scorer.score(feats, model_points=obj.model.points).cpu().numpy().astype(np.float64)
+        scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
         timings["scoring"] = time.perf_counter() - t
     if config.free_space_threshold is not None:
         viol = np.asarray(free_space_violation(obs, obj.model, hyps))
