@@ -137,29 +137,35 @@ def pose_error_dict(model, T_est, T_gt) -> dict:
 
 
 def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
-    """Share of camera-facing model points whose depth agrees with the observation within `tol`."""
+    """Share of camera-facing model points that land in the image on observed depth within `tol`.
+
+    Off-image points count as not fitting, so this is also how much of the object is in view
+    (the BOP targets rule keeps instances with at least 10 % visible).
+    """
     from app.geometry.depth import project
     from app.geometry.transforms import rotate_vectors, transform_points
 
     p = transform_points(T_cam_obj, model.points)
     n = rotate_vectors(T_cam_obj, model.normals)
+    facing = (p[:, 2] > 0) & (np.sum(n * p, axis=1) < 0)
+    if not facing.any():
+        return 0.0
     uv = np.round(project(p, frame.K)).astype(int)
     h, w = frame.depth.shape
-    ok = (p[:, 2] > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    ok &= np.sum(n * p, axis=1) < 0
-    if not ok.any():
-        return 0.0
+    ok = facing & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     d = frame.depth[uv[ok, 1], uv[ok, 0]]
-    return float(np.mean((d > 0) & (np.abs(d - p[ok, 2]) < tol)))
+    return float(np.sum((d > 0) & (np.abs(d - p[ok, 2]) < tol)) / facing.sum())
 
 
 # ----------------------------------------------------------------------------- scenes
 def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr", sim_spec=None,
-                     T_sim_obj: np.ndarray | None = None, progress: bool = True) -> list[SceneOutcome]:
+                     T_sim_obj: np.ndarray | None = None, min_visible: float = 0.1,
+                     progress: bool = True) -> list[SceneOutcome]:
     """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
 
     `sim_spec` / `T_sim_obj`: the body the simulator drops (the real object behind a scan) and
-    the pose of the library object's frame in it; default: the library mesh itself.
+    the pose of the library object's frame in it; default: the library mesh itself. Scenes where
+    less than `min_visible` of the object is in view are replaced by the next one.
 
     Grasps: the library's annotations plus those on the convex hull (the simulator's collision
     shape), as `python -m app grasp` does by default.
@@ -173,7 +179,9 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
         raise AppError(f"object '{obj.name}' has no feasible grasp for the Panda's 8 cm opening")
     hull_pts = convex_hull_points(obj.mesh, seed)
     outcomes = []
-    for i in tqdm(range(n_scenes), desc="scenes: estimate + grasp", disable=not progress):
+    bar = tqdm(total=n_scenes, desc="scenes: estimate + grasp", disable=not progress)
+    i = 0
+    while len(outcomes) < n_scenes and i < 4 * n_scenes:
         seen = {}
 
         def observe(frame, estimate, T_cam_obj_gt, T_world_cam, _seen=seen):
@@ -181,12 +189,17 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
 
         rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, hull_points=hull_pts,
                         method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj)
+        i += 1
+        if "gt" in seen and fit_share(seen["frame"], obj.model, seen["gt"]) < min_visible:
+            continue  # the object fell out of view or is hidden: not a target (BOP: < 10 % visible)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
         g = {"outcome": rec.outcome, "success": bool(rec.success), "lifted_m": rec.lifted_m, "time_s": rec.time_s,
              "message": rec.message}
-        outcomes.append(SceneOutcome(i, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam")))
+        outcomes.append(SceneOutcome(i - 1, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam")))
+        bar.update(1)
+    bar.close()
     return outcomes
 
 
