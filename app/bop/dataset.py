@@ -78,19 +78,25 @@ class BopDataset:
     def scene_dir(self, split: str, scene_id: int) -> Path:
         return layout.scene_dir(self.root, split, scene_id)
 
-    @functools.lru_cache(maxsize=64)
-    def scene_camera(self, split: str, scene_id: int) -> dict[int, dict]:
-        return io.load_scene_camera(self.scene_dir(split, scene_id) / layout.SCENE_CAMERA)
+    def _cached(self, kind: str, split: str, scene_id: int, load):
+        """Scene JSON files are read once per dataset object (a per-instance cache)."""
+        cache = self.__dict__.setdefault("_scene_cache", {})
+        key = (kind, split, scene_id)
+        if key not in cache:
+            cache[key] = load()
+        return cache[key]
 
-    @functools.lru_cache(maxsize=64)
+    def scene_camera(self, split: str, scene_id: int) -> dict[int, dict]:
+        return self._cached("camera", split, scene_id,
+                            lambda: io.load_scene_camera(self.scene_dir(split, scene_id) / layout.SCENE_CAMERA))
+
     def scene_gt(self, split: str, scene_id: int) -> dict[int, list[dict]]:
         p = self.scene_dir(split, scene_id) / layout.SCENE_GT
-        return io.load_scene_gt(p) if p.is_file() else {}
+        return self._cached("gt", split, scene_id, lambda: io.load_scene_gt(p) if p.is_file() else {})
 
-    @functools.lru_cache(maxsize=64)
     def scene_gt_info(self, split: str, scene_id: int) -> dict[int, list[dict]]:
         p = self.scene_dir(split, scene_id) / layout.SCENE_GT_INFO
-        return io.load_scene_gt_info(p) if p.is_file() else {}
+        return self._cached("gt_info", split, scene_id, lambda: io.load_scene_gt_info(p) if p.is_file() else {})
 
     def image_ids(self, split: str, scene_id: int) -> list[int]:
         return sorted(self.scene_camera(split, scene_id))

@@ -142,7 +142,7 @@ def symmetries_to_bop(sym: Symmetries) -> dict:
         out["symmetries_discrete"] = [T.reshape(-1).tolist() for T in d]
     if len(sym.continuous_axes):
         out["symmetries_continuous"] = [
-            {"axis": a.tolist(), "offset": (o * 1000.0).tolist()} for a, o in zip(sym.continuous_axes, sym.continuous_offsets)
+            {"axis": a.tolist(), "offset": (o * 1000.0).tolist()} for a, o in zip(sym.continuous_axes, sym.continuous_offsets, strict=True)
         ]
     return out
 

@@ -24,7 +24,7 @@ SOURCE_NAMES = {SOURCE_PPF: "ppf", SOURCE_SIFT: "sift", SOURCE_OTHER: "other"}
 
 def _check_shape(name: str, arr: np.ndarray, shape: tuple) -> None:
     """`shape` uses None for a free dimension."""
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
         raise ValueError(f"{name} must have shape {shape} (None = any), got {arr.shape}")
 
 

@@ -100,23 +100,23 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
     return scores
 
 
-def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=None,
-                  config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None) -> PoseEstimate | None:
-    """Estimate the pose of library object `obj` (`app.library.LibraryObject`) in `frame`.
-
-    Returns None when no generator produced a hypothesis (e.g. the object is not in view);
-    the caller decides whether that is an error.
-    """
-    config = config or EstimatorConfig()
-    sources, rater = parse_method(method)
-    frame.check_depth()
-    timings: dict[str, float] = {}
-    t_all = time.perf_counter()
+def active_sources(obj, sources: tuple[str, ...]) -> tuple[str, ...]:
+    """Drop SIFT for an untextured object: it has nothing to match."""
     if "sift" in sources and not getattr(obj.model, "has_color", True):
-        sources = tuple(s for s in sources if s != "sift")  # untextured: SIFT has nothing to match
-    hyps = generate_hypotheses(frame, obj, sources, config, timings)
+        return tuple(s for s in sources if s != "sift")
+    return sources
+
+
+def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, config: EstimatorConfig, timings: dict,
+                    scorer=None, gt_T_cam_obj: np.ndarray | None = None) -> PoseEstimate | None:
+    """The stages after generation: rate every hypothesis, take the best, refine it by ICP.
+
+    `timings` already holds the generators' seconds; 'total' becomes their sum plus this part.
+    """
     if len(hyps) == 0:
         return None
+    t0 = time.perf_counter()
+    generation_s = sum(timings.values())
     ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
@@ -128,6 +128,21 @@ def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=Non
         timings["icp"] = time.perf_counter() - t
         if res.converged:
             T = res.T_cam_obj
-    timings["total"] = time.perf_counter() - t_all
+    timings["total"] = generation_s + time.perf_counter() - t0
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
     return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+
+
+def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=None,
+                  config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None) -> PoseEstimate | None:
+    """Estimate the pose of library object `obj` (`app.library.LibraryObject`) in `frame`.
+
+    Returns None when no generator produced a hypothesis (e.g. the object is not in view);
+    the caller decides whether that is an error.
+    """
+    config = config or EstimatorConfig()
+    sources, rater = parse_method(method)
+    frame.check_depth()
+    timings: dict[str, float] = {}
+    hyps = generate_hypotheses(frame, obj, active_sources(obj, sources), config, timings)
+    return rate_and_refine(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)

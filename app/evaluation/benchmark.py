@@ -25,7 +25,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
-from app.core.types import PoseEstimate, PoseHypotheses
+from app.core.types import PoseHypotheses
 
 
 @dataclass(frozen=True)
@@ -108,41 +108,23 @@ class CachedEstimator:
         return hyps, sec, False
 
     def __call__(self, frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
-        from app.estimation.estimator import EstimatorConfig, parse_method, rate_hypotheses
+        from app.estimation.estimator import EstimatorConfig, active_sources, parse_method, rate_and_refine
 
         config = config or EstimatorConfig()
         sources, rater = parse_method(method)
         frame.check_depth()
-        if "sift" in sources and not getattr(obj.model, "has_color", True):
-            sources = tuple(s for s in sources if s != "sift")
         timings: dict[str, float] = {}
         replayed = 0.0
         parts = []
-        for s in sources:
+        for s in active_sources(obj, sources):
             h, sec, cached = self.hypotheses(frame, obj, s, config)
             timings[s] = sec
             replayed += sec if cached else 0.0
             parts.append(h)
-        hyps = PoseHypotheses.concatenate(parts)
-        if len(hyps) == 0:
-            return None
-        t0 = time.perf_counter()
-        ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
-        chosen = int(np.argmax(ratings))
-        T = hyps.T_cam_obj[chosen]
-        if config.icp:
-            from app.hypotheses.icp import refine_pose
-
-            t = time.perf_counter()
-            res = refine_pose(frame, obj.model, T)
-            timings["icp"] = time.perf_counter() - t
-            if res.converged:
-                T = res.T_cam_obj
-        timings["total"] = sum(timings[s] for s in sources) + time.perf_counter() - t0
-        if replayed:
-            timings["replayed"] = replayed
-        score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
-        return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+        est = rate_and_refine(frame, obj, PoseHypotheses.concatenate(parts), rater, config, timings, scorer, gt_T_cam_obj)
+        if est is not None and replayed:
+            est.timings_s["replayed"] = replayed
+        return est
 
 
 # ------------------------------------------------------------------------- datasets

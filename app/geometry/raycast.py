@@ -50,7 +50,7 @@ class MeshRaycaster:
             vertices, faces = [vertices], [faces]
         self._scene = o3d.t.geometry.RaycastingScene()
         self._ids = []
-        for v, f in zip(vertices, faces):
+        for v, f in zip(vertices, faces, strict=True):
             mesh = o3d.t.geometry.TriangleMesh()
             mesh.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32))
             mesh.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(f, dtype=np.int32))
