@@ -255,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         default=3,
         help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)",
     )
+    p.add_argument("--ppf", default="{}", help='PPFSettings overrides as JSON, e.g. \'{"normal_cos": 0.0}\'')
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     timings: dict = {}
@@ -263,7 +264,8 @@ def main(argv: list[str] | None = None) -> int:
         _, frames = _preset_frames(a.preset, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
     else:
         _, frames = _dataset_frames(a.dataset, a.split, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
-    res = evaluate(frames, use_sift, a.opencv_objects > 0)
+    res = evaluate(frames, use_sift, a.opencv_objects > 0, ppf_settings=json.loads(a.ppf))
+    res["ppf_settings"] = json.loads(a.ppf)
     res["source"] = a.preset or str(a.dataset)
     res["model_build_median_s"] = {k: float(np.median(v)) for k, v in timings.items()}
     rows = res.pop("rows")
