@@ -62,7 +62,8 @@ def parse_line(line: str, lineno: int, path: Path) -> ResultRow:
     return ResultRow(scene_id, im_id, obj_id, score, T, time)
 
 
-def load_results_csv(path: Path) -> list[ResultRow]:
+def load_results_with_lines(path: Path) -> list[tuple[int, ResultRow]]:
+    """Rows with their 1-based line numbers, so later checks can name the line too."""
     path = Path(path)
     if not path.is_file():
         raise AppError(f"results file {path} not found")
@@ -75,5 +76,9 @@ def load_results_csv(path: Path) -> list[ResultRow]:
                 if line.strip().replace(" ", "") != HEADER:
                     raise AppError(f"{path}, line 1: header must be '{HEADER}'")
                 continue
-            rows.append(parse_line(line, lineno, path))
+            rows.append((lineno, parse_line(line, lineno, path)))
     return rows
+
+
+def load_results_csv(path: Path) -> list[ResultRow]:
+    return [row for _, row in load_results_with_lines(path)]

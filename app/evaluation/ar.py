@@ -32,6 +32,7 @@ import numpy as np
 
 from app.bop import BopDataset, ResultRow, layout
 from app.bop import io as bop_io
+from app.bop.results_csv import load_results_with_lines
 from app.core.errors import AppError
 from app.evaluation import metrics
 
@@ -100,30 +101,6 @@ def eval_dataset(root: Path | str) -> BopDataset:
     ds = BopDataset(root)
     ds.models_info  # noqa: B018 - fail early with the reader's clear message
     return ds
-
-
-def load_results_with_lines(path: Path) -> list[tuple[int, ResultRow]]:
-    """Rows of a results CSV with their 1-based line numbers (for error messages).
-
-    Parses each line with `app.bop.results_csv.parse_line`, so the checks (column count,
-    numbers, NaN, orthonormal R) and their messages are the reader's.
-    """
-    from app.bop.results_csv import HEADER, parse_line
-
-    path = Path(path)
-    if not path.is_file():
-        raise AppError(f"results file {path} not found")
-    out = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, start=1):
-            if not line.strip():
-                continue
-            if lineno == 1 and line.strip().startswith("scene_id"):
-                if line.strip().replace(" ", "") != HEADER:
-                    raise AppError(f"{path}, line 1: header must be '{HEADER}'")
-                continue
-            out.append((lineno, parse_line(line, lineno, path)))
-    return out
 
 
 def check_rows(ds: BopDataset, split: str, rows: list[tuple[int, ResultRow]], where: str) -> dict[tuple[int, int], float]:
