@@ -281,7 +281,7 @@ def render_preview(mesh: ObjectMesh, size: int = 320) -> np.ndarray:
     """(size, 4*size, 3) uint8: the coloured mesh from four sides (ray cast, headlight shading)."""
     import open3d as o3d
 
-    from reconstruction.synthetic import look_at
+    from app.geometry.transforms import look_at
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))

@@ -22,23 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.geometry.transforms import look_at
 from reconstruction.board import BoardSpec, T_up_board, board_image, board_size_m
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam of an OpenCV camera (x right, y down, z forward) at `eye` looking at `target`."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def orbit_poses(n: int, distance=(0.45, 0.65), elevation_deg=(35.0, 70.0), target_z: float = 0.05,

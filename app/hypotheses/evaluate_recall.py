@@ -255,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         default=3,
         help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)",
     )
-    p.add_argument("--ppf", default="{}", help='PPFSettings overrides as JSON, e.g. \'{"normal_cos": 0.0}\'')
+    p.add_argument("--ppf", default="{}", help="PPFSettings overrides as JSON, e.g. '{\"normal_cos\": 0.0}'")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     timings: dict = {}

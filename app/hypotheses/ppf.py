@@ -354,8 +354,10 @@ class PPFSettings:
     """Depth agreement for a model point to count as explained (x diameter, at least 5 mm)."""
     front_tol: float = 0.02
     """A model point more than this (metres) in front of the observed depth violates free space."""
-    normal_cos: float = 0.5
-    """Minimum cosine between model and observed normal for a point to be explained."""
+    normal_cos: float = 0.0
+    """Minimum cosine between model and observed normal for a point to be explained. 0.0 by
+    measurement on the synth presets (100 targets each; oracle recall 0.49 -> 0.55 ycbv-like,
+    0.58 -> 0.62 lmo-like against 0.5): noisy depth normals fail a tighter check."""
     front_weight: float = 1.0
     chunk_refs: int = 48
     depth_stride: int = 2

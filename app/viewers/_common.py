@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.geometry.transforms import rotation_error_deg  # noqa: F401 - re-exported
+
 # Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
 # red = high score, blue = low).
 _STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
@@ -68,12 +70,6 @@ def backproject_colored(
         idx = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
         pts, cols = pts[idx], cols[idx]
     return pts, cols
-
-
-def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """Angle of R_a^T R_b in degrees; batched over leading dimensions."""
-    tr = np.einsum("...ij,...ij->...", R_a, R_b)
-    return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
 
 
 def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> dict[str, np.ndarray]:

@@ -22,6 +22,7 @@ from app.core.types import (
     PoseHypotheses,
     RGBDFrame,
 )
+from app.geometry.transforms import look_at
 
 BOX_SIZE = np.array([0.08, 0.05, 0.12])
 FACE_RGB = np.array(
@@ -29,20 +30,6 @@ FACE_RGB = np.array(
     dtype=np.uint8,
 )
 PANDA_HOME = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785, 0.04, 0.04])
-
-
-def _look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam of an OpenCV camera at `eye` looking at `target`."""
-    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def _rotvec_to_R(rv: np.ndarray) -> np.ndarray:
@@ -125,7 +112,7 @@ def make_synthetic_frame(
     T_world_obj = np.eye(4)
     T_world_obj[:3, :3] = _rotvec_to_R(np.array([0, 0, rng.uniform(-0.6, 0.6)]))
     T_world_obj[:3, 3] = [0.5 + rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), BOX_SIZE[2] / 2]
-    T_world_cam = _look_at([0.5 + 0.45, -0.35, 0.45], T_world_obj[:3, 3])
+    T_world_cam = look_at([0.5 + 0.45, -0.35, 0.45], T_world_obj[:3, 3])
     rgb, depth = _render(T_world_cam, T_world_obj, cam)
     frame = RGBDFrame(rgb, depth, cam, scene_id, im_id)
     model = _box_model(0.007, rng)
