@@ -95,3 +95,14 @@ def test_oracle_gets_ground_truth(toy, tmp_path):
     run_bop(toy, "both+oracle", tmp_path / "o.csv", estimator=est, get_object=lambda o: o, config=object(),
             progress=False)
     assert seen and all(seen)
+
+
+def test_runner_shows_every_estimate_to_the_recorder_with_gt(toy, tmp_path):
+    """`bop --record` logs through `on_estimate`; it must see each estimate with its GT."""
+    seen = []
+    est = StubEstimator(BopDataset(toy))
+    _run(toy, tmp_path / "rec.csv", est, on_estimate=lambda frame, obj, e, gt, i: seen.append((frame.im_id, obj, gt, i)))
+    rows = load_results_csv(tmp_path / "rec.csv")
+    assert len(seen) == len(rows) == 7
+    assert all(gt is not None and gt.shape == (4, 4) for _, _, gt, _ in seen)
+    assert [i for *_, i in seen] == sorted(i for *_, i in seen)  # frame index follows the images

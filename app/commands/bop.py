@@ -21,6 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="only the first N target images")
     parser.add_argument("--overwrite", action="store_true", help="start again instead of resuming an existing --out")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -29,13 +30,24 @@ def run(args: argparse.Namespace) -> int:
 
     from app.evaluation.runner import run_bop
 
+    rec, on_estimate = None, None
+    if args.record is not None:
+        from app.viewers import rerun_log
+
+        rec = rerun_log.open_recording(args.record, "zephyr-bop")
+
+        def on_estimate(frame, obj, est, gt_T, index):
+            rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
-                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet)
+                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate)
     except KeyboardInterrupt:
         print(f"interrupted; {args.out} holds every image finished so far; rerun the same command to resume",
               file=sys.stderr)
         return 130
+    finally:
+        if rec is not None:
+            rerun_log.close(rec)
     print(f"{s.out}: {s.n_rows} rows; {s.n_images} images estimated now, {s.n_images_skipped} already done, "
           f"{s.n_failed} targets without an estimate; {s.seconds:.1f} s")
     if s.stage_seconds:

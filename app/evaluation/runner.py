@@ -82,13 +82,15 @@ def run_bop(
     get_object: Callable[[int], object] | None = None,
     seed: int = 0,
     progress: bool = True,
+    on_estimate: Callable | None = None,
 ) -> RunSummary:
     """Estimate every target of `dataset`/`split` with `method` into the CSV `out`.
 
     `estimator(frame, obj, method, scorer=, config=, gt_T_cam_obj=) -> PoseEstimate | None`
     (default: `app.estimation.estimator.estimate_pose`); `get_object(obj_id)` gives the object
     (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
-    models on first use). `limit`: only the first N target images.
+    models on first use). `limit`: only the first N target images. `on_estimate(frame, obj, est,
+    gt_T_cam_obj, image_index)`, when given, sees every estimate (the `--record` recorder).
     """
     from tqdm import tqdm
 
@@ -147,7 +149,7 @@ def run_bop(
     bar = tqdm(todo, desc=f"bop {method}", unit="img", disable=not progress)
     for scene_id, im_id in bar:
         frame = ds.load_frame(split, scene_id, im_id)
-        gts = ds.gt(split, scene_id, im_id) if "oracle" in method else []
+        gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
         objs = {o: get_object(o) for o in by_image[(scene_id, im_id)]}
         t0 = time.perf_counter()
         ests = []
@@ -159,7 +161,10 @@ def run_bop(
                 cand = [g for g in gts if g.obj_id == obj_id]
                 if cand:
                     gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
-            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config, gt_T_cam_obj=gt_T)
+            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
+                            gt_T_cam_obj=gt_T if "oracle" in method else None)
+            if on_estimate is not None and est is not None:
+                on_estimate(frame, objs[obj_id], est, gt_T, len(stages["images"]))
             if est is None:
                 n_failed += 1
                 continue
