@@ -108,3 +108,21 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
     assert not out.exists() and not list(tmp_path.glob(".run.partial*"))
+
+
+def test_demo_object_and_benchmark_objects_never_train_the_shipped_scorer():
+    """The shipped weights' training objects (recorded in their log) are disjoint from the demo's
+    duck and from every catalogue test object used by the benchmarks."""
+    from app.scoring.training_data import KIND_STYLES, TRAIN_SEED_BASE
+    from app.sim.catalog import is_test_procedural, is_training_object, list_objects
+
+    log = json.loads((ROOT / "assets" / "scorer" / "training_log.json").read_text())
+    trained = [name for d in log["meta"]["data"] for name in d["objects"]]
+    assert trained and not any("duck" in n for n in trained)
+    assert not is_training_object("duck")
+    test_names = {s.name for s in list_objects("test")}
+    assert "duck" in test_names and not test_names & set(trained)
+    for i in range(64):  # the training builder's procedural objects are never catalogue test objects
+        kind, style = KIND_STYLES[i % len(KIND_STYLES)]
+        assert not is_test_procedural(kind, TRAIN_SEED_BASE + i, style)
+        assert f"{kind}_{style}_{TRAIN_SEED_BASE + i}" not in test_names
