@@ -33,6 +33,12 @@ def test_quick_demo_end_to_end(tmp_path):
     assert set(s["timings_s"]) >= {"scan", "register", "scenes", "total"}
     assert (out / "run.rrd").stat().st_size > 0 and list((out / "pictures").glob("*.png"))
     assert list((out / "frames").glob("*/meta.json"))
+    from app.viewers.run_folder import load_run
+
+    frames = load_run(out).frames
+    assert len(frames) == 1 and frames[0].grasps  # the viewer gets the grasp candidates
+    executed = s["grasp"]["per_scene"][0]["outcome"] not in ("no_feasible_grasp", "unreachable", "no_estimate")
+    assert (frames[0].executed_grasp is not None) == executed
 
 
 def _one_line_error(r):

@@ -93,12 +93,18 @@ def summary_markdown(s: dict) -> str:
 
 def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
     """Pictures, run frames for the viewer, the rerun recording, then the summary."""
+    from app.core.types import Grasp
+    from app.geometry.transforms import invert_T
     from app.viewers import rerun_log
     from app.viewers.pictures import hypotheses_overlay
     from app.viewers.run_folder import save_run_frame
 
     run_dir = Path(run_dir)
     (run_dir / "pictures").mkdir(exist_ok=True)
+    try:
+        grasps = list(obj.grasps)[:50]  # the best-rated candidates, for the viewer's glyphs
+    except Exception:  # noqa: BLE001 - an object registered without grasps still gets its pictures
+        grasps = []
     rec = rerun_log.open_recording(run_dir / "run.rrd", "zephyr-demo")
     try:
         for i, s in enumerate(scenes):
@@ -107,9 +113,20 @@ def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
             est = s.estimate
             hypotheses_overlay(s.frame.rgb, s.frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
                                chosen_T=est.T_cam_obj, out_path=run_dir / "pictures" / f"scene_{s.scene:03d}.png")
+            executed = None
+            if s.trace.get("T_world_grasp") is not None and s.T_world_cam is not None:
+                T_world_obj = s.T_world_cam @ est.T_cam_obj  # the grasp was planned on the estimate
+                executed = Grasp(invert_T(T_world_obj) @ s.trace["T_world_grasp"], float(s.trace["width"]), 1.0)
             save_run_frame(run_dir, s.frame, obj.model, est, gt_T_cam_obj=s.T_cam_obj_gt, T_world_cam=s.T_world_cam,
-                           name=f"scene_{s.scene:03d}")
+                           name=f"scene_{s.scene:03d}", grasps=grasps, executed_grasp=executed,
+                           executed_success=s.grasp.get("success") if executed is not None else None)
             rerun_log.log_estimate(rec, s.frame, obj.model, est, frame_index=i, gt=s.T_cam_obj_gt, T_world_cam=s.T_world_cam)
+            if executed is not None:
+                rerun_log.log_grasp_trial(rec, i, T_world_grasp=s.trace["T_world_grasp"], width=float(s.trace["width"]),
+                                          success=s.grasp.get("success"), ee_trajectory=s.trace.get("ee"),
+                                          object_trajectory=s.trace.get("object"),
+                                          candidates_T_world=s.trace.get("candidates"),
+                                          label=s.grasp.get("outcome", ""), frame_index=i)
     finally:
         rerun_log.close(rec)
     summary = build_summary(args, obj, scan, reg, scenes, timings)

@@ -38,6 +38,8 @@ class SceneOutcome:
     pose_error: dict
     grasp: dict = field(default_factory=dict)
     T_world_cam: np.ndarray | None = None
+    trace: dict = field(default_factory=dict)
+    """The grasp trial's trace (chosen grasp T_world_grasp, opening, end-effector path)."""
 
 
 # ----------------------------------------------------------------------------- scan
@@ -188,7 +190,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
         rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, hull_points=hull_pts,
-                        method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj)
+                        method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True)
         i += 1
         if "gt" in seen and fit_share(seen["frame"], obj.model, seen["gt"]) < min_visible:
             continue  # the object fell out of view or is hidden: not a target (BOP: < 10 % visible)
@@ -197,7 +199,8 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
         g = {"outcome": rec.outcome, "success": bool(rec.success), "lifted_m": rec.lifted_m, "time_s": rec.time_s,
              "message": rec.message}
-        outcomes.append(SceneOutcome(i - 1, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam")))
+        outcomes.append(SceneOutcome(i - 1, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam"),
+                                     rec.trace or {}))
         bar.update(1)
     bar.close()
     return outcomes
