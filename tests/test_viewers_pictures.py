@@ -80,3 +80,20 @@ def test_gripper_glyph_follows_the_grasp_frame():
     assert np.allclose(left[:, 1], 0.2 - 0.03) and np.allclose(right[:, 1], 0.2 + 0.03)
     assert np.allclose(left[:, 2], 0.3 + np.array(FINGER_Z))
     assert seg[3, 1, 2] < seg[3, 0, 2] < 0.3  # the wrist stem points back along -z
+
+
+def test_score_scale_ignores_pruned_hypotheses():
+    """Pruned hypotheses carry -inf ratings (the demo's runs have them); the viewer's colour
+    scale and threshold slider must span the finite ratings, not -inf."""
+    import warnings
+
+    from app.viewers._common import finite_range, normalise_scores
+
+    s = np.array([-np.inf, 1.0, 3.0, 2.0])
+    lo, hi = finite_range(s)
+    assert (lo, hi) == (1.0, 3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        t = normalise_scores(s, lo, hi)
+    assert t.tolist() == [0.0, 0.0, 1.0, 0.5]
+    assert finite_range(np.array([-np.inf])) == (0.0, 1.0)

@@ -16,6 +16,13 @@ _STOPS = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
 _STOP_RGB = np.array([[0, 0, 255], [0, 200, 255], [0, 220, 0], [255, 220, 0], [255, 0, 0]], dtype=np.float64)
 
 
+def finite_range(scores: np.ndarray) -> tuple[float, float]:
+    """(lo, hi) of the finite scores; pruned hypotheses are rated -inf and stay out of the scale."""
+    s = np.asarray(scores, dtype=np.float64)
+    fin = s[np.isfinite(s)]
+    return (float(fin.min()), float(fin.max())) if len(fin) else (0.0, 1.0)
+
+
 def normalise_scores(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
     """Min-max scale to [0, 1] (all 1 when the scores are equal); NaN scores map to 0."""
     s = np.asarray(scores, dtype=np.float64)
@@ -28,7 +35,8 @@ def normalise_scores(scores: np.ndarray, lo: float | None = None, hi: float | No
     hi = float(np.max(s[finite])) if hi is None else hi
     if hi - lo < 1e-12:
         return np.where(finite, 1.0, 0.0)
-    return np.where(finite, np.clip((s - lo) / (hi - lo), 0.0, 1.0), 0.0)
+    with np.errstate(invalid="ignore"):  # -inf (pruned) entries are masked by `finite`
+        return np.where(finite, np.clip((s - lo) / (hi - lo), 0.0, 1.0), 0.0)
 
 
 def score_colors(scores: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:

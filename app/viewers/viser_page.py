@@ -35,6 +35,7 @@ from app.core.errors import AppError
 from app.core.types import SOURCE_NAMES
 from app.viewers._common import (
     backproject_colored,
+    finite_range,
     grasp_segments_batch,
     pose_errors,
     score_colors,
@@ -306,7 +307,7 @@ class _Page:
             s = est.hypothesis_scores
             M = len(s)
             self.order = np.argsort(-s, kind="stable")
-            self.lo, self.hi = (float(np.min(s)), float(np.max(s))) if M else (0.0, 1.0)
+            self.lo, self.hi = finite_range(s)
             span = max(self.hi - self.lo, 1e-6)
             self.sl_k.max = max(M, 2)
             self.sl_k.value = max(1, min(M, 20))
