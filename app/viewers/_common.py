@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.geometry.transforms import rotation_error_deg  # noqa: F401 - re-exported
+from app.geometry.depth import depth_to_points
+from app.geometry.transforms import rotation_error_deg, transform_points  # noqa: F401 - re-exported
 
 # Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
 # red = high score, blue = low).
@@ -46,13 +47,6 @@ def score_colors(scores: np.ndarray, lo: float | None = None, hi: float | None =
     return np.round(rgb).astype(np.uint8).reshape(-1, 3)
 
 
-def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """(4,4) or (M,4,4) with (N,3) -> (N,3) or (M,N,3)."""
-    T = np.asarray(T, dtype=np.float64)
-    p = np.asarray(p, dtype=np.float64)
-    return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
-
-
 def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(..., N, 3) camera-frame points -> ((..., N, 2) float pixels, (..., N) bool in front)."""
     z = points_cam[..., 2]
@@ -67,13 +61,9 @@ def backproject_colored(
     rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int = 1, max_points: int | None = None, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth + RGB -> (N, 3) camera-frame points and (N, 3) uint8 colours of valid pixels."""
-    d = depth[::stride, ::stride]
-    vs, us = np.nonzero(d > 0)
-    z = d[vs, us].astype(np.float64)
-    u = us * stride
-    v = vs * stride
-    pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=-1)
-    cols = rgb[v, u]
+    pts, pix = depth_to_points(depth, K, stride=stride)
+    pts = pts.astype(np.float64)
+    cols = rgb[pix[:, 1], pix[:, 0]]
     if max_points is not None and len(pts) > max_points:
         idx = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
         pts, cols = pts[idx], cols[idx]
