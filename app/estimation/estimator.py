@@ -69,11 +69,17 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         from app.estimation.pose_error import adds_or_add
 
         return -adds_or_add(obj.model, hyps.T_cam_obj, gt_T_cam_obj)
-    from app.scoring.features import free_space_violation, point_differences, prepare_observation
+    from app.scoring.features import (
+        free_space_from_features,
+        free_space_violation,
+        point_differences,
+        prepare_observation,
+    )
 
     t = time.perf_counter()
     obs = prepare_observation(frame)
     timings["observation"] = time.perf_counter() - t
+    viol = None
     if rater == "handcrafted":
         from app.scoring.handcrafted import handcrafted_scores
 
@@ -86,13 +92,15 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
 
             scorer = load_scorer()
         t = time.perf_counter()
-        feats = point_differences(obs, obj.model, hyps)
+        feats, valid = point_differences(obs, obj.model, hyps, return_valid=True)
+        viol = free_space_from_features(feats, valid).numpy()  # the projection is not done twice
         timings["projection"] = time.perf_counter() - t
         t = time.perf_counter()
         scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
         timings["scoring"] = time.perf_counter() - t
     if config.free_space_threshold is not None:
-        viol = np.asarray(free_space_violation(obs, obj.model, hyps))
+        if viol is None:
+            viol = np.asarray(free_space_violation(obs, obj.model, hyps))
         pruned = viol > config.free_space_threshold
         if pruned.all():  # never prune everything: keep the least-violating ones rated
             pruned = viol > viol.min()
