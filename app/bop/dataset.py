@@ -31,6 +31,34 @@ class Target:
     inst_count: int
 
 
+def rgb_path_in(scene_dir: Path, im_id: int) -> Path:
+    """The image of `im_id` in one scene folder: rgb/ (png, jpg, ...) or gray/."""
+    for stem in (layout.RGB_STEM, layout.GRAY_STEM):
+        base = Path(scene_dir) / stem.format(im_id=im_id)
+        for ext in layout.RGB_EXTS:
+            if base.with_suffix(ext).is_file():
+                return base.with_suffix(ext)
+    raise AppError(f"no rgb image for image {im_id} in {scene_dir}/rgb (looked for .png/.jpg)")
+
+
+def load_scene_frame(scene_dir: Path, im_id: int, cameras: dict[int, dict], scene_id: int = 0) -> RGBDFrame:
+    """One RGB-D frame of a BOP scene folder (any folder name: a user's own frames too).
+
+    `cameras` is the folder's scene_camera.json as `io.load_scene_camera` returns it.
+    """
+    scene_dir = Path(scene_dir)
+    if im_id not in cameras:
+        raise AppError(f"image {im_id} is not in {scene_dir}/scene_camera.json")
+    cam = cameras[im_id]
+    rgb = io.load_rgb(rgb_path_in(scene_dir, im_id))
+    depth_path = scene_dir / layout.DEPTH_FILE.format(im_id=im_id)
+    depth = io.load_depth(depth_path, cam["depth_scale"])
+    if depth.shape != rgb.shape[:2]:
+        raise AppError(f"{depth_path}: depth is {depth.shape[::-1]} but rgb is {rgb.shape[1::-1]}; they must match")
+    h, w = depth.shape
+    return RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cam["K"], w, h), scene_id=scene_id, im_id=im_id)
+
+
 class BopDataset:
     def __init__(self, root: Path | str, models_dir: str = layout.MODELS_DIR):
         self.root = Path(root)
@@ -102,26 +130,10 @@ class BopDataset:
         return sorted(self.scene_camera(split, scene_id))
 
     def rgb_path(self, split: str, scene_id: int, im_id: int) -> Path:
-        d = self.scene_dir(split, scene_id)
-        for stem in (layout.RGB_STEM, layout.GRAY_STEM):
-            base = d / stem.format(im_id=im_id)
-            for ext in layout.RGB_EXTS:
-                if base.with_suffix(ext).is_file():
-                    return base.with_suffix(ext)
-        raise AppError(f"no rgb image for scene {scene_id} image {im_id} in {d}/rgb (looked for .png/.jpg)")
+        return rgb_path_in(self.scene_dir(split, scene_id), im_id)
 
     def load_frame(self, split: str, scene_id: int, im_id: int) -> RGBDFrame:
-        cams = self.scene_camera(split, scene_id)
-        if im_id not in cams:
-            raise AppError(f"image {im_id} is not in {self.scene_dir(split, scene_id)}/scene_camera.json")
-        cam = cams[im_id]
-        rgb = io.load_rgb(self.rgb_path(split, scene_id, im_id))
-        depth_path = self.scene_dir(split, scene_id) / layout.DEPTH_FILE.format(im_id=im_id)
-        depth = io.load_depth(depth_path, cam["depth_scale"])
-        if depth.shape != rgb.shape[:2]:
-            raise AppError(f"{depth_path}: depth is {depth.shape[::-1]} but rgb is {rgb.shape[1::-1]}; they must match")
-        h, w = depth.shape
-        return RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cam["K"], w, h), scene_id=scene_id, im_id=im_id)
+        return load_scene_frame(self.scene_dir(split, scene_id), im_id, self.scene_camera(split, scene_id), scene_id)
 
     def gt(self, split: str, scene_id: int, im_id: int) -> list[GtInstance]:
         gts = self.scene_gt(split, scene_id).get(im_id, [])

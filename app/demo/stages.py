@@ -57,11 +57,8 @@ def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: i
     from app.sim.synth import synthesize
 
     synthesize("scan", work, scenes=1, images_per_scene=frames, seed=seed, width=width, height=height,
-               scan_object=object_name, progress=True)
-    scene = work / "test" / "000000"
-    if not scene.is_dir():  # the preset's split name may differ
-        scene = next(p for p in sorted(work.glob("*/000000")) if p.is_dir())
-    return scene
+               scan_object=object_name, split_name="test", progress=True)
+    return work / "test" / "000000"
 
 
 def reconstruct_scan(scan_dir: Path, board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
@@ -211,7 +208,7 @@ def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progr
     from tqdm import tqdm
 
     from app.bop import io as bio
-    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.bop.dataset import load_scene_frame
     from app.estimation import estimate_pose
 
     scene_dir = Path(scene_dir)
@@ -220,15 +217,7 @@ def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progr
     cams = bio.load_scene_camera(scene_dir / "scene_camera.json")
     outcomes = []
     for im_id in tqdm(sorted(cams), desc="scene frames: estimate", disable=not progress):
-        rgb_path = next((p for p in (scene_dir / "rgb" / f"{im_id:06d}{e}" for e in (".png", ".jpg")) if p.is_file()), None)
-        if rgb_path is None:
-            raise AppError(f"{scene_dir}/rgb has no image {im_id:06d}.png/.jpg")
-        rgb = bio.load_rgb(rgb_path)
-        depth = bio.load_depth(scene_dir / "depth" / f"{im_id:06d}.png", cams[im_id]["depth_scale"])
-        if depth.shape != rgb.shape[:2]:
-            raise AppError(f"{scene_dir}: image {im_id}: depth {depth.shape[::-1]} and rgb {rgb.shape[1::-1]} differ in size")
-        h, w = depth.shape
-        frame = RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cams[im_id]["K"], w, h), scene_id=0, im_id=im_id)
+        frame = load_scene_frame(scene_dir, im_id, cams)
         est = estimate_pose(frame, obj, method, scorer=scorer)
         if est is not None and fit_share(frame, obj.model, est.T_cam_obj) < min_fit:
             est = None
