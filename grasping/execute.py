@@ -30,6 +30,9 @@ OUTCOMES = ("success", "dropped", "missed", "unreachable", "no_feasible_grasp")
 # Rotating a grasp by 180 deg about its approach axis swaps the fingers: the same grasp for a
 # symmetric hand, but a different wrist angle, so both are tried.
 _FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
+FALLBACK = 100.0
+"""Ranking offset of the shallower grasps: tried only after every regular one (contacts near
+the fingertips hold less; a mug grasped that way slipped)."""
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,10 @@ class PlanConfig:
     obstacle_margin: float = 0.003
     deeper: float = 0.01
     """Each grasp is also tried this much deeper along its approach (contacts nearer the palm)."""
+    shallower: float = 0.015
+    """... and, when no regular grasp is free, this much shallower (contacts nearer the
+    fingertips): lifts the 21 cm wide palm over a taller neighbour that a low object (a duck
+    on its side) sits against."""
     target_penetration: float = -0.002
     """At the grasp pose the open fingers may touch the (estimated) target by this much."""
 
@@ -161,8 +168,8 @@ def rank_grasps(
     T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)
     # Variants with the same contacts: turned about the closing axis to approach as steeply
-    # from above as possible (the annotation cannot know which way is up), 180 deg flips, and
-    # a deeper one. The hand's collisions of each are checked later in PyBullet.
+    # from above as possible (the annotation cannot know which way is up), 180 deg flips, a
+    # deeper and a shallower one. The hand's collisions of each are checked later in PyBullet.
     x, y, z = T0[:, :3, 0], T0[:, :3, 1], T0[:, :3, 2]
     phi = np.arctan2(-y[:, 2], -z[:, 2])
     z_td = np.cos(phi)[:, None] * z + np.sin(phi)[:, None] * y
@@ -171,11 +178,16 @@ def rank_grasps(
     T_td[:, :3, 1] = np.cross(z_td, x)
     T = np.concatenate([T0, T_td])
     T = np.concatenate([T, T @ _FLIP])
-    T_deep = T.copy()
-    T_deep[:, :3, 3] += T[:, :3, 2] * cfg.deeper
-    T = np.concatenate([T, T_deep])
-    idx = np.tile(np.arange(len(grasps)), 8)
-    deep = np.repeat([0.0, 1.0], 4 * len(grasps))
+    shifted = []
+    for d in (0.0, cfg.deeper, -cfg.shallower):
+        Ts = T.copy()
+        Ts[:, :3, 3] += T[:, :3, 2] * d
+        shifted.append(Ts)
+    T = np.concatenate(shifted)
+    n_var = len(T) // len(grasps)
+    idx = np.tile(np.arange(len(grasps)), n_var)
+    deep = np.repeat([0.0, 1.0, 0.0], n_var // 3 * len(grasps))
+    shallow = np.repeat([False, False, True], n_var // 3 * len(grasps))
     widths, quality = widths[idx], quality[idx]
     approach = T[:, :3, 2]
     down = -approach[:, 2]
@@ -185,7 +197,7 @@ def rank_grasps(
     # prefer the wrist orientation nearest the home pose's (hand x along the base's -y at home)
     T_home = panda.T_world_base @ _home_grasp_in_base(panda)
     wrist = np.einsum("ij,ij->i", T[:, :3, 0], np.broadcast_to(T_home[:3, 0], T[:, :3, 0].shape))
-    score = quality + cfg.top_down_weight * down + 0.05 * wrist + 0.05 * deep
+    score = quality + cfg.top_down_weight * down + 0.05 * wrist + 0.05 * deep - FALLBACK * shallow
     ok = down > -0.2
     if table_z is not None:
         corners = hand.hand_corners(hand.opening_for(widths))  # (C, 24, 3) grasp frame
@@ -264,7 +276,10 @@ def plan_grasp(
     reasons: dict[str, int] = {}
     result = None
     try:
-        for k in range(min(cfg.max_candidates, len(T_c))):
+        n_regular = int((score > -FALLBACK / 2).sum())
+        order = list(range(min(cfg.max_candidates, n_regular)))
+        order += list(range(n_regular, min(n_regular + cfg.max_candidates, len(T_c))))
+        for k in order:
             n_tried += 1
             Tg = T_c[k]
             opening = float(hand.opening_for(widths[k]))

@@ -104,3 +104,23 @@ def test_object_without_feasible_grasp_is_reported(box_grasps):
         assert r.plan is None and r.outcome in ("no_feasible_grasp", "unreachable")
     finally:
         p.disconnect(cid)
+
+
+def test_low_object_against_a_taller_neighbour_is_grasped_with_the_shallower_fallback():
+    """A 4 cm high bar with a 7 cm wall beside it: every regular top-down grasp puts the 21 cm
+    wide palm onto the wall; the shallower fallback (contacts nearer the fingertips) clears it.
+    Regression for the duck-in-clutter failures (scenes 0, 5, 9 of the GT trials)."""
+    from grasping.execute import PlanConfig
+
+    ext = (0.05, 0.14, 0.04)
+    grasps = annotate_grasps(trimesh.creation.box(ext), seed=0)
+    for shallower, expect in ((0.0, "no_feasible_grasp"), (PlanConfig().shallower, "success")):
+        cid, panda, table, bar, T_bar = box_scene(ext, (0.1, 0.0))
+        try:
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.01, 0.15, 0.035], physicsClientId=cid)
+            wall = p.createMultiBody(0, col, basePosition=[0.1 + 0.025 + 0.045, 0.0, TABLE_TOP + 0.035],
+                                     physicsClientId=cid)
+            r = rehearse_grasp(panda, bar, T_bar, grasps, [table, wall], PlanConfig(shallower=shallower))
+            assert r.outcome == expect, (shallower, r)
+        finally:
+            p.disconnect(cid)
