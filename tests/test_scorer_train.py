@@ -95,3 +95,51 @@ def test_train_command_rejects_bad_arguments(tmp_path):
         cmd.run(parser.parse_args(["--out", str(tmp_path / "w.pt")]))
     with pytest.raises(AppError, match=".pt"):
         cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.bin")]))
+
+
+def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
+    """`train --data BOP --real P S`: training objects registered, PPF/SIFT hypotheses of the
+    estimator's own generators appended to every sample, validation by whole scenes, and
+    fine-tuning from saved weights."""
+    from app.commands import train as cmd
+    from app.scoring.training_data import load_samples, object_names
+    from app.sim.synth import synthesize
+
+    data = tmp_path / "sim"
+    synthesize("train", data, scenes=2, images_per_scene=1, width=160, height=120, seed=4, progress=False)
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    out = tmp_path / "w.pt"
+    args = parser.parse_args(["--data", str(data), "--real", "6", "3", "--epochs", "1", "--out", str(out),
+                              "--hypotheses-per-image", "8", "--hypotheses-per-step", "6", "--points", "96",
+                              "--threads", "1", "--quiet", "--val-fraction", "0.5", "--init", str(_shipped())])
+    assert cmd.run(args) == 0
+    cache = next((tmp_path / "cache").glob("sim_h8_ppf6_sift3_p96_s0"))
+    samples = load_samples(cache)
+    assert samples and max(len(s.T_hyps) for s in samples) > 8  # the real hypotheses were added
+    assert all(len(s.T_hyps) <= 8 + 6 + 3 for s in samples)
+    assert set(s.obj for s in samples) <= set(object_names(data).values())  # catalogue names, not obj_ids
+    by_scene = {}
+    for s in samples:
+        by_scene.setdefault(s.image_key.split("/")[0], set()).add(s.is_val)
+    assert all(len(v) == 1 for v in by_scene.values())  # a scene is all train or all validation
+    assert (data / "library").is_dir()
+    log = json.loads((tmp_path / "w.pt.log.json").read_text())
+    assert log["config"]["init"] == str(_shipped()) and log["config"]["val_without_gt_like"]
+    assert load_scorer(out).score(torch.randn(3, 96, 7)).shape == (3,)
+
+
+def _shipped():
+    from app.scoring.network import DEFAULT_WEIGHTS
+
+    return DEFAULT_WEIGHTS
+
+
+def test_epoch_selection_prefers_recall_then_error():
+    from app.scoring.train import TrainConfig, selection_key
+
+    log = [{"epoch": 1, "val_error_m": 0.010, "val_recall_0.1d": 0.80, "train_loss": 0.0},
+           {"epoch": 2, "val_error_m": 0.020, "val_recall_0.1d": 0.85, "train_loss": 0.0},
+           {"epoch": 3, "val_error_m": 0.015, "val_recall_0.1d": 0.85, "train_loss": 0.0}]
+    assert min(log, key=lambda r: selection_key(r, TrainConfig(select_by="recall")))["epoch"] == 3
+    assert min(log, key=lambda r: selection_key(r, TrainConfig(select_by="error")))["epoch"] == 1

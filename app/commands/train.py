@@ -43,6 +43,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ppf", type=int, default=0, metavar="K",
                         help="with --generate: replace the last K perturbed hypotheses of each image by the "
                              "top-K PPF hypotheses (app.hypotheses.ppf)")
+    parser.add_argument("--real", type=int, nargs=2, default=None, metavar=("PPF", "SIFT"),
+                        help="with a BOP --data: add the estimator's own hypotheses to every sample, the top "
+                             "PPF poses and SIFT random single-match poses (the training objects are "
+                             "registered into DATA/library first)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes for converting a BOP --data (registration, hypotheses)")
+    parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
+                        help="epoch selection on the validation images: recall of the top-1 at 0.1 d "
+                             "(ties: mean error), or mean top-1 error")
+    parser.add_argument("--init", type=Path, default=None, metavar="WEIGHTS",
+                        help="start from these weights (fine-tuning) instead of a random initialisation")
+    parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (method.md: 3e-4)")
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
@@ -90,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         for d in args.data:
             s, m, meta = open_data(d, cache_root, args.seed, args.hypotheses_per_image, args.points,
-                                   progress=not args.quiet)
+                                   progress=not args.quiet, real=tuple(args.real) if args.real else None,
+                                   workers=args.workers)
             samples += s
             models.update(m)
             metas.append({"source": str(d), **meta})
@@ -102,7 +115,10 @@ def run(args: argparse.Namespace) -> int:
         raise AppError("the data has no validation images; use more images or a larger --val-fraction")
     cfg = TrainConfig(epochs=args.epochs, seed=args.seed, threads=args.threads, variant=args.variant, grouping=args.grouping,
                       drop_channels=tuple(args.drop_channels), augment=not args.no_augment,
-                      max_hypotheses=args.hypotheses_per_step or None)
+                      max_hypotheses=args.hypotheses_per_step or None, select_by=args.select_by,
+                      val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
+                      lr=args.lr,
+                      init=str(args.init) if args.init else None)
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),
             "objects": sorted(models), "data_prep_s": data_s,
             "command": "python -m app train " + " ".join(_argv_of(args))}
@@ -111,7 +127,9 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     _, log = train(tr, va, cfg, out=args.out, ckpt_dir=Path(str(args.out) + ".ckpt"), progress=not args.quiet,
                    meta=meta)
-    best = min(log, key=lambda r: r["val_error_m"])
+    from app.scoring.train import selection_key
+
+    best = min(log, key=lambda r: selection_key(r, cfg))
     print(f"done in {time.perf_counter() - t1:.0f} s; epoch {best['epoch']} selected: validation top-1 error "
           f"{best['val_error_m'] * 1000:.1f} mm (oracle {best['val_oracle_error_m'] * 1000:.1f} mm), "
           f"recall@0.1d {best['val_recall_0.1d']:.3f}; weights {args.out}")

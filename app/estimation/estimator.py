@@ -29,6 +29,10 @@ class EstimatorConfig:
     """Drop a hypothesis when more than this share of its points lies > 2 cm in front of the
     observed surface (reference: 10 % on textured scenes); None disables pruning."""
     icp: bool = True
+    refine_top_k: int = 1
+    """ICP-refine the k best-rated hypotheses, rate the refined poses again with the same rater
+    and keep the best (1 = the paper: refine only the best one). Several near-correct
+    hypotheses often sit just below a wrong top-1; after ICP the right one fits better."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
@@ -132,13 +136,36 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         from app.hypotheses.icp import refine_pose
 
         t = time.perf_counter()
-        res = refine_pose(frame, obj.model, T)
+        k = min(int(config.refine_top_k), int(np.isfinite(ratings).sum()))
+        if k > 1 and rater in ("zephyr", "handcrafted"):
+            chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer)
+        else:
+            res = refine_pose(frame, obj.model, T)
+            if res.converged:
+                T = res.T_cam_obj
         timings["icp"] = time.perf_counter() - t
-        if res.converged:
-            T = res.T_cam_obj
     timings["total"] = generation_s + time.perf_counter() - t0
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
     return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+
+
+def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k: int, rater: str,
+                       config: EstimatorConfig, scorer) -> tuple[int, np.ndarray]:
+    """(index of the kept hypothesis, its refined pose) among the k best-rated, re-rated after ICP."""
+    from app.hypotheses.icp import refine_pose
+
+    top = np.argsort(-ratings, kind="stable")[:k]
+    refined = []
+    for i in top:  # k Open3D ICP calls (k is small); the re-rating below is one batch
+        res = refine_pose(frame, obj.model, hyps.T_cam_obj[i])
+        refined.append(res.T_cam_obj if res.converged else hyps.T_cam_obj[i])
+    again = PoseHypotheses(np.stack(refined), hyps.scores[top], hyps.source[top])
+    cfg = EstimatorConfig(free_space_threshold=config.free_space_threshold, icp=False)
+    r2 = rate_hypotheses(frame, obj, again, rater, cfg, {}, scorer)
+    if not np.isfinite(r2).any():
+        return int(top[0]), again.T_cam_obj[0]
+    j = int(np.argmax(r2))
+    return int(top[j]), again.T_cam_obj[j]
 
 
 def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=None,

@@ -47,7 +47,8 @@ class RunSummary:
     """Mean seconds per image of each stage, over the images run now and before."""
 
 
-def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed: int = 0, progress: bool = True):
+def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed: int = 0, progress: bool = True,
+                    skip: tuple[str, ...] = ()):
     """An `ObjectLibrary` holding every object in `obj_ids`, registering the missing ones from
     the dataset's models (PLY in mm, symmetries from models_info)."""
     from app.library import ObjectLibrary, register_object
@@ -58,7 +59,7 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
         if name not in lib:
             info = ds.models_info[obj_id]
             register_object(ds.model_path(obj_id), name, library_dir, symmetries=info["symmetries"], seed=seed,
-                            progress=progress, units="mm")
+                            progress=progress, units="mm", skip=skip)
     return lib
 
 

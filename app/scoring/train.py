@@ -56,6 +56,15 @@ class TrainConfig:
     fast inference default); "model": one model-space grouping shared by all hypotheses."""
     max_hypotheses: int | None = None
     """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
+    select_by: str = "error"
+    """Epoch selection: "error" (mean top-1 error on validation) or "recall" (top-1 recall at
+    0.1 x diameter, ties broken by the error): recall is what the AR thresholds reward; the
+    mean error is dominated by a few far-off picks."""
+    val_without_gt_like: bool = False
+    """Validate without each sample's ground-truth-like hypothesis (index 0), so the scorer is
+    judged on the kind of set it meets at test time (the estimator's own hypotheses)."""
+    init: str | None = None
+    """Weights file to start from (fine-tuning); None: random initialisation."""
     notes: dict = field(default_factory=dict)
 
 
@@ -177,14 +186,15 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
     net.eval()
     top1, rec, losses, oracle = [], [], [], []
     for ps in data:
-        f = sample_features(ps, cfg, None)
+        keep = np.arange(1 if cfg.val_without_gt_like and len(ps.errors) > 1 else 0, len(ps.errors))
+        f = sample_features(ps, cfg, None, keep)
         if net.variant == "pointnet":
             s = net.score(f)
         elif cfg.grouping == "model":
             s = net.score(f, grouping=ps.grouping)
         else:
-            s = net.score(f, views=ps.views, poses=ps.sample.T_hyps)
-        e = ps.errors
+            s = net.score(f, views=ps.views, poses=ps.sample.T_hyps[keep])
+        e = ps.errors[torch.as_tensor(keep)]
         i = int(torch.argmax(s))
         top1.append(float(e[i]))
         rec.append(float(e[i] < 0.1 * ps.model.diameter))
@@ -193,6 +203,14 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
     return {"val_error_m": float(np.mean(top1)), "val_recall_0.1d": float(np.mean(rec)),
             "val_loss": float(np.mean(losses)), "val_oracle_error_m": float(np.mean(oracle)),
             "val_median_error_m": float(np.median(top1))}
+
+
+def selection_key(rec: dict, cfg: TrainConfig):
+    """Smaller is better."""
+    err = rec.get("val_error_m", rec["train_loss"])
+    if cfg.select_by == "recall" and "val_recall_0.1d" in rec:
+        return (-rec["val_recall_0.1d"], err)
+    return (err,)
 
 
 def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg: TrainConfig,
@@ -209,11 +227,19 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = ZephyrScorer(in_channels=CONCAT_CHANNELS if cfg.concat else in_channels, variant=cfg.variant)
+    if cfg.init is not None:
+        from app.scoring.network import load_scorer
+
+        start = load_scorer(cfg.init)
+        if (start.in_channels, start.variant) != (net.in_channels, net.variant):
+            raise AppError(f"--init {cfg.init}: a {start.variant} scorer with {start.in_channels} input channels, "
+                           f"not {net.variant} with {net.in_channels}")
+        net.load_state_dict(start.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     ms = sorted({max(1, int(round(f * cfg.epochs))) for f in cfg.milestones})
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=ms, gamma=0.1)
     log: list[dict] = []
-    best, best_state = math.inf, None
+    best, best_state = (math.inf,), None
     bar = tqdm(total=cfg.epochs * len(train_data), desc="training scorer", disable=not progress, unit="img")
     for epoch in range(cfg.epochs):
         net.train()
@@ -236,7 +262,7 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
         rec = {"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "lr": lr_used,
                "epoch_s": time.perf_counter() - t0}
         rec.update(evaluate(net, val_data, cfg))
-        score = rec.get("val_error_m", rec["train_loss"])
+        score = selection_key(rec, cfg)
         rec["best"] = False
         if score < best:
             best, best_state = score, copy.deepcopy(net.state_dict())
@@ -254,7 +280,7 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
         net.load_state_dict(best_state)
     net.eval()
     if out is not None:
-        best_rec = min(log, key=lambda r: r.get("val_error_m", r["train_loss"]))
+        best_rec = min(log, key=lambda r: selection_key(r, cfg))
         save_scorer(net, Path(out), {**(meta or {}), "config": asdict(cfg), "selected_epoch": best_rec["epoch"],
                                      "selected": best_rec})
     return net, log

@@ -49,6 +49,9 @@ KIND_STYLES = [
     ("mug", "label"),
 ]
 CACHE_VERSION = 1
+TRAIN_PPF_SETTINGS = {"ref_step": 10}
+"""PPF for training hypotheses: every 10th scene point as a reference instead of every 5th,
+3x faster (0.3 vs 0.7-1.2 s per object at 640x480) with the same kind of wrong poses."""
 
 
 # ----------------------------------------------------------------------------- objects
@@ -364,6 +367,78 @@ def generate_cache(
     return Path(out)
 
 
+def _val_scenes(scene_ids: list[int], val_fraction: float, seed: int) -> set[int]:
+    """Whole scenes go to validation: the images of one scene show the same layout from
+    nearby viewpoints, so splitting inside a scene would validate on near-copies."""
+    if len(scene_ids) < 2 or val_fraction <= 0:
+        return set()
+    n = min(len(scene_ids) - 1, max(1, int(round(val_fraction * len(scene_ids)))))
+    rng = np.random.default_rng(seed + 7)
+    return {int(x) for x in rng.choice(sorted(scene_ids), n, replace=False)}
+
+
+def object_names(root: Path) -> dict[int, str]:
+    """obj_id -> catalogue name from the simulator's objects.json (names are unique across
+    datasets, obj_ids are not); obj_XXXXXX where a dataset has none."""
+    p = Path(root) / "objects.json"
+    if not p.is_file():
+        return {}
+    try:
+        return {int(k): str(v["name"]) for k, v in json.loads(p.read_text()).items() if "name" in v}
+    except (ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
+def _training_items(ds, split: str, max_images: int | None) -> list:
+    is_train = None
+    try:
+        from app.sim.catalog import is_training_object as is_train  # type: ignore
+    except ImportError:
+        pass
+    names = object_names(ds.root)
+    items = []
+    for sid in ds.scene_ids(split):
+        for im in ds.image_ids(split, sid):
+            for g in ds.gt(split, sid, im):
+                if g.visib_fract is not None and g.visib_fract < 0.1:
+                    continue
+                name = names.get(g.obj_id, ds.models_info.get(g.obj_id, {}).get("name", f"obj_{g.obj_id:06d}"))
+                if is_train is not None and not is_train(name):
+                    continue
+                items.append((sid, im, g))
+    if max_images:
+        keys = set(sorted({(s, i) for s, i, _ in items})[:max_images])
+        items = [it for it in items if (it[0], it[1]) in keys]
+    return items
+
+
+def _bop_split(root: Path) -> str:
+    splits = [s for s in ("train", "train_pbr", "val", "test") if (Path(root) / s).is_dir()]
+    if not splits:
+        raise AppError(f"{root} has no train/ train_pbr/ val/ or test/ split folder; is it a BOP dataset?")
+    return splits[0]
+
+
+def real_hypotheses(frame, obj, n_ppf: int, n_sift: int, rng: np.random.Generator, seed: int = 0) -> np.ndarray:
+    """(K, 4, 4) hypotheses of the estimator's own generators for one training sample: the
+    top `n_ppf` PPF poses and `n_sift` random SIFT poses (the set the scorer ranks at test time:
+    flips, poses slid along a face, poses on the wrong object)."""
+    from app.core.types import SOURCE_PPF, SOURCE_SIFT
+    from app.estimation.estimator import EstimatorConfig, active_sources, generate_hypotheses
+
+    cfg = EstimatorConfig(seed=seed, ppf_settings=dict(TRAIN_PPF_SETTINGS))
+    sources = active_sources(obj, ("ppf", "sift") if n_sift > 0 else ("ppf",))
+    hyps = generate_hypotheses(frame, obj, sources, cfg, {})
+    out = []
+    ppf = np.flatnonzero(hyps.source == SOURCE_PPF)
+    if n_ppf > 0 and len(ppf):
+        out.append(hyps.T_cam_obj[ppf[np.argsort(-hyps.scores[ppf], kind="stable")[:n_ppf]]])
+    sift = np.flatnonzero(hyps.source == SOURCE_SIFT)
+    if n_sift > 0 and len(sift):
+        out.append(hyps.T_cam_obj[np.sort(rng.choice(sift, min(n_sift, len(sift)), replace=False))])
+    return np.concatenate(out) if out else np.zeros((0, 4, 4))
+
+
 def cache_from_bop(
     root: Path,
     out: Path,
@@ -373,8 +448,17 @@ def cache_from_bop(
     max_images: int | None = None,
     val_fraction: float = 0.15,
     progress: bool = True,
+    real: tuple[int, int] | None = None,
+    library_dir: Path | None = None,
+    part: tuple[int, int] = (0, 1),
 ) -> Path:
-    """Samples from a BOP dataset of training objects (every GT instance with >= 10 % visible)."""
+    """Samples from a BOP dataset of training objects (every GT instance with >= 10 % visible).
+
+    Each sample gets `hyps_per_image` perturbed ground-truth poses (index 0 ground-truth-like);
+    with `real = (n_ppf, n_sift)` also the estimator's own PPF / SIFT hypotheses, generated
+    with the objects of the library at `library_dir` (registered by `register_training_library`).
+    `part = (i, n)`: only every n-th scene from the i-th, so n processes can share the work.
+    """
     from tqdm import tqdm
 
     from app.bop.dataset import BopDataset
@@ -382,35 +466,27 @@ def cache_from_bop(
     from app.library.mesh import sample_model_points
 
     ds = BopDataset(root)
-    splits = [s for s in ("train", "train_pbr", "val", "test") if (Path(root) / s).is_dir()]
-    if not splits:
-        raise AppError(f"{root} has no train/ train_pbr/ val/ or test/ split folder; is it a BOP dataset?")
-    split = splits[0]
-    is_train = None
-    try:
-        from app.sim.catalog import is_training_object as is_train  # type: ignore
-    except ImportError:
-        pass
-    rng = np.random.default_rng(seed)
+    split = _bop_split(root)
+    rng = np.random.default_rng(seed + 1000 * part[0])
     models: dict[int, ObjectModel] = {}
-    items = []
-    for sid in ds.scene_ids(split):
-        for im in ds.image_ids(split, sid):
-            for g in ds.gt(split, sid, im):
-                if g.visib_fract is not None and g.visib_fract < 0.1:
-                    continue
-                items.append((sid, im, g))
-    if max_images:
-        keys = sorted({(s, i) for s, i, _ in items})[:max_images]
-        items = [it for it in items if (it[0], it[1]) in set(keys)]
+    names = object_names(root)
+    items = _training_items(ds, split, max_images)
+    val = _val_scenes(sorted({sid for sid, _, _ in items}), val_fraction, seed)
+    scenes = sorted({sid for sid, _, _ in items})[part[0]::part[1]]
+    items = [it for it in items if it[0] in set(scenes)]
+    lib = None
+    if real is not None:
+        from app.library import ObjectLibrary
+
+        if library_dir is None:
+            raise AppError("real hypotheses need the registered training objects (library_dir)")
+        lib = ObjectLibrary(library_dir)
+    lib_objs: dict[int, object] = {}
+    frame_key, frame = None, None
     with atomic_dir(Path(out), overwrite=True) as tmp:
         n = 0
         for sid, im, g in tqdm(items, desc=f"samples from {Path(root).name}", disable=not progress):
-            name = f"obj_{g.obj_id:06d}"
-            if is_train is not None:
-                info = ds.models_info.get(g.obj_id, {})
-                if not is_train(info.get("name", name)):
-                    continue
+            name = names.get(g.obj_id, f"obj_{g.obj_id:06d}")
             if g.obj_id not in models:
                 mesh = ds.load_model_mesh(g.obj_id)
                 sp = sample_model_points(mesh, seed=g.obj_id)
@@ -425,24 +501,32 @@ def cache_from_bop(
                 )
                 save_object(TrainObject(name, models[g.obj_id]), tmp)
             m = models[g.obj_id]
-            fr = ds.load_frame(split, sid, im)
+            if frame_key != (sid, im):
+                frame_key, frame = (sid, im), ds.load_frame(split, sid, im)
             T = perturbed_poses(g.T_cam_obj, hyps_per_image, m.diameter, rng)
+            if lib is not None:
+                if g.obj_id not in lib_objs:
+                    from app.evaluation.runner import library_name
+
+                    lib_objs[g.obj_id] = lib.load(library_name(g.obj_id))
+                extra = real_hypotheses(frame, lib_objs[g.obj_id], real[0], real[1], rng, seed)
+                T = np.concatenate([T, extra])
             err = pose_errors(m, T, g.T_cam_obj)
             s = Sample(
-                fr.rgb,
-                fr.depth,
-                fr.K,
+                frame.rgb,
+                frame.depth,
+                frame.K,
                 T,
                 err.astype(np.float32),
                 g.T_cam_obj,
                 name,
                 _point_subset(len(m.points), points, rng),
                 f"{sid}/{im}",
-                rng.random() < val_fraction,
+                sid in val,
             )
             save_sample(s, tmp, n)
             n += 1
-        if n == 0:
+        if n == 0 and part[1] == 1:
             raise AppError(f"no usable training instances in {root} (all hidden, or no training objects)")
         atomic_write_json(
             tmp / "cache.json",
@@ -454,28 +538,103 @@ def cache_from_bop(
                 "n_samples": n,
                 "seed": seed,
                 "hypotheses_per_image": hyps_per_image,
+                "real_hypotheses": list(real) if real else None,
                 "points": points,
+                "part": list(part),
+                "val_scenes": sorted(val),
             },
         )
     return Path(out)
 
 
+def register_training_library(root: Path, library_dir: Path, workers: int = 1, progress: bool = True) -> Path:
+    """Register the dataset's training objects (PPF table and SIFT views, no grasps) so the
+    estimator's generators can make hypotheses on the training images; `workers` processes."""
+    from app.bop.dataset import BopDataset
+
+    ds = BopDataset(root)
+    obj_ids = sorted({g.obj_id for _, _, g in _training_items(ds, _bop_split(root), None)})
+    chunks = [obj_ids[i::workers] for i in range(max(1, workers))]
+    if workers <= 1:
+        _register_ids(root, library_dir, obj_ids, progress)
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers) as pool:
+            list(pool.map(_register_ids, [root] * workers, [library_dir] * workers, chunks, [progress] + [False] * (workers - 1)))
+    return Path(library_dir)
+
+
+def _register_ids(root: Path, library_dir: Path, obj_ids: list[int], progress: bool) -> None:
+    import torch as _torch
+
+    from app.bop.dataset import BopDataset
+    from app.evaluation.runner import prepare_library
+
+    _torch.set_num_threads(1)
+    prepare_library(BopDataset(root), obj_ids, Path(library_dir), progress=progress, skip=("grasps",))
+
+
+def _cache_part(args: tuple) -> Path:
+    import torch as _torch
+
+    _torch.set_num_threads(1)
+    root, out, seed, hyps, points, real, library_dir, part, progress = args
+    return cache_from_bop(root, out, seed, hyps, points, real=real, library_dir=library_dir, part=part,
+                          progress=progress)
+
+
+def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, points: int,
+                    real: tuple[int, int] | None = None, workers: int = 1, progress: bool = True) -> list[Path]:
+    """`cache_from_bop` over `workers` processes (one cache part each, scenes split between
+    them); with real hypotheses the training objects are registered first into ROOT/library."""
+    target = Path(target)
+    library_dir = Path(root) / "library" if real else None
+    if real:
+        register_training_library(root, library_dir, workers, progress)
+    workers = max(1, workers)
+    if workers == 1:
+        return [cache_from_bop(root, target, seed, hyps_per_image, points, real=real, library_dir=library_dir,
+                               progress=progress)]
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(root, target / f"part_{i}", seed, hyps_per_image, points, real, library_dir, (i, workers), progress and i == 0)
+            for i in range(workers)]
+    with ProcessPoolExecutor(workers) as pool:
+        parts = list(pool.map(_cache_part, jobs))
+    from app.core.io import atomic_write_json
+
+    atomic_write_json(target / "parts.json", {"parts": [p.name for p in parts]})
+    return parts
+
+
 def open_data(
-    path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int, progress: bool = True
+    path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int, progress: bool = True,
+    real: tuple[int, int] | None = None, workers: int = 1,
 ) -> tuple[list[Sample], dict[str, ObjectModel], dict]:
-    """A cache folder as is, or a BOP dataset converted once into `cache_root/NAME`."""
+    """A cache folder as is, or a BOP dataset converted once into `cache_root/NAME` (with the
+    estimator's own hypotheses when `real = (n_ppf, n_sift)`, over `workers` processes)."""
     path = Path(path)
     if not path.is_dir():
         raise AppError(f"--data {path} is not a folder; give a sample cache or a BOP dataset")
-    if not (path / "cache.json").is_file():
+    if not (path / "cache.json").is_file() and not (path / "parts.json").is_file():
         if not (path / "models").is_dir():
             raise AppError(f"{path} is neither a sample cache (cache.json) nor a BOP dataset (models/)")
-        target = Path(cache_root) / f"{path.name}_h{hyps_per_image}_p{points}_s{seed}"
-        if not (target / "cache.json").is_file():
-            cache_from_bop(path, target, seed, hyps_per_image, points, progress=progress)
+        tag = f"_ppf{real[0]}_sift{real[1]}" if real else ""
+        target = Path(cache_root) / f"{path.name}_h{hyps_per_image}{tag}_p{points}_s{seed}"
+        if not (target / "cache.json").is_file() and not (target / "parts.json").is_file():
+            build_bop_cache(path, target, seed, hyps_per_image, points, real=real, workers=workers, progress=progress)
         path = target
-    meta = json.loads((path / "cache.json").read_text())
-    return load_samples(path), load_objects(path), meta
+    folders = [path]
+    if (path / "parts.json").is_file():
+        folders = [path / p for p in json.loads((path / "parts.json").read_text())["parts"]]
+    samples, models = [], {}
+    for f in folders:
+        samples += load_samples(f)
+        models.update(load_objects(f))
+    meta = json.loads((folders[0] / "cache.json").read_text())
+    meta["n_samples"] = len(samples)
+    return samples, models, meta
 
 
 def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) -> Path:

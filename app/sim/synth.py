@@ -8,6 +8,8 @@ Presets (Python objects, not files):
   duck), incl. symmetric ones (a banded can, a plain box) whose symmetries go to models_info.
 - `train`: TRAINING objects only (procedural train set, pybullet_data train objects and, with
   `objects_dir`, e.g. the YCB folder), for the scorer's training data; split 'train'.
+- `train-clutter`: the same objects packed 6-9 to a small region under low cameras, so that
+  training sees lmo-like occlusion too; split 'train'.
 - `scan`: one object standing on a ChArUco board, the camera orbiting it (48 frames by
   default at 0.35-0.6 m, elevation 35-70 deg); world frame = the board-up frame of
   `reconstruction.board`; camera poses and the board pose are ground truth.
@@ -87,6 +89,9 @@ PRESETS: dict[str, Preset] = {
                         description="textured test objects incl. symmetric cans and boxes"),
     "train": Preset("train", _train_targets, lambda d: [], (4, 8), (0, 0), region=0.25, split="train",
                     description="training objects only (procedural + pybullet_data + --objects DIR)"),
+    "train-clutter": Preset("train-clutter", _train_targets, lambda d: [], (6, 9), (0, 0), region=0.14,
+                            radius=(0.5, 1.0), elevation_deg=(15.0, 45.0), split="train",
+                            description="training objects only, packed and occluded like lmo-like"),
     "scan": Preset("scan", lambda d: [], lambda d: [], (1, 1), (0, 0), region=0.0, radius=(0.35, 0.6),
                    elevation_deg=(35.0, 70.0), images_per_scene=48,
                    description="one object on a ChArUco board, camera orbiting it"),
