@@ -143,3 +143,20 @@ def test_epoch_selection_prefers_recall_then_error():
            {"epoch": 3, "val_error_m": 0.015, "val_recall_0.1d": 0.85, "train_loss": 0.0}]
     assert min(log, key=lambda r: selection_key(r, TrainConfig(select_by="recall")))["epoch"] == 3
     assert min(log, key=lambda r: selection_key(r, TrainConfig(select_by="error")))["epoch"] == 1
+
+
+def test_training_is_the_same_with_and_without_loader_workers(tmp_path):
+    from app.commands import train as cmd
+
+    losses = []
+    for workers in ("0", "1"):
+        parser = argparse.ArgumentParser()
+        cmd.add_arguments(parser)
+        out = tmp_path / f"w{workers}.pt"
+        args = parser.parse_args(["--generate", "6", "--n-objects", "2", "--epochs", "1", "--out", str(out),
+                                  "--cache", str(tmp_path / "cache"), "--hypotheses-per-image", "12",
+                                  "--hypotheses-per-step", "8", "--points", "128", "--threads", "1", "--quiet",
+                                  "--seed", "3", "--loader-workers", workers])
+        assert cmd.run(args) == 0
+        losses.append(json.loads((tmp_path / f"w{workers}.pt.log.json").read_text())["epochs"][0]["train_loss"])
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)

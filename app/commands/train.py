@@ -57,6 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (method.md: 3e-4)")
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
+    parser.add_argument("--loader-workers", type=int, default=1,
+                        help="processes computing the next steps' features during each step (0: inline)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
     parser.add_argument("--grouping", choices=("views", "model"), default="views",
                         help="views: per-hypothesis grouping from 42 precomputed viewing directions (as at "
@@ -117,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
                       drop_channels=tuple(args.drop_channels), augment=not args.no_augment,
                       max_hypotheses=args.hypotheses_per_step or None, select_by=args.select_by,
                       val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
-                      lr=args.lr,
+                      lr=args.lr, loader_workers=max(0, args.loader_workers),
                       init=str(args.init) if args.init else None)
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),
             "objects": sorted(models), "data_prep_s": data_s,

@@ -63,6 +63,9 @@ class TrainConfig:
     val_without_gt_like: bool = False
     """Validate without each sample's ground-truth-like hypothesis (index 0), so the scorer is
     judged on the kind of set it meets at test time (the estimator's own hypotheses)."""
+    loader_workers: int = 0
+    """Processes that compute the next steps' features while this one trains (0: inline).
+    Features of a 640x480 image (normals, colour jitter) cost about as much as the step."""
     init: str | None = None
     """Weights file to start from (fine-tuning); None: random initialisation."""
     notes: dict = field(default_factory=dict)
@@ -205,6 +208,35 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
             "val_median_error_m": float(np.median(top1))}
 
 
+class _Steps(torch.utils.data.Dataset):
+    """The inputs of each step of one epoch (features, errors, grouping), so that DataLoader
+    workers can compute the next steps' features while the network trains on this one. Each
+    step's randomness comes from (seed, epoch, step): the same with or without workers."""
+
+    def __init__(self, data: list[PreparedSample], cfg: TrainConfig, epoch: int, order: np.ndarray):
+        self.data, self.cfg, self.epoch, self.order = data, cfg, epoch, np.asarray(order)
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+    def __getitem__(self, k: int):
+        cfg = self.cfg
+        ps = self.data[int(self.order[k])]
+        rng = np.random.default_rng([cfg.seed, self.epoch, int(k)])
+        hi = _choose_hyps(len(ps.errors), cfg.max_hypotheses, rng)
+        f = sample_features(ps, cfg, rng, hi)
+        e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
+        return f, e, None if cfg.variant == "pointnet" else ps.step_grouping(cfg, hi)
+
+
+def _identity(x):
+    return x
+
+
+def _one_thread(_worker_id: int) -> None:
+    torch.set_num_threads(1)
+
+
 def selection_key(rec: dict, cfg: TrainConfig):
     """Smaller is better."""
     err = rec.get("val_error_m", rec["train_loss"])
@@ -245,12 +277,12 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
         net.train()
         t0 = time.perf_counter()
         losses = []
-        for j in rng.permutation(len(train_data)):
-            ps = train_data[j]
-            hi = _choose_hyps(len(ps.errors), cfg.max_hypotheses, rng)
-            f = sample_features(ps, cfg, rng, hi)
-            e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
-            s = net(f, None if cfg.variant == "pointnet" else ps.step_grouping(cfg, hi))
+        steps = _Steps(train_data, cfg, epoch, rng.permutation(len(train_data)))
+        loader = torch.utils.data.DataLoader(steps, batch_size=None, shuffle=False, num_workers=cfg.loader_workers,
+                                             collate_fn=_identity, worker_init_fn=_one_thread,
+                                             prefetch_factor=4 if cfg.loader_workers else None)
+        for f, e, grouping in loader:
+            s = net(f, grouping)
             loss = dsac_loss(s, e)
             opt.zero_grad(set_to_none=True)
             loss.backward()
