@@ -199,3 +199,30 @@ def test_empty_hypotheses(scene):
     assert point_differences(obs, model, np.zeros((0, 4, 4))).shape == (0, len(model.points), 7)
     assert free_space_violation(obs, model, np.zeros((0, 4, 4))).shape == (0,)
     assert handcrafted_scores(obs, model, np.zeros((0, 4, 4))).shape == (0,)
+
+
+def test_refine_top_k_rerates_the_refined_poses(scene):
+    """refine_top_k = k: the k best-rated hypotheses are refined by ICP and rated again, and the
+    best refined one is kept; k = 1 is the paper's pipeline (only the top-rated one refined)."""
+    from types import SimpleNamespace
+
+    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+    from app.hypotheses.icp import refine_pose
+
+    frame, model, T = scene
+    rng = np.random.default_rng(1)
+    Ts = np.stack([_shift(T, rng.normal(0, 0.006, 3), rng.uniform(4, 12), rng.normal(size=3)) for _ in range(8)])
+    hyps = PoseHypotheses(Ts, np.zeros(8), np.zeros(8, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    cfg1 = EstimatorConfig(refine_top_k=1, free_space_threshold=None)
+    e1 = rate_and_refine(frame, obj, hyps, "handcrafted", cfg1, {})
+    assert e1.chosen_index == int(np.argmax(e1.hypothesis_scores))
+    e8 = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(refine_top_k=8, free_space_threshold=None), {})
+    refined = np.stack([refine_pose(frame, model, t).T_cam_obj for t in Ts])
+    again = handcrafted_scores(prepare_observation(frame), model, PoseHypotheses(refined, np.zeros(8), np.zeros(8, np.int8)))
+    best = int(np.argmax(again))
+    assert e8.chosen_index == best
+    assert np.allclose(e8.T_cam_obj, refined[best], atol=1e-9)
+    assert best != e1.chosen_index  # in this set, re-rating after ICP changes the pick
+    assert again[best] >= again[e1.chosen_index] - 1e-9
+    assert np.linalg.norm(e8.T_cam_obj[:3, 3] - T[:3, 3]) < 0.004
