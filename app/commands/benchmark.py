@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "report covers the same first images for all); a rerun resumes")
     parser.add_argument("--report-only", action="store_true",
                         help="only rewrite OUT/report.md (and the plot) from OUT/report.json")
+    parser.add_argument("--weights", type=Path, default=None,
+                        help="scorer weights to rate with (default: the shipped ones); +zephyr runs are kept per "
+                             "weights file, so new weights re-rate the cached hypotheses")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -56,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets, regenerate=args.regenerate,
                                  time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
-                                 progress=not args.quiet, **kw)
+                                 progress=not args.quiet, weights=args.weights, **kw)
     except KeyboardInterrupt:
         print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",
               file=sys.stderr)

@@ -127,6 +127,23 @@ class CachedEstimator:
         return est
 
 
+REFINE_ABLATION_METHODS = ("both+zephyr", "both+handcrafted")
+
+
+def _scorer_and_tag(weights, methods) -> tuple[object, str | None]:
+    """(the scorer to rate with or None, a short sha1 of its weights file for the CSV names)."""
+    if not any(m.endswith("+zephyr") for m in methods):
+        return None, None
+    from app.scoring.network import DEFAULT_WEIGHTS, load_scorer
+
+    path = Path(weights) if weights else DEFAULT_WEIGHTS
+    if not path.is_file():
+        if weights:
+            raise AppError(f"--weights {weights} does not exist")
+        return None, None  # no shipped weights: the +zephyr methods report why (n/a)
+    return load_scorer(path), hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+
+
 # ------------------------------------------------------------------------- datasets
 def make_synth_dataset(spec: BenchSpec, out_dir: Path, scenes: int, images_per_scene: int) -> Path:
     """Render one benchmark with the simulator (`app.sim.synth.synthesize`)."""
@@ -168,7 +185,7 @@ def _stage_breakdown(stages_file: Path) -> dict:
 
 
 def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir: Path, config=None, limit=None,
-               get_object=None, progress: bool = True) -> dict:
+               get_object=None, progress: bool = True, scorer=None) -> dict:
     """Run + evaluate one method; a missing stage becomes {"error": why} instead of a crash.
 
     With `limit`, only the first `limit` target images are run and evaluated.
@@ -177,7 +194,7 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
 
     try:
         summary = run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
-                          limit=limit, get_object=get_object, progress=progress)
+                          limit=limit, get_object=get_object, progress=progress, scorer=scorer)
         return _evaluate_run(_subset_dataset(ds_dir, limit), out_csv, method, summary.n_failed)
     except (ImportError, NotImplementedError, AppError) as e:
         # A stage not built yet or missing weights: report it in the table, run the rest.
@@ -202,7 +219,7 @@ def _subset_dataset(ds_dir: Path, limit: int | None):
     return _Subset(base.root, models_dir=base.models_dir)
 
 
-def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int) -> list[str]:
+def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer=None) -> list[str]:
     """PNG overlays of the top-10 hypotheses coloured by score (both+ZePHyR) for the first `n`
     targets; the filled outline is the final pose."""
     try:
@@ -212,9 +229,8 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int) -> lis
     from app.bop import BopDataset
 
     ds = BopDataset(ds_dir)
-    scorer = None
     method = "both+zephyr"
-    if isinstance(estimator, CachedEstimator):
+    if isinstance(estimator, CachedEstimator) and scorer is None:
         from app.scoring.network import load_scorer
 
         try:
@@ -274,8 +290,13 @@ def run_benchmark(
     time_budget_s: float | None = None,
     chunk_images: int = 5,
     progress: bool = True,
+    weights: Path | str | None = None,
 ) -> dict:
     """Everything above; returns the report dict (also written as report.json / report.md).
+
+    `weights`: the scorer to rate with (default: the shipped one). Runs of +zephyr methods are
+    kept per weights file (`METHOD.w<sha1 of the file>.csv`), so new weights re-rate the cached
+    hypotheses instead of reusing another scorer's CSV.
 
     Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
     (shared fairly between the benchmarks) every method has been run on the same first images
@@ -293,8 +314,15 @@ def run_benchmark(
     sweep_images = sweep_images if sweep_images is not None else (1 if quick else 2)
     t0 = time.perf_counter()
     deadline = t0 + time_budget_s if time_budget_s else None
+    scorer, tag = _scorer_and_tag(weights, methods)
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
-                    + (" --quick" if quick else "")}
+                    + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
+                    "weights": {"path": str(weights) if weights else "shipped", "sha1": tag}}
+    refine_k = EstimatorConfig().refine_top_k
+
+    def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
+        name = m + (f".refine{refine}" if refine is not None else "")
+        return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
     for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
         targets = BopDataset(ds_dir).targets("test")
@@ -316,8 +344,8 @@ def run_benchmark(
                 if m in errors:
                     continue
                 try:
-                    s_ = run_bop(ds_dir, m, run_dir / f"{m}.csv", library_dir=lib, estimator=est, limit=k,
-                                 get_object=get, progress=progress)
+                    s_ = run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
+                                 get_object=get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None)
                     failed[m] += s_.n_failed
                 except (ImportError, NotImplementedError, AppError) as e:
                     errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
@@ -333,20 +361,30 @@ def run_benchmark(
             if m in errors:
                 res["methods"][m] = {"method": m, "error": errors[m]}
             else:
-                res["methods"][m] = _evaluate_run(sub, run_dir / f"{m}.csv", m, failed[m])
+                res["methods"][m] = _evaluate_run(sub, csv(run_dir, m), m, failed[m])
+        # The paper refines only the top-rated pose; our default refines the best k and rates them
+        # again (EstimatorConfig.refine_top_k). Both are reported, on the same hypotheses.
+        res["refine_ablation"] = {"default_k": refine_k, "methods": {}}
+        if refine_k != 1:
+            for m in REFINE_ABLATION_METHODS:
+                if m in methods and m not in errors:
+                    r = run_method(ds_dir, m, csv(run_dir, m, refine=1), est, lib, config=EstimatorConfig(refine_top_k=1),
+                                   limit=limit, get_object=get, progress=progress, scorer=scorer)
+                    res["refine_ablation"]["methods"][m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
         # Time-accuracy over PPF settings (Figure 4), on the first images.
         res["ppf_sweep"] = []
         for st in sweep:
-            tag = "_".join(f"{k_}{v}" for k_, v in st.items()) or "default"
+            stag = "_".join(f"{k_}{v}" for k_, v in st.items()) or "default"
             cfg = EstimatorConfig(ppf_settings=dict(st))
             row = {"settings": st or {"ref_step": "5 (default)"}}
             for m in ("ppf", "ppf+zephyr"):
-                r = run_method(ds_dir, m, run_dir / "sweep" / f"{m}_{tag}.csv", est, lib, config=cfg,
-                               limit=sweep_images, get_object=get, progress=progress)
+                r = run_method(ds_dir, m, csv(run_dir / "sweep", f"{m}_{stag}"), est, lib, config=cfg,
+                               limit=sweep_images, get_object=get, progress=progress,
+                               scorer=scorer if m.endswith("+zephyr") else None)
                 row[m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
             res["ppf_sweep"].append(row)
         try:
-            res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures)
+            res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures, scorer)
         except (ImportError, AppError) as e:
             res["pictures"] = []
             res["pictures_error"] = str(e)
@@ -474,6 +512,19 @@ def report_markdown(report: dict) -> str:
               f"| PPF | {ar('ppf')} | {ar('ppf+zephyr')} | — | {ar('ppf+oracle')} |",
               f"| SIFT | {ar('sift')} | {ar('sift+zephyr')} | — | — |",
               f"| both | — | {ar('both+zephyr')} | {ar('both+handcrafted')} | {ar('both+oracle')} |", ""]
+    abl = [(n, report["benchmarks"][n].get("refine_ablation") or {}) for n in names]
+    if any(a.get("methods") for _, a in abl):
+        L += ["## Refinement: the paper's single ICP vs the best k refined and rated again", "",
+              "Same hypotheses and ratings; `k = 1` refines only the top-rated pose (the paper), the default "
+              "refines the k best-rated, rates the refined poses again with the same rater and keeps the best "
+              "(`EstimatorConfig.refine_top_k`).", "",
+              "| benchmark | method | AR, k = 1 (paper) | s/img | AR, default k | s/img |", "|---|---|---|---|---|---|"]
+        for n, a in abl:
+            for m, r in (a.get("methods") or {}).items():
+                d = report["benchmarks"][n]["methods"].get(m, {})
+                L.append(f"| {n} | {m} | {_fmt(r.get('AR'))} | {_fmt(r.get('time_per_image'), 2)} | "
+                         f"{_fmt(d.get('AR'))} (k = {a.get('default_k')}) | {_fmt(d.get('time_per_image'), 2)} |")
+        L.append("")
     L += ["## Stage time breakdown (mean seconds per image)", "",
           "| benchmark | method | " + " | ".join(STAGES) + " | total | hypotheses/img |",
           "|---|---|" + "---|" * (len(STAGES) + 2)]
