@@ -294,9 +294,10 @@ def run_benchmark(
 ) -> dict:
     """Everything above; returns the report dict (also written as report.json / report.md).
 
-    `weights`: the scorer to rate with (default: the shipped one). Runs of +zephyr methods are
-    kept per weights file (`METHOD.w<sha1 of the file>.csv`), so new weights re-rate the cached
-    hypotheses instead of reusing another scorer's CSV.
+    `weights`: the scorer to rate with (default: the shipped one). Runs of rated methods are
+    kept per refinement setting and +zephyr ones per weights file (`METHOD.k<refine_top_k>.w<sha1
+    of the weights>.csv`), so new weights or settings re-rate the cached hypotheses instead of
+    reusing another run's CSV.
 
     Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
     (shared fairly between the benchmarks) every method has been run on the same first images
@@ -321,7 +322,10 @@ def run_benchmark(
     refine_k = EstimatorConfig().refine_top_k
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
-        name = m + (f".refine{refine}" if refine is not None else "")
+        """Run file of method m: rated methods carry their refine_top_k, +zephyr ones the weights."""
+        name = m
+        if "+zephyr" in m or "+handcrafted" in m:
+            name += f".k{refine if refine is not None else refine_k}"
         return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
     for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
