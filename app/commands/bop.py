@@ -21,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="only the first N target images")
     parser.add_argument("--overwrite", action="store_true", help="start again instead of resuming an existing --out")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--refine-top-k", type=int, default=None, metavar="K",
+                        help="ICP-refine the K best-rated hypotheses and keep the best re-rated one "
+                             "(default 5; 1 = the paper's single refinement)")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -38,9 +41,18 @@ def run(args: argparse.Namespace) -> int:
 
         def on_estimate(frame, obj, est, gt_T, index):
             rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
+    config = None
+    if args.refine_top_k is not None:
+        from app.core.errors import AppError
+        from app.estimation.estimator import EstimatorConfig
+
+        if args.refine_top_k < 1:
+            raise AppError("--refine-top-k must be at least 1")
+        config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
-                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate)
+                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,
+                    config=config)
     except KeyboardInterrupt:
         print(f"interrupted; {args.out} holds every image finished so far; rerun the same command to resume",
               file=sys.stderr)

@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", type=Path, default=None, metavar="WEIGHTS",
                         help="start from these weights (fine-tuning) instead of a random initialisation")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (method.md: 3e-4)")
+    parser.add_argument("--milestones", type=float, nargs=2, default=(0.3, 0.8), metavar=("F1", "F2"),
+                        help="fractions of the epochs after which the learning rate drops x0.1 "
+                             "(method.md: after 30 and 80 of 100 epochs)")
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     parser.add_argument("--loader-workers", type=int, default=1,
@@ -119,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
                       drop_channels=tuple(args.drop_channels), augment=not args.no_augment,
                       max_hypotheses=args.hypotheses_per_step or None, select_by=args.select_by,
                       val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
-                      lr=args.lr, loader_workers=max(0, args.loader_workers),
+                      lr=args.lr, loader_workers=max(0, args.loader_workers), milestones=tuple(args.milestones),
                       init=str(args.init) if args.init else None)
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),
             "objects": sorted(models), "data_prep_s": data_s,

@@ -29,10 +29,12 @@ class EstimatorConfig:
     """Drop a hypothesis when more than this share of its points lies > 2 cm in front of the
     observed surface (reference: 10 % on textured scenes); None disables pruning."""
     icp: bool = True
-    refine_top_k: int = 1
+    refine_top_k: int = 5
     """ICP-refine the k best-rated hypotheses, rate the refined poses again with the same rater
     and keep the best (1 = the paper: refine only the best one). Several near-correct
-    hypotheses often sit just below a wrong top-1; after ICP the right one fits better."""
+    hypotheses often sit just below a wrong top-1; after ICP the right one fits better. On the
+    benchmarks' cached hypotheses k = 5 raised the share of final poses within 0.05 d by
+    0.03-0.10 over k = 1 at 4 more ICP runs per object (docs/notes/scorer.md)."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
