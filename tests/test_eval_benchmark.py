@@ -65,3 +65,37 @@ def test_benchmark_quick_writes_tables_plot_and_pictures(tmp_path):
     rep2 = B.run_benchmark(tmp_path / "rep", quick=True, benchmarks=(spec,), make_dataset=_toy_maker,
                            estimator=stub, get_object=get_object, progress=False)
     assert rep2["benchmarks"]["toy-like"]["methods"]["ppf"]["AR"] == m["ppf"]["AR"]
+
+
+def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tmp_path):
+    import torch
+
+    from app.estimation.estimator import EstimatorConfig
+    from app.scoring.network import ZephyrScorer, save_scorer
+
+    stub = Stub()
+    spec = B.BenchSpec("toy-like", "toy", 1, 2, 7, 5, {})
+    stub.root = tmp_path / "rep" / "datasets" / "toy-like"
+    meshes = toy_meshes()
+
+    def get_object(obj_id):
+        pts = np.asarray(meshes[obj_id][0].vertices, dtype=np.float32)
+        return SimpleNamespace(obj_id=obj_id, model=SimpleNamespace(points=pts))
+
+    kw = dict(quick=True, benchmarks=(spec,), make_dataset=_toy_maker, estimator=stub, get_object=get_object,
+              progress=False, methods=("ppf", "both+zephyr", "both+handcrafted"), sweep=(), n_pictures=0)
+    rep = B.run_benchmark(tmp_path / "rep", **kw)
+    k = EstimatorConfig().refine_top_k
+    abl = rep["benchmarks"]["toy-like"]["refine_ablation"]
+    assert abl["default_k"] == k and set(abl["methods"]) == {"both+zephyr", "both+handcrafted"}
+    assert "Refinement" in (tmp_path / "rep" / "report.md").read_text()
+    runs = tmp_path / "rep" / "runs" / "toy-like"
+    assert (runs / f"both+handcrafted.k{k}.csv").is_file() and (runs / "both+handcrafted.k1.csv").is_file()
+    shipped = {p.name for p in runs.glob("both+zephyr.k*.w*.csv")}
+    assert len(shipped) == 2  # k and k = 1, tagged with the shipped weights
+    torch.manual_seed(0)
+    other = tmp_path / "other.pt"
+    save_scorer(ZephyrScorer(), other)
+    rep2 = B.run_benchmark(tmp_path / "rep", weights=other, **kw)
+    assert len({p.name for p in runs.glob("both+zephyr.k*.w*.csv")} - shipped) == 2  # re-rated, not reused
+    assert rep2["weights"]["path"] == str(other)
