@@ -123,8 +123,9 @@ def test_demo_object_and_benchmark_objects_never_train_the_shipped_scorer():
     from app.sim.catalog import is_test_procedural, is_training_object, list_objects
 
     log = json.loads((ROOT / "assets" / "scorer" / "training_log.json").read_text())
-    trained = [name for d in log["meta"]["data"] for name in d["objects"]]
+    trained = list(log["meta"]["objects"])  # the catalogue names of every object in the training samples
     assert trained and not any("duck" in n for n in trained)
+    assert all(is_training_object(n) for n in trained)
     assert not is_training_object("duck")
     test_names = {s.name for s in list_objects("test")}
     assert "duck" in test_names and not test_names & set(trained)

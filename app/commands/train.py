@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-fraction", type=float, default=0.15)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
     parser.add_argument("--loader-workers", type=int, default=1,
-                        help="processes computing the next steps' features during each step (0: inline)")
+                        help="1: a second thread computes the next steps' features during each step (0: inline)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
     parser.add_argument("--grouping", choices=("views", "model"), default="views",
                         help="views: per-hypothesis grouping from 42 precomputed viewing directions (as at "

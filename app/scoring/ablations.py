@@ -5,6 +5,7 @@
         --data runs/scorer/test_cache --json runs/scorer/shortcuts.json
     python -m app.scoring.ablations ppf-cache --src runs/scorer/test_cache --out runs/scorer/test_cache_ppf48
     python -m app.scoring.ablations ppf-test --data runs/scorer/test_cache_ppf48
+    python -m app.scoring.ablations bench-cache --bench BENCH_OUT [--weights W] --k 1 5 --stride 2
     python -m app.scoring.ablations variants --train runs/scorer/cache/gen_... \
         --test runs/scorer/test_cache --epochs 8 --json runs/scorer/ablations.json
 
@@ -174,6 +175,47 @@ def variants(
     return out
 
 
+def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: list[int], stride: int = 1,
+                rater: str = "zephyr") -> dict:
+    """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
+    object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
+    `ks`: a check of new weights or settings in minutes, without a full AR run."""
+    from app.bop import BopDataset
+    from app.core.types import PoseHypotheses
+    from app.estimation.estimator import EstimatorConfig, active_sources, rate_and_refine
+    from app.estimation.pose_error import adds_or_add
+    from app.evaluation.benchmark import CachedEstimator
+    from app.evaluation.runner import library_name, prepare_library
+    from app.scoring.network import load_scorer
+
+    scorer = load_scorer(weights) if rater == "zephyr" else None
+    out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride}
+    for name in names:
+        ds_dir = Path(bench_dir) / "datasets" / name
+        ds = BopDataset(ds_dir)
+        targets = ds.targets("test")[::stride]
+        est = CachedEstimator(Path(bench_dir) / "cache" / name)
+        lib = prepare_library(ds, sorted({t.obj_id for t in targets}), ds_dir / "library", progress=False)
+        objs: dict = {}
+        errs: dict[int, list[float]] = {k: [] for k in ks}
+        t0 = time.perf_counter()
+        for t in targets:
+            frame = ds.load_frame("test", t.scene_id, t.im_id)
+            obj = objs.setdefault(t.obj_id, lib.load(library_name(t.obj_id)))
+            cfg = EstimatorConfig()
+            hyps = PoseHypotheses.concatenate(
+                [est.hypotheses(frame, obj, src, cfg)[0] for src in active_sources(obj, ("ppf", "sift"))])
+            gts = [g.T_cam_obj for g in ds.gt("test", t.scene_id, t.im_id) if g.obj_id == t.obj_id]
+            for k in ks:
+                e = rate_and_refine(frame, obj, hyps, rater, EstimatorConfig(refine_top_k=k), {}, scorer) if len(hyps) else None
+                err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
+                errs[k].append(err / obj.model.diameter)
+        out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,
+                     **{f"k{k}": {"recall_0.1d": float(np.mean(np.array(v) < 0.1)),
+                                  "recall_0.05d": float(np.mean(np.array(v) < 0.05))} for k, v in errs.items()}}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from app.core.io import atomic_write_json
 
@@ -199,6 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--src", type=Path, required=True)
     d.add_argument("--out", type=Path, required=True)
     d.add_argument("--k", type=int, default=48)
+    f = sub.add_parser("bench-cache", help="final-pose recall on a benchmark's cached hypotheses, per refine_top_k")
+    f.add_argument("--bench", type=Path, required=True, help="the --out folder of `python -m app benchmark`")
+    f.add_argument("--weights", type=Path, default=None)
+    f.add_argument("--only", nargs="*", default=["lmo-like", "ycbv-like"])
+    f.add_argument("--k", type=int, nargs="+", default=[1, 5], help="refine_top_k settings to compare")
+    f.add_argument("--stride", type=int, default=1, help="every n-th target only")
+    f.add_argument("--rater", choices=("zephyr", "handcrafted"), default="zephyr")
+    f.add_argument("--json", type=Path, default=None)
     c = sub.add_parser("variants", help="train and test the ablation variants")
     c.add_argument("--train", type=Path, required=True)
     c.add_argument("--test", type=Path, required=True)
@@ -229,6 +279,12 @@ def main(argv: list[str] | None = None) -> int:
         from app.scoring.training_data import add_ppf_hypotheses
 
         add_ppf_hypotheses(args.src, args.out, args.k)
+        return 0
+    if args.cmd == "bench-cache":
+        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater)
+        print(json.dumps(res, indent=2))
+        if args.json:
+            atomic_write_json(args.json, res)
         return 0
     if args.cmd == "ppf-test":
         res = ppf_test(args.weights, args.data)

@@ -64,7 +64,7 @@ class TrainConfig:
     """Validate without each sample's ground-truth-like hypothesis (index 0), so the scorer is
     judged on the kind of set it meets at test time (the estimator's own hypotheses)."""
     loader_workers: int = 0
-    """Processes that compute the next steps' features while this one trains (0: inline).
+    """1: a second thread computes the next steps' features while this one trains (0: inline).
     Features of a 640x480 image (normals, colour jitter) cost about as much as the step."""
     init: str | None = None
     """Weights file to start from (fine-tuning); None: random initialisation."""
@@ -208,10 +208,10 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
             "val_median_error_m": float(np.median(top1))}
 
 
-class _Steps(torch.utils.data.Dataset):
-    """The inputs of each step of one epoch (features, errors, grouping), so that DataLoader
-    workers can compute the next steps' features while the network trains on this one. Each
-    step's randomness comes from (seed, epoch, step): the same with or without workers."""
+class _Steps:
+    """The inputs of each step of one epoch (features, errors, grouping), so that a second
+    thread can compute the next steps' features while the network trains on this one. Each
+    step's randomness comes from (seed, epoch, step): the same with or without it."""
 
     def __init__(self, data: list[PreparedSample], cfg: TrainConfig, epoch: int, order: np.ndarray):
         self.data, self.cfg, self.epoch, self.order = data, cfg, epoch, np.asarray(order)
@@ -229,12 +229,46 @@ class _Steps(torch.utils.data.Dataset):
         return f, e, None if cfg.variant == "pointnet" else ps.step_grouping(cfg, hi)
 
 
-def _identity(x):
-    return x
+def _prefetched(steps: "_Steps", background: bool, depth: int = 4):
+    """The steps in order; with `background`, computed by a second thread up to `depth` ahead.
 
+    A thread, not a DataLoader process: forking a process that already runs OpenMP / Open3D
+    threads can deadlock (it did, inside the test suite), and the heavy parts (OpenCV colour
+    conversion, numpy and torch kernels) release the GIL."""
+    if not background:
+        for k in range(len(steps)):
+            yield steps[k]
+        return
+    import queue
+    import threading
 
-def _one_thread(_worker_id: int) -> None:
-    torch.set_num_threads(1)
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work():
+        try:
+            for k in range(len(steps)):
+                if stop.is_set():
+                    return
+                q.put(steps[k])
+        except BaseException as e:  # handed to the consumer, raised there
+            q.put(e)
+
+    t = threading.Thread(target=work, name="scorer-features", daemon=True)
+    t.start()
+    try:
+        for _ in range(len(steps)):
+            item = q.get()
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while t.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(0.05)
 
 
 def selection_key(rec: dict, cfg: TrainConfig):
@@ -278,10 +312,7 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
         t0 = time.perf_counter()
         losses = []
         steps = _Steps(train_data, cfg, epoch, rng.permutation(len(train_data)))
-        loader = torch.utils.data.DataLoader(steps, batch_size=None, shuffle=False, num_workers=cfg.loader_workers,
-                                             collate_fn=_identity, worker_init_fn=_one_thread,
-                                             prefetch_factor=4 if cfg.loader_workers else None)
-        for f, e, grouping in loader:
+        for f, e, grouping in _prefetched(steps, cfg.loader_workers > 0):
             s = net(f, grouping)
             loss = dsac_loss(s, e)
             opt.zero_grad(set_to_none=True)
