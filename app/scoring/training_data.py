@@ -560,9 +560,16 @@ def register_training_library(root: Path, library_dir: Path, workers: int = 1, p
     else:
         from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, mp_context=_spawn()) as pool:
             list(pool.map(_register_ids, [root] * workers, [library_dir] * workers, chunks, [progress] + [False] * (workers - 1)))
     return Path(library_dir)
+
+
+def _spawn():
+    """Fresh worker processes: forking one that already runs OpenMP / Open3D threads can deadlock."""
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn")
 
 
 def _register_ids(root: Path, library_dir: Path, obj_ids: list[int], progress: bool) -> None:
@@ -600,7 +607,7 @@ def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, po
 
     jobs = [(root, target / f"part_{i}", seed, hyps_per_image, points, real, library_dir, (i, workers), progress and i == 0)
             for i in range(workers)]
-    with ProcessPoolExecutor(workers) as pool:
+    with ProcessPoolExecutor(workers, mp_context=_spawn()) as pool:
         parts = list(pool.map(_cache_part, jobs))
     from app.core.io import atomic_write_json
 
