@@ -56,6 +56,10 @@ class PlanConfig:
     on its side) sits against."""
     target_penetration: float = -0.002
     """At the grasp pose the open fingers may touch the (estimated) target by this much."""
+    clutter_penetration: float = -0.006
+    """On the approach and at the grasp the fingers may press this far into a *movable*
+    neighbour (it gets nudged aside, as fingers do in real clutter); the palm, the arm and the
+    table keep `obstacle_margin`."""
 
 
 @dataclass(frozen=True)
@@ -243,16 +247,21 @@ def plan_grasp(
     table_z: float | None = None,
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
+    movable: tuple[int, ...] | list[int] = (),
 ) -> PlanResult:
     """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
 
-    `obstacles` are the bodies the hand must not touch (table, other objects; not the target).
+    `obstacles` are the bodies the hand must not touch (table, other objects; not the target);
+    those also in `movable` (loose objects) may be pressed by the fingers by
+    `cfg.clutter_penetration`.
     `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
     differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
     table top height, for a quick vectorised rejection of grasps that would put the hand into it;
     `target_points` / `obstacle_points` (world frame): see `rank_grasps`.
     """
     client = panda.client
+    movable = [b for b in obstacles if b in set(movable)]
+    fixed = [b for b in obstacles if b not in set(movable)]
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
     T_c, widths, gidx, score, n_geometric = rank_grasps(
@@ -301,7 +310,8 @@ def plan_grasp(
             bad = None
             for q, where in ((q_p, "pregrasp"), (q_m, "approach"), (q_g, "grasp")):
                 panda.reset(q, opening=opening)
-                if panda.collides(obstacles, cfg.obstacle_margin):
+                fingers = None if where == "pregrasp" else cfg.clutter_penetration
+                if panda.collides(fixed, cfg.obstacle_margin) or panda.collides(movable, cfg.obstacle_margin, fingers):
                     bad = f"{where}_scene"
                     break
                 if where == "pregrasp" and panda.collides([target_body], cfg.obstacle_margin):
@@ -403,8 +413,9 @@ def rehearse_grasp(
     table_z: float | None = None,
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
+    movable: tuple[int, ...] | list[int] = (),
 ) -> TrialResult:
-    """Plan from the estimated pose, then execute on the real scene.
+    """Plan from the estimated pose, then execute on the real scene (`movable`: see `plan_grasp`).
 
     `trace` (a dict) receives the chosen grasp ('T_world_grasp', 'width'), the candidates
     ranked in the world ('candidates') and the trajectories of `execute_plan`."""
@@ -420,6 +431,7 @@ def rehearse_grasp(
         table_z,
         target_points,
         obstacle_points,
+        movable,
     )
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)

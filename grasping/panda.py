@@ -19,6 +19,8 @@ from grasping import hand
 
 ARM_JOINTS = list(range(7))
 FINGER_JOINTS = [9, 10]
+FINGER_LINKS = (9, 10)
+"""The finger links (their joints share the indices)."""
 EE_LINK = 11
 Q_HOME = np.array([0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.785])
 """A ready pose with the hand pointing down above the workspace."""
@@ -142,14 +144,16 @@ class Panda:
         return q, pos_err, rot_err
 
     # --- collision ---------------------------------------------------------------------------
-    def collides(self, bodies: list[int], margin: float = 0.0) -> bool:
-        """Whether a moving robot link is within `margin` (negative: penetrating) of `bodies`.
+    def collides(self, bodies: list[int], margin: float = 0.0, finger_margin: float | None = None) -> bool:
+        """Whether a moving robot link is within `margin` (negative: penetrating) of `bodies`;
+        the fingers (links 9, 10) against `finger_margin` instead when given.
 
         The base (link -1) and link 0 stand on the table by design and are not checked.
         """
+        fm = margin if finger_margin is None else finger_margin
         for b in bodies:
-            pts = p.getClosestPoints(self.body, b, distance=max(margin, 0.0) + 1e-4, physicsClientId=self.client)
-            if any(c[8] < margin and c[3] > 0 for c in pts):
+            pts = p.getClosestPoints(self.body, b, distance=max(margin, fm, 0.0) + 1e-4, physicsClientId=self.client)
+            if any(c[3] > 0 and c[8] < (fm if c[3] in FINGER_LINKS else margin) for c in pts):
                 return True
         return False
 

@@ -240,6 +240,7 @@ def run_trial(
             table_z=0.0 if scene.table_body >= 0 else None,
             target_points=target_pts,
             obstacle_points=cloud,
+            movable=[o.body for o in scene.objects if o.body != target],
         )
         return TrialRecord(
             outcome=res.outcome,

@@ -124,3 +124,23 @@ def test_low_object_against_a_taller_neighbour_is_grasped_with_the_shallower_fal
             assert r.outcome == expect, (shallower, r)
         finally:
             p.disconnect(cid)
+
+
+def test_fingers_may_nudge_a_loose_neighbour_but_not_a_fixed_one():
+    """A 5 cm wide bar with a second bar 1.7 cm beside it: the open finger (1 cm clearance,
+    2.1 cm thick) would press ~4 mm into the neighbour. Loose, it is nudged aside and the bar
+    is lifted; declared fixed, every grasp collides."""
+    from grasping.execute import PlanConfig
+
+    ext = (0.05, 0.14, 0.06)
+    grasps = annotate_grasps(trimesh.creation.box(ext), seed=0)
+    for loose, expect in ((False, "no_feasible_grasp"), (True, "success")):
+        cid, panda, table, bar, T_bar = box_scene(ext, (0.1, 0.0))
+        try:
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.08, 0.03], physicsClientId=cid)
+            nbr = p.createMultiBody(0.2, col, basePosition=[0.1 + 0.025 + 0.017 + 0.02, 0.0, TABLE_TOP + 0.03],
+                                    physicsClientId=cid)
+            r = rehearse_grasp(panda, bar, T_bar, grasps, [table, nbr], PlanConfig(), movable=[nbr] if loose else [])
+            assert r.outcome == expect, (loose, r)
+        finally:
+            p.disconnect(cid)
