@@ -350,6 +350,8 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
         "estimate_s": med([r.estimate_s for r in records]),
         "outcomes": counts,
         "success_rate_of_attempts": float(sum(r.success for r in attempted) / len(attempted)) if attempted else None,
+        # unreachable is reported apart from failed grasps: the rate over the other trials
+        "success_rate_reachable": float(succ / (n - counts["unreachable"])) if n > counts["unreachable"] else None,
         "median_add_m": med([r.pose_error["add_m"] for r in records if r.pose_error.get("add_m") is not None]),
         "success_by_pose_error": by_err,
         "per_trial": [{k: v for k, v in asdict(r).items() if k != "trace"} for r in records],
@@ -360,7 +362,9 @@ def summary_markdown(s: dict) -> str:
     lines = [
         f"# Grasp trials: {s['object']} ({s['pose_source']} poses)",
         "",
-        f"- trials {s['trials']}, successes {s['successes']}, success rate {s['success_rate']:.1%}",
+        f"- trials {s['trials']}, successes {s['successes']}, success rate {s['success_rate']:.1%}"
+        + (f" ({s['success_rate_reachable']:.1%} of the trials not reported unreachable)"
+           if s.get("success_rate_reachable") is not None and s["outcomes"].get("unreachable") else ""),
         "- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
         f"- time per trial (plan + execute, median) {s['time_per_trial_s'] or 0:.2f} s; "
         f"with scene + estimation {s['total_per_trial_s'] or 0:.2f} s (estimation {s['estimate_s'] or 0:.2f} s)",

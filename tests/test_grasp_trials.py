@@ -132,5 +132,6 @@ def test_summary_counts_unreachable_apart():
     s = summarize(recs, "gt", "thing")
     assert s["trials"] == 3 and s["successes"] == 1 and s["outcomes"]["unreachable"] == 1
     assert s["success_rate_of_attempts"] == pytest.approx(0.5)
+    assert s["success_rate"] == pytest.approx(1 / 3) and s["success_rate_reachable"] == pytest.approx(0.5)
     assert [b["trials"] for b in s["success_by_pose_error"]] == [2, 0, 1, 0]
     assert "unreachable" in summary_markdown(s)
