@@ -1,3 +1,4 @@
 from app.cli import main
 
-raise SystemExit(main())
+if __name__ == "__main__":  # guarded: worker processes started by spawn import this module again
+    raise SystemExit(main())

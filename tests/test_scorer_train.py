@@ -160,3 +160,19 @@ def test_training_is_the_same_with_and_without_loader_workers(tmp_path):
         assert cmd.run(args) == 0
         losses.append(json.loads((tmp_path / f"w{workers}.pt.log.json").read_text())["epochs"][0]["train_loss"])
     assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+
+
+def test_cli_module_does_not_run_when_a_spawned_worker_imports_it():
+    """`train --workers N` starts its processes by spawn, which imports the main module again
+    under another name; the CLI must not run then (it did: `python -m app` was unguarded)."""
+    import runpy
+
+    runpy.run_module("app.__main__", run_name="__mp_main__")  # returns instead of raising SystemExit
+    with pytest.raises(SystemExit):
+        import sys
+
+        argv, sys.argv = sys.argv, ["app", "--help"]
+        try:
+            runpy.run_module("app.__main__", run_name="__main__")
+        finally:
+            sys.argv = argv
