@@ -39,6 +39,10 @@ class EstimatorConfig:
     ppf_settings: dict = field(default_factory=dict)
 
 
+RERATABLE = ("zephyr", "handcrafted")
+"""Raters that see the observation, so refined poses can be rated again (refine_top_k)."""
+
+
 def parse_method(method: str) -> tuple[tuple[str, ...], str]:
     if method not in METHODS:
         raise AppError(f"unknown method '{method}'; choose one of: {', '.join(METHODS)}")
@@ -65,8 +69,9 @@ def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig,
 
 
 def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: EstimatorConfig, timings: dict,
-                    scorer=None, gt_T_cam_obj: np.ndarray | None = None) -> np.ndarray:
-    """(M,) ratings, higher is better; -inf for pruned hypotheses."""
+                    scorer=None, gt_T_cam_obj: np.ndarray | None = None, obs=None) -> np.ndarray:
+    """(M,) ratings, higher is better; -inf for pruned hypotheses. `obs`: the frame's
+    `prepare_observation`, when the caller already has it (it rates the same frame twice)."""
     if rater == "generator":
         return hyps.scores.astype(np.float64)
     if rater == "oracle":
@@ -82,9 +87,10 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         prepare_observation,
     )
 
-    t = time.perf_counter()
-    obs = prepare_observation(frame)
-    timings["observation"] = time.perf_counter() - t
+    if obs is None:
+        t = time.perf_counter()
+        obs = prepare_observation(frame)
+        timings["observation"] = time.perf_counter() - t
     viol = None
     if rater == "handcrafted":
         from app.scoring.handcrafted import handcrafted_scores
@@ -131,7 +137,13 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         return None
     t0 = time.perf_counter()
     generation_s = sum(timings.values())
-    ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+    obs = None
+    if rater in RERATABLE:  # prepared once: the top-k re-rating looks at the same frame
+        from app.scoring.features import prepare_observation
+
+        obs = prepare_observation(frame)
+        timings["observation"] = time.perf_counter() - t0
+    ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj, obs=obs)
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
     if config.icp:
@@ -139,8 +151,8 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
 
         t = time.perf_counter()
         k = min(int(config.refine_top_k), int(np.isfinite(ratings).sum()))
-        if k > 1 and rater in ("zephyr", "handcrafted"):
-            chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer)
+        if k > 1 and rater in RERATABLE:
+            chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer, obs)
         else:
             res = refine_pose(frame, obj.model, T)
             if res.converged:
@@ -152,7 +164,7 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
 
 
 def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k: int, rater: str,
-                       config: EstimatorConfig, scorer) -> tuple[int, np.ndarray]:
+                       config: EstimatorConfig, scorer, obs) -> tuple[int, np.ndarray]:
     """(index of the kept hypothesis, its refined pose) among the k best-rated, re-rated after ICP."""
     from app.hypotheses.icp import refine_pose
 
@@ -162,10 +174,7 @@ def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k:
         res = refine_pose(frame, obj.model, hyps.T_cam_obj[i])
         refined.append(res.T_cam_obj if res.converged else hyps.T_cam_obj[i])
     again = PoseHypotheses(np.stack(refined), hyps.scores[top], hyps.source[top])
-    cfg = EstimatorConfig(free_space_threshold=config.free_space_threshold, icp=False)
-    r2 = rate_hypotheses(frame, obj, again, rater, cfg, {}, scorer)
-    if not np.isfinite(r2).any():
-        return int(top[0]), again.T_cam_obj[0]
+    r2 = rate_hypotheses(frame, obj, again, rater, config, {}, scorer, obs=obs)  # never all pruned
     j = int(np.argmax(r2))
     return int(top[j]), again.T_cam_obj[j]
 
