@@ -181,11 +181,9 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
     from app.bop import BopDataset
-    from app.core.types import PoseHypotheses
-    from app.estimation.estimator import EstimatorConfig, active_sources, rate_and_refine
+    from app.estimation.estimator import EstimatorConfig
     from app.estimation.pose_error import adds_or_add
-    from app.evaluation.benchmark import CachedEstimator
-    from app.evaluation.runner import library_name, prepare_library
+    from app.evaluation.benchmark import CachedEstimator, _library_getter
     from app.scoring.network import load_scorer
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
@@ -195,19 +193,15 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
         ds = BopDataset(ds_dir)
         targets = ds.targets("test")[::stride]
         est = CachedEstimator(Path(bench_dir) / "cache" / name)
-        lib = prepare_library(ds, sorted({t.obj_id for t in targets}), ds_dir / "library", progress=False)
-        objs: dict = {}
+        get_object = _library_getter(ds_dir, sorted({t.obj_id for t in targets}), progress=False)
         errs: dict[int, list[float]] = {k: [] for k in ks}
         t0 = time.perf_counter()
         for t in targets:
             frame = ds.load_frame("test", t.scene_id, t.im_id)
-            obj = objs.setdefault(t.obj_id, lib.load(library_name(t.obj_id)))
-            cfg = EstimatorConfig()
-            hyps = PoseHypotheses.concatenate(
-                [est.hypotheses(frame, obj, src, cfg)[0] for src in active_sources(obj, ("ppf", "sift"))])
+            obj = get_object(t.obj_id)
             gts = [g.T_cam_obj for g in ds.gt("test", t.scene_id, t.im_id) if g.obj_id == t.obj_id]
-            for k in ks:
-                e = rate_and_refine(frame, obj, hyps, rater, EstimatorConfig(refine_top_k=k), {}, scorer) if len(hyps) else None
+            for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
+                e = est(frame, obj, f"both+{rater}", scorer=scorer, config=EstimatorConfig(refine_top_k=k))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
                 errs[k].append(err / obj.model.diameter)
         out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,
