@@ -389,6 +389,11 @@ def object_names(root: Path) -> dict[int, str]:
         return {}
 
 
+def _object_name(ds, names: dict[int, str], obj_id: int) -> str:
+    """The sample name of a dataset object: catalogue name, else models_info's, else obj_XXXXXX."""
+    return names.get(obj_id, ds.models_info.get(obj_id, {}).get("name", f"obj_{obj_id:06d}"))
+
+
 def _training_items(ds, split: str, max_images: int | None) -> list:
     is_train = None
     try:
@@ -402,8 +407,7 @@ def _training_items(ds, split: str, max_images: int | None) -> list:
             for g in ds.gt(split, sid, im):
                 if g.visib_fract is not None and g.visib_fract < 0.1:
                     continue
-                name = names.get(g.obj_id, ds.models_info.get(g.obj_id, {}).get("name", f"obj_{g.obj_id:06d}"))
-                if is_train is not None and not is_train(name):
+                if is_train is not None and not is_train(_object_name(ds, names, g.obj_id)):
                     continue
                 items.append((sid, im, g))
     if max_images:
@@ -486,7 +490,7 @@ def cache_from_bop(
     with atomic_dir(Path(out), overwrite=True) as tmp:
         n = 0
         for sid, im, g in tqdm(items, desc=f"samples from {Path(root).name}", disable=not progress):
-            name = names.get(g.obj_id, f"obj_{g.obj_id:06d}")
+            name = _object_name(ds, names, g.obj_id)
             if g.obj_id not in models:
                 mesh = ds.load_model_mesh(g.obj_id)
                 sp = sample_model_points(mesh, seed=g.obj_id)
