@@ -260,8 +260,9 @@ def plan_grasp(
     `target_points` / `obstacle_points` (world frame): see `rank_grasps`.
     """
     client = panda.client
-    movable = [b for b in obstacles if b in set(movable)]
-    fixed = [b for b in obstacles if b not in set(movable)]
+    loose = set(movable)
+    movable = [b for b in obstacles if b in loose]
+    fixed = [b for b in obstacles if b not in loose]
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
     T_c, widths, gidx, score, n_geometric = rank_grasps(
