@@ -139,7 +139,8 @@ def _set_body_pose(client: int, body: int, T: np.ndarray) -> None:
     p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=client)
 
 
-def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: float, min_hits: int = 1) -> np.ndarray:
+def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: float, min_hits: int = 1,
+                finger_margin: float | None = None) -> np.ndarray:
     """(C,) True where the open hand at poses T (C,4,4) holds none of `points` (N,3), chunked."""
     free = np.ones(len(T), dtype=bool)
     if len(points) == 0 or len(T) == 0:
@@ -147,7 +148,7 @@ def _cloud_free(points: np.ndarray, T: np.ndarray, opening: np.ndarray, margin: 
     chunk = max(1, 2_000_000 // len(points))
     for s in range(0, len(T), chunk):
         sl = slice(s, s + chunk)
-        free[sl] = ~hand.hand_collides(points, T[sl, :3, :3], T[sl, :3, 3], opening[sl], margin, min_hits)
+        free[sl] = ~hand.hand_collides(points, T[sl, :3, :3], T[sl, :3, 3], opening[sl], margin, min_hits, finger_margin)
     return free
 
 
@@ -212,11 +213,15 @@ def rank_grasps(
         sel = np.flatnonzero(ok)
         ok[sel] = _cloud_free(np.asarray(target_points, np.float32), T[sel], opening[sel], 0.001)
     if obstacle_points is not None and len(obstacle_points):
-        for back in (0.0, 0.5, 1.0):
+        # As in PyBullet below: the fingers may nudge the clutter on the approach and at the
+        # grasp (the cloud cannot tell a loose neighbour from a fixed one, the table is gone
+        # from it), the palm and wrist never; at the pre-grasp nothing may touch.
+        for back, fingers in ((0.0, cfg.clutter_penetration), (0.5, cfg.clutter_penetration), (1.0, None)):
             sel = np.flatnonzero(ok)
             Tb = T[sel].copy()
             Tb[:, :3, 3] -= Tb[:, :3, 2] * cfg.pregrasp_offset * back
-            ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin, 3)
+            ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin, 3,
+                                  fingers)
     n_geometric = int(ok.sum())
     ok &= reach < cfg.max_reach
     order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]

@@ -43,14 +43,21 @@ def opening_for(width: float | np.ndarray, clearance: float = 0.02) -> np.ndarra
 
 
 def hand_collides(
-    points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray, margin: float = 0.003, min_hits: int = 1
+    points: np.ndarray,
+    R: np.ndarray,
+    origin: np.ndarray,
+    opening: np.ndarray,
+    margin: float = 0.003,
+    min_hits: int = 1,
+    finger_margin: float | None = None,
 ) -> np.ndarray:
     """(M,) True where the hand of grasp m (R (M,3,3) columns x,y,z; origin (M,3); opening (M,))
     has any of `points` (N, 3), expressed in the same frame, inside its palm, wrist or fingers.
 
     One GEMM puts every point in every grasp frame ((N, 3) @ (3, 3M)); the box tests then run on
     (N, M) float32 coordinate planes. `min_hits` > 1 makes the test robust to stray points of a
-    noisy depth cloud.
+    noisy depth cloud. `finger_margin` (default `margin`) applies to the fingers alone: negative,
+    they may press that far into the points (a loose neighbour they nudge aside).
     """
     m = len(R)
     P = np.asarray(points, dtype=np.float32)
@@ -63,8 +70,9 @@ def hand_collides(
     wrist = (x < WRIST_BOX[1, 0] + margin) & (y < WRIST_BOX[1, 1] + margin)
     hit &= palm | wrist
     half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
-    finger = (y < FINGER_HALF_WIDTH + margin) & (z > FINGER_Z[0] - margin) & (z < FINGER_Z[1] + margin)
-    finger &= (x > half - margin) & (x < half + FINGER_THICKNESS + margin)
+    fm = margin if finger_margin is None else finger_margin
+    finger = (y < FINGER_HALF_WIDTH + fm) & (z > FINGER_Z[0] - fm) & (z < FINGER_Z[1] + fm)
+    finger &= (x > half - fm) & (x < half + FINGER_THICKNESS + fm)
     return (hit | finger).sum(axis=0) >= min_hits
 
 

@@ -43,6 +43,13 @@ class CellConfig:
     n_distractors: tuple[int, int] = (2, 4)
     """Inclusive range of clutter objects besides the target."""
     sensor_noise: bool = True
+    min_visib_fract: float = 0.1
+    """A scene whose target the camera sees less of than this (BOP's `visib_fract`: visible
+    share of its silhouette, truncation included) is dropped and drawn again from the next
+    sub-seed: the BOP rule for which instances are test targets. Objects roll, and 6 of the 17
+    estimated-pose failures over 72 trials were targets at the image border or hidden behind a
+    neighbour, which no pose estimator can be asked to find. 0 keeps every first draw."""
+    max_redraws: int = 20
 
     @property
     def T_world_base(self) -> np.ndarray:
@@ -71,6 +78,10 @@ class TrialRecord:
     n_reachable: int = 0
     n_collision_free: int = 0
     n_distractors: int = 0
+    visib_fract: float = 1.0
+    """Visible share of the target's silhouette in the camera image (BOP's definition)."""
+    redraws: int = 0
+    """Scenes drawn before this one and dropped for `CellConfig.min_visib_fract`."""
     message: str = ""
     trace: dict = field(default_factory=dict, repr=False)
 
@@ -154,31 +165,15 @@ def run_trial(
     translation std, rotation angle std about a random axis through the model's centre), for
     measuring how much pose error the grasps tolerate.
     """
-    from app.core.types import CameraIntrinsics, RGBDFrame
-    from app.sim.scenes import build_clutter_scene
-    from app.sim.sensor import SensorModel
-    from app.sim.world import SimWorld
     from grasping.panda import Panda
 
     if pose_source not in POSE_SOURCES:
         raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
     t0 = time.perf_counter()
-    rng = np.random.default_rng([seed, scene_index])
-    pool = _distractor_pool(obj.name)
-    k = int(rng.integers(cell.n_distractors[0], cell.n_distractors[1] + 1))
-    distractors = [pool[i] for i in rng.choice(len(pool), size=min(k, len(pool)), replace=False)]
-    with SimWorld() as world:
-        scene = build_clutter_scene(world, sim_spec if sim_spec is not None else _scene_spec(obj), distractors, rng)
-        targets = scene.targets
-        if not targets:
-            raise AppError(f"scene {scene_index}: the target rolled off the table; try another --seed")
-        target = targets[0].body
-        camera = CameraIntrinsics.from_fov(cell.width, cell.height, cell.fov_y_deg)
+    world, scene, frame, rng, redraws, visib = _observed_scene(obj, scene_index, seed, cell, sim_spec)
+    with world:
+        target = scene.targets[0].body
         T_world_cam = cell.T_world_base @ cell.T_base_cam
-        sensor = SensorModel() if cell.sensor_noise else SensorModel.noise_free()
-        render = world.render(camera, T_world_cam, lighting=sensor.sample_lighting(rng))
-        rgb, depth = sensor.apply(render.rgb, render.depth, rng, fx=camera.fx)
-        frame = RGBDFrame(rgb=rgb, depth=depth.astype(np.float32), camera=camera, scene_id=scene_index)
         T_world_obj_true = world.object_pose(target) @ (np.eye(4) if T_sim_obj is None else T_sim_obj)
         T_cam_obj_gt = invert_T(T_world_cam) @ T_world_obj_true
 
@@ -204,7 +199,8 @@ def run_trial(
             T_cam_obj = perturb_pose(T_cam_obj, obj.model.points.mean(axis=0), pose_noise, rng)
         errors = pose_errors(obj.model, T_cam_obj, T_cam_obj_gt)
         base = dict(
-            scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s, n_distractors=len(scene.objects) - 1
+            scene=scene_index, seed=seed, pose_error=errors, estimate_s=estimate_s, n_distractors=len(scene.objects) - 1,
+            visib_fract=visib, redraws=redraws,
         )
         if T_cam_obj is None:
             return TrialRecord(
@@ -255,6 +251,50 @@ def run_trial(
             trace=tr or {},
             **base,
         )
+
+
+def _observed_scene(obj, scene_index: int, seed: int, cell: CellConfig, sim_spec):
+    """(open world, scene, frame, rng, redraws, visib_fract): the first draw of scene
+    `scene_index` whose target is visible enough (`CellConfig.min_visib_fract`). Draw 0 uses
+    the sub-seed [seed, scene_index], so every scene that passes is the scene it always was."""
+    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.sim.gt import instance_gt, lone_object_depth
+    from app.sim.scenes import build_clutter_scene
+    from app.sim.sensor import SensorModel
+    from app.sim.world import SimWorld, load_asset
+
+    camera = CameraIntrinsics.from_fov(cell.width, cell.height, cell.fov_y_deg)
+    T_world_cam = cell.T_world_base @ cell.T_base_cam
+    sensor = SensorModel() if cell.sensor_noise else SensorModel.noise_free()
+    pool = _distractor_pool(obj.name)
+    for attempt in range(cell.max_redraws + 1):
+        rng = np.random.default_rng([seed, scene_index] + ([attempt] if attempt else []))
+        k = int(rng.integers(cell.n_distractors[0], cell.n_distractors[1] + 1))
+        distractors = [pool[i] for i in rng.choice(len(pool), size=min(k, len(pool)), replace=False)]
+        world = SimWorld()
+        try:
+            scene = build_clutter_scene(world, sim_spec if sim_spec is not None else _scene_spec(obj), distractors, rng)
+            if not scene.targets:  # rolled off the table: draw again
+                world.close()
+                if attempt == cell.max_redraws:
+                    raise AppError(
+                        f"scene {scene_index}: the target rolled off the table in all {attempt + 1} draws; try another --seed"
+                    )
+                continue
+            render = world.render(camera, T_world_cam, lighting=sensor.sample_lighting(rng))
+            rgb, depth = sensor.apply(render.rgb, render.depth, rng, fx=camera.fx)
+            target = scene.targets[0]
+            T_cam_mesh = invert_T(T_world_cam) @ world.object_pose(target.body)
+            lone = lone_object_depth(load_asset(str(Path(target.mesh_path).resolve())), camera, T_cam_mesh)
+            visib = float(instance_gt(lone, camera, render.depth, depth)[0]["visib_fract"])
+        except BaseException:
+            world.close()
+            raise
+        if visib >= cell.min_visib_fract or attempt == cell.max_redraws:
+            frame = RGBDFrame(rgb=rgb, depth=depth.astype(np.float32), camera=camera, scene_id=scene_index)
+            return world, scene, frame, rng, attempt, visib
+        world.close()
+    raise AssertionError("unreachable")
 
 
 def planning_points(
@@ -352,6 +392,8 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
         "success_rate_of_attempts": float(sum(r.success for r in attempted) / len(attempted)) if attempted else None,
         # unreachable is reported apart from failed grasps: the rate over the other trials
         "success_rate_reachable": float(succ / (n - counts["unreachable"])) if n > counts["unreachable"] else None,
+        "median_visib_fract": med([r.visib_fract for r in records]),
+        "redrawn_scenes": int(sum(r.redraws > 0 for r in records)),
         "median_add_m": med([r.pose_error["add_m"] for r in records if r.pose_error.get("add_m") is not None]),
         "success_by_pose_error": by_err,
         "per_trial": [{k: v for k, v in asdict(r).items() if k != "trace"} for r in records],
@@ -418,6 +460,7 @@ def run_trials(
     distractors: tuple[int, int] = (2, 4),
     camera_eye=None,
     camera_target=None,
+    min_visib_fract: float = 0.1,
     grasp_set: str = "both",
     record: Path | None = None,
     progress: bool = True,
@@ -444,7 +487,7 @@ def run_trials(
             f"object '{object_name}' has no feasible grasp: nothing on it fits the Panda's 8 cm opening "
             "(or every grasp collides with the hand); add grasps by hand with register --grasps FILE"
         )
-    cell_kw = {"n_distractors": (int(distractors[0]), int(distractors[1]))}
+    cell_kw = {"n_distractors": (int(distractors[0]), int(distractors[1])), "min_visib_fract": float(min_visib_fract)}
     if camera_eye is not None:
         cell_kw["camera_eye_base"] = tuple(float(v) for v in camera_eye)
     if camera_target is not None:
@@ -510,7 +553,8 @@ def run_trials(
     )
     summary["pose_noise"] = {"translation_std_m": float(pose_noise[0]), "rotation_std_deg": float(pose_noise[1])}
     summary["n_grasps"] = len(grasps)
-    summary["cell"] = {"T_base_cam": cell.T_base_cam.tolist(), "base_xy": list(cell.base_xy)}
+    summary["cell"] = {"T_base_cam": cell.T_base_cam.tolist(), "base_xy": list(cell.base_xy),
+                       "min_visib_fract": cell.min_visib_fract}
     if record is not None:
         summary["record"] = str(record) if rec is not None else None
         summary["record_note"] = record_note

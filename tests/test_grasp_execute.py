@@ -144,3 +144,26 @@ def test_fingers_may_nudge_a_loose_neighbour_but_not_a_fixed_one():
             assert r.outcome == expect, (loose, r)
         finally:
             p.disconnect(cid)
+
+
+def test_cloud_check_lets_fingers_nudge_points_but_not_the_palm():
+    """The observed-cloud pre-filter follows the PyBullet rule: fingers may press
+    `clutter_penetration` into a neighbour's points, the palm keeps its margin."""
+    from grasping import hand
+    from grasping.execute import PlanConfig, _cloud_free
+
+    cfg = PlanConfig()
+    opening = np.array([0.06])
+    T = np.eye(4)[None]
+    # 4 mm inside the outer face of the +x finger, mid-height: three points (min_hits = 3)
+    x_in = 0.03 + hand.FINGER_THICKNESS - 0.004
+    finger_pts = np.array([[x_in, 0.0, -0.02], [x_in, 0.002, -0.021], [x_in, -0.002, -0.019]], np.float32)
+    assert not _cloud_free(finger_pts, T, opening, cfg.obstacle_margin, 3)[0]
+    assert _cloud_free(finger_pts, T, opening, cfg.obstacle_margin, 3, cfg.clutter_penetration)[0]
+    # 9 mm inside is more than a nudge
+    deep = finger_pts.copy()
+    deep[:, 0] = 0.03 + hand.FINGER_THICKNESS - 0.009
+    assert not _cloud_free(deep, T, opening, cfg.obstacle_margin, 3, cfg.clutter_penetration)[0]
+    # the palm is never allowed into the clutter
+    palm_pts = np.array([[0.09, 0.0, -0.05], [0.09, 0.01, -0.05], [0.09, -0.01, -0.05]], np.float32)
+    assert not _cloud_free(palm_pts, T, opening, cfg.obstacle_margin, 3, cfg.clutter_penetration)[0]

@@ -135,3 +135,50 @@ def test_summary_counts_unreachable_apart():
     assert s["success_rate"] == pytest.approx(1 / 3) and s["success_rate_reachable"] == pytest.approx(0.5)
     assert [b["trials"] for b in s["success_by_pose_error"]] == [2, 0, 1, 0]
     assert "unreachable" in summary_markdown(s)
+
+
+def test_scene_is_drawn_again_while_the_target_is_out_of_view(can_library):
+    from app.library.library import ObjectLibrary
+    from grasping.trials import CellConfig, _observed_scene
+
+    obj = ObjectLibrary(can_library).load("small_can")
+    cell = CellConfig(n_distractors=(1, 1), width=160, height=120, sensor_noise=False)
+    world, scene, frame, _, redraws, visib = _observed_scene(obj, 0, 0, cell, None)
+    world.close()
+    assert redraws == 0 and visib > 0.5 and (frame.depth > 0).any()
+    # the camera looks away from the table: every draw is rejected, the last one is kept and says so
+    away = CellConfig(n_distractors=(1, 1), width=160, height=120, sensor_noise=False,
+                      camera_eye_base=(0.5, 0.0, 0.5), camera_target_base=(0.5, 3.0, 0.8), max_redraws=2)
+    world, _, _, _, redraws, visib = _observed_scene(obj, 0, 0, away, None)
+    world.close()
+    assert redraws == 2 and visib == 0.0
+    # and the rule can be switched off
+    world, _, _, _, redraws, visib = _observed_scene(obj, 0, 0, CellConfig(**{**away.__dict__, "min_visib_fract": 0.0}), None)
+    world.close()
+    assert redraws == 0 and visib == 0.0
+
+
+def test_target_rolling_off_the_table_is_drawn_again_not_an_abort(can_library, monkeypatch):
+    """Bug: one target rolling off the table ended a whole `grasp --scenes N` run with an error."""
+    import app.sim.scenes as scenes
+    from app.library.library import ObjectLibrary
+    from grasping.trials import CellConfig, _observed_scene
+
+    real, calls = scenes.build_clutter_scene, []
+
+    def first_draw_loses_the_target(world, *a, **k):
+        sc = real(world, *a, **k)
+        calls.append(1)
+        if len(calls) == 1:
+            sc.objects = [o for o in sc.objects if not o.is_target]
+        return sc
+
+    monkeypatch.setattr(scenes, "build_clutter_scene", first_draw_loses_the_target)
+    obj = ObjectLibrary(can_library).load("small_can")
+    cell = CellConfig(n_distractors=(1, 1), width=160, height=120, sensor_noise=False)
+    world, scene, _, _, redraws, visib = _observed_scene(obj, 0, 0, cell, None)
+    world.close()
+    assert redraws == 1 and scene.targets and visib > 0.1
+    monkeypatch.setattr(scenes, "build_clutter_scene", lambda world, *a, **k: scenes.ClutterScene([], -1, np.zeros(3)))
+    with pytest.raises(Exception, match="rolled off the table in all 3 draws"):
+        _observed_scene(obj, 0, 0, CellConfig(**{**cell.__dict__, "max_redraws": 2}), None)

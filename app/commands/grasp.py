@@ -66,6 +66,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="point the camera looks at, base frame (default 0.5 0 0.03)",
     )
     parser.add_argument(
+        "--min-visib",
+        type=float,
+        default=0.1,
+        metavar="FRACTION",
+        help="draw a scene again while the camera sees less than this share of the target's "
+        "silhouette (BOP's visib_fract rule for test targets; default 0.1, 0 keeps every scene)",
+    )
+    parser.add_argument(
         "--grasps",
         choices=("library", "hull", "both"),
         default="both",
@@ -92,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.scenes < 1:
         raise AppError(f"--scenes must be at least 1, got {args.scenes}")
+    if not 0.0 <= args.min_visib <= 1.0:
+        raise AppError(f"--min-visib is a fraction between 0 and 1, got {args.min_visib}")
     if not Path(args.library).is_dir():
         raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
     summary = run_trials(
@@ -103,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         distractors=tuple(args.distractors),
         camera_eye=args.camera_eye,
         camera_target=args.camera_target,
+        min_visib_fract=args.min_visib,
         grasp_set=args.grasps,
         scorer_path=args.scorer,
         method=args.method,
