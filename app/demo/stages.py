@@ -163,8 +163,9 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
 
     `sim_spec` / `T_sim_obj`: the body the simulator drops (the real object behind a scan) and
-    the pose of the library object's frame in it; default: the library mesh itself. Scenes where
-    less than `min_visible` of the object is in view are replaced by the next one.
+    the pose of the library object's frame in it; default: the library mesh itself. A scene where
+    the camera sees less than `min_visible` of the object (BOP's visib_fract) is drawn again by
+    the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`.
 
     Grasps: the library's annotations plus those on the convex hull (the simulator's collision
     shape), as `python -m app grasp` does by default.
@@ -179,24 +180,21 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     hull_pts = convex_hull_points(obj.mesh, seed)
     outcomes = []
     bar = tqdm(total=n_scenes, desc="scenes: estimate + grasp", disable=not progress)
-    i = 0
-    while len(outcomes) < n_scenes and i < 4 * n_scenes:
+    cell = CellConfig(min_visib_fract=min_visible)
+    for i in range(n_scenes):
         seen = {}
 
         def observe(frame, estimate, T_cam_obj_gt, T_world_cam, _seen=seen):
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
-        rec = run_trial(obj, grasps, i, seed, "estimated", cell=CellConfig(), scorer=scorer, hull_points=hull_pts,
+        rec = run_trial(obj, grasps, i, seed, "estimated", cell=cell, scorer=scorer, hull_points=hull_pts,
                         method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True)
-        i += 1
-        if "gt" in seen and fit_share(seen["frame"], obj.model, seen["gt"]) < min_visible:
-            continue  # the object fell out of view or is hidden: not a target (BOP: < 10 % visible)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
         g = {"outcome": rec.outcome, "success": bool(rec.success), "lifted_m": rec.lifted_m, "time_s": rec.time_s,
              "message": rec.message}
-        outcomes.append(SceneOutcome(i - 1, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam"),
+        outcomes.append(SceneOutcome(i, est, seen.get("frame"), seen.get("gt"), err, g, seen.get("T_world_cam"),
                                      rec.trace or {}))
         bar.update(1)
     bar.close()
