@@ -410,6 +410,8 @@ def summary_markdown(s: dict) -> str:
         "- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
         f"- time per trial (plan + execute, median) {s['time_per_trial_s'] or 0:.2f} s; "
         f"with scene + estimation {s['total_per_trial_s'] or 0:.2f} s (estimation {s['estimate_s'] or 0:.2f} s)",
+        f"- target visible in view (BOP visib_fract, median) {s.get('median_visib_fract') or 0:.2f}; "
+        f"scenes drawn again because the camera saw too little of it: {s.get('redrawn_scenes', 0)}",
         "",
         "| ADD(-S) range | trials | successes |",
         "|---|---|---|",
@@ -419,15 +421,15 @@ def summary_markdown(s: dict) -> str:
         lines.append(f"| {b['add_from_m'] * 100:.0f} cm - {hi} | {b['trials']} | {b['successes']} |")
     lines += [
         "",
-        "| scene | outcome | ADD(-S) mm | te mm | re deg | lifted cm | time s |",
-        "|---|---|---|---|---|---|---|",
+        "| scene | outcome | ADD(-S) mm | te mm | re deg | visib | lifted cm | time s |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in s["per_trial"]:
         e = r["pose_error"]
         f = lambda v, k=1: "-" if v is None else f"{v * k:.1f}"  # noqa: E731
         lines.append(
             f"| {r['scene']} | {r['outcome']} | {f(e['add_m'], 1000)} | {f(e['te_m'], 1000)} | {f(e['re_deg'])} | "
-            f"{r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |"
+            f"{r.get('visib_fract', 1.0):.2f} | {r['lifted_m'] * 100:.1f} | {r['time_s']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 

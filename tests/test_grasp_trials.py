@@ -135,6 +135,10 @@ def test_summary_counts_unreachable_apart():
     assert s["success_rate"] == pytest.approx(1 / 3) and s["success_rate_reachable"] == pytest.approx(0.5)
     assert [b["trials"] for b in s["success_by_pose_error"]] == [2, 0, 1, 0]
     assert "unreachable" in summary_markdown(s)
+    assert s["redrawn_scenes"] == 0 and s["median_visib_fract"] == 1.0
+    recs[1].visib_fract, recs[1].redraws = 0.12, 3
+    s = summarize(recs, "gt", "thing")
+    assert s["redrawn_scenes"] == 1 and "drawn again because the camera saw too little of it: 1" in summary_markdown(s)
 
 
 def test_scene_is_drawn_again_while_the_target_is_out_of_view(can_library):
