@@ -109,7 +109,12 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, str(ROOT / "run_demo.py"), "--quick", "--out", str(out)], cwd=ROOT, env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(8)
+    # Interrupt in the middle of the work, whatever the machine's speed: once the stage line
+    # of the scenes is printed (a fixed 8 s sleep let a quick run finish first on an idle machine).
+    for line in p.stdout:
+        if line.startswith("[3/4]"):
+            break
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
