@@ -176,3 +176,59 @@ def test_cli_module_does_not_run_when_a_spawned_worker_imports_it():
             runpy.run_module("app.__main__", run_name="__main__")
         finally:
             sys.argv = argv
+
+
+def _can_model(symmetric: bool) -> ObjectModel:
+    """Points on a 3 cm x 12 cm cylinder around z, off the origin (a can whose frame is not centred)."""
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 2 * np.pi, 800)
+    z = rng.uniform(-0.06, 0.06, 800)
+    p = np.stack([0.03 * np.cos(a), 0.03 * np.sin(a), z], 1) + [0.01, 0.02, 0.05]
+    n = np.stack([np.cos(a), np.sin(a), 0 * a], 1)
+    syms = Symmetries(continuous_axes=np.array([[0.0, 0.0, 1.0]]), continuous_offsets=np.array([[0.01, 0.02, 0.0]])) \
+        if symmetric else Symmetries()
+    return ObjectModel("can", p.astype(np.float32), n.astype(np.float32), np.full_like(p, 0.5, dtype=np.float32),
+                       0.13, symmetries=syms)
+
+
+def test_axis_negatives_turn_the_shape_onto_itself_but_not_the_print():
+    from scipy.spatial import cKDTree
+
+    from app.scoring.training_data import axis_rotations
+
+    m = _can_model(symmetric=False)
+    T_gt = np.eye(4)
+    T_gt[:3, 3] = [0.1, -0.05, 0.7]
+    T = axis_rotations(T_gt, m, 300, np.random.default_rng(1))
+    R = T[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(R), 1.0)
+    # every turn is about an axis through the centroid: the centroid stays put (2 mm noise)
+    c = m.points.mean(0)
+    moved = np.einsum("mij,j->mi", R, c) + T[:, :3, 3] - (c + T_gt[:3, 3])
+    assert np.linalg.norm(moved, axis=1).max() < 0.012
+    # the turns about the can's axis (a third) and the end-over-end flips (180 deg about a cross
+    # axis, another ~1/9) are depth-perfect (points back on the surface) yet far by ADD
+    gt_pts = m.points + T_gt[:3, 3]
+    est = np.einsum("mij,nj->mni", R, m.points) + T[:, None, :3, 3]
+    surface = cKDTree(gt_pts).query(est.reshape(-1, 3))[0].reshape(len(T), -1).mean(1)
+    add = pose_errors(m, T, T_gt)
+    on_surface = surface < 0.006
+    assert 0.3 < on_surface.mean() < 0.6
+    assert np.median(add[on_surface]) > 0.02
+    # declared symmetric, the same turns cost ~nothing (ADD-S): no false lesson for plain cans
+    assert np.median(pose_errors(_can_model(symmetric=True), T[on_surface], T_gt)) < 0.006
+
+
+def test_axis_negatives_are_added_to_training_samples_only():
+    from app.scoring.training_data import Sample, add_axis_negatives
+
+    m = _can_model(symmetric=False)
+
+    def sample(is_val):
+        return Sample(np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.float32), np.eye(3), np.repeat(np.eye(4)[None], 3, 0),
+                      np.zeros(3, np.float32), np.eye(4), "can", np.arange(10), "k", is_val)
+
+    tr, va = sample(False), sample(True)
+    assert add_axis_negatives([tr, va], {"can": m}, 5, seed=0) == 5
+    assert tr.T_hyps.shape == (8, 4, 4) and tr.errors.shape == (8,) and (tr.errors[3:] > 0).all()
+    assert va.T_hyps.shape == (3, 4, 4) and va.errors.shape == (3,)

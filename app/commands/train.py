@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="with a BOP --data: add the estimator's own hypotheses to every sample, the top "
                              "PPF poses and SIFT random single-match poses (the training objects are "
                              "registered into DATA/library first)")
+    parser.add_argument("--axis-negatives", type=int, default=0, metavar="N",
+                        help="add N hard negatives per training sample: the ground truth turned about a "
+                        "principal axis of the model (depth-perfect on cans and boxes, wrong print)")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes for converting a BOP --data (registration, hypotheses)")
     parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
@@ -76,7 +79,14 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.scoring.train import TrainConfig, prepare, train
-    from app.scoring.training_data import add_ppf_hypotheses, generate_cache, load_objects, load_samples, open_data
+    from app.scoring.training_data import (
+        add_axis_negatives,
+        add_ppf_hypotheses,
+        generate_cache,
+        load_objects,
+        load_samples,
+        open_data,
+    )
 
     if (args.data is None) == (args.generate is None):
         raise AppError("give exactly one of --data DIR... or --generate N")
@@ -112,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
             samples += s
             models.update(m)
             metas.append({"source": str(d), **meta})
+    if args.axis_negatives < 0:
+        raise AppError("--axis-negatives must be >= 0")
+    n_axis = add_axis_negatives(samples, models, args.axis_negatives, args.seed)
     data_s = time.perf_counter() - t0
     prepared = prepare(samples, models)
     tr = [p for p in prepared if not p.sample.is_val]
@@ -124,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
                       val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
                       lr=args.lr, loader_workers=max(0, args.loader_workers), milestones=tuple(args.milestones),
                       init=str(args.init) if args.init else None)
-    meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va),
+    meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va), "axis_negatives": n_axis,
             "objects": sorted(models), "data_prep_s": data_s,
             "command": "python -m app train " + " ".join(_argv_of(args))}
     print(f"{len(tr)} training / {len(va)} validation samples of {len(models)} training objects "

@@ -163,6 +163,48 @@ def perturbed_poses(T_gt: np.ndarray, n: int, diameter: float, rng: np.random.Ge
     return T
 
 
+def axis_rotations(T_gt: np.ndarray, model: ObjectModel, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 4, 4) hard negatives: the ground truth turned about one of the model's principal axes
+    through its centroid (half by 90/180/270 deg, half by 15-345 deg), plus 2 deg / 2 mm of noise.
+
+    Why: on a can, box or bottle such a pose fits depth and normals as well as the truth, and
+    only the print tells them apart; random perturbations almost never produce one, so the
+    scorer learns little colour discrimination from them. On the benchmarks' labelled cans and
+    boxes the chosen poses were exactly these turns (high AR_VSD, low AR_MSSD; scorer.md).
+    Objects that are really symmetric get ~0 error from ADD-S, as they should.
+    """
+    pts = model.points.astype(np.float64)
+    c = pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((pts - c).T))
+    axes = vecs.T[rng.integers(0, 3, n)]
+    discrete = rng.uniform(size=n) < 0.5
+    ang = np.where(discrete, np.deg2rad(90.0) * rng.integers(1, 4, n), rng.uniform(np.deg2rad(15), np.deg2rad(345), n))
+    R = _axis_angle(axes, ang)
+    noise_ax = rng.normal(size=(n, 3))
+    noise_ax /= np.linalg.norm(noise_ax, axis=1, keepdims=True)
+    R = R @ _axis_angle(noise_ax, np.abs(rng.normal(0, np.deg2rad(2), n)))
+    T_obj = np.repeat(np.eye(4)[None], n, axis=0)
+    T_obj[:, :3, :3] = R
+    T_obj[:, :3, 3] = c - R @ c + rng.normal(size=(n, 3)) * 0.002 / np.sqrt(3)
+    return np.asarray(T_gt)[None] @ T_obj
+
+
+def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n: int, seed: int) -> int:
+    """Append `n` `axis_rotations` (and their errors) to every *training* sample, in place;
+    validation samples keep the hypotheses the estimator would give. Returns the count added."""
+    rng = np.random.default_rng([seed, 4242])
+    added = 0
+    for s in samples:
+        if s.is_val or n <= 0:
+            continue
+        m = models[s.obj]
+        T = axis_rotations(s.T_gt, m, n, rng)
+        s.T_hyps = np.concatenate([s.T_hyps, T.astype(s.T_hyps.dtype)])
+        s.errors = np.concatenate([s.errors, pose_errors(m, T, s.T_gt).astype(s.errors.dtype)])
+        added += n
+    return added
+
+
 def pose_errors(model: ObjectModel, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
     """(M,) ADD (asymmetric objects) or ADD-S (symmetric), metres; vectorised over hypotheses."""
     pts = model.points
