@@ -56,6 +56,12 @@ class PlanConfig:
     on its side) sits against."""
     target_penetration: float = -0.002
     """At the grasp pose the open fingers may touch the (estimated) target by this much."""
+    min_observed_between: int = 5
+    """With the observed target points (`rank_grasps`), a grasp whose closing region holds fewer
+    of them is tried only after those that hold enough: the camera must see something where the
+    fingers will close. A mug turned about its axis puts its handle where there is none; the
+    grasp on that handle closed on air (2 of the 4 mug failures of seed 1 had 0 observed points
+    between the fingers)."""
     clutter_penetration: float = -0.006
     """On the approach and at the grasp the fingers may press this far into a *movable*
     neighbour (it gets nudged aside, as fingers do in real clutter); the palm, the arm and the
@@ -160,6 +166,7 @@ def rank_grasps(
     table_z: float | None = None,
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
+    observed_target: np.ndarray | None = None,
 ):
     """Vectorised pre-filter and ranking, best first.
 
@@ -168,7 +175,8 @@ def rank_grasps(
     open hand below the table top, (with `target_points`, world frame) whose open hand at the
     grasp overlaps the object believed there, and (with `obstacle_points`, e.g. the observed
     depth cloud without table and target) whose hand meets them at the pre-grasp, half-way or
-    at the grasp.
+    at the grasp. With `observed_target` (the observed points of the target, world frame), grasps
+    with fewer than `cfg.min_observed_between` of them between the fingers rank after the rest.
     """
     T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)
@@ -222,6 +230,10 @@ def rank_grasps(
             Tb[:, :3, 3] -= Tb[:, :3, 2] * cfg.pregrasp_offset * back
             ok[sel] = _cloud_free(np.asarray(obstacle_points, np.float32), Tb, opening[sel], cfg.obstacle_margin, 3,
                                   fingers)
+    if observed_target is not None:
+        sel = np.flatnonzero(ok)
+        seen = hand.points_between_fingers(observed_target, T[sel, :3, :3], T[sel, :3, 3], opening[sel])
+        score[sel[seen < cfg.min_observed_between]] -= 2 * FALLBACK  # after the shallower variants
     n_geometric = int(ok.sum())
     ok &= reach < cfg.max_reach
     order = np.flatnonzero(ok)[np.argsort(-score[ok], kind="stable")]
@@ -253,6 +265,7 @@ def plan_grasp(
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
     movable: tuple[int, ...] | list[int] = (),
+    observed_target: np.ndarray | None = None,
 ) -> PlanResult:
     """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
 
@@ -262,7 +275,7 @@ def plan_grasp(
     `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
     differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
     table top height, for a quick vectorised rejection of grasps that would put the hand into it;
-    `target_points` / `obstacle_points` (world frame): see `rank_grasps`.
+    `target_points` / `obstacle_points` / `observed_target` (world frame): see `rank_grasps`.
     """
     client = panda.client
     loose = set(movable)
@@ -271,7 +284,7 @@ def plan_grasp(
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
     T_c, widths, gidx, score, n_geometric = rank_grasps(
-        panda, T_world_obj_est, grasps, cfg, table_z, target_points, obstacle_points
+        panda, T_world_obj_est, grasps, cfg, table_z, target_points, obstacle_points, observed_target
     )
     if len(T_c) == 0:
         outcome = "unreachable" if n_geometric else "no_feasible_grasp"
@@ -420,6 +433,7 @@ def rehearse_grasp(
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
     movable: tuple[int, ...] | list[int] = (),
+    observed_target: np.ndarray | None = None,
 ) -> TrialResult:
     """Plan from the estimated pose, then execute on the real scene (`movable`: see `plan_grasp`).
 
@@ -438,6 +452,7 @@ def rehearse_grasp(
         target_points,
         obstacle_points,
         movable,
+        observed_target,
     )
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)

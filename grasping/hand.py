@@ -96,3 +96,19 @@ def hand_corners(opening: np.ndarray) -> np.ndarray:
         out[:, 8 * k : 8 * k + 8, 1] = ys
         out[:, 8 * k : 8 * k + 8, 2] = zs
     return out
+
+
+def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray) -> np.ndarray:
+    """(M,) how many of `points` (N, 3) lie in the closing region of grasp m: between the open
+    fingers, within the pads' width and length. One GEMM as in `hand_collides`."""
+    m = len(R)
+    if m == 0 or len(points) == 0:
+        return np.zeros(m, dtype=np.int64)
+    P = np.asarray(points, dtype=np.float32)
+    Rf = np.asarray(R, dtype=np.float32)
+    local = (P @ Rf.transpose(1, 0, 2).reshape(3, 3 * m)).reshape(len(P), m, 3)
+    local -= np.einsum("mji,mj->mi", Rf, np.asarray(origin, dtype=np.float32))[None]
+    half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
+    inside = (np.abs(local[..., 0]) < half) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
+    inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
+    return inside.sum(axis=0)

@@ -220,7 +220,7 @@ def run_trial(
             [scene.table_body] if scene.table_body >= 0 else []
         )
         t_pts = time.perf_counter()
-        target_pts, cloud = planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points)
+        target_pts, cloud, seen_target = planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points)
         t_pts = time.perf_counter() - t_pts
         tr: dict | None = {} if trace else None
         res = rehearse_grasp(
@@ -236,6 +236,7 @@ def run_trial(
             table_z=0.0 if scene.table_body >= 0 else None,
             target_points=target_pts,
             obstacle_points=cloud,
+            observed_target=seen_target,
             movable=[o.body for o in scene.objects if o.body != target],
         )
         return TrialRecord(
@@ -308,7 +309,8 @@ def planning_points(
     target_radius: float = 0.02,
 ):
     """What the planner knows of the scene, world frame: (target points at the estimated pose,
-    observed depth points that are neither table nor the estimated target, within `crop` m).
+    observed depth points that are neither table nor the estimated target, within `crop` m,
+    observed depth points of the estimated target).
     Points lower than `table_clearance` count as table: depth noise (~4 mm at 0.8 m) puts many
     table points a few millimetres up, where the fingertips go. Points within `target_radius` of
     the estimated object count as the object: with a pose error of a centimetre or two the
@@ -329,12 +331,13 @@ def planning_points(
     centre = T_world_obj_est[:3, 3]
     keep = (cloud[:, 2] > table_clearance) & (np.linalg.norm(cloud - centre, axis=1) < crop)
     cloud = cloud[keep]
+    seen = cloud[:0]
     if len(cloud):
         # the observed target lies on the real surface, which can sit deep inside the hull
         near = np.concatenate([target, transform_points(T_world_obj_est, np.asarray(obj.model.points, np.float64))])
         d, _ = cKDTree(near).query(cloud, distance_upper_bound=target_radius)
-        cloud = cloud[~np.isfinite(d)]
-    return target.astype(np.float32), cloud.astype(np.float32)
+        seen, cloud = cloud[np.isfinite(d)], cloud[~np.isfinite(d)]
+    return target.astype(np.float32), cloud.astype(np.float32), seen.astype(np.float32)
 
 
 def perturb_pose(T: np.ndarray, centre: np.ndarray, noise: tuple[float, float], rng) -> np.ndarray:
