@@ -167,3 +167,31 @@ def test_cloud_check_lets_fingers_nudge_points_but_not_the_palm():
     # the palm is never allowed into the clutter
     palm_pts = np.array([[0.09, 0.0, -0.05], [0.09, 0.01, -0.05], [0.09, -0.01, -0.05]], np.float32)
     assert not _cloud_free(palm_pts, T, opening, cfg.obstacle_margin, 3, cfg.clutter_penetration)[0]
+
+
+def test_grasps_the_camera_confirms_come_first():
+    """A 20 cm bar seen only at one end (the rest hidden, or not there at all as with a wrong
+    pose): the planner takes a grasp whose closing region holds observed points, and without
+    any observed point it still plans (those grasps are only ranked later)."""
+    from grasping import hand
+    from grasping.execute import plan_grasp
+
+    ext = (0.04, 0.20, 0.04)
+    grasps = annotate_grasps(trimesh.creation.box(ext), seed=0)
+    cid, panda, table, bar, T_bar = box_scene(ext, (0.1, 0.0))
+    try:
+        free = plan_grasp(panda, bar, T_bar, grasps, [table])
+        g = np.linalg.inv(T_bar) @ free.plan.T_world_grasp
+        assert abs(g[1, 3]) < 0.01  # near the middle (closest to the centre of mass)
+        u, v = np.meshgrid(np.linspace(-0.018, 0.018, 7), np.linspace(0.035, 0.06, 8))
+        top = np.stack([u.ravel(), v.ravel(), np.full(u.size, ext[2] / 2)], 1)  # the visible end's top
+        seen = top @ T_bar[:3, :3].T + T_bar[:3, 3]
+        pr = plan_grasp(panda, bar, T_bar, grasps, [table], observed_target=seen)
+        g = np.linalg.inv(T_bar) @ pr.plan.T_world_grasp
+        assert g[1, 3] > 0.02, g[:3, 3]
+        assert hand.points_between_fingers(seen, pr.plan.T_world_grasp[None, :3, :3], pr.plan.T_world_grasp[None, :3, 3],
+                                           np.array([pr.plan.opening]))[0] >= 5
+        nothing = plan_grasp(panda, bar, T_bar, grasps, [table], observed_target=np.zeros((0, 3)))
+        assert nothing.plan is not None
+    finally:
+        p.disconnect(cid)
