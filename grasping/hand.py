@@ -42,6 +42,16 @@ def opening_for(width: float | np.ndarray, clearance: float = 0.02) -> np.ndarra
     return np.minimum(MAX_OPENING, np.asarray(width, dtype=np.float64) + clearance)
 
 
+def _in_grasp_frames(points: np.ndarray, R: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """(N, M, 3) float32: every point in every grasp frame, with one (N, 3) @ (3, 3M) GEMM."""
+    m = len(R)
+    P = np.asarray(points, dtype=np.float32)
+    Rf = np.asarray(R, dtype=np.float32)
+    local = (P @ Rf.transpose(1, 0, 2).reshape(3, 3 * m)).reshape(len(P), m, 3)
+    local -= np.einsum("mji,mj->mi", Rf, np.asarray(origin, dtype=np.float32))[None]
+    return local
+
+
 def hand_collides(
     points: np.ndarray,
     R: np.ndarray,
@@ -59,11 +69,7 @@ def hand_collides(
     noisy depth cloud. `finger_margin` (default `margin`) applies to the fingers alone: negative,
     they may press that far into the points (a loose neighbour they nudge aside).
     """
-    m = len(R)
-    P = np.asarray(points, dtype=np.float32)
-    Rf = np.asarray(R, dtype=np.float32)
-    local = (P @ Rf.transpose(1, 0, 2).reshape(3, 3 * m)).reshape(len(P), m, 3)
-    local -= np.einsum("mji,mj->mi", Rf, np.asarray(origin, dtype=np.float32))[None]
+    local = _in_grasp_frames(points, R, origin)
     x, y, z = np.abs(local[..., 0]), np.abs(local[..., 1]), local[..., 2]
     hit = (z < PALM_BOX[1, 2] + margin) & (z > WRIST_BOX[0, 2] - margin)
     palm = (x < PALM_BOX[1, 0] + margin) & (y < PALM_BOX[1, 1] + margin) & (z > PALM_BOX[0, 2] - margin)
@@ -100,14 +106,10 @@ def hand_corners(opening: np.ndarray) -> np.ndarray:
 
 def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray) -> np.ndarray:
     """(M,) how many of `points` (N, 3) lie in the closing region of grasp m: between the open
-    fingers, within the pads' width and length. One GEMM as in `hand_collides`."""
-    m = len(R)
-    if m == 0 or len(points) == 0:
-        return np.zeros(m, dtype=np.int64)
-    P = np.asarray(points, dtype=np.float32)
-    Rf = np.asarray(R, dtype=np.float32)
-    local = (P @ Rf.transpose(1, 0, 2).reshape(3, 3 * m)).reshape(len(P), m, 3)
-    local -= np.einsum("mji,mj->mi", Rf, np.asarray(origin, dtype=np.float32))[None]
+    fingers, within the pads' width and length."""
+    if len(R) == 0 or len(points) == 0:
+        return np.zeros(len(R), dtype=np.int64)
+    local = _in_grasp_frames(points, R, origin)
     half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
     inside = (np.abs(local[..., 0]) < half) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
     inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])

@@ -46,9 +46,9 @@ class CellConfig:
     min_visib_fract: float = 0.1
     """A scene whose target the camera sees less of than this (BOP's `visib_fract`: visible
     share of its silhouette, truncation included) is dropped and drawn again from the next
-    sub-seed: the BOP rule for which instances are test targets. Objects roll, and 6 of the 17
-    estimated-pose failures over 72 trials were targets at the image border or hidden behind a
-    neighbour, which no pose estimator can be asked to find. 0 keeps every first draw."""
+    sub-seed: the BOP rule for which instances are test targets. Objects roll: over 72 trials
+    4 targets ended 0-9 % in view (at the image border or behind a neighbour), and no pose
+    estimator can be asked to find those. 0 keeps every first draw."""
     max_redraws: int = 20
 
     @property
