@@ -90,7 +90,9 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     assert abl["default_k"] == k and set(abl["methods"]) == {"both+zephyr", "both+handcrafted"}
     assert "Refinement" in (tmp_path / "rep" / "report.md").read_text()
     runs = tmp_path / "rep" / "runs" / "toy-like"
-    assert (runs / f"both+handcrafted.k{k}.csv").is_file() and (runs / "both+handcrafted.k1.csv").is_file()
+    a = EstimatorConfig().align_iterations
+    tag = f".a{a}" if a else ""
+    assert (runs / f"both+handcrafted.k{k}{tag}.csv").is_file() and (runs / f"both+handcrafted.k1{tag}.csv").is_file()
     shipped = {p.name for p in runs.glob("both+zephyr.k*.w*.csv")}
     assert len(shipped) == 2  # k and k = 1, tagged with the shipped weights
     torch.manual_seed(0)

@@ -50,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--axis-negatives", type=int, default=0, metavar="N",
                         help="add N hard negatives per training sample: the ground truth turned about a "
                         "principal axis of the model (depth-perfect on cans and boxes, wrong print)")
+    parser.add_argument("--align", type=int, default=0, metavar="ITERS",
+                        help="align every hypothesis onto the observed surface first, as the estimator "
+                        "does before rating (EstimatorConfig.align_iterations; the shipped weights: 3)")
     parser.add_argument("--workers", type=int, default=1,
                         help="processes for converting a BOP --data (registration, hypotheses)")
     parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
@@ -82,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from app.scoring.training_data import (
         add_axis_negatives,
         add_ppf_hypotheses,
+        align_samples,
         generate_cache,
         load_objects,
         load_samples,
@@ -124,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
             metas.append({"source": str(d), **meta})
     if args.axis_negatives < 0:
         raise AppError("--axis-negatives must be >= 0")
+    if args.align < 0:
+        raise AppError("--align must be >= 0")
+    n_aligned = align_samples(samples, models, args.align)
     n_axis = add_axis_negatives(samples, models, args.axis_negatives, args.seed)
     data_s = time.perf_counter() - t0
     prepared = prepare(samples, models)
@@ -138,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
                       lr=args.lr, loader_workers=max(0, args.loader_workers), milestones=tuple(args.milestones),
                       init=str(args.init) if args.init else None)
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va), "axis_negatives": n_axis,
+            "aligned_hypotheses": n_aligned, "align_iterations": args.align,
             "objects": sorted(models), "data_prep_s": data_s,
             "command": "python -m app train " + " ".join(_argv_of(args))}
     print(f"{len(tr)} training / {len(va)} validation samples of {len(models)} training objects "

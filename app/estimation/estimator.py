@@ -35,6 +35,13 @@ class EstimatorConfig:
     hypotheses often sit just below a wrong top-1; after ICP the right one fits better. On the
     benchmarks' cached hypotheses k = 5 raised the share of final poses within 0.05 d by
     0.03-0.10 over k = 1 at 4 more ICP runs per object (docs/notes/scorer.md)."""
+    align_iterations: int = 3
+    """Projective point-to-plane iterations applied to every generated hypothesis before it is
+    rated (`app.hypotheses.align`; 0 = rate the generators' poses as they are, the paper). Not
+    for a bare generator's own ranking (`ppf`, `sift`). On the benchmarks' cached hypotheses
+    (shipped weights, every 2nd target) it raised the final poses within 0.1 d from 0.602 to
+    0.637 (lmo-like) and 0.458 to 0.464 (ycbv-like) at refine_top_k 5, and within 0.05 d on
+    lmo-like from 0.558 to 0.611 (docs/notes/scorer.md, third session)."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
@@ -137,6 +144,9 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         return None
     t0 = time.perf_counter()
     generation_s = sum(timings.values())
+    if config.align_iterations > 0 and rater != "generator":
+        hyps = align_generated(frame, obj, hyps, config.align_iterations)
+        timings["align"] = time.perf_counter() - t0
     obs = None
     if rater in RERATABLE:  # prepared once: the top-k re-rating looks at the same frame
         from app.scoring.features import prepare_observation
@@ -161,6 +171,16 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
     timings["total"] = generation_s + time.perf_counter() - t0
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
     return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+
+
+def align_generated(frame: RGBDFrame, obj, hyps: PoseHypotheses, iterations: int) -> PoseHypotheses:
+    """The hypotheses moved onto the observed surface (`app.hypotheses.align`), same order."""
+    from app.geometry.depth import normals_from_depth
+    from app.hypotheses.align import align_hypotheses
+
+    normals = normals_from_depth(frame.depth, frame.K, step=5)  # the PPF scene's normals
+    T = align_hypotheses(frame.depth, frame.K, normals, obj.model.points, obj.model.normals, hyps.T_cam_obj, iterations)
+    return PoseHypotheses(T, hyps.scores, hyps.source)
 
 
 def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k: int, rater: str,

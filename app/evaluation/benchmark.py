@@ -295,9 +295,9 @@ def run_benchmark(
     """Everything above; returns the report dict (also written as report.json / report.md).
 
     `weights`: the scorer to rate with (default: the shipped one). Runs of rated methods are
-    kept per refinement setting and +zephyr ones per weights file (`METHOD.k<refine_top_k>.w<sha1
-    of the weights>.csv`), so new weights or settings re-rate the cached hypotheses instead of
-    reusing another run's CSV.
+    kept per refinement and alignment setting and +zephyr ones per weights file
+    (`METHOD.k<refine_top_k>.a<align_iterations>.w<sha1 of the weights>.csv`), so new weights or
+    settings re-rate the cached hypotheses instead of reusing another run's CSV.
 
     Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
     (shared fairly between the benchmarks) every method has been run on the same first images
@@ -320,12 +320,16 @@ def run_benchmark(
                     + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag}}
     refine_k = EstimatorConfig().refine_top_k
+    align = EstimatorConfig().align_iterations
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
-        """Run file of method m: rated methods carry their refine_top_k, +zephyr ones the weights."""
+        """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones
+        the weights."""
         name = m
         if "+zephyr" in m or "+handcrafted" in m:
             name += f".k{refine if refine is not None else refine_k}"
+        if "+" in m and align:
+            name += f".a{align}"
         return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
     for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)

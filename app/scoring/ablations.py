@@ -176,7 +176,7 @@ def variants(
 
 
 def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: list[int], stride: int = 1,
-                rater: str = "zephyr") -> dict:
+                rater: str = "zephyr", align: int | None = None) -> dict:
     """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
@@ -187,7 +187,9 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.scoring.network import load_scorer
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
-    out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride}
+    base = EstimatorConfig() if align is None else EstimatorConfig(align_iterations=align)
+    out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride,
+                 "align_iterations": base.align_iterations}
     for name in names:
         ds_dir = Path(bench_dir) / "datasets" / name
         ds = BopDataset(ds_dir)
@@ -201,7 +203,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
             obj = get_object(t.obj_id)
             gts = [g.T_cam_obj for g in ds.gt("test", t.scene_id, t.im_id) if g.obj_id == t.obj_id]
             for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
-                e = est(frame, obj, f"both+{rater}", scorer=scorer, config=EstimatorConfig(refine_top_k=k))
+                e = est(frame, obj, f"both+{rater}", scorer=scorer,
+                        config=EstimatorConfig(refine_top_k=k, align_iterations=base.align_iterations))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
                 errs[k].append(err / obj.model.diameter)
         out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,
@@ -242,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--k", type=int, nargs="+", default=[1, 5], help="refine_top_k settings to compare")
     f.add_argument("--stride", type=int, default=1, help="every n-th target only")
     f.add_argument("--rater", choices=("zephyr", "handcrafted"), default="zephyr")
+    f.add_argument("--align", type=int, default=None, metavar="ITERS",
+                   help="projective alignment iterations before rating (default: the estimator's)")
     f.add_argument("--json", type=Path, default=None)
     c = sub.add_parser("variants", help="train and test the ablation variants")
     c.add_argument("--train", type=Path, required=True)
@@ -275,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         add_ppf_hypotheses(args.src, args.out, args.k)
         return 0
     if args.cmd == "bench-cache":
-        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater)
+        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align)
         print(json.dumps(res, indent=2))
         if args.json:
             atomic_write_json(args.json, res)

@@ -205,6 +205,26 @@ def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n:
     return added
 
 
+def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterations: int) -> int:
+    """Move every sample's hypotheses onto its observed surface as the estimator does before
+    rating (`EstimatorConfig.align_iterations`), in place, and recompute their errors, so the
+    scorer learns on what it will see. Returns the number of hypotheses aligned."""
+    from app.geometry.depth import normals_from_depth
+    from app.hypotheses.align import align_hypotheses
+
+    if iterations <= 0:
+        return 0
+    n = 0
+    for s in samples:
+        m = models[s.obj]
+        normals = normals_from_depth(s.depth, s.K, step=5)
+        T = align_hypotheses(s.depth, s.K, normals, m.points, m.normals, s.T_hyps, iterations)
+        s.T_hyps = T.astype(s.T_hyps.dtype)
+        s.errors = pose_errors(m, T, s.T_gt).astype(s.errors.dtype)
+        n += len(T)
+    return n
+
+
 def pose_errors(model: ObjectModel, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
     """(M,) ADD (asymmetric objects) or ADD-S (symmetric), metres; vectorised over hypotheses."""
     pts = model.points

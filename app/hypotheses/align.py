@@ -1,0 +1,80 @@
+"""Projective point-to-plane alignment of many pose hypotheses at once, before they are rated.
+
+Why: a generated pose is a few millimetres and degrees off (PPF: the vote of one reference
+point; SIFT: one match). At that error a printed label is misaligned as much as by a wrong turn
+of a can, so the scorer cannot tell them apart by colour; and the depth fit of a near-right
+pose looks worse than that of a wrong one lying flush against some surface. Open3D's ICP costs
+tens of milliseconds per pose, too much for a thousand; this KinectFusion-style step pairs each
+visible model point with the observed point at the pixel it projects to and solves one damped
+6x6 point-to-plane system per hypothesis, all hypotheses batched (numpy), a few iterations with
+a shrinking pairing distance. It is not a replacement for the final ICP of the chosen pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from app.geometry.depth import backproject
+
+TOLERANCES = (0.015, 0.010, 0.006)
+"""Pairing distance along the viewing ray per iteration (metres); the last repeats."""
+MIN_PAIRS = 12
+"""A hypothesis with fewer pairs than this stays where it is (nothing to align to)."""
+
+
+def align_hypotheses(
+    depth: np.ndarray,
+    K: np.ndarray,
+    normals: np.ndarray,
+    points: np.ndarray,
+    point_normals: np.ndarray,
+    T: np.ndarray,
+    iterations: int = 3,
+    tolerances: tuple[float, ...] = TOLERANCES,
+    chunk: int = 128,
+) -> np.ndarray:
+    """(M, 4, 4) poses `T` (camera <- object) moved onto the observed surface.
+
+    `depth` (H, W) metres, `K` intrinsics, `normals` (H, W, 3) observed normals (any sign),
+    `points` / `point_normals` (N, 3) the model in its frame.
+    """
+    T = np.array(T, dtype=np.float64, copy=True)
+    if len(T) == 0 or iterations <= 0:
+        return T
+    obs = backproject(np.asarray(depth, np.float32), np.asarray(K, np.float64)).astype(np.float64)
+    nobs = np.asarray(normals, np.float64)
+    p = np.asarray(points, np.float64)
+    pn = np.asarray(point_normals, np.float64)
+    for s in range(0, len(T), chunk):
+        T[s:s + chunk] = _align_chunk(obs, nobs, np.asarray(K, np.float64), p, pn, T[s:s + chunk], iterations,
+                                      tolerances)
+    return T
+
+
+def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
+    H, W = obs.shape[:2]
+    for it in range(iterations):
+        tau = tolerances[min(it, len(tolerances) - 1)]
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        x = np.einsum("mij,nj->mni", R, p) + t[:, None]
+        n = np.einsum("mij,nj->mni", R, pn)
+        z = x[..., 2]
+        zs = np.where(z > 1e-3, z, 1.0)
+        u = np.rint(K[0, 0] * x[..., 0] / zs + K[0, 2]).astype(np.int64)
+        v = np.rint(K[1, 1] * x[..., 1] / zs + K[1, 2]).astype(np.int64)
+        inside = (z > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        uc, vc = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
+        q, nq = obs[vc, uc], nobs[vc, uc]
+        pair = inside & ((n * x).sum(-1) < 0) & (q[..., 2] > 0) & (np.abs(z - q[..., 2]) < tau)
+        w = pair.astype(np.float64)
+        r = ((x - q) * nq).sum(-1)
+        J = np.concatenate([np.cross(x, nq), nq], axis=-1)  # d r / d (rotation vector, translation)
+        A = np.einsum("mni,mnj,mn->mij", J, J, w) + 1e-6 * np.eye(6)
+        b = -np.einsum("mni,mn,mn->mi", J, r, w)
+        xi = np.linalg.solve(A, b[..., None])[..., 0]
+        xi[pair.sum(1) < MIN_PAIRS] = 0.0
+        Rd = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+        T[:, :3, :3] = Rd @ R
+        T[:, :3, 3] = np.einsum("mij,mj->mi", Rd, t) + xi[:, 3:]
+    return T
