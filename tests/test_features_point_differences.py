@@ -214,10 +214,11 @@ def test_refine_top_k_rerates_the_refined_poses(scene):
     Ts = np.stack([_shift(T, rng.normal(0, 0.006, 3), rng.uniform(4, 12), rng.normal(size=3)) for _ in range(8)])
     hyps = PoseHypotheses(Ts, np.zeros(8), np.zeros(8, np.int8))
     obj = SimpleNamespace(name="box", model=model)
-    cfg1 = EstimatorConfig(refine_top_k=1, free_space_threshold=None)
+    cfg1 = EstimatorConfig(refine_top_k=1, free_space_threshold=None, align_iterations=0)
     e1 = rate_and_refine(frame, obj, hyps, "handcrafted", cfg1, {})
     assert e1.chosen_index == int(np.argmax(e1.hypothesis_scores))
-    e8 = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(refine_top_k=8, free_space_threshold=None), {})
+    e8 = rate_and_refine(frame, obj, hyps, "handcrafted",
+                         EstimatorConfig(refine_top_k=8, free_space_threshold=None, align_iterations=0), {})
     refined = np.stack([refine_pose(frame, model, t).T_cam_obj for t in Ts])
     again = handcrafted_scores(prepare_observation(frame), model, PoseHypotheses(refined, np.zeros(8), np.zeros(8, np.int8)))
     best = int(np.argmax(again))
@@ -226,3 +227,21 @@ def test_refine_top_k_rerates_the_refined_poses(scene):
     assert best != e1.chosen_index  # in this set, re-rating after ICP changes the pick
     assert again[best] >= again[e1.chosen_index] - 1e-9
     assert np.linalg.norm(e8.T_cam_obj[:3, 3] - T[:3, 3]) < 0.004
+
+
+def test_hypotheses_are_aligned_before_rating_but_not_for_a_bare_generator(scene):
+    from types import SimpleNamespace
+
+    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+
+    frame, model, T = scene
+    rng = np.random.default_rng(2)
+    Ts = np.stack([_shift(T, rng.normal(0, 0.005, 3), rng.uniform(2, 5), rng.normal(size=3)) for _ in range(8)])
+    hyps = PoseHypotheses(Ts, np.arange(8.0), np.zeros(8, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    dist = lambda Tx: np.linalg.norm(Tx[:, :3, 3] - T[:3, 3], axis=1)  # noqa: E731
+    timings: dict = {}
+    e = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(align_iterations=3), timings)
+    assert "align" in timings and np.median(dist(e.hypotheses.T_cam_obj)) < 0.5 * np.median(dist(Ts))
+    g = rate_and_refine(frame, obj, hyps, "generator", EstimatorConfig(align_iterations=3, icp=False), {})
+    assert np.allclose(g.hypotheses.T_cam_obj, Ts) and g.chosen_index == 7

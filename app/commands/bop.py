@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--refine-top-k", type=int, default=None, metavar="K",
                         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one "
                              "(default 5; 1 = the paper's single refinement)")
+    parser.add_argument("--align", type=int, default=None, metavar="ITERS",
+                        help="projective alignment iterations for every hypothesis before rating "
+                             "(default 3; 0 = the paper)")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -42,13 +45,17 @@ def run(args: argparse.Namespace) -> int:
         def on_estimate(frame, obj, est, gt_T, index):
             rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
     config = None
-    if args.refine_top_k is not None:
+    if args.refine_top_k is not None or args.align is not None:
         from app.core.errors import AppError
         from app.estimation.estimator import EstimatorConfig
 
-        if args.refine_top_k < 1:
+        if args.refine_top_k is not None and args.refine_top_k < 1:
             raise AppError("--refine-top-k must be at least 1")
-        config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k)
+        if args.align is not None and args.align < 0:
+            raise AppError("--align must be >= 0")
+        d = EstimatorConfig()
+        config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k or d.refine_top_k,
+                                 align_iterations=d.align_iterations if args.align is None else args.align)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
                     overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,

@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
     p.add_argument("--refine-top-k", type=int, default=5, metavar="K",
                    help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
+    p.add_argument("--align", type=int, default=3, metavar="ITERS",
+                   help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
     p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
     p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
@@ -109,7 +111,10 @@ def run(args) -> int:
         if not gts:
             raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
         gt_for_oracle = gts[0]
-    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k))
+    if args.align < 0:
+        raise AppError("--align must be >= 0")
+    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
+                             align_iterations=args.align)
     est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
     if est is None:
         raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")
