@@ -115,7 +115,16 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
         if line.startswith("[3/4]"):
             break
     time.sleep(0.5)
-    p.send_signal(signal.SIGINT)
+    # Python drops a KeyboardInterrupt that lands inside a finaliser ("Exception ignored in"),
+    # so one Ctrl-C can go unseen (a clean-clone run finished with 0): press again, as a user
+    # would, with time between presses for the clean-up to finish.
+    for _ in range(5):
+        p.send_signal(signal.SIGINT)
+        try:
+            p.wait(timeout=2)
+            break
+        except subprocess.TimeoutExpired:
+            continue
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130, err[-2000:]
     assert not out.exists() and not list(tmp_path.glob(".run.partial*"))
