@@ -19,8 +19,8 @@ from grasping import hand
 
 ARM_JOINTS = list(range(7))
 FINGER_JOINTS = [9, 10]
-FINGER_LINKS = (9, 10)
-"""The finger links (their joints share the indices)."""
+FINGER_LINKS = tuple(FINGER_JOINTS)
+"""The finger links (a joint and its child link share the index)."""
 EE_LINK = 11
 Q_HOME = np.array([0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.785])
 """A ready pose with the hand pointing down above the workspace."""

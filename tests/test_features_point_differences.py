@@ -245,3 +245,25 @@ def test_hypotheses_are_aligned_before_rating_but_not_for_a_bare_generator(scene
     assert "align" in timings and np.median(dist(e.hypotheses.T_cam_obj)) < 0.5 * np.median(dist(Ts))
     g = rate_and_refine(frame, obj, hyps, "generator", EstimatorConfig(align_iterations=3, icp=False), {})
     assert np.allclose(g.hypotheses.T_cam_obj, Ts) and g.chosen_index == 7
+
+
+def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
+    """Bug: `observation` was timed from the start of the rating stage, so it included `align`."""
+    import time as _time
+    from types import SimpleNamespace
+
+    import app.estimation.estimator as E
+
+    frame, model, T = scene
+    real = E.align_generated
+
+    def slow_align(*a, **k):
+        _time.sleep(0.3)
+        return real(*a, **k)
+
+    monkeypatch.setattr(E, "align_generated", slow_align)
+    hyps = PoseHypotheses(T[None], np.zeros(1), np.zeros(1, np.int8))
+    timings: dict = {}
+    E.rate_and_refine(frame, SimpleNamespace(name="box", model=model), hyps, "handcrafted",
+                      E.EstimatorConfig(align_iterations=3, icp=False), timings)
+    assert timings["align"] >= 0.3 and timings["observation"] < 0.3

@@ -151,8 +151,9 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
     if rater in RERATABLE:  # prepared once: the top-k re-rating looks at the same frame
         from app.scoring.features import prepare_observation
 
+        t = time.perf_counter()
         obs = prepare_observation(frame)
-        timings["observation"] = time.perf_counter() - t0
+        timings["observation"] = time.perf_counter() - t
     ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj, obs=obs)
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
