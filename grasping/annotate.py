@@ -68,6 +68,27 @@ def _prepare(mesh) -> trimesh.Trimesh:
     return mesh
 
 
+def _diverse_order(quality: np.ndarray, axis: np.ndarray, centre: np.ndarray, cell: float = 0.015,
+                   axis_cell: float = 0.35) -> np.ndarray:
+    """Indices in round-robin order over cells of (grasp centre, closing axis): the best grasp of
+    every cell first, then every cell's second best, and so on, each round by quality.
+
+    Why: quality alone puts nearly all of a cap on one closing direction (a duck: 275 of 300
+    across its 5.8 cm thickness). Lying on its side that direction is vertical and no grasp is
+    left that a top-down hand can take; a cluttered scene needs the other parts (head, tail) too.
+    """
+    a = np.where(axis[:, 2:3] < 0, -axis, axis)  # the axis has no sign
+    keys = np.concatenate([np.floor(centre / cell), np.floor(a / axis_cell)], axis=1).astype(np.int64)
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    group = group.ravel()
+    by_group = np.lexsort((-quality, group))
+    g_sorted = group[by_group]
+    first = np.r_[0, np.flatnonzero(np.diff(g_sorted)) + 1]
+    rank = np.empty(len(quality), dtype=np.int64)
+    rank[by_group] = np.arange(len(quality)) - np.repeat(first, np.diff(np.r_[first, len(quality)]))
+    return np.lexsort((-quality, rank))
+
+
 def annotate_grasps(
     mesh: trimesh.Trimesh,
     seed: int = 0,
@@ -174,7 +195,8 @@ def annotate_grasps(
     depth_bonus = dd / max(float(depth_arr.max()), 1e-9) if depth_arr.max() > 0 else np.zeros_like(dd)
     quality = 0.5 * antipodal[pair] + 0.4 * centred[pair] + 0.1 * depth_bonus
     idx = np.flatnonzero(free)
-    idx = idx[np.argsort(-quality[idx], kind="stable")][:max_grasps]
+    idx = idx[_diverse_order(quality[idx], R[idx, :, 0], origin[idx])][:max_grasps]
+    idx = idx[np.argsort(-quality[idx], kind="stable")]
     T = np.zeros((len(idx), 4, 4))
     T[:, :3, :3] = R[idx]
     T[:, :3, 3] = origin[idx]

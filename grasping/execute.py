@@ -62,6 +62,10 @@ class PlanConfig:
     fingers will close. A mug turned about its axis puts its handle where there is none; the
     grasp on that handle closed on air (2 of the 4 mug failures of seed 1 had 0 observed points
     between the fingers)."""
+    min_target_between: int = 5
+    """With the target's points (`rank_grasps`), a grasp variant whose closing region holds
+    fewer of them closes on air: the shallower variant of a grasp annotated 5 mm below a
+    bar's top edge puts the finger pads above the bar."""
     clutter_penetration: float = -0.006
     """On the approach and at the grasp the fingers may press this far into a *movable*
     neighbour (it gets nudged aside, as fingers do in real clutter); the palm, the arm and the
@@ -173,7 +177,7 @@ def rank_grasps(
     Returns (poses (C,4,4) world, widths, grasp index, score, number that pass all but the reach test).
     Drops grasps from below, beyond the arm's reach, (with `table_z`) with any corner of the
     open hand below the table top, (with `target_points`, world frame) whose open hand at the
-    grasp overlaps the object believed there, and (with `obstacle_points`, e.g. the observed
+    grasp overlaps the object believed there or whose closing region misses it, and (with `obstacle_points`, e.g. the observed
     depth cloud without table and target) whose hand meets them at the pre-grasp, half-way or
     at the grasp. With `observed_target` (the observed points of the target, world frame), grasps
     with fewer than `cfg.min_observed_between` of them between the fingers rank after the rest.
@@ -219,7 +223,10 @@ def rank_grasps(
     opening = hand.opening_for(widths)
     if target_points is not None:
         sel = np.flatnonzero(ok)
-        ok[sel] = _cloud_free(np.asarray(target_points, np.float32), T[sel], opening[sel], 0.001)
+        tp = np.asarray(target_points, np.float32)
+        ok[sel] = _cloud_free(tp, T[sel], opening[sel], 0.001)
+        sel = np.flatnonzero(ok)
+        ok[sel] = hand.points_between_fingers(tp, T[sel, :3, :3], T[sel, :3, 3], opening[sel]) >= cfg.min_target_between
     if obstacle_points is not None and len(obstacle_points):
         # As in PyBullet below: the fingers may nudge the clutter on the approach and at the
         # grasp (the cloud cannot tell a loose neighbour from a fixed one, the table is gone

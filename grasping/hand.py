@@ -73,7 +73,8 @@ def hand_collides(
     x, y, z = np.abs(local[..., 0]), np.abs(local[..., 1]), local[..., 2]
     hit = (z < PALM_BOX[1, 2] + margin) & (z > WRIST_BOX[0, 2] - margin)
     palm = (x < PALM_BOX[1, 0] + margin) & (y < PALM_BOX[1, 1] + margin) & (z > PALM_BOX[0, 2] - margin)
-    wrist = (x < WRIST_BOX[1, 0] + margin) & (y < WRIST_BOX[1, 1] + margin)
+    # the wrist box ends where the palm begins: it is twice as thick as the palm
+    wrist = (x < WRIST_BOX[1, 0] + margin) & (y < WRIST_BOX[1, 1] + margin) & (z < WRIST_BOX[1, 2] + margin)
     hit &= palm | wrist
     half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
     fm = margin if finger_margin is None else finger_margin

@@ -456,6 +456,41 @@ def hull_grasps(obj, seed: int = 0) -> list:
     return annotate_grasps(obj.mesh.convex_hull, seed=seed)
 
 
+def grasps_on_hull(grasps: list, mesh, tol: float = 0.002) -> list:
+    """The grasps whose two contacts lie on the mesh's convex hull (within `tol` metres).
+
+    Why: the simulator's bodies collide as convex hulls, so a contact in a concave part (one
+    side of a duck's head under its beak, a mug's inner wall) touches nothing there; such grasps
+    closed on one side only and were never lifted (5 of 8 ground-truth failures over 216
+    trials once the annotation kept every closing direction).
+    """
+    import trimesh
+
+    if not grasps:
+        return []
+    from grasping.annotate import grasps_to_arrays
+
+    T, w, _ = grasps_to_arrays(grasps)
+    half = T[:, :3, 0] * (w[:, None] / 2.0)
+    contacts = np.concatenate([T[:, :3, 3] + half, T[:, :3, 3] - half])
+    inside = trimesh.proximity.signed_distance(mesh.convex_hull, contacts)  # > 0 inside
+    ok = np.max(inside.reshape(2, -1), axis=0) <= tol
+    return [g for g, k in zip(grasps, ok, strict=True) if k]
+
+
+def simulator_grasps(obj, seed: int = 0, grasp_set: str = "both") -> list:
+    """Grasps for trials in app.sim, best first: the library's ('library'), those annotated on
+    the convex hull ('hull'), or the library's that hold on the hull plus the hull's ('both')."""
+    if grasp_set not in ("library", "hull", "both"):
+        raise AppError(f"grasp set must be library, hull or both, got {grasp_set!r}")
+    if grasp_set == "library":
+        return list(obj.grasps)
+    grasps = hull_grasps(obj, seed)
+    if grasp_set == "both":
+        grasps = grasps_on_hull(list(obj.grasps), obj.mesh) + grasps
+    return sorted(grasps, key=lambda g: -g.quality)
+
+
 def run_trials(
     library_dir,
     object_name: str,
@@ -482,11 +517,7 @@ def run_trials(
         raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
     lib = ObjectLibrary(library_dir)
     obj = lib.load(object_name)
-    if grasp_set not in ("library", "hull", "both"):
-        raise AppError(f"grasp set must be library, hull or both, got {grasp_set!r}")
-    grasps = [] if grasp_set == "hull" else list(obj.grasps)
-    if grasp_set != "library":
-        grasps = sorted(grasps + hull_grasps(obj, seed), key=lambda g: -g.quality)
+    grasps = simulator_grasps(obj, seed, grasp_set)
     if not grasps:
         raise AppError(
             f"object '{object_name}' has no feasible grasp: nothing on it fits the Panda's 8 cm opening "

@@ -41,10 +41,15 @@ def test_no_grasp_on_object_wider_than_the_hand():
 
 
 def test_hand_collision_rejects_grasps_through_the_palm():
-    # a tall 3 cm pole: grasps whose approach runs along the pole would put the palm inside it
+    # a 30 cm pole, 3 cm thick: an approach along the pole puts the palm inside it, except at
+    # its ends, approached from outside (the fingers are 5.4 cm long); the 6.3 cm thick palm
+    # clears the pole from about 50 degrees off its axis
     T, _, _ = grasps_to_arrays(annotate_grasps(trimesh.creation.box((0.03, 0.03, 0.3)), seed=0))
     assert len(T) > 0
-    assert np.all(np.abs(T[:, 2, 2]) < 0.5)
+    along = np.abs(T[:, 2, 2]) > np.cos(np.radians(45))
+    assert along.mean() < 0.2
+    assert np.all(np.abs(T[along, 2, 3]) > 0.15 - 0.055)
+    assert np.all(np.sign(T[along, 2, 3]) * T[along, 2, 2] < 0)  # from outside the end
 
 
 def test_annotation_is_seeded_and_fast():
@@ -109,3 +114,31 @@ def test_grasp_moved_by_a_pose_lands_where_expected(slab_grasps):
         c_world = moved[k, :3, 3] + moved[k, :3, 0] * slab_grasps[k].width / 2
         assert np.allclose(T_world_obj[:3, :3] @ c_obj + T_world_obj[:3, 3], c_world, atol=1e-9)
     assert np.allclose(moved[:, :3, 0] @ T_world_obj[:3, :3], G[:, :3, 0], atol=1e-9)
+
+
+def test_hand_model_is_as_thick_as_the_palm_not_the_wrist():
+    """Bug fixed: the 12 cm wrist box also covered the palm's height, so points 4-6 cm beside a
+    6.3 cm thick palm counted as collisions and ducks beside a neighbour had no grasp left."""
+    from grasping import hand
+
+    R, origin, opening = np.eye(3)[None], np.zeros((1, 3)), np.array([0.06])
+    beside_palm = np.array([[0.05, 0.045, -0.08]])  # 1.3 cm off the palm's side face
+    beside_wrist = np.array([[0.0, 0.045, -0.20]])
+    in_palm = np.array([[0.05, 0.02, -0.08]])
+    assert not hand.hand_collides(beside_palm, R, origin, opening)[0]
+    assert hand.hand_collides(beside_wrist, R, origin, opening)[0]
+    assert hand.hand_collides(in_palm, R, origin, opening)[0]
+
+
+def test_capped_grasps_cover_every_closing_direction():
+    """An ellipsoid 7.2 x 6.8 x 5 cm: by quality alone 60 grasps close along x or y only, so a
+    pose with those horizontal would leave no top-down grasp; the round-robin over cells of
+    (centre, closing axis) keeps every direction, the best grasp first."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    mesh.apply_scale((0.036, 0.034, 0.025))
+    all_grasps = annotate_grasps(mesh, seed=0, max_grasps=10_000)
+    T, _, quality = grasps_to_arrays(annotate_grasps(mesh, seed=0, max_grasps=60))
+    counts = np.bincount(np.argmax(np.abs(T[:, :3, 0]), axis=1), minlength=3)
+    assert len(T) == 60 and counts.min() >= 10, counts
+    assert np.all(np.diff(quality) <= 1e-12)
+    assert quality[0] == pytest.approx(all_grasps[0].quality)

@@ -120,7 +120,10 @@ def test_low_object_against_a_taller_neighbour_is_grasped_with_the_shallower_fal
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.01, 0.15, 0.035], physicsClientId=cid)
             wall = p.createMultiBody(0, col, basePosition=[0.1 + 0.025 + 0.045, 0.0, TABLE_TOP + 0.035],
                                      physicsClientId=cid)
-            r = rehearse_grasp(panda, bar, T_bar, grasps, [table, wall], PlanConfig(shallower=shallower))
+            pts = trimesh.sample.sample_surface_even(trimesh.creation.box(ext), 1500, seed=0)[0]
+            pts = pts @ T_bar[:3, :3].T + T_bar[:3, 3]  # the target's shape, as the trials pass it
+            r = rehearse_grasp(panda, bar, T_bar, grasps, [table, wall], PlanConfig(shallower=shallower),
+                               target_points=pts)
             assert r.outcome == expect, (shallower, r)
         finally:
             p.disconnect(cid)
@@ -188,7 +191,7 @@ def test_grasps_the_camera_confirms_come_first():
         seen = top @ T_bar[:3, :3].T + T_bar[:3, 3]
         pr = plan_grasp(panda, bar, T_bar, grasps, [table], observed_target=seen)
         g = np.linalg.inv(T_bar) @ pr.plan.T_world_grasp
-        assert g[1, 3] > 0.02, g[:3, 3]
+        assert g[1, 3] > 0.015, g[:3, 3]  # off the middle, towards the seen end
         assert hand.points_between_fingers(seen, pr.plan.T_world_grasp[None, :3, :3], pr.plan.T_world_grasp[None, :3, 3],
                                            np.array([pr.plan.opening]))[0] >= 5
         nothing = plan_grasp(panda, bar, T_bar, grasps, [table], observed_target=np.zeros((0, 3)))

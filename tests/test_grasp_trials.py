@@ -186,3 +186,27 @@ def test_target_rolling_off_the_table_is_drawn_again_not_an_abort(can_library, m
     monkeypatch.setattr(scenes, "build_clutter_scene", lambda world, *a, **k: scenes.ClutterScene([], -1, np.zeros(3)))
     with pytest.raises(Exception, match="rolled off the table in all 3 draws"):
         _observed_scene(obj, 0, 0, CellConfig(**{**cell.__dict__, "max_redraws": 2}), None)
+
+
+def test_only_grasps_with_contacts_on_the_hull_go_to_the_simulator():
+    """Two 4 cm cubes joined by a 1 cm bar: the simulator's body is their convex hull, so a
+    grasp across the bar touches nothing and is dropped; one across a cube is kept."""
+    from app.core.types import Grasp
+    from grasping.trials import grasps_on_hull
+
+    parts = [trimesh.creation.box((0.04, 0.04, 0.04)), trimesh.creation.box((0.04, 0.04, 0.04)),
+             trimesh.creation.box((0.06, 0.01, 0.01))]
+    parts[0].apply_translation((-0.05, 0, 0))
+    parts[1].apply_translation((0.05, 0, 0))
+    mesh = trimesh.util.concatenate(parts)
+
+    def across_y(x, width):  # closing along y, approaching from above
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+        T[:3, 3] = (x, 0.0, 0.0)
+        return Grasp(T_obj_grasp=T, width=width, quality=0.5)
+
+    cube, bar = across_y(-0.05, 0.04), across_y(0.0, 0.01)
+    kept = grasps_on_hull([cube, bar], mesh)
+    assert kept == [cube]
+    assert grasps_on_hull([], mesh) == []

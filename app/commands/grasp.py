@@ -78,7 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("library", "hull", "both"),
         default="both",
         help="library: the object's annotations; hull: annotated on the convex hull, the "
-        "simulator's collision shape; both (default): the union, the planner keeps what fits",
+        "simulator's collision shape; both (default): the library's whose contacts lie on the "
+        "hull, and the hull's",
     )
     parser.add_argument(
         "--pose-noise",

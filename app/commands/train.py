@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
         raise AppError("--axis-negatives must be >= 0")
     if args.align < 0:
         raise AppError("--align must be >= 0")
-    n_aligned = align_samples(samples, models, args.align)
+    n_aligned = align_samples(samples, models, args.align, progress=not args.quiet)
     n_axis = add_axis_negatives(samples, models, args.axis_negatives, args.seed)
     data_s = time.perf_counter() - t0
     prepared = prepare(samples, models)

@@ -167,14 +167,14 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     the camera sees less than `min_visible` of the object (BOP's visib_fract) is drawn again by
     the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`.
 
-    Grasps: the library's annotations plus those on the convex hull (the simulator's collision
-    shape), as `python -m app grasp` does by default.
+    Grasps: the library's annotations that hold on the convex hull (the simulator's collision
+    shape) plus those annotated on the hull, as `python -m app grasp` does by default.
     """
     from tqdm import tqdm
 
-    from grasping.trials import CellConfig, convex_hull_points, hull_grasps, run_trial
+    from grasping.trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
 
-    grasps = sorted(list(obj.grasps) + hull_grasps(obj, seed), key=lambda g: -g.quality)
+    grasps = simulator_grasps(obj, seed)
     if not grasps:
         raise AppError(f"object '{obj.name}' has no feasible grasp for the Panda's 8 cm opening")
     hull_pts = convex_hull_points(obj.mesh, seed)

@@ -205,17 +205,19 @@ def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n:
     return added
 
 
-def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterations: int) -> int:
+def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterations: int, progress: bool = False) -> int:
     """Move every sample's hypotheses onto its observed surface as the estimator does before
     rating (`EstimatorConfig.align_iterations`), in place, and recompute their errors, so the
     scorer learns on what it will see. Returns the number of hypotheses aligned."""
+    from tqdm import tqdm
+
     from app.geometry.depth import normals_from_depth
     from app.hypotheses.align import align_hypotheses
 
     if iterations <= 0:
         return 0
     n = 0
-    for s in samples:
+    for s in tqdm(samples, desc="aligning hypotheses", disable=not progress):
         m = models[s.obj]
         normals = normals_from_depth(s.depth, s.K, step=5)
         T = align_hypotheses(s.depth, s.K, normals, m.points, m.normals, s.T_hyps, iterations)
