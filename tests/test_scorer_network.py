@@ -110,6 +110,32 @@ def test_save_load_roundtrip(tmp_path):
     assert (tmp_path / "w.pt").stat().st_size < 1_000_000
 
 
+def test_averaged_scorer_is_the_mean_of_the_saved_ones(tmp_path, capsys):
+    """`train --average A B --out C` (the shipped weights are two runs averaged): every
+    parameter and BatchNorm statistic is the mean, the file loads and scores, and scorers of
+    different variants are refused with a clear message."""
+    from app.cli import main
+
+    torch.manual_seed(0)
+    a, b = _randomise_bn(ZephyrScorer(), 0), _randomise_bn(ZephyrScorer(), 1)
+    save_scorer(a, tmp_path / "a.pt")
+    save_scorer(b, tmp_path / "b.pt")
+    assert main(["train", "--average", str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "c.pt")]) == 0
+    c = load_scorer(tmp_path / "c.pt")
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    for k in sa:
+        if sa[k].is_floating_point():
+            assert torch.allclose(sc[k], (sa[k] + sb[k]) / 2), k
+    k = next(k for k in sa if sa[k].is_floating_point() and not torch.allclose(sa[k], sb[k]))
+    assert not torch.allclose(sc[k], sa[k])  # a real mean, not a copy of the first
+    assert torch.isfinite(c.score(_features(3, 200))).all()
+    assert c.meta["averaged_from"] == [str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
+    save_scorer(_randomise_bn(ZephyrScorer(variant="pointnet")), tmp_path / "p.pt")
+    assert main(["train", "--average", str(tmp_path / "a.pt"), str(tmp_path / "p.pt"), "--out", str(tmp_path / "d.pt")]) != 0
+    assert "cannot be averaged" in capsys.readouterr().err
+    assert not (tmp_path / "d.pt").exists()
+
+
 def test_load_errors_are_user_errors(tmp_path):
     from app.core.errors import AppError
 

@@ -27,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                           "(e.g. `synth --preset train`)")
     src.add_argument("--generate", type=int, default=None, metavar="N",
                      help="render N training images here (procedural training objects, or --objects)")
+    src.add_argument("--average", type=Path, nargs="+", default=None, metavar="WEIGHTS",
+                     help="no training: write the mean of these saved scorers' weights (a model soup; "
+                          "the shipped weights are run 5 and run 10 averaged, see the model card)")
     parser.add_argument("--objects", type=Path, default=None,
                         help="with --generate: a folder of meshes / an object library to use as training objects")
     parser.add_argument("--n-objects", type=int, default=24, help="with --generate: procedural objects to make")
@@ -92,8 +95,12 @@ def run(args: argparse.Namespace) -> int:
         open_data,
     )
 
+    if args.average is not None:
+        if args.data is not None or args.generate is not None:
+            raise AppError("--average takes saved weights only; leave out --data / --generate")
+        return _average(args)
     if (args.data is None) == (args.generate is None):
-        raise AppError("give exactly one of --data DIR... or --generate N")
+        raise AppError("give exactly one of --data DIR... or --generate N (or --average WEIGHTS...)")
     if args.epochs < 1:
         raise AppError("--epochs must be at least 1")
     if args.points < 16 or args.hypotheses_per_image < 2:
@@ -175,3 +182,15 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
         else:
             out += [flag, str(v)]
     return out
+
+
+def _average(args: argparse.Namespace) -> int:
+    from app.scoring.network import average_scorers, save_scorer
+
+    if args.out.suffix != ".pt":
+        raise AppError(f"--out {args.out} must end in .pt")
+    t0 = time.perf_counter()
+    net = average_scorers(list(args.average))
+    save_scorer(net, args.out, net.meta)
+    print(f"averaged {len(args.average)} scorers in {time.perf_counter() - t0:.1f} s; weights {args.out}")
+    return 0

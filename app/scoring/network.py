@@ -587,6 +587,29 @@ def save_scorer(net: ZephyrScorer, path: Path, meta: dict | None = None) -> None
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
+def average_scorers(paths: list[str | Path]) -> ZephyrScorer:
+    """One scorer whose parameters and BatchNorm statistics are the mean of the saved ones (a
+    uniform "model soup"). It costs one network at inference, unlike an ensemble. It works for
+    runs that share the architecture and the seed's initialisation (run 5 and run 10 of
+    docs/notes/scorer.md); averaging unrelated runs can land between their minima."""
+    if len(paths) < 2:
+        raise AppError("averaging needs at least two weights files")
+    nets = [load_scorer(p) for p in paths]
+    first = nets[0]
+    for p, n in zip(paths[1:], nets[1:], strict=True):
+        if (n.in_channels, n.variant) != (first.in_channels, first.variant):
+            raise AppError(f"{p} is a {n.variant} scorer with {n.in_channels} channels, "
+                           f"{paths[0]} a {first.variant} one with {first.in_channels}: they cannot be averaged")
+    out = ZephyrScorer(in_channels=first.in_channels, variant=first.variant)
+    states = [n.state_dict() for n in nets]
+    avg = {}
+    for k, v in states[0].items():
+        avg[k] = torch.stack([st[k].float() for st in states]).mean(0).to(v.dtype) if v.is_floating_point() else v
+    out.load_state_dict(avg)
+    out.meta = {"averaged_from": [str(p) for p in paths], "sources_meta": [n.meta for n in nets]}
+    return out.eval()
+
+
 def load_scorer(path: str | Path | None = None, device: str | torch.device | None = None) -> ZephyrScorer:
     """The shipped scorer (assets/scorer/zephyr_scorer.pt) or another saved one, in eval mode.
 
