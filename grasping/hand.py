@@ -107,11 +107,18 @@ def hand_corners(opening: np.ndarray) -> np.ndarray:
 
 def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray) -> np.ndarray:
     """(M,) how many of `points` (N, 3) lie in the closing region of grasp m: between the open
-    fingers, within the pads' width and length."""
+    fingers, within the pads' width and length. Chunked over grasps so that the (N, M, 3)
+    coordinates stay below ~2M points (the planner asks this of thousands of variants)."""
+    out = np.zeros(len(R), dtype=np.int64)
     if len(R) == 0 or len(points) == 0:
-        return np.zeros(len(R), dtype=np.int64)
-    local = _in_grasp_frames(points, R, origin)
-    half = (np.asarray(opening, dtype=np.float32) / 2.0)[None]
-    inside = (np.abs(local[..., 0]) < half) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
-    inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
-    return inside.sum(axis=0)
+        return out
+    half_all = np.broadcast_to(np.asarray(opening, dtype=np.float32) / 2.0, (len(R),))
+    chunk = max(1, 2_000_000 // len(points))
+    for s in range(0, len(R), chunk):
+        sl = slice(s, s + chunk)
+        local = _in_grasp_frames(points, R[sl], origin[sl])
+        half = half_all[sl][None]
+        inside = (np.abs(local[..., 0]) < half) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
+        inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
+        out[sl] = inside.sum(axis=0)
+    return out

@@ -466,10 +466,10 @@ def grasps_on_hull(grasps: list, mesh, tol: float = 0.002) -> list:
     """
     import trimesh
 
-    if not grasps:
-        return []
     from grasping.annotate import grasps_to_arrays
 
+    if not grasps:
+        return []
     T, w, _ = grasps_to_arrays(grasps)
     half = T[:, :3, 0] * (w[:, None] / 2.0)
     contacts = np.concatenate([T[:, :3, 3] + half, T[:, :3, 3] - half])

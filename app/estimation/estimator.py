@@ -176,11 +176,9 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
 
 def align_generated(frame: RGBDFrame, obj, hyps: PoseHypotheses, iterations: int) -> PoseHypotheses:
     """The hypotheses moved onto the observed surface (`app.hypotheses.align`), same order."""
-    from app.geometry.depth import normals_from_depth
-    from app.hypotheses.align import align_hypotheses
+    from app.hypotheses.align import align_to_depth
 
-    normals = normals_from_depth(frame.depth, frame.K, step=5)  # the PPF scene's normals
-    T = align_hypotheses(frame.depth, frame.K, normals, obj.model.points, obj.model.normals, hyps.T_cam_obj, iterations)
+    T = align_to_depth(frame.depth, frame.K, obj.model.points, obj.model.normals, hyps.T_cam_obj, iterations)
     return PoseHypotheses(T, hyps.scores, hyps.source)
 
 

@@ -4,7 +4,7 @@ Public entry points (docs/design.md):
 `build_ppf_model`, `PPFModel`, `ppf_hypotheses` (app.hypotheses.ppf);
 `build_sift_model`, `SiftModel`, `sift_hypotheses` (app.hypotheses.sift);
 `refine_pose`, `refine_poses`, `IcpResult` (app.hypotheses.icp);
-`align_hypotheses` (app.hypotheses.align: all hypotheses at once, before rating).
+`align_hypotheses`, `align_to_depth` (app.hypotheses.align: all hypotheses at once, before rating).
 Imported lazily by the callers (`from app.hypotheses.ppf import ...`) so that importing the
 package does not pull in OpenCV or Open3D.
 """

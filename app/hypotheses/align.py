@@ -15,12 +15,22 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from app.geometry.depth import backproject
+from app.geometry.depth import backproject, normals_from_depth
 
 TOLERANCES = (0.015, 0.010, 0.006)
 """Pairing distance along the viewing ray per iteration (metres); the last repeats."""
 MIN_PAIRS = 12
 """A hypothesis with fewer pairs than this stays where it is (nothing to align to)."""
+NORMALS_STEP = 5
+"""Pixel step of the observed normals (`normals_from_depth`), the PPF scene's: training
+(`align_samples`) and the estimator must align alike."""
+
+
+def align_to_depth(depth: np.ndarray, K: np.ndarray, points: np.ndarray, point_normals: np.ndarray, T: np.ndarray,
+                   iterations: int = 3) -> np.ndarray:
+    """`align_hypotheses` with the observed normals computed from `depth` here."""
+    normals = normals_from_depth(depth, K, step=NORMALS_STEP)
+    return align_hypotheses(depth, K, normals, points, point_normals, T, iterations)
 
 
 def align_hypotheses(

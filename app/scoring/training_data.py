@@ -211,16 +211,14 @@ def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterati
     scorer learns on what it will see. Returns the number of hypotheses aligned."""
     from tqdm import tqdm
 
-    from app.geometry.depth import normals_from_depth
-    from app.hypotheses.align import align_hypotheses
+    from app.hypotheses.align import align_to_depth
 
     if iterations <= 0:
         return 0
     n = 0
     for s in tqdm(samples, desc="aligning hypotheses", disable=not progress):
         m = models[s.obj]
-        normals = normals_from_depth(s.depth, s.K, step=5)
-        T = align_hypotheses(s.depth, s.K, normals, m.points, m.normals, s.T_hyps, iterations)
+        T = align_to_depth(s.depth, s.K, m.points, m.normals, s.T_hyps, iterations)
         s.T_hyps = T.astype(s.T_hyps.dtype)
         s.errors = pose_errors(m, T, s.T_gt).astype(s.errors.dtype)
         n += len(T)
