@@ -55,6 +55,12 @@ def scene():
     return RGBDFrame(rgb, depth, cam), model, T_cam_obj
 
 
+def _jittered(T, n, seed, t_sigma, deg):
+    """n poses around T: camera-frame shifts N(0, t_sigma) and turns of uniform(deg) degrees."""
+    rng = np.random.default_rng(seed)
+    return np.stack([_shift(T, rng.normal(0, t_sigma, 3), rng.uniform(*deg), rng.normal(size=3)) for _ in range(n)])
+
+
 def _shift(T, dt_cam=(0, 0, 0), rot_deg=0.0, axis=(0, 0, 1)):
     """T moved by dt in the camera frame and rotated about the object's axis."""
     T2 = T.copy()
@@ -235,8 +241,7 @@ def test_hypotheses_are_aligned_before_rating_but_not_for_a_bare_generator(scene
     from app.estimation.estimator import EstimatorConfig, rate_and_refine
 
     frame, model, T = scene
-    rng = np.random.default_rng(2)
-    Ts = np.stack([_shift(T, rng.normal(0, 0.005, 3), rng.uniform(2, 5), rng.normal(size=3)) for _ in range(8)])
+    Ts = _jittered(T, 8, seed=2, t_sigma=0.005, deg=(2, 5))
     hyps = PoseHypotheses(Ts, np.arange(8.0), np.zeros(8, np.int8))
     obj = SimpleNamespace(name="box", model=model)
     dist = lambda Tx: np.linalg.norm(Tx[:, :3, 3] - T[:3, 3], axis=1)  # noqa: E731
@@ -267,3 +272,68 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
     E.rate_and_refine(frame, SimpleNamespace(name="box", model=model), hyps, "handcrafted",
                       E.EstimatorConfig(align_iterations=3, icp=False), timings)
     assert timings["align"] >= 0.3 and timings["observation"] < 0.3
+
+
+def test_exact_cascade_ranks_the_exactly_rated_first():
+    """The n best fast ratings are replaced by the exact network's; the rest keep their order
+    below them, and pruned hypotheses stay pruned."""
+    from app.scoring.network import exact_cascade
+
+    class Stub:
+        def score(self, feats, exact=False):
+            assert exact
+            return feats[:, 0, 0] * 10.0  # the "exact" score of each row
+
+    fast = np.array([3.0, -np.inf, 1.0, 2.0, 0.5, 5.0])
+    feats = torch.tensor([0.1, 0.0, 0.7, 0.9, 0.2, -0.3])[:, None, None].expand(6, 4, 7).clone()
+    out = exact_cascade(Stub(), feats, fast, 3)  # top 3 by the fast rating: 5, 0, 3
+    assert np.allclose(out[[5, 0, 3]], [-3.0, 1.0, 9.0])
+    assert np.argmax(out) == 3 and np.isneginf(out[1])
+    assert out[2] > out[4] and max(out[2], out[4]) < out[[5, 0, 3]].min()
+    assert np.allclose(exact_cascade(Stub(), feats, fast, 50)[[0, 2, 3, 4, 5]], [1.0, 7.0, 9.0, 2.0, -3.0])
+    assert np.isneginf(exact_cascade(Stub(), feats, np.full(6, -np.inf), 3)).all()
+
+
+def test_zephyr_rating_rerates_the_top_n_exactly(scene):
+    from types import SimpleNamespace
+
+    from app.estimation.estimator import EstimatorConfig, rate_hypotheses
+    from app.scoring.network import load_scorer
+
+    frame, model, T = scene
+    Ts = _jittered(T, 10, seed=3, t_sigma=0.01, deg=(0, 30))
+    hyps = PoseHypotheses(Ts, np.zeros(10), np.zeros(10, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    scorer = load_scorer()
+    cfg = EstimatorConfig(free_space_threshold=None, exact_top_n=0, exact_subsets=0)
+    fast = rate_hypotheses(frame, obj, hyps, "zephyr", cfg, {}, scorer)
+    timings: dict = {}
+    cfg.exact_top_n = 4
+    casc = rate_hypotheses(frame, obj, hyps, "zephyr", cfg, timings, scorer)
+    top = np.argsort(-fast, kind="stable")[:4]
+    feats = point_differences(prepare_observation(frame), model, hyps)
+    exact = scorer.score(feats[torch.as_tensor(top)], exact=True).numpy()
+    assert np.allclose(casc[top], exact, atol=1e-4) and "scoring_exact" in timings
+    assert set(np.argsort(-casc)[:4]) == set(top)
+
+
+def test_exact_cascade_averages_over_point_subsets_deterministically():
+    from app.scoring.network import exact_cascade
+
+    seen = []
+
+    class Stub:
+        def score(self, feats, exact=False):
+            seen.append(feats.shape[1])
+            return feats[..., 0].mean(dim=1)
+
+    g = torch.Generator().manual_seed(0)
+    feats = torch.rand(5, 40, 7, generator=g)
+    fast = np.arange(5.0)
+    a = exact_cascade(Stub(), feats, fast, 3, subsets=4, seed=7)
+    assert seen == [40, 30, 30, 30, 30]  # all points, then 4 subsets of 3/4
+    b = exact_cascade(Stub(), feats, fast, 3, subsets=4, seed=7)
+    assert np.array_equal(a, b)  # fixed seed: the same ratings every call
+    full = feats[[4, 3, 2], :, 0].mean(dim=1).numpy()
+    assert not np.allclose(a[[4, 3, 2]], full)  # the subsets moved the scores ...
+    assert np.allclose(a[[4, 3, 2]], full, atol=0.1)  # ... but only by their sampling noise

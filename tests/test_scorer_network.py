@@ -182,3 +182,23 @@ def test_view_groupings_match_the_training_forward_and_the_exact_statistics():
     exact_n = uniq(exact_grouping(x).n1)
     view_n = uniq(views.per_hypothesis(T).n1)
     assert 0.6 * exact_n < view_n < 1.5 * exact_n, (exact_n, view_n)
+
+
+def test_bench_scoring_reports_the_issue_keys_and_the_estimators_rating_time(tmp_path):
+    """`bench scoring` JSON: features / scoring / rating (fast + exact top-n) per hypothesis count,
+    the matrix multiply of the same size, peak memory."""
+    import argparse
+    import json
+
+    from app.commands import bench
+
+    p = argparse.ArgumentParser()
+    bench.add_arguments(p)
+    out = tmp_path / "s.json"
+    assert bench.run(p.parse_args(["scoring", "--points", "200", "--repeats", "1", "--no-exact", "--threads", "1",
+                                   "--json", str(out)])) == 0
+    r = json.loads(out.read_text())
+    for key in ("features_s", "scoring_s", "rating_s"):
+        assert set(r[key]) == {"100", "1100"} and all(v > 0 for v in r[key].values())
+    assert r["gemm_s"] > 0 and r["peak_rss_mb"] > 0 and r["exact_top_n"] > 0
+    assert r["rating_s"]["1100"] > 0.5 * r["scoring_s"]["1100"]

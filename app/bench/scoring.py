@@ -4,7 +4,10 @@ Reports medians over `--repeats` runs of: `features_s` (app.scoring.features.poi
 on a rendered 640x480 scene), `scoring_s` (the shipped scorer's fast path: groupings precomputed
 once per object for 42 viewing directions, as at registration: `grouping_once_s`; each
 hypothesis uses its nearest direction's), `exact_scoring_s` for
-100 hypotheses (per-hypothesis FPS + ball query, the paper's network), and `gemm_s`: a dense
+100 hypotheses (per-hypothesis FPS + ball query, the paper's network), `rating_s`: what the
+estimator spends per object, the fast scores plus the exact network on the best
+`exact_top_n` of them, each averaged over `exact_subsets` point subsets as well
+(`EstimatorConfig.exact_top_n`, `exact_subsets`), and `gemm_s`: a dense
 square float32 matrix multiply with the same number of multiply-adds as the network
 (`network_gmac`), timed in the same run with the same threads, the yardstick of the target
 (scoring 1100 <= 0.15 s and <= 2 x gemm). `peak_rss_mb` is the process's peak resident memory.
@@ -54,9 +57,10 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from app.core.types import replace
+    from app.estimation.estimator import EstimatorConfig
     from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.scoring.features import point_differences, prepare_observation
-    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, load_scorer, view_groupings
+    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, exact_cascade, load_scorer, view_groupings
     from app.scoring.training_data import perturbed_poses
 
     torch.set_num_threads(max(1, args.threads))
@@ -78,7 +82,13 @@ def run(args: argparse.Namespace) -> dict:
     views = view_groupings(model.points)
     grouping_s = time.perf_counter() - t
     out: dict = {"threads": args.threads, "points": n, "repeats": args.repeats, "weights": weights,
-                 "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}}
+                 "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}, "rating_s": {},
+                 "exact_top_n": EstimatorConfig().exact_top_n, "exact_subsets": EstimatorConfig().exact_subsets}
+
+    def rate(m: int, T: np.ndarray) -> np.ndarray:
+        fast = net.score(feats[m], views=views, poses=T).numpy().astype(np.float64)
+        return exact_cascade(net, feats[m], fast, out["exact_top_n"], subsets=out["exact_subsets"])
+
     feats = {}
     for m in (100, 1100):
         T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
@@ -86,6 +96,7 @@ def run(args: argparse.Namespace) -> dict:
         feats[m] = point_differences(obs, model, T)
         out["scoring_s"][str(m)] = _median_time(lambda m=m, T=T: net.score(feats[m], views=views, poses=T),
                                                 args.repeats)
+        out["rating_s"][str(m)] = _median_time(lambda m=m, T=T: rate(m, T), args.repeats)
     if not args.no_exact:
         out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
     macs = network_macs_per_hypothesis(n) * 1100

@@ -27,6 +27,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--align", type=int, default=None, metavar="ITERS",
                         help="projective alignment iterations for every hypothesis before rating "
                              "(default 3; 0 = the paper)")
+    parser.add_argument("--exact-top", type=int, default=None, metavar="N",
+                        help="rate the N best again with the exact (per-hypothesis grouping) network "
+                             "(default 16; 0 = fast only)")
+    parser.add_argument("--exact-subsets", type=int, default=None, metavar="R",
+                        help="average each exact score over all points and R random 3/4 subsets "
+                             "(default 4; 0 = all points once, ~4x faster exact stage)")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -45,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         def on_estimate(frame, obj, est, gt_T, index):
             rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
     config = None
-    if args.refine_top_k is not None or args.align is not None:
+    if any(v is not None for v in (args.refine_top_k, args.align, args.exact_top, args.exact_subsets)):
         from app.core.errors import AppError
         from app.estimation.estimator import EstimatorConfig
 
@@ -53,9 +59,13 @@ def run(args: argparse.Namespace) -> int:
             raise AppError("--refine-top-k must be at least 1")
         if args.align is not None and args.align < 0:
             raise AppError("--align must be >= 0")
+        if any(v is not None and v < 0 for v in (args.exact_top, args.exact_subsets)):
+            raise AppError("--exact-top and --exact-subsets must be >= 0")
         d = EstimatorConfig()
         config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k or d.refine_top_k,
-                                 align_iterations=d.align_iterations if args.align is None else args.align)
+                                 align_iterations=d.align_iterations if args.align is None else args.align,
+                                 exact_top_n=d.exact_top_n if args.exact_top is None else args.exact_top,
+                                 exact_subsets=d.exact_subsets if args.exact_subsets is None else args.exact_subsets)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
                     overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,

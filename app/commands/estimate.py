@@ -34,6 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
     p.add_argument("--align", type=int, default=3, metavar="ITERS",
                    help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
+    p.add_argument("--exact-top", type=int, default=16, metavar="N",
+                   help="rate the N best again with the exact (per-hypothesis grouping) network (0 = fast only)")
+    p.add_argument("--exact-subsets", type=int, default=4, metavar="R",
+                   help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
+                        "~4x faster exact stage)")
     p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
     p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
@@ -113,8 +118,10 @@ def run(args) -> int:
         gt_for_oracle = gts[0]
     if args.align < 0:
         raise AppError("--align must be >= 0")
+    if args.exact_top < 0 or args.exact_subsets < 0:
+        raise AppError("--exact-top and --exact-subsets must be >= 0")
     config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
-                             align_iterations=args.align)
+                             align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets)
     est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
     if est is None:
         raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")

@@ -42,6 +42,20 @@ class EstimatorConfig:
     (shipped weights, every 2nd target) it raised the final poses within 0.1 d from 0.602 to
     0.637 (lmo-like) and 0.458 to 0.464 (ycbv-like) at refine_top_k 5, and within 0.05 d on
     lmo-like from 0.558 to 0.611 (docs/notes/scorer.md, third session)."""
+    exact_top_n: int = 16
+    """Rate the n best of the fast (per-view grouping) ratings again with the network's exact
+    per-hypothesis grouping (FPS + ball query on each hypothesis's own (u, v), the paper's
+    network) and rank those n first, by that score (0 = fast ratings only). The shortcut's
+    grouping only approximates each hypothesis's own projection, which among near-equal poses at
+    the top costs the right one its place. ~0.1 s per object with 2,000 points. Benchmark AR of
+    both+zephyr with it: lmo-like 0.612 (0.618 without), ycbv-like 0.618 (0.577); 16 to 64 gave
+    the same (docs/notes/scorer.md, fifth session)."""
+    exact_subsets: int = 4
+    """The exact score of each of those n is the mean over all model points and this many random
+    3/4 subsets (`exact_cascade(subsets=...)`; 0 = one grouping of all points). It averages out
+    part of the grouping's dependence on which points farthest point sampling picks: pre-ICP
+    top-1 within 0.1 d on validation 0.802 -> 0.816, lmo-like 0.664 -> 0.699, ycbv-like
+    0.560 -> 0.577 (every 2nd target), at 4x the exact stage's time."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
@@ -124,6 +138,13 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         if pruned.all():  # never prune everything: keep the least-violating ones rated
             pruned = viol > viol.min()
         scores = np.where(pruned, -np.inf, scores)
+    if rater == "zephyr" and config.exact_top_n > 0:
+        t = time.perf_counter()
+        from app.scoring.network import exact_cascade
+
+        scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
+                               seed=config.seed)
+        timings["scoring_exact"] = time.perf_counter() - t
     return scores
 
 

@@ -51,7 +51,7 @@ QUICK = {"scenes": 1, "images_per_scene": 2}
 TABLE1 = ("ppf", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle")
 ABLATION_EXTRA = ("sift", "ppf+oracle")
 """Methods run only for the hypothesis ablation (generator ranking, per-source oracle)."""
-STAGES = ("sift", "ppf", "projection", "scoring", "icp")
+STAGES = ("sift", "ppf", "align", "projection", "scoring", "scoring_exact", "icp")
 PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {})
 """PPF settings of the time-accuracy plot; {} = the defaults (ref_step 5), whose hypotheses the
 main runs already cached."""
@@ -295,9 +295,9 @@ def run_benchmark(
     """Everything above; returns the report dict (also written as report.json / report.md).
 
     `weights`: the scorer to rate with (default: the shipped one). Runs of rated methods are
-    kept per refinement and alignment setting and +zephyr ones per weights file
-    (`METHOD.k<refine_top_k>.a<align_iterations>.w<sha1 of the weights>.csv`), so new weights or
-    settings re-rate the cached hypotheses instead of reusing another run's CSV.
+    kept per refinement and alignment setting and +zephyr ones per exact re-rating and weights
+    file (`METHOD.k<refine_top_k>.a<align_iterations>.x<exact_top_n>r<exact_subsets>.w<sha1>.csv`),
+    so new weights or settings re-rate the cached hypotheses instead of reusing another run's CSV.
 
     Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
     (shared fairly between the benchmarks) every method has been run on the same first images
@@ -321,6 +321,8 @@ def run_benchmark(
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag}}
     refine_k = EstimatorConfig().refine_top_k
     align = EstimatorConfig().align_iterations
+    exact_n = EstimatorConfig().exact_top_n
+    exact_r = EstimatorConfig().exact_subsets
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
         """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones
@@ -330,6 +332,8 @@ def run_benchmark(
             name += f".k{refine if refine is not None else refine_k}"
         if "+" in m and align:
             name += f".a{align}"
+        if "+zephyr" in m and exact_n:
+            name += f".x{exact_n}" + (f"r{exact_r}" if exact_r else "")
         return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
     for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
@@ -543,8 +547,11 @@ def report_markdown(report: dict) -> str:
                 L.append(f"| {n} | {m} | " + " | ".join(_fmt(st.get(s), 3) for s in STAGES)
                          + f" | {_fmt(st.get('total'), 3)} | {_fmt(st.get('hypotheses_per_image'), 0)} |")
                 break
-    L += ["", "Stages: `ppf`/`sift` hypothesis generation, `projection` point differences (ZePHyR), `scoring` the "
-          "rating (network or hand-written score), `icp` refinement; total is the image's wall time."]
+    L += ["", "Stages: `ppf`/`sift` hypothesis generation, `align` the projective alignment of every hypothesis "
+          "(`EstimatorConfig.align_iterations`), `projection` point differences (ZePHyR), `scoring` the rating "
+          "(network or hand-written score), `scoring_exact` the exact network on the best "
+          "`EstimatorConfig.exact_top_n` (ZePHyR), `icp` refinement; total is the image's wall time (it also holds "
+          "the observation's preprocessing)."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
           "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",
           "## Time vs accuracy over PPF settings", ""]

@@ -176,7 +176,8 @@ def variants(
 
 
 def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: list[int], stride: int = 1,
-                rater: str = "zephyr", align: int | None = None) -> dict:
+                rater: str = "zephyr", align: int | None = None, exact_top_n: int | None = None,
+                exact_subsets: int | None = None) -> dict:
     """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
@@ -187,9 +188,13 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.scoring.network import load_scorer
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
-    base = EstimatorConfig() if align is None else EstimatorConfig(align_iterations=align)
+    base = EstimatorConfig()
+    base.align_iterations = base.align_iterations if align is None else align
+    base.exact_top_n = base.exact_top_n if exact_top_n is None else exact_top_n
+    base.exact_subsets = base.exact_subsets if exact_subsets is None else exact_subsets
     out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride,
-                 "align_iterations": base.align_iterations}
+                 "align_iterations": base.align_iterations, "exact_top_n": base.exact_top_n,
+                 "exact_subsets": base.exact_subsets}
     for name in names:
         ds_dir = Path(bench_dir) / "datasets" / name
         ds = BopDataset(ds_dir)
@@ -203,8 +208,9 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
             obj = get_object(t.obj_id)
             gts = [g.T_cam_obj for g in ds.gt("test", t.scene_id, t.im_id) if g.obj_id == t.obj_id]
             for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
-                e = est(frame, obj, f"both+{rater}", scorer=scorer,
-                        config=EstimatorConfig(refine_top_k=k, align_iterations=base.align_iterations))
+                e = est(frame, obj, f"both+{rater}", scorer=scorer, gt_T_cam_obj=gts[0] if rater == "oracle" else None,
+                        config=EstimatorConfig(refine_top_k=k, align_iterations=base.align_iterations,
+                                               exact_top_n=base.exact_top_n, exact_subsets=base.exact_subsets))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
                 errs[k].append(err / obj.model.diameter)
         out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,
@@ -244,9 +250,13 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--only", nargs="*", default=["lmo-like", "ycbv-like"])
     f.add_argument("--k", type=int, nargs="+", default=[1, 5], help="refine_top_k settings to compare")
     f.add_argument("--stride", type=int, default=1, help="every n-th target only")
-    f.add_argument("--rater", choices=("zephyr", "handcrafted"), default="zephyr")
+    f.add_argument("--rater", choices=("zephyr", "handcrafted", "oracle"), default="zephyr")
     f.add_argument("--align", type=int, default=None, metavar="ITERS",
                    help="projective alignment iterations before rating (default: the estimator's)")
+    f.add_argument("--exact", type=int, default=None, metavar="N",
+                   help="EstimatorConfig.exact_top_n (default: the estimator's)")
+    f.add_argument("--exact-subsets", type=int, default=None, metavar="R",
+                   help="EstimatorConfig.exact_subsets (default: the estimator's)")
     f.add_argument("--json", type=Path, default=None)
     c = sub.add_parser("variants", help="train and test the ablation variants")
     c.add_argument("--train", type=Path, required=True)
@@ -280,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         add_ppf_hypotheses(args.src, args.out, args.k)
         return 0
     if args.cmd == "bench-cache":
-        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align)
+        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align, args.exact, args.exact_subsets)
         print(json.dumps(res, indent=2))
         if args.json:
             atomic_write_json(args.json, res)

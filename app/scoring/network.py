@@ -540,6 +540,40 @@ class ZephyrScorer(nn.Module):
         return out
 
 
+def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, subset_fraction: float = 0.75,
+                  seed: int = 0) -> np.ndarray:
+    """`scores` with its n best finite entries replaced by the exact network's scores and every
+    other finite entry moved below the lowest of those (order kept), so that the ranking (argmax,
+    top-k) follows the exact rating first. -inf (pruned) stays -inf.
+
+    `subsets` > 0: the exact score is the mean over the full point set and that many random
+    subsets (`subset_fraction` of the points, fixed `seed`). The exact grouping depends on which
+    points farthest point sampling picks; averaging over several samples takes out part of that
+    noise (docs/notes/scorer.md, fifth session).
+    """
+    finite = np.isfinite(scores)
+    top = np.argsort(-scores, kind="stable")[: min(int(n), int(finite.sum()))]
+    if len(top) == 0:
+        return scores
+    f = feats[torch.as_tensor(top)]
+    exact = scorer.score(f, exact=True).cpu().numpy().astype(np.float64)
+    if subsets > 0:
+        rng = np.random.default_rng(seed)
+        n_pts = f.shape[1]
+        k = max(1, int(round(subset_fraction * n_pts)))
+        for _ in range(int(subsets)):
+            idx = torch.as_tensor(np.sort(rng.choice(n_pts, k, replace=False)))
+            exact += scorer.score(f[:, idx], exact=True).cpu().numpy().astype(np.float64)
+        exact /= 1 + int(subsets)
+    out = scores.copy()
+    rest = finite.copy()
+    rest[top] = False
+    if rest.any():
+        out[rest] = scores[rest] - scores[rest].max() + exact.min() - 1.0
+    out[top] = exact
+    return out
+
+
 def _workers(x: torch.Tensor) -> int:
     return 1 if x.device.type != "cpu" else max(1, min(torch.get_num_threads(), 8))
 

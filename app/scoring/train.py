@@ -26,7 +26,16 @@ import torch
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel
-from app.scoring.network import Grouping, ViewGroupings, ZephyrScorer, model_grouping, save_scorer, view_groupings
+from app.scoring.network import (
+    Grouping,
+    ViewGroupings,
+    ZephyrScorer,
+    exact_cascade,
+    exact_grouping,
+    model_grouping,
+    save_scorer,
+    view_groupings,
+)
 from app.scoring.training_data import Sample
 
 LOG_EPS = 1e-6
@@ -53,7 +62,11 @@ class TrainConfig:
     depth_noise_m: float = 0.001
     grouping: str = "views"
     """"views": per-hypothesis grouping from the nearest precomputed viewing direction (the
-    fast inference default); "model": one model-space grouping shared by all hypotheses."""
+    fast inference default); "model": one model-space grouping shared by all hypotheses;
+    "exact": each hypothesis's own FPS + ball query on its (u, v), the paper's network, which
+    the estimator uses for its best `exact_top_n` hypotheses (validation then rates as the
+    estimator does: fast for all, exact for the best `val_exact_top_n`)."""
+    val_exact_top_n: int = 16
     max_hypotheses: int | None = None
     """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
     select_by: str = "error"
@@ -197,6 +210,8 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
             s = net.score(f, grouping=ps.grouping)
         else:
             s = net.score(f, views=ps.views, poses=ps.sample.T_hyps[keep])
+            if cfg.grouping == "exact":
+                s = torch.as_tensor(exact_cascade(net, f, s.numpy().astype(np.float64), cfg.val_exact_top_n))
         e = ps.errors[torch.as_tensor(keep)]
         i = int(torch.argmax(s))
         top1.append(float(e[i]))
@@ -226,7 +241,9 @@ class _Steps:
         hi = _choose_hyps(len(ps.errors), cfg.max_hypotheses, rng)
         f = sample_features(ps, cfg, rng, hi)
         e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
-        return f, e, None if cfg.variant == "pointnet" else ps.step_grouping(cfg, hi)
+        if cfg.variant == "pointnet":
+            return f, e, None
+        return f, e, exact_grouping(f) if cfg.grouping == "exact" else ps.step_grouping(cfg, hi)
 
 
 def _prefetched(steps: "_Steps", background: bool, depth: int = 4):
