@@ -107,8 +107,12 @@ def test_scene_without_the_object(tmp_path):
 
 def test_interrupted_run_leaves_nothing_complete(tmp_path):
     out = tmp_path / "run"
+    # The child starts with SIGINT at its default, as from a terminal. Bug: a suite started in
+    # the background (`make test &`) ignores SIGINT, the demo inherited that, never saw the
+    # Ctrl-C and finished with 0.
     p = subprocess.Popen([sys.executable, str(ROOT / "run_demo.py"), "--quick", "--out", str(out)], cwd=ROOT, env=ENV,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # Interrupt in the middle of the work, whatever the machine's speed: once the stage line
     # of the scenes is printed (a fixed 8 s sleep let a quick run finish first on an idle machine).
     for line in p.stdout:

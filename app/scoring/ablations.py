@@ -208,7 +208,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
             obj = get_object(t.obj_id)
             gts = [g.T_cam_obj for g in ds.gt("test", t.scene_id, t.im_id) if g.obj_id == t.obj_id]
             for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
-                e = est(frame, obj, f"both+{rater}", scorer=scorer, gt_T_cam_obj=gts[0] if rater == "oracle" else None,
+                e = est(frame, obj, f"both+{rater}", scorer=scorer,
+                        gt_T_cam_obj=gts[0] if rater == "oracle" else None,
                         config=EstimatorConfig(refine_top_k=k, align_iterations=base.align_iterations,
                                                exact_top_n=base.exact_top_n, exact_subsets=base.exact_subsets))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
@@ -290,7 +291,8 @@ def main(argv: list[str] | None = None) -> int:
         add_ppf_hypotheses(args.src, args.out, args.k)
         return 0
     if args.cmd == "bench-cache":
-        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align, args.exact, args.exact_subsets)
+        res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align,
+                          args.exact, args.exact_subsets)
         print(json.dumps(res, indent=2))
         if args.json:
             atomic_write_json(args.json, res)
