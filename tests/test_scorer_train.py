@@ -162,9 +162,12 @@ def test_training_is_the_same_with_and_without_loader_workers(tmp_path):
     assert losses[0] == pytest.approx(losses[1], rel=1e-5)
 
 
-def test_training_with_exact_grouping_groups_each_hypothesis_and_validates_like_the_estimator(tmp_path, monkeypatch):
-    """--grouping exact: every step's grouping is each hypothesis's own (u, v) FPS + ball query,
-    and validation rates as the estimator does (fast for all, exact for the best few)."""
+@pytest.mark.parametrize("mode", ["exact", "mixed"])
+def test_training_with_exact_grouping_groups_each_hypothesis_and_validates_like_the_estimator(tmp_path, monkeypatch,
+                                                                                             mode):
+    """--grouping exact: every step's grouping is each hypothesis's own (u, v) FPS + ball query
+    (mixed: some steps, from the step's seeded draw), and validation rates as the estimator does
+    (fast for all, exact for the best few)."""
     import app.scoring.train as T
     from app.commands import train as cmd
 
@@ -178,12 +181,16 @@ def test_training_with_exact_grouping_groups_each_hypothesis_and_validates_like_
     args = parser.parse_args(["--generate", "6", "--n-objects", "2", "--epochs", "1", "--out", str(out),
                               "--cache", str(tmp_path / "cache"), "--hypotheses-per-image", "12",
                               "--hypotheses-per-step", "8", "--points", "128", "--threads", "1", "--quiet",
-                              "--seed", "3", "--grouping", "exact"])
+                              "--seed", "3", "--grouping", mode])
     assert cmd.run(args) == 0
     log = json.loads((tmp_path / "x.pt.log.json").read_text())
     n_train = log["meta"]["n_train_samples"]
-    assert grouped == [8] * n_train and cascaded == [16] * log["meta"]["n_val_samples"]
-    assert np.isfinite(log["epochs"][0]["val_error_m"]) and log["config"]["grouping"] == "exact"
+    assert set(grouped) == {8} and cascaded == [16] * log["meta"]["n_val_samples"]
+    if mode == "exact":
+        assert len(grouped) == n_train
+    else:  # this seed's draws give both kinds of step
+        assert 0 < len(grouped) < n_train
+    assert np.isfinite(log["epochs"][0]["val_error_m"]) and log["config"]["grouping"] == mode
 
 
 def test_cli_module_does_not_run_when_a_spawned_worker_imports_it():

@@ -72,10 +72,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loader-workers", type=int, default=1,
                         help="1: a second thread computes the next steps' features during each step (0: inline)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
-    parser.add_argument("--grouping", choices=("views", "model", "exact"), default="views",
+    parser.add_argument("--grouping", choices=("views", "model", "exact", "mixed"), default="views",
                         help="views: per-hypothesis grouping from 42 precomputed viewing directions (the fast "
                              "rating of every hypothesis); model: one model-space grouping for all hypotheses; "
-                             "exact: each hypothesis's own grouping, as the estimator re-rates its best ones")
+                             "exact: each hypothesis's own grouping, as the estimator re-rates its best ones; "
+                             "mixed: views or exact, even odds per step")
     parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
                         help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
     parser.add_argument("--no-augment", action="store_true")

@@ -64,8 +64,10 @@ class TrainConfig:
     """"views": per-hypothesis grouping from the nearest precomputed viewing direction (the
     fast inference default); "model": one model-space grouping shared by all hypotheses;
     "exact": each hypothesis's own FPS + ball query on its (u, v), the paper's network, which
-    the estimator uses for its best `exact_top_n` hypotheses (validation then rates as the
-    estimator does: fast for all, exact for the best `val_exact_top_n`)."""
+    the estimator uses for its best `exact_top_n` hypotheses; "mixed": each step one or the
+    other ("views" or "exact", even odds), for a network that serves both of the estimator's
+    stages. With "exact" or "mixed", validation rates as the estimator does: fast for all,
+    exact for the best `val_exact_top_n`."""
     val_exact_top_n: int = 16
     max_hypotheses: int | None = None
     """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
@@ -210,7 +212,7 @@ def evaluate(net: ZephyrScorer, data: list[PreparedSample], cfg: TrainConfig) ->
             s = net.score(f, grouping=ps.grouping)
         else:
             s = net.score(f, views=ps.views, poses=ps.sample.T_hyps[keep])
-            if cfg.grouping == "exact":
+            if cfg.grouping in ("exact", "mixed"):
                 s = torch.as_tensor(exact_cascade(net, f, s.numpy().astype(np.float64), cfg.val_exact_top_n))
         e = ps.errors[torch.as_tensor(keep)]
         i = int(torch.argmax(s))
@@ -243,7 +245,8 @@ class _Steps:
         e = ps.errors if hi is None else ps.errors[torch.as_tensor(hi)]
         if cfg.variant == "pointnet":
             return f, e, None
-        return f, e, exact_grouping(f) if cfg.grouping == "exact" else ps.step_grouping(cfg, hi)
+        exact = cfg.grouping == "exact" or (cfg.grouping == "mixed" and rng.random() < 0.5)
+        return f, e, exact_grouping(f) if exact else ps.step_grouping(cfg, hi)
 
 
 def _prefetched(steps: "_Steps", background: bool, depth: int = 4):
