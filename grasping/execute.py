@@ -179,8 +179,9 @@ def rank_grasps(
     open hand below the table top, (with `target_points`, world frame) whose open hand at the
     grasp overlaps the object believed there or whose closing region misses it, and (with
     `obstacle_points`, e.g. the observed depth cloud without table and target) whose hand meets
-    them at the pre-grasp, half-way or at the grasp. With `observed_target` (the observed points of the target, world frame), grasps
-    with fewer than `cfg.min_observed_between` of them between the fingers rank after the rest.
+    them at the pre-grasp, half-way or at the grasp. With `observed_target` (the observed points
+    of the target, world frame), grasps with fewer than `cfg.min_observed_between` of them
+    between the fingers rank after the rest.
     """
     T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)

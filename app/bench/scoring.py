@@ -81,15 +81,16 @@ def run(args: argparse.Namespace) -> dict:
     t = time.perf_counter()
     views = view_groupings(model.points)
     grouping_s = time.perf_counter() - t
+    cascade = EstimatorConfig()  # the estimator's exact re-rating settings
     out: dict = {"threads": args.threads, "points": n, "repeats": args.repeats, "weights": weights,
                  "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}, "rating_s": {},
-                 "exact_top_n": EstimatorConfig().exact_top_n, "exact_subsets": EstimatorConfig().exact_subsets}
+                 "exact_top_n": cascade.exact_top_n, "exact_subsets": cascade.exact_subsets}
+    feats = {}
 
     def rate(m: int, T: np.ndarray) -> np.ndarray:
         fast = net.score(feats[m], views=views, poses=T).numpy().astype(np.float64)
         return exact_cascade(net, feats[m], fast, out["exact_top_n"], subsets=out["exact_subsets"])
 
-    feats = {}
     for m in (100, 1100):
         T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
         out["features_s"][str(m)] = _median_time(lambda T=T: point_differences(obs, model, T), args.repeats)

@@ -16,6 +16,9 @@ HELP = "estimate an object's pose in one RGB-D image; JSON out, optional picture
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from app.estimation.estimator import EstimatorConfig
+
+    d = EstimatorConfig()  # the estimator's defaults, not copies of its numbers
     p.add_argument("--library", type=Path, required=True, help="object library folder (python -m app register)")
     p.add_argument("--object", required=True, help="name of the object in the library")
     src = p.add_argument_group("input: a BOP dataset image, or image files")
@@ -30,13 +33,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="both+zephyr", help="ppf, sift, ppf+zephyr, sift+zephyr, both+zephyr, both+handcrafted, both+oracle")
     p.add_argument("--scorer", type=Path, default=None, help="scorer weights (default: the shipped ones)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
-    p.add_argument("--refine-top-k", type=int, default=5, metavar="K",
+    p.add_argument("--refine-top-k", type=int, default=d.refine_top_k, metavar="K",
                    help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
-    p.add_argument("--align", type=int, default=3, metavar="ITERS",
+    p.add_argument("--align", type=int, default=d.align_iterations, metavar="ITERS",
                    help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
-    p.add_argument("--exact-top", type=int, default=16, metavar="N",
+    p.add_argument("--exact-top", type=int, default=d.exact_top_n, metavar="N",
                    help="rate the N best again with the exact (per-hypothesis grouping) network (0 = fast only)")
-    p.add_argument("--exact-subsets", type=int, default=4, metavar="R",
+    p.add_argument("--exact-subsets", type=int, default=d.exact_subsets, metavar="R",
                    help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
                         "~4x faster exact stage)")
     p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")

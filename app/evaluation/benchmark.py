@@ -319,10 +319,9 @@ def run_benchmark(
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
                     + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag}}
-    refine_k = EstimatorConfig().refine_top_k
-    align = EstimatorConfig().align_iterations
-    exact_n = EstimatorConfig().exact_top_n
-    exact_r = EstimatorConfig().exact_subsets
+    defaults = EstimatorConfig()
+    refine_k, align = defaults.refine_top_k, defaults.align_iterations
+    exact_n, exact_r = defaults.exact_top_n, defaults.exact_subsets
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
         """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones

@@ -181,6 +181,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
+    from dataclasses import replace
+
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
     from app.estimation.pose_error import adds_or_add
@@ -188,10 +190,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.scoring.network import load_scorer
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
-    base = EstimatorConfig()
-    base.align_iterations = base.align_iterations if align is None else align
-    base.exact_top_n = base.exact_top_n if exact_top_n is None else exact_top_n
-    base.exact_subsets = base.exact_subsets if exact_subsets is None else exact_subsets
+    overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}
+    base = EstimatorConfig(**{k: v for k, v in overrides.items() if v is not None})
     out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride,
                  "align_iterations": base.align_iterations, "exact_top_n": base.exact_top_n,
                  "exact_subsets": base.exact_subsets}
@@ -210,8 +210,7 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
             for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
                 e = est(frame, obj, f"both+{rater}", scorer=scorer,
                         gt_T_cam_obj=gts[0] if rater == "oracle" else None,
-                        config=EstimatorConfig(refine_top_k=k, align_iterations=base.align_iterations,
-                                               exact_top_n=base.exact_top_n, exact_subsets=base.exact_subsets))
+                        config=replace(base, refine_top_k=k))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
                 errs[k].append(err / obj.model.diameter)
         out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,

@@ -66,8 +66,9 @@ class TrainConfig:
     "exact": each hypothesis's own FPS + ball query on its (u, v), the paper's network, which
     the estimator uses for its best `exact_top_n` hypotheses; "mixed": each step one or the
     other ("views" or "exact", even odds), for a network that serves both of the estimator's
-    stages. With "exact" or "mixed", validation rates as the estimator does: fast for all,
-    exact for the best `val_exact_top_n`."""
+    stages. With "exact" or "mixed", validation rates like the estimator: fast for all, exact
+    for the best `val_exact_top_n`, on one grouping of all points (without the estimator's
+    `exact_subsets` averaging, so that runs 12 and 13 of docs/notes/scorer.md compare)."""
     val_exact_top_n: int = 16
     max_hypotheses: int | None = None
     """Use at most this many hypotheses of each sample per step (the GT-like one always)."""
