@@ -10,10 +10,13 @@ from app.scoring.network import (
     DEFAULT_WEIGHTS,
     ZephyrScorer,
     ball_query,
+    bucketed_grouping,
+    compact_grouping,
     farthest_point_sample,
     load_scorer,
     model_grouping,
     n_parameters,
+    reference_grouping,
     save_scorer,
 )
 
@@ -90,6 +93,41 @@ def test_fast_path_matches_network_in_eval_mode():
     lp = net.score(x, grouping=grp)
     assert (lp - ref).abs().max() < 0.05 * ref.std() + 1e-3
     assert net.training is False
+
+
+def test_bucketed_grouping_keeps_each_group_and_drops_padding():
+    """The fast path's grouping: centroids reordered into runs of equal padded size, each group's
+    neighbour set unchanged, SA2 following the new order, fewer rows than one common padding."""
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    x = _features(21, 700)  # normal (u, v): dense groups in the middle, sparse ones outside
+    grp = reference_grouping(x)
+    b = bucketed_grouping(grp, step=4)
+    padded = compact_grouping(grp).n1
+    assert len(b.buckets) > 1 and b.n1.shape[1] < padded.shape[1] * padded.shape[2]
+    where = {int(c): i for i, c in enumerate(grp.c1[0])}  # centroid point -> original position
+    old_of_new = torch.tensor([where[int(c)] for c in b.c1[0]])
+    o = 0
+    for a, e, kk in b.buckets:
+        assert kk % 4 == 0 or kk == padded.shape[2]
+        rows = b.n1[0, o : o + (e - a) * kk].view(e - a, kk)
+        for j in range(a, e):
+            assert set(rows[j - a].tolist()) == set(grp.n1[0, old_of_new[j]].tolist())
+        o += (e - a) * kk
+    assert o == b.n1.shape[1]
+    assert torch.equal(old_of_new[b.c2[0]], grp.c2[0])
+    for new_row, old_row in zip(b.n2[0], grp.n2[0], strict=True):
+        assert set(old_of_new[new_row].tolist()) == set(old_row.tolist())
+    with torch.no_grad():
+        ref = net(x, grp)
+    w = net._fast_weights(x)
+    ws: dict = {}
+    small = net._fast(x[:5], bucketed_grouping(grp, step=16), chunk=4, w=w, ws=ws)  # buffers grow between calls
+    fast = net._fast(x, b, chunk=8, w=w, ws=ws)
+    assert torch.allclose(fast, ref, atol=1e-5, rtol=1e-4), (fast - ref).abs().max()
+    assert torch.allclose(small, ref[:5], atol=1e-5, rtol=1e-4)
+    rows = torch.tensor([3, 0, 20, 7])
+    assert torch.allclose(net._fast(x, b, rows, chunk=3, w=w, ws=ws), ref[rows], atol=1e-5, rtol=1e-4)
 
 
 def test_score_accepts_numpy_and_empty_and_rejects_bad_shapes():

@@ -26,8 +26,10 @@ Two ways to group, same weights:
 `ZephyrScorer.score` (eval mode) runs a fused inference path: BatchNorm folded into the linear
 layers, the first linear layer of each set abstraction applied per point before the gather
 (linear commutes with the gather; the centroid offset is subtracted per group), the bias and ReLU
-of the second layer moved after the max over neighbours (both are monotone), and chunked,
-preallocated buffers so memory stays flat and no large allocation page-faults per call.
+of the second layer moved after the max over neighbours (both are monotone), duplicate
+neighbours dropped and centroids run in groups of equal neighbour count (`bucketed_grouping`),
+and chunked work buffers reused across calls, so memory stays flat and no large allocation
+page-faults per call.
 """
 
 from __future__ import annotations
@@ -116,13 +118,17 @@ class Grouping:
     """(B|1, S2) centroid indices into the S1 first-level centroids."""
     n2: torch.Tensor
     """(B|1, S2, K2) neighbour indices into the S1 first-level centroids."""
+    buckets: tuple = ()
+    """Inference only (`bucketed_grouping`): SA1's centroids in runs of equal padded neighbour
+    count, as (first centroid, last + 1, neighbours per centroid); `n1` then holds the
+    runs' neighbour lists one after another, flat, (1, sum of (last - first) x count)."""
 
     @property
     def shared(self) -> bool:
         return self.c1.shape[0] == 1
 
     def to(self, device) -> "Grouping":
-        return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)))
+        return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)), buckets=self.buckets)
 
 
 def _compact_rows(n: torch.Tensor) -> torch.Tensor:
@@ -142,6 +148,35 @@ def _compact_rows(n: torch.Tensor) -> torch.Tensor:
 def compact_grouping(g: Grouping) -> Grouping:
     """The same grouping with duplicate neighbours removed (inference only; see _compact_rows)."""
     return Grouping(g.c1, _compact_rows(g.n1), g.c2, _compact_rows(g.n2))
+
+
+def bucketed_grouping(g: Grouping, step: int = 8) -> Grouping:
+    """A shared grouping for the fast path with SA1's padding cut to the bone (inference only).
+
+    `_compact_rows` pads every centroid to the largest distinct-neighbour count of the object
+    (measured: 2,860 rows per hypothesis for 1,280 distinct ones, 1,000 points). Here the
+    centroids are reordered by their own distinct count, rounded up to a multiple of `step`, and
+    each run of equal count is padded only to that count. The scores are the same: the extra
+    slots repeat a neighbour of the same group (max is idempotent), and SA2's indices follow the
+    new centroid order.
+    """
+    if not g.shared:
+        raise ValueError("bucketed_grouping needs a grouping shared by all hypotheses")
+    n1 = _compact_rows(g.n1[0])  # (S1, K): distinct first, then repeats of them
+    v, _ = torch.sort(g.n1[0], dim=-1)
+    distinct = 1 + (v[:, 1:] != v[:, :-1]).sum(-1)
+    padded = ((distinct + step - 1) // step * step).clamp_max(n1.shape[1])
+    order = torch.argsort(padded, stable=True)
+    inverse = torch.argsort(order)
+    counts = padded[order]
+    buckets, flat, start = [], [], 0
+    for k, n in zip(*torch.unique_consecutive(counts, return_counts=True), strict=True):
+        k, n = int(k), int(n)
+        flat.append(n1[order[start : start + n], :k].reshape(-1))
+        buckets.append((start, start + n, k))
+        start += n
+    return Grouping(g.c1[:, order], torch.cat(flat)[None], inverse[g.c2], _compact_rows(inverse[g.n2]),
+                    buckets=tuple(buckets))
 
 
 def _grouping_from_positions(pos: torch.Tensor, r1: float, r2: float) -> Grouping:
@@ -215,10 +250,12 @@ class ViewGroupings:
         return view * self.n_angles + ang
 
     def select(self, view: int, compact: bool = False) -> Grouping:
+        """The grouping of one bin; `compact`: in the fast path's form (`bucketed_grouping`),
+        cached."""
         if compact:
             cache = self.__dict__.setdefault("_compact", {})
             if view not in cache:
-                cache[view] = compact_grouping(self.select(view))
+                cache[view] = bucketed_grouping(self.select(view))
             return cache[view]
         g = self.grouping
         return Grouping(*(t[view : view + 1] for t in (g.c1, g.n1, g.c2, g.n2)))
@@ -388,7 +425,7 @@ class ZephyrScorer(nn.Module):
         model_points: np.ndarray | None = None,
         grouping: Grouping | None = None,
         exact: bool = False,
-        chunk: int = 8,
+        chunk: int = 32,
         poses: np.ndarray | None = None,
         views: "ViewGroupings | None" = None,
     ) -> torch.Tensor:
@@ -428,7 +465,7 @@ class ZephyrScorer(nn.Module):
             x = x.contiguous()
             n = _workers(x)
             parts = [x[i * len(x) // n : (i + 1) * len(x) // n] for i in range(n)]
-            g = compact_grouping(grouping).to(dev)
+            g = bucketed_grouping(grouping).to(dev)
             return torch.cat(self._fast_many([(p, g) for p in parts if len(p)], chunk))
         finally:
             self.train(was_training)
@@ -450,8 +487,8 @@ class ZephyrScorer(nn.Module):
         out = torch.empty(x.shape[0], device=x.device)
         bins = torch.unique(v).tolist()
         sels = [(v == b).nonzero()[:, 0].to(x.device) for b in bins]
-        jobs = [(x.index_select(0, sel).contiguous(), views.select(b, compact=True).to(x.device))
-                for b, sel in zip(bins, sels, strict=True)]
+        x = x.contiguous()
+        jobs = [(x, views.select(b, compact=True).to(x.device), sel) for b, sel in zip(bins, sels, strict=True)]
         for sel, res in zip(sels, self._fast_many(jobs, chunk), strict=True):
             out[sel] = res
         return out
@@ -468,71 +505,113 @@ class ZephyrScorer(nn.Module):
         """
         if not jobs:
             return []
+        w = self._fast_weights(jobs[0][0])
         n = _workers(jobs[0][0])
         if n <= 1 or len(jobs) == 1:
-            return [self._fast(x, g, chunk) for x, g in jobs]
+            ws: dict = {}
+            return [self._fast(*j, chunk=chunk, w=w, ws=ws) for j in jobs]
+        import threading
         from concurrent.futures import ThreadPoolExecutor
 
-        with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
-            return list(ex.map(lambda j: self._fast(j[0], j[1], chunk), jobs))
+        local = threading.local()  # one set of work buffers per thread, reused by its jobs
 
-    def _fast(self, x: torch.Tensor, grp: Grouping, chunk: int) -> torch.Tensor:
-        M, N, C = x.shape
+        def run(j):
+            if not hasattr(local, "ws"):
+                local.ws = {}
+            return self._fast(*j, chunk=chunk, w=w, ws=local.ws)
+
+        with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
+            return list(ex.map(run, jobs))
+
+    def _fast_weights(self, x: torch.Tensor) -> dict:
+        """BatchNorm-folded, transposed weights of the fast path (once per `score` call)."""
         (W1, b1), (W2, b2) = (_fold(layer) for layer in self.sa1)
         (W3, b3), (W4, b4) = (_fold(layer) for layer in self.sa2)
         (W5, b5), (W6, b6) = (_fold(layer) for layer in self.sa3)
         (W7, b7), (W8, b8) = (_fold(layer, use_bias=True) for layer in self.fc)
-        W9, b9 = self.out.weight, self.out.bias
+        k = N_COORDS
+        lp = self.low_precision and x.device.type == "cpu" and _bf16_ok()
+
+        def T(m):
+            return m.t().contiguous()
+
+        return dict(lp=lp, dt=torch.bfloat16 if lp else x.dtype, b1=b1, b2=b2, b3=b3, b4=b4, b5=b5, b6=b6,
+                    b7=b7, b8=b8, b9=self.out.bias.detach(), W1t=T(W1), W1uv=T(W1[:, :k]),
+                    W2l=T(W2).to(torch.bfloat16 if lp else x.dtype), W3uv=T(W3[:, :k]), W3f=T(W3[:, k:]),
+                    W4t=T(W4), W5uv=T(W5[:, :k]), W5f=T(W5[:, k:]), W6t=T(W6), W7t=T(W7), W8t=T(W8),
+                    W9t=T(self.out.weight.detach()))
+
+    def _fast(self, x: torch.Tensor, grp: Grouping, rows: torch.Tensor | None = None, chunk: int = 32,
+              w: dict | None = None, ws: dict | None = None) -> torch.Tensor:
+        """Scores of x[rows] (all of x without `rows`), gathered a chunk at a time.
+
+        `w`: `_fast_weights`; `ws`: work buffers kept between calls (one dict per thread).
+        Fresh multi-MB buffers for each viewing bin would page-fault on every call.
+        """
+        w = w if w is not None else self._fast_weights(x)
+        ws = ws if ws is not None else {}
+        _, N, C = x.shape
+        M = x.shape[0] if rows is None else len(rows)
+        lp, dt = w["lp"], w["dt"]
+        b1, b2, b3, b4, b5, b6, b7, b8, b9 = (w[f"b{i}"] for i in range(1, 10))
+        W1t, W1uv, W2l, W3uv, W3f, W4t = (w[n] for n in ("W1t", "W1uv", "W2l", "W3uv", "W3f", "W4t"))
+        W5uv, W5f, W6t, W7t, W8t, W9t = (w[n] for n in ("W5uv", "W5f", "W6t", "W7t", "W8t", "W9t"))
+        c1_, c2_ = W1t.shape[1], W2l.shape[1]
         k = N_COORDS
         c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)
         c2, n2 = grp.c2[0], grp.n2[0].reshape(-1)
-        S1, K1 = grp.n1.shape[1:]
+        S1 = grp.c1.shape[1]
+        R1 = n1.numel()  # grouped rows per hypothesis
+        runs, off = [], 0  # (first centroid, last + 1, neighbours, first row) of each run
+        for a, e, kk in grp.buckets or ((0, S1, grp.n1.shape[2]),):
+            runs.append((a, e, kk, off))
+            off += (e - a) * kk
         S2, K2 = grp.n2.shape[1:]
-        T = lambda w: w.t().contiguous()  # noqa: E731
-        W1t, W1uv, W2t = T(W1), T(W1[:, :k]), T(W2)
-        W3uv, W3f, W4t = T(W3[:, :k]), T(W3[:, k:]), T(W4)
-        W5uv, W5f, W6t, W7t, W8t, W9t = T(W5[:, :k]), T(W5[:, k:]), T(W6), T(W7), T(W8), T(W9)
-        lp = self.low_precision and x.device.type == "cpu" and _bf16_ok()
-        dt = torch.bfloat16 if lp else x.dtype
-        W2l = W2t.to(dt)
-        c1_, c2_ = W1.shape[0], W2.shape[0]
         out = torch.empty(M, device=x.device)
         B = max(1, min(chunk, M))
-        # Preallocated work buffers, reused by every chunk (no per-call page faults).
-        a1 = x.new_empty(B, N, c1_)
-        a1l = x.new_empty(B, N, c1_, dtype=dt) if lp else a1
-        g1 = x.new_empty(B, S1 * K1, c1_, dtype=dt)
-        h1 = x.new_empty(B * S1 * K1, c2_, dtype=dt)
-        m1 = x.new_empty(B, S1, c2_, dtype=dt)
+        # Work buffers reused by every chunk and, through `ws`, by every call of this thread.
+        a1 = _buffer(ws, "a1", (B, N, c1_), x)
+        a1l = _buffer(ws, "a1l", (B, N, c1_), x, dt) if lp else a1
+        g1 = _buffer(ws, "g1", (B, R1, c1_), x, dt)
+        h1 = _buffer(ws, "h1", (B * R1, c2_), x, dt)
+        m1 = _buffer(ws, "m1", (B, S1, c2_), x, dt)
         for s in range(0, M, B):
-            xb = x[s : s + B]
+            xb = x[s : s + B] if rows is None else x.index_select(0, rows[s : s + B])
             b = xb.shape[0]
-            A1, G1, H1 = a1[:b], g1[:b], h1[: b * S1 * K1]
+            A1, G1, H1 = a1[:b], g1[:b], h1[: b * R1]
             # SA1: first layer per point, gather, minus the centroid's (u, v) term, ReLU.
             torch.addmm(b1, xb.reshape(-1, C), W1t, out=A1.view(-1, c1_))
             p1 = xb.index_select(1, c1)[..., :k]  # (b, S1, 2)
-            cen = (p1.reshape(-1, k) @ W1uv).view(b, S1, 1, c1_)
+            cen = _uv_term(p1, W1uv).view(b, S1, 1, c1_)
             if lp:
                 a1l[:b].copy_(A1)
                 torch.index_select(a1l[:b], 1, n1, out=G1)
                 cen = cen.to(dt)
             else:
                 torch.index_select(A1, 1, n1, out=G1)
-            G4 = G1.view(b, S1, K1, c1_)
-            torch.sub(G4, cen, out=G4).relu_()
+            for a, e, kk, o in runs:
+                G4 = G1[:, o : o + (e - a) * kk].view(b, e - a, kk, c1_)
+                G4.sub_(cen[:, a:e])
+            G1.relu_()
             torch.mm(G1.view(-1, c1_), W2l, out=H1)
-            torch.amax(H1.view(b, S1, K1, c2_), 2, out=m1[:b])
+            H3 = H1.view(b, R1, c2_)
+            if len(runs) == 1:
+                torch.amax(H3.view(b, S1, -1, c2_), 2, out=m1[:b])
+            else:
+                for a, e, kk, o in runs:
+                    m1[:b, a:e] = torch.amax(H3[:, o : o + (e - a) * kk].view(b, e - a, kk, c2_), 2)
             f1 = m1[:b].float().add_(b2).relu_()  # (b, S1, 32)
             # SA2: the same over the S1 centroids.
             A2 = torch.addmm(b3, f1.view(b * S1, -1), W3f).view(b, S1, -1)
-            A2 += (p1.reshape(-1, k) @ W3uv).view(b, S1, -1)
+            U2 = _uv_term(p1, W3uv)  # (b, S1, 32)
+            A2 += U2
             p2 = p1.index_select(1, c2)  # (b, S2, 2)
-            cen2 = (p2.reshape(-1, k) @ W3uv).view(b, S2, 1, -1)
+            cen2 = U2.index_select(1, c2).view(b, S2, 1, -1)
             G2 = (A2.index_select(1, n2).view(b, S2, K2, -1) - cen2).relu_()
             f2 = (G2.view(-1, G2.shape[-1]) @ W4t).view(b, S2, K2, -1).amax(2).add_(b4).relu_()
             # SA3 (group all, absolute positions) and the head.
             h = torch.addmm(b5, f2.view(b * S2, -1), W5f)
-            h += p2.reshape(-1, k) @ W5uv
+            h += _uv_term(p2, W5uv).view(b * S2, -1)
             h = (h.relu_() @ W6t).view(b, S2, -1).amax(1).add_(b6).relu_()
             h = torch.addmm(b7, h, W7t).relu_()
             h = torch.addmm(b8, h, W8t).relu_()
@@ -572,6 +651,22 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
         out[rest] = scores[rest] - scores[rest].max() + exact.min() - 1.0
     out[top] = exact
     return out
+
+
+def _buffer(ws: dict, name: str, shape: tuple, like: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A (shape) view of the work buffer `name` in `ws`, grown (never shrunk) when too small."""
+    dtype = dtype or like.dtype
+    n = int(np.prod(shape))
+    t = ws.get(name)
+    if t is None or t.numel() < n or t.dtype != dtype or t.device != like.device:
+        t = ws[name] = like.new_empty(n, dtype=dtype)
+    return t[:n].view(shape)
+
+
+def _uv_term(p: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """p (..., 2) @ w (2, C) as two fused multiply-adds: a matmul with an inner size of 2 runs
+    at ~1 GMAC/s on a CPU (measured 0.3 ms for 4,096 x 2 x 32), the element-wise form ~10x faster."""
+    return torch.addcmul(p[..., :1] * w[0], p[..., 1:2], w[1])
 
 
 def _workers(x: torch.Tensor) -> int:
