@@ -111,3 +111,22 @@ def test_folder_errors(tmp_path):
     spec = catalog.folder_specs(tmp_path)[0]
     with pytest.raises(AppError, match="corrupt|no valid"):
         catalog.materialize(spec, tmp_path / "cache")
+
+
+def test_exported_extra_objects_are_training_folder_objects(tmp_path, capsys):
+    from app.sim.export_objects import main
+
+    paths = catalog.export_procedural_objects(tmp_path / "x", kinds=("can", "box"), per_kind=1, seed=30000)
+    assert [p.name for p in paths] == ["xlabel_can_0.obj", "xlabel_box_0.obj"]
+    specs = {s.name: s for s in catalog.folder_specs(tmp_path / "x")}
+    assert set(specs) == {"xlabel_can_0", "xlabel_box_0"} and all(s.split == "train" for s in specs.values())
+    assert all(catalog.is_training_object(n) for n in specs)
+    # the same seed gives the same object; a test object's (kind, seed, style) is refused
+    again = catalog.export_procedural_objects(tmp_path / "y", kinds=("can",), per_kind=1, seed=30000)
+    assert again[0].read_text() == paths[0].read_text()
+    with pytest.raises(catalog.AppError, match="test object"):
+        catalog.export_procedural_objects(tmp_path / "z", kinds=("can",), per_kind=1, seed=10000)
+    assert main([str(tmp_path / "z"), "--kinds", "can", "--per-kind", "1", "--seed", "10000"]) == 2
+    assert "test object" in capsys.readouterr().out
+    assert main([str(tmp_path / "w"), "--kinds", "bottle", "--per-kind", "2"]) == 0
+    assert len(catalog.folder_specs(tmp_path / "w")) == 2

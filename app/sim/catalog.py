@@ -357,3 +357,32 @@ def _write_urdf(path: Path, mesh_file: str, mass: float) -> None:
 </robot>
 """
     )
+
+
+# ----------------------------------------------------------------------------- extra objects
+def export_procedural_objects(out_dir: Path | str, kinds: tuple[str, ...] = ("can", "bottle", "box"),
+                              style: str = "label", per_kind: int = 8, seed: int = 30000) -> list[Path]:
+    """More procedural TRAINING objects, written as `OUT/NAME/NAME.obj` for `synth --objects OUT`.
+
+    The catalogue holds two label-style objects per kind; the scorer's hardest unseen cases are
+    labelled cans and bottles turned about their axis, where only the print tells the truth
+    apart, so run 15 trained with 24 more (`x{style}_{kind}_{i}`, seeds `seed` upward, one per
+    object). A (kind, seed, style) of a catalogue test object is refused.
+    """
+    from app.sim import procedural
+
+    bad = [k for k in kinds if k not in procedural.KINDS]
+    if bad or style not in procedural.STYLES:
+        raise AppError(f"kinds must be among {procedural.KINDS} and style among {procedural.STYLES}; "
+                       f"got kinds {list(kinds)}, style {style!r}")
+    out, paths, s = Path(out_dir), [], int(seed)
+    for kind in kinds:
+        for i in range(int(per_kind)):
+            if is_test_procedural(kind, s, style):
+                raise AppError(f"seed {s} makes the test object {kind}/{style}; choose seeds outside 10000-10015")
+            name = f"x{style}_{kind}_{i}"
+            po = procedural.generate(kind, s, style)
+            paths.append(procedural.export_obj(po.mesh, po.texture, out / name, name))
+            s += 1
+    return paths
+
