@@ -263,3 +263,32 @@ def test_axis_negatives_are_added_to_training_samples_only():
     assert add_axis_negatives([tr, va], {"can": m}, 5, seed=0) == 5
     assert tr.T_hyps.shape == (8, 4, 4) and tr.errors.shape == (8,) and (tr.errors[3:] > 0).all()
     assert va.T_hyps.shape == (3, 4, 4) and va.errors.shape == (3,)
+
+
+def test_validate_compares_weights_on_the_validation_samples_only(tmp_path, capsys):
+    """`ablations validate`: the held-out samples of a cache, aligned and rated fast and with the
+    exact top-n; the ground-truth-like hypothesis is left out unless asked for; bad input is an
+    error message, not a traceback."""
+    from app.scoring.ablations import main, validate
+    from app.scoring.network import ZephyrScorer, save_scorer
+    from app.scoring.training_data import generate_cache, load_samples
+
+    cache = generate_cache(tmp_path / "c", 6, 5, 10, 96, n_objects=2, val_fraction=0.5, size=(160, 120),
+                           progress=False)
+    n_val = sum(s.is_val for s in load_samples(cache))
+    assert 0 < n_val < 6
+    torch.manual_seed(0)
+    rnd = tmp_path / "random.pt"
+    save_scorer(ZephyrScorer().eval(), rnd)
+    res = validate([cache], [None, rnd], align=1, exact_top_n=4)
+    assert res["n_samples"] == n_val and set(res["weights"]) == {"shipped", str(rnd)}
+    for r in res["weights"].values():
+        assert set(r) == {"fast", "exact_top4"}
+        assert all(0.0 <= v["val_recall_0.1d"] <= 1.0 for v in r.values())
+    # without the ground-truth-like pose the best remaining hypothesis is further off
+    with_gt = validate([cache], [None], align=0, without_gt_like=False)["weights"]["shipped"]["fast"]
+    without = validate([cache], [None], align=0)["weights"]["shipped"]["fast"]
+    assert with_gt["val_oracle_error_m"] < 0.002 < without["val_oracle_error_m"]
+    assert validate([cache], [None], align=0)["weights"]["shipped"]["fast"] == without  # deterministic
+    assert main(["validate", "--data", str(tmp_path)]) == 2
+    assert "not a sample cache" in capsys.readouterr().out

@@ -6,6 +6,7 @@
     python -m app.scoring.ablations ppf-cache --src runs/scorer/test_cache --out runs/scorer/test_cache_ppf48
     python -m app.scoring.ablations ppf-test --data runs/scorer/test_cache_ppf48
     python -m app.scoring.ablations bench-cache --bench BENCH_OUT [--weights W] --k 1 5 --stride 2
+    python -m app.scoring.ablations validate --data CACHE... --weights W1 W2 --json val.json
     python -m app.scoring.ablations variants --train runs/scorer/cache/gen_... \
         --test runs/scorer/test_cache --epochs 8 --json runs/scorer/ablations.json
 
@@ -16,7 +17,9 @@ directions, the default fast path), one shared model-space grouping, the groupin
 hypothesis's (u, v), and bfloat16 for the widest matmul: rank correlation of the scores with the exact network's, agreement of
 the top-1 choice, and the top-1 pose error of each. `variants` trains small models (PointNet vs
 PointNet++, without colour / depth / normals / coordinates) with the same data and seed and
-reports their top-1 error and recall on the held-out objects.
+reports their top-1 error and recall on the held-out objects. `validate` rates the validation
+samples of training caches (seen objects, held-out scenes) with several weights files, so that
+weights are chosen there and not on the benchmark.
 """
 
 from __future__ import annotations
@@ -219,6 +222,47 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     return out
 
 
+def validate(caches: list[Path], weights: list[Path | None], align: int = 3, without_gt_like: bool = True,
+             exact_top_n: int = 16) -> dict:
+    """Validation figures of several weights on the same aligned validation samples, rated as the
+    estimator rates before ICP: the fast path alone, and with the exact network on its best
+    `exact_top_n` (without the estimator's subset averaging). `train` logs the first for one
+    run; this compares runs and soups on one set."""
+    from app.core.errors import AppError
+    from app.scoring.network import load_scorer
+    from app.scoring.train import TrainConfig, evaluate, prepare
+    from app.scoring.training_data import align_samples, load_objects, load_samples
+
+    samples, models = [], {}
+    for c in caches:
+        c = Path(c)
+        if (c / "parts.json").is_file():
+            folders = [c / q for q in json.loads((c / "parts.json").read_text())["parts"]]
+        elif (c / "cache.json").is_file():
+            folders = [c]
+        else:
+            raise AppError(f"{c} is not a sample cache (no cache.json); give the cache folders `train` wrote")
+        for f in folders:
+            samples += [x for x in load_samples(f) if x.is_val]
+            models.update(load_objects(f))
+    if not samples:
+        raise AppError("these caches hold no validation samples")
+    t = time.perf_counter()
+    align_samples(samples, models, align)
+    data = prepare(samples, models)
+    out = {"caches": [str(c) for c in caches], "n_samples": len(data), "align": align,
+           "without_gt_like": without_gt_like, "exact_top_n": exact_top_n,
+           "prepare_s": time.perf_counter() - t, "weights": {}}
+    for w in weights:
+        net = load_scorer(w)
+        res = {}
+        for name, grouping in (("fast", "views"), (f"exact_top{exact_top_n}", "exact")):
+            cfg = TrainConfig(grouping=grouping, val_without_gt_like=without_gt_like, val_exact_top_n=exact_top_n)
+            res[name] = evaluate(net, data, cfg)
+        out["weights"][str(w) if w else "shipped"] = res
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     from app.core.io import atomic_write_json
 
@@ -258,6 +302,14 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--exact-subsets", type=int, default=None, metavar="R",
                    help="EstimatorConfig.exact_subsets (default: the estimator's)")
     f.add_argument("--json", type=Path, default=None)
+    v = sub.add_parser("validate", help="several weights on the validation samples of training caches")
+    v.add_argument("--data", type=Path, nargs="+", required=True, help="sample caches written by `train`")
+    v.add_argument("--weights", type=Path, nargs="+", default=[None], help="weights files (default: the shipped)")
+    v.add_argument("--align", type=int, default=3, metavar="ITERS",
+                   help="projective alignment first, as the estimator does (its default: 3)")
+    v.add_argument("--with-gt-like", action="store_true",
+                   help="keep each sample's ground-truth-like hypothesis (the estimator never has it)")
+    v.add_argument("--json", type=Path, default=None)
     c = sub.add_parser("variants", help="train and test the ablation variants")
     c.add_argument("--train", type=Path, required=True)
     c.add_argument("--test", type=Path, required=True)
@@ -293,6 +345,22 @@ def main(argv: list[str] | None = None) -> int:
         res = bench_cache(args.bench, args.weights, args.only, args.k, args.stride, args.rater, args.align,
                           args.exact, args.exact_subsets)
         print(json.dumps(res, indent=2))
+        if args.json:
+            atomic_write_json(args.json, res)
+        return 0
+    if args.cmd == "validate":
+        from app.core.errors import AppError
+
+        if args.align < 0:
+            print("error: --align must be >= 0")
+            return 2
+        try:
+            res = validate(args.data, args.weights, args.align, not args.with_gt_like)
+        except AppError as err:
+            print(f"error: {err}")
+            return 2
+        for w, r in res["weights"].items():
+            print(w, {k: round(v["val_recall_0.1d"], 3) for k, v in r.items()})
         if args.json:
             atomic_write_json(args.json, res)
         return 0
