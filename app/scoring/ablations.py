@@ -231,18 +231,11 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
     from app.core.errors import AppError
     from app.scoring.network import load_scorer
     from app.scoring.train import TrainConfig, evaluate, prepare
-    from app.scoring.training_data import align_samples, load_objects, load_samples
+    from app.scoring.training_data import align_samples, cache_folders, load_objects, load_samples
 
     samples, models = [], {}
     for c in caches:
-        c = Path(c)
-        if (c / "parts.json").is_file():
-            folders = [c / q for q in json.loads((c / "parts.json").read_text())["parts"]]
-        elif (c / "cache.json").is_file():
-            folders = [c]
-        else:
-            raise AppError(f"{c} is not a sample cache (no cache.json); give the cache folders `train` wrote")
-        for f in folders:
+        for f in cache_folders(c):
             samples += [x for x in load_samples(f) if x.is_val]
             models.update(load_objects(f))
     if not samples:

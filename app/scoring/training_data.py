@@ -681,6 +681,17 @@ def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, po
     return parts
 
 
+def cache_folders(path: Path) -> list[Path]:
+    """The folders holding a sample cache's samples: the cache itself, or the parts that
+    `build_bop_cache` wrote over several workers."""
+    path = Path(path)
+    if (path / "parts.json").is_file():
+        return [path / p for p in json.loads((path / "parts.json").read_text())["parts"]]
+    if (path / "cache.json").is_file():
+        return [path]
+    raise AppError(f"{path} is not a sample cache (no cache.json); give the cache folders `train` wrote")
+
+
 def open_data(
     path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int, progress: bool = True,
     real: tuple[int, int] | None = None, workers: int = 1,
@@ -698,9 +709,7 @@ def open_data(
         if not (target / "cache.json").is_file() and not (target / "parts.json").is_file():
             build_bop_cache(path, target, seed, hyps_per_image, points, real=real, workers=workers, progress=progress)
         path = target
-    folders = [path]
-    if (path / "parts.json").is_file():
-        folders = [path / p for p in json.loads((path / "parts.json").read_text())["parts"]]
+    folders = cache_folders(path)
     samples, models = [], {}
     for f in folders:
         samples += load_samples(f)

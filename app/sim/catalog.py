@@ -379,7 +379,9 @@ def export_procedural_objects(out_dir: Path | str, kinds: tuple[str, ...] = ("ca
     for kind in kinds:
         for i in range(int(per_kind)):
             if is_test_procedural(kind, s, style):
-                raise AppError(f"seed {s} makes the test object {kind}/{style}; choose seeds outside 10000-10015")
+                taken = [sp.params["seed"] for sp in _builtin_specs() if sp.source == "procedural" and sp.split == "test"]
+                raise AppError(f"seed {s} makes the test object {kind}/{style}; choose seeds outside "
+                               f"{min(taken)}-{max(taken)}")
             name = f"x{style}_{kind}_{i}"
             po = procedural.generate(kind, s, style)
             paths.append(procedural.export_obj(po.mesh, po.texture, out / name, name))
