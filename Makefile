@@ -25,11 +25,16 @@ sysdeps:
 		{ echo "error: please install the Debian package libusb-1.0-0 (open3d needs it)"; exit 1; }; \
 	fi
 
-$(STAMP): pyproject.toml | sysdeps
+# constraints.txt pins the tested versions (simulated datasets depend on them); where they cannot
+# be installed, the newest matching ones are taken, with a warning.
+$(STAMP): pyproject.toml constraints.txt | sysdeps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]' || { \
+		echo "warning: the versions pinned in constraints.txt do not install here; taking the newest matching ones"; \
+		echo "warning: simulated datasets (and the benchmark's figures) may then differ from docs/benchmark"; \
+		$(PY) -m pip install -q -e '.[dev]'; }
 	touch $(STAMP)
 
 lint: $(STAMP)

@@ -96,38 +96,51 @@ def test_fast_path_matches_network_in_eval_mode():
 
 
 def test_bucketed_grouping_keeps_each_group_and_drops_padding():
-    """The fast path's grouping: centroids reordered into runs of equal padded size, each group's
-    neighbour set unchanged, SA2 following the new order, fewer rows than one common padding."""
+    """The fast path's grouping of two views: centroids reordered into runs of equal padded
+    size common to both, each group's neighbour set unchanged, SA2 following the new order,
+    fewer rows than one common padding; hypotheses of either view in one chunk."""
+    from app.scoring.network import Grouping
+
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
     x = _features(21, 700)  # normal (u, v): dense groups in the middle, sparse ones outside
-    grp = reference_grouping(x)
-    b = bucketed_grouping(grp, step=4)
+    views = [reference_grouping(x, 0), reference_grouping(x, 1)]
+    grp = Grouping(*(torch.cat([getattr(g, f) for g in views]) for f in ("c1", "n1", "c2", "n2")))
+    b = bucketed_grouping(grp, step=4, step2=2)
     padded = compact_grouping(grp).n1
     assert len(b.buckets) > 1 and b.n1.shape[1] < padded.shape[1] * padded.shape[2]
-    where = {int(c): i for i, c in enumerate(grp.c1[0])}  # centroid point -> original position
-    old_of_new = torch.tensor([where[int(c)] for c in b.c1[0]])
-    o = 0
-    for a, e, kk in b.buckets:
-        assert kk % 4 == 0 or kk == padded.shape[2]
-        rows = b.n1[0, o : o + (e - a) * kk].view(e - a, kk)
-        for j in range(a, e):
-            assert set(rows[j - a].tolist()) == set(grp.n1[0, old_of_new[j]].tolist())
-        o += (e - a) * kk
-    assert o == b.n1.shape[1]
-    assert torch.equal(old_of_new[b.c2[0]], grp.c2[0])
-    for new_row, old_row in zip(b.n2[0], grp.n2[0], strict=True):
-        assert set(old_of_new[new_row].tolist()) == set(old_row.tolist())
+    assert len(b.buckets2) > 1
+    for v in range(2):
+        where = {int(c): i for i, c in enumerate(grp.c1[v])}  # centroid point -> original position
+        old_of_new = torch.tensor([where[int(c)] for c in b.c1[v]])
+        o = 0
+        for a, e, kk in b.buckets:
+            assert kk % 4 == 0 or kk == padded.shape[2]
+            rows = b.n1[v, o : o + (e - a) * kk].view(e - a, kk)
+            for j in range(a, e):
+                assert set(rows[j - a].tolist()) == set(grp.n1[v, old_of_new[j]].tolist())
+            o += (e - a) * kk
+        assert o == b.n1.shape[1]
+        # SA2: the same (centroid, neighbour set) pairs, in the centroids' new order
+        old2 = {int(c): set(n.tolist()) for c, n in zip(grp.c2[v], grp.n2[v], strict=True)}
+        new2, o = {}, 0
+        for a, e, kk in b.buckets2:
+            rows = b.n2[v, o : o + (e - a) * kk].view(e - a, kk)
+            for j in range(a, e):
+                new2[int(old_of_new[b.c2[v, j]])] = set(old_of_new[rows[j - a]].tolist())
+            o += (e - a) * kk
+        assert new2 == old2
+    bins = torch.tensor([0, 1] * 10 + [1])
     with torch.no_grad():
-        ref = net(x, grp)
+        ref = net(x, Grouping(grp.c1[bins], grp.n1[bins], grp.c2[bins], grp.n2[bins]))
     w = net._fast_weights(x)
     ws: dict = {}
-    small = net._fast(x[:5], bucketed_grouping(grp, step=16), chunk=4, w=w, ws=ws)  # buffers grow between calls
-    fast = net._fast(x, b, chunk=8, w=w, ws=ws)
+    small = net._fast(x[:5], bucketed_grouping(grp, step=16), bins[:5], chunk=4, w=w, ws=ws)  # buffers grow
+    fast = net._fast(x, b, bins, chunk=8, w=w, ws=ws)
     assert torch.allclose(fast, ref, atol=1e-5, rtol=1e-4), (fast - ref).abs().max()
     assert torch.allclose(small, ref[:5], atol=1e-5, rtol=1e-4)
-    rows = torch.tensor([3, 0, 20, 7])
-    assert torch.allclose(net._fast(x, b, rows, chunk=3, w=w, ws=ws), ref[rows], atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match="fast path"):
+        net._fast(x, grp, bins, w=w)
 
 
 def test_score_accepts_numpy_and_empty_and_rejects_bad_shapes():
@@ -240,3 +253,31 @@ def test_bench_scoring_reports_the_issue_keys_and_the_estimators_rating_time(tmp
         assert set(r[key]) == {"100", "1100"} and all(v > 0 for v in r[key].values())
     assert r["gemm_s"] > 0 and r["peak_rss_mb"] > 0 and r["exact_top_n"] > 0
     assert r["rating_s"]["1100"] > 0.5 * r["scoring_s"]["1100"]
+
+
+def test_fast_path_parts_and_concurrent_callers_agree(monkeypatch):
+    """Scores do not depend on how the batch is cut into parts (`_PART`), and two Python
+    threads scoring at once (the work buffers are shared between calls) get their own answers."""
+    import threading
+
+    import app.scoring.network as network
+
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    grp = model_grouping(np.random.default_rng(0).normal(size=(300, 3)))
+    xa, xb = _features(23, 300, seed=1), _features(17, 300, seed=2)
+    ref_a, ref_b = net.score(xa, grouping=grp), net.score(xb, grouping=grp)
+    monkeypatch.setattr(network, "_PART", 4)
+    assert torch.allclose(net.score(xa, grouping=grp), ref_a, atol=1e-6)
+    got = {}
+
+    def score(name, x):
+        got[name] = [net.score(x, grouping=grp) for _ in range(3)]
+
+    threads = [threading.Thread(target=score, args=("a", xa)), threading.Thread(target=score, args=("b", xb))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(torch.allclose(s, ref_a, atol=1e-6) for s in got["a"])
+    assert all(torch.allclose(s, ref_b, atol=1e-6) for s in got["b"])

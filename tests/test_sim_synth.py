@@ -68,6 +68,20 @@ def test_same_seed_same_dataset_other_seed_differs(tmp_path, noise_free_ds):
     assert (tmp_path / "c/test/000000/scene_gt.json").read_bytes() != (b / "test/000000/scene_gt.json").read_bytes()
 
 
+def test_synth_records_the_library_versions_it_was_made_with(noise_free_ds):
+    """The same seed gave other scenes in another set-up: synth.json says what made this one."""
+    import importlib.metadata
+
+    from app.core.environment import describe
+
+    env = json.loads((noise_free_ds / "synth.json").read_text())["environment"]
+    assert env["packages"]["numpy"] == importlib.metadata.version("numpy") == np.__version__
+    assert env["packages"]["pybullet"] == importlib.metadata.version("pybullet")
+    assert env["python"].count(".") == 2 and env["cpu"]
+    line = describe(env)
+    assert f"numpy {np.__version__}" in line and f"pybullet {env['packages']['pybullet']}" in line
+
+
 def test_scan_and_lmo_presets(tmp_path):
     synthesize("scan", tmp_path / "scan", scenes=1, images_per_scene=3, width=160, height=120, progress=False)
     sd = tmp_path / "scan/test/000000"

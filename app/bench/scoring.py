@@ -56,6 +56,7 @@ def _median_time(fn, repeats: int) -> float:
 def run(args: argparse.Namespace) -> dict:
     import torch
 
+    from app.core.environment import environment
     from app.core.types import replace
     from app.estimation.estimator import EstimatorConfig
     from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
@@ -111,4 +112,5 @@ def run(args: argparse.Namespace) -> dict:
     out["scoring_over_gemm"] = out["scoring_s"]["1100"] / out["gemm_s"]
     out["targets"] = {"scoring_1100_s": 0.15, "scoring_over_gemm": 2.0, "features_1100_s": 0.03}
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out["environment"] = environment()
     return out

@@ -23,6 +23,7 @@ from typing import Callable
 
 import numpy as np
 
+from app.core.environment import describe, environment
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
 from app.core.types import PoseHypotheses
@@ -318,7 +319,8 @@ def run_benchmark(
     scorer, tag = _scorer_and_tag(weights, methods)
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
                     + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
-                    "weights": {"path": str(weights) if weights else "shipped", "sha1": tag}}
+                    "weights": {"path": str(weights) if weights else "shipped", "sha1": tag},
+                    "environment": environment()}
     defaults = EstimatorConfig()
     refine_k, align = defaults.refine_top_k, defaults.align_iterations
     exact_n, exact_r = defaults.exact_top_n, defaults.exact_subsets
@@ -478,6 +480,8 @@ def report_markdown(report: dict) -> str:
          f"Regenerate: `{report['command']}` ({report.get('seconds', 0):.0f} s). "
          "AR is the BOP 2019 average recall (VSD, MSSD, MSPD) from `app.evaluation.ar`; times are wall "
          "seconds per image on the shared 2-core CPU.", ""]
+    if report.get("environment"):
+        L += [f"Made with {describe(report['environment'])}.", ""]
     for n in names:
         r = report["benchmarks"][n]
         why = "quick mode" if report["quick"] else "time budget"

@@ -40,7 +40,8 @@ from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
 DEFAULT_THREADS = 1
-"""Threads for the feature kernels (see `limit_threads`); pass `threads=None` to keep the caller's."""
+"""Threads inside each feature kernel (see `limit_threads`); pass `threads=None` to keep the
+caller's. With 1 (the default) the work is spread over `workers` Python threads instead."""
 DEFAULT_CHUNK = 128
 """Hypotheses per inner block: keeps the reused scratch memory at ~10 MB for N = 1000 (one block
 of 1100 needs ~85 MB) with (128, N) temporaries that fit the L3 cache. Under the shared
@@ -269,6 +270,43 @@ def _workspace(b: int, n: int) -> _Workspace:
     return ws
 
 
+_spare: list[_Workspace] = []
+_spare_lock = threading.Lock()
+
+
+def _workers(threads: int | None, workers: int | None, m: int, chunk: int) -> int:
+    if workers is None:
+        workers = min(torch.get_num_threads(), 8) if threads == 1 else 1
+    return max(1, min(int(workers), -(-m // max(1, chunk))))  # at least one block each
+
+
+def _run_parts(fill, m: int, workers: int, b: int, n: int) -> None:
+    """fill(part, workspace) over `workers` contiguous parts of range(m), on as many threads.
+
+    Workspaces come from a small shared stock (`_spare`), so the pool's fresh threads reuse the
+    buffers of earlier calls instead of page-faulting new ones."""
+    if workers <= 1:
+        fill(slice(0, m), _workspace(b, n))
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run(i):
+        with _spare_lock:
+            ws = next((w for w in _spare if w.shape[0] >= b and w.shape[1] == n), None)
+            if ws is not None:
+                _spare.remove(ws)
+        ws = ws or _Workspace(b, n)
+        try:
+            fill(slice(i * m // workers, (i + 1) * m // workers), ws)
+        finally:
+            with _spare_lock:
+                _spare.append(ws)
+                del _spare[:-8]
+
+    with ThreadPoolExecutor(workers) as ex:
+        list(ex.map(run, range(workers)))
+
+
 def _prepare_poses(obs: Observation, T: torch.Tensor):
     """K folded into the poses: [u z, v z, z] = (K R) x + K t, three (b,3)@(3,N) GEMMs a block."""
     K = torch.as_tensor(obs.K, dtype=torch.float32)
@@ -335,6 +373,7 @@ def point_differences_full(
     chunk: int = DEFAULT_CHUNK,
     out: torch.Tensor | None = None,
     threads: int | None = DEFAULT_THREADS,
+    workers: int | None = None,
 ) -> PointDifferences:
     """The 7 feature channels with the validity masks (see the module docstring).
 
@@ -342,6 +381,10 @@ def point_differences_full(
     hypotheses) so the temporaries stay in cache; the result is one contiguous (M, N, 7) tensor.
     `need_mask=False` skips the masks (the scorer does not use them) and returns them as None.
     `out`: an (M, N, 7) float32 contiguous tensor to write into (saves the allocation).
+    `workers`: Python threads, each filling a contiguous part of the hypotheses with
+    single-threaded kernels (None: torch's thread count when `threads` is 1, else 1). OpenCV and
+    torch release the GIL inside their kernels, and job-level threads have no per-kernel barrier
+    to stall on a busy machine (see `limit_threads`).
     """
     if off_image not in ("clamp", "zero"):
         raise ValueError(f"off_image must be 'clamp' or 'zero', got {off_image!r}")
@@ -359,43 +402,47 @@ def point_differences_full(
     in_all = torch.empty((m, n), dtype=torch.bool) if need_mask else None
     if m == 0:
         return PointDifferences(out, valid_all, in_all)
+    workers = _workers(threads, workers, m, chunk)
     with torch.no_grad(), limit_threads(threads):
         R_all, KR_all, Kt_all = _prepare_poses(obs, T)
         NT, hm = mt.normals_T, mt.hsv
-        ws = _workspace(min(chunk, m), n)
-        for s in range(0, m, chunk):
-            e = min(m, s + chunk)
-            b = e - s
-            R = R_all[s:e]
-            z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
-            cf, t1 = ws.cf[:, :b], ws.t1[:b]
-            in_image = _in_image(obs, uv, z) if need_mask else None
-            # Lookups at the nearest pixel (before u, v are overwritten by their normalisation).
-            geom = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))
-            color = torch.from_numpy(_lookup(obs.lut_color, uv, ws.color[:b]))
-            # u, v normalised per hypothesis: mean and variance from two plain reductions
-            # (std_mean along the last dim was ~10x slower here).
-            mean = uv.mean(dim=2, keepdim=True)
-            var = torch.square(uv, out=cf[0:2]).mean(dim=2, keepdim=True).sub_(mean.square())
-            inv = var.clamp_min_(1e-12).rsqrt_()
-            torch.addcmul(-mean * inv, uv, inv, out=cf[0:2])
-            # Hue: circular difference in [0, 0.5]; S, V: model minus observation.
-            hd = torch.sub(hm[:, 0], color[..., 0], out=cf[2]).abs_()
-            torch.minimum(hd, torch.neg(hd, out=t1).add_(1.0), out=cf[2])
-            torch.sub(hm[:, 1], color[..., 1], out=cf[3])
-            torch.sub(hm[:, 2], color[..., 2], out=cf[4])
-            d_obs = geom[..., 0]
-            torch.sub(z, d_obs, out=cf[5])  # D_diff = x'_z - d_obs (missing depth: d_obs = 0)
-            # norm_cos = (R n) . n_obs, one component at a time; zero observed normals give 0.
-            cos = torch.mm(R[:, 0, :], NT, out=cf[6]).mul_(geom[..., 1])
-            cos.addcmul_(torch.mm(R[:, 1, :], NT, out=t1), geom[..., 2])
-            cos.addcmul_(torch.mm(R[:, 2, :], NT, out=t1), geom[..., 3])
-            if need_mask:
-                valid_all[s:e] = in_image & (d_obs > 0)
-                in_all[s:e] = in_image
-            if off_image == "zero":
-                cf[2:].masked_fill_(~in_image, 0.0)
-            _merge_into(cf, out[s:e])
+
+        def fill(part: slice, ws: _Workspace) -> None:
+            for s in range(part.start, part.stop, chunk):
+                e = min(part.stop, s + chunk)
+                b = e - s
+                R = R_all[s:e]
+                z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
+                cf, t1 = ws.cf[:, :b], ws.t1[:b]
+                in_image = _in_image(obs, uv, z) if need_mask else None
+                # Lookups at the nearest pixel (before u, v are overwritten by their normalisation).
+                geom = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))
+                color = torch.from_numpy(_lookup(obs.lut_color, uv, ws.color[:b]))
+                # u, v normalised per hypothesis: mean and variance from two plain reductions
+                # (std_mean along the last dim was ~10x slower here).
+                mean = uv.mean(dim=2, keepdim=True)
+                var = torch.square(uv, out=cf[0:2]).mean(dim=2, keepdim=True).sub_(mean.square())
+                inv = var.clamp_min_(1e-12).rsqrt_()
+                torch.addcmul(-mean * inv, uv, inv, out=cf[0:2])
+                # Hue: circular difference in [0, 0.5]; S, V: model minus observation.
+                hd = torch.sub(hm[:, 0], color[..., 0], out=cf[2]).abs_()
+                torch.minimum(hd, torch.neg(hd, out=t1).add_(1.0), out=cf[2])
+                torch.sub(hm[:, 1], color[..., 1], out=cf[3])
+                torch.sub(hm[:, 2], color[..., 2], out=cf[4])
+                d_obs = geom[..., 0]
+                torch.sub(z, d_obs, out=cf[5])  # D_diff = x'_z - d_obs (missing depth: d_obs = 0)
+                # norm_cos = (R n) . n_obs, one component at a time; zero observed normals give 0.
+                cos = torch.mm(R[:, 0, :], NT, out=cf[6]).mul_(geom[..., 1])
+                cos.addcmul_(torch.mm(R[:, 1, :], NT, out=t1), geom[..., 2])
+                cos.addcmul_(torch.mm(R[:, 2, :], NT, out=t1), geom[..., 3])
+                if need_mask:
+                    valid_all[s:e] = in_image & (d_obs > 0)
+                    in_all[s:e] = in_image
+                if off_image == "zero":
+                    cf[2:].masked_fill_(~in_image, 0.0)
+                _merge_into(cf, out[s:e])
+
+        _run_parts(fill, m, workers, min(chunk, m), n)
     return PointDifferences(out, valid_all, in_all)
 
 
@@ -409,6 +456,7 @@ def point_differences(
     chunk: int = DEFAULT_CHUNK,
     out: torch.Tensor | None = None,
     threads: int | None = DEFAULT_THREADS,
+    workers: int | None = None,
 ):
     """(M, N, 7) float32 point differences; with `return_valid`, also the (M, N) validity mask."""
     pd = point_differences_full(
@@ -421,6 +469,7 @@ def point_differences(
         chunk=chunk,
         out=out,
         threads=threads,
+        workers=workers,
     )
     return (pd.features, pd.valid) if return_valid else pd.features
 

@@ -27,14 +27,16 @@ Two ways to group, same weights:
 layers, the first linear layer of each set abstraction applied per point before the gather
 (linear commutes with the gather; the centroid offset is subtracted per group), the bias and ReLU
 of the second layer moved after the max over neighbours (both are monotone), duplicate
-neighbours dropped and centroids run in groups of equal neighbour count (`bucketed_grouping`),
-and chunked work buffers reused across calls, so memory stays flat and no large allocation
+neighbours dropped and centroids run in groups of equal neighbour count with one run structure
+for all viewing directions (`bucketed_grouping`), so that hypotheses of any direction share a
+chunk, and work buffers reused across calls, so memory stays flat and no large allocation
 page-faults per call.
 """
 
 from __future__ import annotations
 
 import pickle
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,15 +122,20 @@ class Grouping:
     """(B|1, S2, K2) neighbour indices into the S1 first-level centroids."""
     buckets: tuple = ()
     """Inference only (`bucketed_grouping`): SA1's centroids in runs of equal padded neighbour
-    count, as (first centroid, last + 1, neighbours per centroid); `n1` then holds the
-    runs' neighbour lists one after another, flat, (1, sum of (last - first) x count)."""
+    count, as (first centroid, last + 1, neighbours per centroid), the same for all B; `n1`
+    then holds the runs' neighbour lists one after another, flat, (B, sum of (last - first) x
+    count)."""
+    buckets2: tuple = ()
+    """The same for SA2 (`bucketed_grouping`): its centroids in runs of equal padded count, `n2`
+    flat, (B, sum of (last - first) x count)."""
 
     @property
     def shared(self) -> bool:
         return self.c1.shape[0] == 1
 
     def to(self, device) -> "Grouping":
-        return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)), buckets=self.buckets)
+        return Grouping(*(t.to(device) for t in (self.c1, self.n1, self.c2, self.n2)), buckets=self.buckets,
+                        buckets2=self.buckets2)
 
 
 def _compact_rows(n: torch.Tensor) -> torch.Tensor:
@@ -150,33 +157,53 @@ def compact_grouping(g: Grouping) -> Grouping:
     return Grouping(g.c1, _compact_rows(g.n1), g.c2, _compact_rows(g.n2))
 
 
-def bucketed_grouping(g: Grouping, step: int = 8) -> Grouping:
-    """A shared grouping for the fast path with SA1's padding cut to the bone (inference only).
+def _runs(n: torch.Tensor, step: int) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+    """Neighbour lists n (V, S, K) -> (order (V, S) of the centroids, flat lists (V, R), runs
+    ((first, last + 1, count), ...)): each list's distinct entries first, the centroids of each
+    row sorted by their distinct count rounded up to `step`, and the centroid of rank r padded
+    to the largest such count at rank r over the V rows (padding repeats members of the group)."""
+    V, S, K = n.shape
+    v, _ = torch.sort(n, dim=-1)
+    dup = torch.zeros_like(v, dtype=torch.bool)
+    dup[..., 1:] = v[..., 1:] == v[..., :-1]
+    nb = torch.gather(v, -1, torch.argsort(dup.to(torch.int8), dim=-1, stable=True))  # distinct first
+    distinct = (~dup).sum(-1)
+    padded = ((distinct + step - 1) // step * step).clamp_max(int(distinct.max()))
+    order = torch.argsort(padded, dim=1, stable=True)
+    common = torch.gather(padded, 1, order).amax(0)  # (S,) non-decreasing
+    nb = torch.gather(nb, 1, order[..., None].expand(-1, -1, K))
+    runs, flat, start = [], [], 0
+    for k, c in zip(*torch.unique_consecutive(common, return_counts=True), strict=True):
+        k, c = int(k), int(c)
+        flat.append(nb[:, start : start + c, :k].reshape(V, -1))
+        runs.append((start, start + c, k))
+        start += c
+    return order, torch.cat(flat, 1).contiguous(), tuple(runs)
+
+
+def bucketed_grouping(g: Grouping, step: int = 4, step2: int = 2) -> Grouping:
+    """The fast path's form of V groupings (leading dimension V: one, or one per viewing
+    direction), with the padding cut down and one run structure common to all V.
 
     `_compact_rows` pads every centroid to the largest distinct-neighbour count of the object
-    (measured: 2,860 rows per hypothesis for 1,280 distinct ones, 1,000 points). Here the
-    centroids are reordered by their own distinct count, rounded up to a multiple of `step`, and
-    each run of equal count is padded only to that count. The scores are the same: the extra
-    slots repeat a neighbour of the same group (max is idempotent), and SA2's indices follow the
-    new centroid order.
+    (measured: 2,860 rows per hypothesis for 1,280 distinct ones, 1,000 points). Here each
+    grouping's centroids are reordered by their own distinct count rounded up to a multiple of
+    `step`, and the centroid of rank r in every grouping gets the largest of those counts at rank
+    r (`_runs`). Runs of equal count then have the same shape in all V groupings, so hypotheses
+    of different viewing directions share one chunk of work (measured at 1,000 points, 42 views:
+    2,064 rows per hypothesis at step 4, against 1,777 for each view's own runs at step 8 and
+    2,861 for one common padding). SA2 is done the same way (`step2`); its centroids may be
+    reordered freely because SA3 pools over all of them. The scores are the same: the extra
+    slots repeat a neighbour of the same group (max is idempotent), and SA2's indices follow
+    SA1's new centroid order.
     """
-    if not g.shared:
-        raise ValueError("bucketed_grouping needs a grouping shared by all hypotheses")
-    n1 = _compact_rows(g.n1[0])  # (S1, K): distinct first, then repeats of them
-    v, _ = torch.sort(g.n1[0], dim=-1)
-    distinct = 1 + (v[:, 1:] != v[:, :-1]).sum(-1)
-    padded = ((distinct + step - 1) // step * step).clamp_max(n1.shape[1])
-    order = torch.argsort(padded, stable=True)
-    inverse = torch.argsort(order)
-    counts = padded[order]
-    buckets, flat, start = [], [], 0
-    for k, n in zip(*torch.unique_consecutive(counts, return_counts=True), strict=True):
-        k, n = int(k), int(n)
-        flat.append(n1[order[start : start + n], :k].reshape(-1))
-        buckets.append((start, start + n, k))
-        start += n
-    return Grouping(g.c1[:, order], torch.cat(flat)[None], inverse[g.c2], _compact_rows(inverse[g.n2]),
-                    buckets=tuple(buckets))
+    V = g.n1.shape[0]
+    order, n1, runs = _runs(g.n1, step)
+    inverse = torch.argsort(order, dim=1)
+    n2 = torch.gather(inverse, 1, g.n2.reshape(V, -1)).view(g.n2.shape)
+    order2, n2, runs2 = _runs(n2, step2)
+    c2 = torch.gather(torch.gather(inverse, 1, g.c2), 1, order2)
+    return Grouping(torch.gather(g.c1, 1, order), n1, c2, n2, buckets=runs, buckets2=runs2)
 
 
 def _grouping_from_positions(pos: torch.Tensor, r1: float, r2: float) -> Grouping:
@@ -249,16 +276,17 @@ class ViewGroupings:
         ang = torch.round(theta / (np.pi / self.n_angles)).long() % self.n_angles
         return view * self.n_angles + ang
 
-    def select(self, view: int, compact: bool = False) -> Grouping:
-        """The grouping of one bin; `compact`: in the fast path's form (`bucketed_grouping`),
-        cached."""
-        if compact:
-            cache = self.__dict__.setdefault("_compact", {})
-            if view not in cache:
-                cache[view] = bucketed_grouping(self.select(view))
-            return cache[view]
+    def select(self, view: int) -> Grouping:
+        """The grouping of one bin."""
         g = self.grouping
         return Grouping(*(t[view : view + 1] for t in (g.c1, g.n1, g.c2, g.n2)))
+
+    def fast(self) -> Grouping:
+        """All bins in the fast path's form (`bucketed_grouping`), cached."""
+        cache = self.__dict__.setdefault("_fast", {})
+        if "g" not in cache:
+            cache["g"] = bucketed_grouping(self.grouping)
+        return cache["g"]
 
     def per_hypothesis(self, T_cam_obj) -> Grouping:
         """A (M, ...) grouping, one row per hypothesis (for training)."""
@@ -462,11 +490,7 @@ class ZephyrScorer(nn.Module):
                                   for s in range(0, x.shape[0], 64)])
             if int(grouping.n1.max()) >= x.shape[1]:
                 raise ValueError("grouping indices exceed the number of points; wrong model_points?")
-            x = x.contiguous()
-            n = _workers(x)
-            parts = [x[i * len(x) // n : (i + 1) * len(x) // n] for i in range(n)]
-            g = bucketed_grouping(grouping).to(dev)
-            return torch.cat(self._fast_many([(p, g) for p in parts if len(p)], chunk))
+            return self._fast_many(x, bucketed_grouping(grouping).to(dev), None, chunk)
         finally:
             self.train(was_training)
 
@@ -480,48 +504,49 @@ class ZephyrScorer(nn.Module):
         return cache[key]
 
     def _score_by_view(self, x: torch.Tensor, views: ViewGroupings, poses, chunk: int) -> torch.Tensor:
-        """Fast path per viewing-direction bin: each bin's hypotheses share one grouping."""
+        """Fast path with each hypothesis on the grouping of its nearest viewing direction."""
         if len(poses) != x.shape[0]:
             raise ValueError(f"{len(poses)} poses for {x.shape[0]} hypotheses")
-        v = views.assign(poses)
-        out = torch.empty(x.shape[0], device=x.device)
-        bins = torch.unique(v).tolist()
-        sels = [(v == b).nonzero()[:, 0].to(x.device) for b in bins]
-        x = x.contiguous()
-        jobs = [(x, views.select(b, compact=True).to(x.device), sel) for b, sel in zip(bins, sels, strict=True)]
-        for sel, res in zip(sels, self._fast_many(jobs, chunk), strict=True):
-            out[sel] = res
-        return out
+        return self._fast_many(x, views.fast().to(x.device), views.assign(poses).to(x.device), chunk)
 
-    def _fast_many(self, jobs: list, chunk: int) -> list[torch.Tensor]:
-        """Run `_fast` on several (features, grouping) jobs.
+    def _fast_many(self, x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, chunk: int) -> torch.Tensor:
+        """`_fast` on all of x, split into n contiguous parts for n torch threads.
 
-        On a CPU with n > 1 torch threads the jobs go to n Python threads, each running its
+        On a CPU with n > 1 torch threads the parts go to n Python threads, each running its
         ops single-threaded (torch releases the GIL inside ops). The fast path is hundreds of
         small ops; with intra-op parallelism each one ends in a barrier, and on a shared,
         oversubscribed CPU one descheduled thread stalls every barrier (measured: 22 s instead
         of 1.1 s for 1100 hypotheses under a load of 17 on 2 cores). Job-level threads have no
-        barriers. torch's thread count is set to 1 for the duration and restored.
+        barriers. torch's thread count is set to 1 for the duration and restored. Work buffers
+        are kept between calls (`_work_buffers`), so calls from several Python threads take
+        turns (`_WORK_LOCK`).
         """
-        if not jobs:
-            return []
-        w = self._fast_weights(jobs[0][0])
-        n = _workers(jobs[0][0])
-        if n <= 1 or len(jobs) == 1:
-            ws: dict = {}
-            return [self._fast(*j, chunk=chunk, w=w, ws=ws) for j in jobs]
-        import threading
-        from concurrent.futures import ThreadPoolExecutor
+        x = x.contiguous()
+        M = x.shape[0]
+        w = self._fast_weights(x)
+        n = max(1, min(_workers(x), M))
+        q = n * -(-M // (n * _PART))  # equal parts, a multiple of n, of at most _PART hypotheses
+        parts = [slice(i * M // q, (i + 1) * M // q) for i in range(q)]
+        parts = [p for p in parts if p.stop > p.start]
+        with _WORK_LOCK:
+            bufs = _work_buffers(n)
+            if n <= 1 or len(parts) == 1:
+                return torch.cat([self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w,
+                                             ws=bufs[0]) for p in parts] or [x.new_empty(0)])
+            from concurrent.futures import ThreadPoolExecutor
 
-        local = threading.local()  # one set of work buffers per thread, reused by its jobs
+            free = list(range(n))  # each pool thread takes one buffer set for the whole call
+            mine = threading.local()
+            take = threading.Lock()
 
-        def run(j):
-            if not hasattr(local, "ws"):
-                local.ws = {}
-            return self._fast(*j, chunk=chunk, w=w, ws=local.ws)
+            def run(p):
+                if not hasattr(mine, "ws"):
+                    with take:
+                        mine.ws = bufs[free.pop()]
+                return self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w, ws=mine.ws)
 
-        with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
-            return list(ex.map(run, jobs))
+            with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
+                return torch.cat(list(ex.map(run, parts)))
 
     def _fast_weights(self, x: torch.Tensor) -> dict:
         """BatchNorm-folded, transposed weights of the fast path (once per `score` call)."""
@@ -541,78 +566,162 @@ class ZephyrScorer(nn.Module):
                     W4t=T(W4), W5uv=T(W5[:, :k]), W5f=T(W5[:, k:]), W6t=T(W6), W7t=T(W7), W8t=T(W8),
                     W9t=T(self.out.weight.detach()))
 
-    def _fast(self, x: torch.Tensor, grp: Grouping, rows: torch.Tensor | None = None, chunk: int = 32,
+    def _fast(self, x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None = None, chunk: int = 32,
               w: dict | None = None, ws: dict | None = None) -> torch.Tensor:
-        """Scores of x[rows] (all of x without `rows`), gathered a chunk at a time.
+        """Scores of x (M, N, C) on a `bucketed_grouping`; hypothesis i uses grouping bins[i]
+        (all the first without `bins`).
 
+        SA1 runs a chunk of hypotheses at a time through work buffers that stay in cache; SA2,
+        SA3 and the head run on blocks of `_BLOCK` hypotheses. Every gather is one
+        `index_select` over a chunk flattened to rows, so hypotheses of different viewing
+        directions share a chunk. SA1's ReLU(a - c) is computed as max(a, c) - c: the
+        max(a, c) pass replaces a subtraction and a ReLU pass over the widest tensor, and the
+        centroid's W2 c is subtracted once per group after the max over neighbours.
         `w`: `_fast_weights`; `ws`: work buffers kept between calls (one dict per thread).
-        Fresh multi-MB buffers for each viewing bin would page-fault on every call.
         """
         w = w if w is not None else self._fast_weights(x)
         ws = ws if ws is not None else {}
-        _, N, C = x.shape
-        M = x.shape[0] if rows is None else len(rows)
+        x = x.contiguous()
+        M, N, C = x.shape
+        dev = x.device
+        bins = torch.zeros(M, dtype=torch.long, device=dev) if bins is None else bins.to(dev, torch.long)
         lp, dt = w["lp"], w["dt"]
         b1, b2, b3, b4, b5, b6, b7, b8, b9 = (w[f"b{i}"] for i in range(1, 10))
         W1t, W1uv, W2l, W3uv, W3f, W4t = (w[n] for n in ("W1t", "W1uv", "W2l", "W3uv", "W3f", "W4t"))
         W5uv, W5f, W6t, W7t, W8t, W9t = (w[n] for n in ("W5uv", "W5f", "W6t", "W7t", "W8t", "W9t"))
-        c1_, c2_ = W1t.shape[1], W2l.shape[1]
+        c1_, c2_, c3_, c4_ = W1t.shape[1], W2l.shape[1], W3f.shape[1], W4t.shape[1]
         k = N_COORDS
-        c1, n1 = grp.c1[0], grp.n1[0].reshape(-1)
-        c2, n2 = grp.c2[0], grp.n2[0].reshape(-1)
-        S1 = grp.c1.shape[1]
-        R1 = n1.numel()  # grouped rows per hypothesis
+        S1, R1 = grp.c1.shape[1], grp.n1.shape[1]
         runs, off = [], 0  # (first centroid, last + 1, neighbours, first row) of each run
-        for a, e, kk in grp.buckets or ((0, S1, grp.n1.shape[2]),):
+        for a, e, kk in grp.buckets:
             runs.append((a, e, kk, off))
             off += (e - a) * kk
-        S2, K2 = grp.n2.shape[1:]
-        out = torch.empty(M, device=x.device)
+        if off != R1 or grp.n1.ndim != 2:
+            raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
+        out = torch.empty(M, device=dev)
+        if M == 0:
+            return out
+        S2, R2 = grp.c2.shape[1], grp.n2.shape[1]
+        runs2, off = [], 0
+        for a, e, kk in grp.buckets2:
+            runs2.append((a, e, kk, off))
+            off += (e - a) * kk
+        if off != R2 or grp.n2.ndim != 2:
+            raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
+        xf = x.view(M * N, C)
+        p1 = _buffer(ws, "p1", (M, S1, k), x)  # centroid (u, v) of every hypothesis
+        f1 = _buffer(ws, "f1", (M, S1, c2_), x)  # SA1's output
         B = max(1, min(chunk, M))
-        # Work buffers reused by every chunk and, through `ws`, by every call of this thread.
-        a1 = _buffer(ws, "a1", (B, N, c1_), x)
-        a1l = _buffer(ws, "a1l", (B, N, c1_), x, dt) if lp else a1
-        g1 = _buffer(ws, "g1", (B, R1, c1_), x, dt)
-        h1 = _buffer(ws, "h1", (B * R1, c2_), x, dt)
-        m1 = _buffer(ws, "m1", (B, S1, c2_), x, dt)
+        views1: dict = {}
+
+        def sa1_views(b: int) -> dict:
+            """Views of the work buffers for a chunk of b, made once per call: every view or
+            slice is a torch call that gives up and takes back the GIL, which the other worker
+            thread then waits for (measured: ~85 calls per chunk cost 2 threads ~30 % of their
+            time against 2 processes)."""
+            v = {"ic": _buffer(ws, "ic", (b, S1), bins), "idx": _buffer(ws, "idx", (b, R1), bins),
+                 "pc": _buffer(ws, "pc", (b * S1, C), x), "cen": _buffer(ws, "cen", (b, S1, c1_), x),
+                 "a1": _buffer(ws, "a1", (b * N, c1_), x), "g1": _buffer(ws, "g1", (b * R1, c1_), x, dt),
+                 "h1": _buffer(ws, "h1", (b * R1, c2_), x, dt), "m1": _buffer(ws, "m1", (b, S1, c2_), x, dt)}
+            v["off1"] = (torch.arange(b, device=dev) * N)[:, None]
+            v["pcu"], v["pcv"] = (v["pc"].view(b, S1, C)[..., i : i + 1] for i in (0, 1))
+            v["pcuv"] = v["pc"].view(b, S1, C)[..., :k]
+            v["a1l"] = _buffer(ws, "a1l", (b * N, c1_), x, dt) if lp else v["a1"]
+            v["cenl"] = _buffer(ws, "cenl", (b, S1, c1_), x, dt) if lp else v["cen"]
+            g1 = v["g1"].view(b, R1, c1_)
+            v["max"] = [(g1[:, o : o + (e - a) * kk].view(b, e - a, kk, c1_), v["cenl"][:, a:e, None])
+                        for a, e, kk, o in runs]
+            # second layer and max a sub-chunk at a time, so that its output stays in cache
+            sb = max(1, min(_SUB, b))
+            h1 = v["h1"][: sb * R1]
+            v["sub"] = []
+            for t in range(0, b, sb):
+                q = min(sb, b - t)
+                hq = h1[: q * R1].view(q, R1, c2_)
+                v["sub"].append((v["g1"][t * R1 : (t + q) * R1], h1[: q * R1],
+                                 [(hq[:, o : o + (e - a) * kk].view(q, e - a, kk, c2_), v["m1"][t : t + q, a:e])
+                                  for a, e, kk, o in runs]))
+            v["idx_flat"], v["cen_flat"] = v["idx"].view(-1), v["cen"].view(b * S1, c1_)
+            v["ic_flat"] = v["ic"].view(-1)
+            return v
+
+        W1u, W1v, W2f = W1uv[0], W1uv[1], W2l.float()
+        nb1 = -b1
+        # SA1, a chunk at a time: first layer per point, gather, max(., centroid term), second
+        # layer, max over each group's neighbours. The first layer's bias b1 is folded into the
+        # centroid term: ReLU(a + b1 - c) = max(a, c - b1) - (c - b1).
         for s in range(0, M, B):
-            xb = x[s : s + B] if rows is None else x.index_select(0, rows[s : s + B])
-            b = xb.shape[0]
-            A1, G1, H1 = a1[:b], g1[:b], h1[: b * R1]
-            # SA1: first layer per point, gather, minus the centroid's (u, v) term, ReLU.
-            torch.addmm(b1, xb.reshape(-1, C), W1t, out=A1.view(-1, c1_))
-            p1 = xb.index_select(1, c1)[..., :k]  # (b, S1, 2)
-            cen = _uv_term(p1, W1uv).view(b, S1, 1, c1_)
+            b = min(B, M - s)
+            v = views1.get(b) or views1.setdefault(b, sa1_views(b))
+            bb = bins[s : s + b]
+            xc = xf[s * N : (s + b) * N]
+            torch.index_select(grp.c1, 0, bb, out=v["ic"]).add_(v["off1"])
+            torch.index_select(xc, 0, v["ic_flat"], out=v["pc"])
+            torch.addcmul(nb1, v["pcu"], W1u, out=v["cen"]).addcmul_(v["pcv"], W1v)
+            p1[s : s + b].copy_(v["pcuv"])
+            A1 = torch.mm(xc, W1t, out=v["a1"])
             if lp:
-                a1l[:b].copy_(A1)
-                torch.index_select(a1l[:b], 1, n1, out=G1)
-                cen = cen.to(dt)
-            else:
-                torch.index_select(A1, 1, n1, out=G1)
-            for a, e, kk, o in runs:
-                G4 = G1[:, o : o + (e - a) * kk].view(b, e - a, kk, c1_)
-                G4.sub_(cen[:, a:e])
-            G1.relu_()
-            torch.mm(G1.view(-1, c1_), W2l, out=H1)
-            H3 = H1.view(b, R1, c2_)
-            if len(runs) == 1:
-                torch.amax(H3.view(b, S1, -1, c2_), 2, out=m1[:b])
-            else:
-                for a, e, kk, o in runs:
-                    m1[:b, a:e] = torch.amax(H3[:, o : o + (e - a) * kk].view(b, e - a, kk, c2_), 2)
-            f1 = m1[:b].float().add_(b2).relu_()  # (b, S1, 32)
-            # SA2: the same over the S1 centroids.
-            A2 = torch.addmm(b3, f1.view(b * S1, -1), W3f).view(b, S1, -1)
-            U2 = _uv_term(p1, W3uv)  # (b, S1, 32)
-            A2 += U2
-            p2 = p1.index_select(1, c2)  # (b, S2, 2)
-            cen2 = U2.index_select(1, c2).view(b, S2, 1, -1)
-            G2 = (A2.index_select(1, n2).view(b, S2, K2, -1) - cen2).relu_()
-            f2 = (G2.view(-1, G2.shape[-1]) @ W4t).view(b, S2, K2, -1).amax(2).add_(b4).relu_()
+                A1 = v["a1l"].copy_(A1)
+                v["cenl"].copy_(v["cen"])
+            torch.index_select(grp.n1, 0, bb, out=v["idx"]).add_(v["off1"])
+            torch.index_select(A1, 0, v["idx_flat"], out=v["g1"])
+            for G4, C4 in v["max"]:
+                torch.maximum(G4, C4, out=G4)
+            for gq, hq, amax in v["sub"]:
+                torch.mm(gq, W2l, out=hq)
+                for H4, M4 in amax:
+                    torch.amax(H4, 2, out=M4)
+            F = f1[s : s + b]
+            F.copy_(v["m1"])
+            # the centroid term W2 (c - b1) and the bias, after the max
+            F.view(b * S1, c2_).addmm_(v["cen_flat"], W2f, alpha=-1).add_(b2).relu_()
+        # SA2, SA3 and the head, a block at a time; SA2 as SA1 (runs, max(., centroid term)).
+        P = min(_BLOCK, M)
+        views2: dict = {}
+
+        def sa2_views(b: int) -> dict:
+            v = {"i2": _buffer(ws, "i2", (b, R2), bins), "ic2": _buffer(ws, "ic2", (b, S2), bins),
+                 "a2": _buffer(ws, "a2", (b * S1, c3_), x), "u2": _buffer(ws, "u2", (b * S1, c3_), x),
+                 "g2": _buffer(ws, "g2", (b * R2, c3_), x), "h2": _buffer(ws, "h2", (b * R2, c4_), x),
+                 "cen2": _buffer(ws, "cen2", (b * S2, c3_), x), "f2": _buffer(ws, "f2", (b, S2, c4_), x),
+                 "q2": _buffer(ws, "q2", (b * S2, k), x), "h5": _buffer(ws, "h5", (b * S2, W5f.shape[1]), x),
+                 "h6": _buffer(ws, "h6", (b * S2, W6t.shape[1]), x), "h7": _buffer(ws, "h7", (b, W6t.shape[1]), x)}
+            off = (torch.arange(b, device=dev) * S1)[:, None]
+            v["off2"] = off
+            g2, h2, c2 = v["g2"].view(b, R2, c3_), v["h2"].view(b, R2, c4_), v["cen2"].view(b, S2, c3_)
+            v["max"] = [(g2[:, o : o + (e - a) * kk].view(b, e - a, kk, c3_), c2[:, a:e, None]) for a, e, kk, o in runs2]
+            v["amax"] = [(h2[:, o : o + (e - a) * kk].view(b, e - a, kk, c4_), v["f2"][:, a:e]) for a, e, kk, o in runs2]
+            v["i2_flat"], v["ic2_flat"], v["f2_flat"] = v["i2"].view(-1), v["ic2"].view(-1), v["f2"].view(b * S2, c4_)
+            v["q2u"], v["q2v"] = v["q2"][:, :1], v["q2"][:, 1:2]
+            v["h6v"] = v["h6"].view(b, S2, -1)
+            return v
+
+        f1f, p1f = f1.view(M * S1, c2_), p1.view(M * S1, k)
+        p1u, p1v = p1f[:, :1], p1f[:, 1:2]
+        W3u, W3v, W5u, W5v = W3uv[0], W3uv[1], W5uv[0], W5uv[1]
+        for s in range(0, M, P):
+            b = min(P, M - s)
+            v = views2.get(b) or views2.setdefault(b, sa2_views(b))
+            bb = bins[s : s + b]
+            r = slice(s * S1, (s + b) * S1)
+            U2 = torch.mul(p1u[r], W3u, out=v["u2"]).addcmul_(p1v[r], W3v)
+            torch.addmm(b3, f1f[r], W3f, out=v["a2"]).add_(U2)
+            torch.index_select(grp.n2, 0, bb, out=v["i2"]).add_(v["off2"])
+            torch.index_select(grp.c2, 0, bb, out=v["ic2"]).add_(v["off2"])
+            torch.index_select(v["a2"], 0, v["i2_flat"], out=v["g2"])
+            torch.index_select(U2, 0, v["ic2_flat"], out=v["cen2"])
+            for G4, C4 in v["max"]:
+                torch.maximum(G4, C4, out=G4)
+            torch.mm(v["g2"], W4t, out=v["h2"])
+            for H4, M4 in v["amax"]:
+                torch.amax(H4, 2, out=M4)
+            v["f2_flat"].addmm_(v["cen2"], W4t, alpha=-1).add_(b4).relu_()
             # SA3 (group all, absolute positions) and the head.
-            h = torch.addmm(b5, f2.view(b * S2, -1), W5f)
-            h += _uv_term(p2, W5uv).view(b * S2, -1)
-            h = (h.relu_() @ W6t).view(b, S2, -1).amax(1).add_(b6).relu_()
+            h = torch.addmm(b5, v["f2_flat"], W5f, out=v["h5"])
+            torch.index_select(p1f[r], 0, v["ic2_flat"], out=v["q2"])
+            h.addcmul_(v["q2u"], W5u).addcmul_(v["q2v"], W5v).relu_()
+            torch.mm(h, W6t, out=v["h6"])
+            h = torch.amax(v["h6v"], 1, out=v["h7"]).add_(b6).relu_()
             h = torch.addmm(b7, h, W7t).relu_()
             h = torch.addmm(b8, h, W8t).relu_()
             out[s : s + b] = torch.addmm(b9, h, W9t)[:, 0]
@@ -651,6 +760,25 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
         out[rest] = scores[rest] - scores[rest].max() + exact.min() - 1.0
     out[top] = exact
     return out
+
+
+_BLOCK = 128
+"""Hypotheses per block of the fast path's SA2, SA3 and head."""
+_SUB = 8
+"""Hypotheses per sub-chunk of SA1's widest layer and its max (its output stays in the L2 cache)."""
+_PART = 1024
+"""Hypotheses per `_fast` call at most: its per-hypothesis buffers grow with the count."""
+_WORK: list[dict] = []
+_WORK_LOCK = threading.Lock()
+
+
+def _work_buffers(n: int) -> list[dict]:
+    """n sets of fast-path work buffers, kept between calls: fresh multi-MB tensors page-fault
+    on every call (measured: sub + relu 0.12 s into a fresh tensor, 0.012 s in place). Use
+    under `_WORK_LOCK`."""
+    while len(_WORK) < n:
+        _WORK.append({})
+    return _WORK[:n]
 
 
 def _buffer(ws: dict, name: str, shape: tuple, like: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:

@@ -36,6 +36,7 @@ from typing import Callable
 
 import numpy as np
 
+from app.core.environment import environment
 from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import CameraIntrinsics
@@ -391,6 +392,7 @@ def synthesize(
             "height": height, "split": split, "backend": backend, "objects_dir": str(objects_dir) if objects_dir else None,
             "sensor": dataclasses.asdict(sensor),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
+            "environment": environment(),
         })
         parts["writing"] += time.perf_counter() - t0
     total = time.perf_counter() - t_start
