@@ -31,7 +31,8 @@ $(STAMP): pyproject.toml constraints.txt | sysdeps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]' || { \
+	@echo "$(PY) -m pip install -q -c constraints.txt -e '.[dev]'"
+	@$(PY) -m pip install -q -c constraints.txt -e '.[dev]' || { \
 		echo "warning: the versions pinned in constraints.txt do not install here; taking the newest matching ones"; \
 		echo "warning: simulated datasets (and the benchmark's figures) may then differ from docs/benchmark"; \
 		$(PY) -m pip install -q -e '.[dev]'; }

@@ -477,7 +477,8 @@ def _fmt(x, nd=3) -> str:
 def report_markdown(report: dict) -> str:
     names = list(report["benchmarks"])
     L = ["# ZePHyR benchmark report", "",
-         f"Regenerate: `{report['command']}` ({report.get('seconds', 0):.0f} s). "
+         f"Regenerate: `{report['command']}` ({report.get('seconds', 0):.0f} s in this invocation, which reuses the "
+         "hypotheses and runs it finds under its output folder; a first run takes much longer). "
          "AR is the BOP 2019 average recall (VSD, MSSD, MSPD) from `app.evaluation.ar`; times are wall "
          "seconds per image on the shared 2-core CPU.", ""]
     if report.get("environment"):
