@@ -135,6 +135,22 @@ def test_channels_match_a_plain_per_point_implementation(scene):
     assert np.all((f[:, :, H_] >= 0) & (f[:, :, H_] <= 0.5))
 
 
+def test_worker_threads_give_the_same_features_and_masks(scene):
+    """Parts on job-level threads (`workers`) fill the same rows as one thread, masks included,
+    for both off-image modes, wherever the part boundaries fall."""
+    frame, model, T = scene
+    obs = prepare_observation(frame)
+    rng = np.random.default_rng(3)
+    poses = np.stack([_shift(T, rng.normal(0, 0.03, 3), rng.normal(0, 30), rng.normal(size=3)) for _ in range(11)])
+    for off_image in ("clamp", "zero"):
+        one = point_differences_full(obs, model, poses, off_image=off_image, chunk=2, workers=1)
+        for w in (2, 3):
+            many = point_differences_full(obs, model, poses, off_image=off_image, chunk=2, workers=w)
+            # equal up to float rounding: a block of one hypothesis takes another BLAS kernel
+            assert torch.allclose(one.features, many.features, atol=5e-5, rtol=0), (off_image, w)
+            assert torch.equal(one.valid, many.valid) and torch.equal(one.in_image, many.in_image)
+
+
 def test_off_image_points_are_finite_and_flagged(scene):
     frame, model, T = scene
     obs = prepare_observation(frame)
