@@ -791,12 +791,6 @@ def _buffer(ws: dict, name: str, shape: tuple, like: torch.Tensor, dtype: torch.
     return t[:n].view(shape)
 
 
-def _uv_term(p: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """p (..., 2) @ w (2, C) as two fused multiply-adds: a matmul with an inner size of 2 runs
-    at ~1 GMAC/s on a CPU (measured 0.3 ms for 4,096 x 2 x 32), the element-wise form ~10x faster."""
-    return torch.addcmul(p[..., :1] * w[0], p[..., 1:2], w[1])
-
-
 def _workers(x: torch.Tensor) -> int:
     return 1 if x.device.type != "cpu" else max(1, min(torch.get_num_threads(), 8))
 
