@@ -535,18 +535,13 @@ class ZephyrScorer(nn.Module):
                                              ws=bufs[0]) for p in parts] or [x.new_empty(0)])
             from concurrent.futures import ThreadPoolExecutor
 
-            free = list(range(n))  # each pool thread takes one buffer set for the whole call
-            mine = threading.local()
-            take = threading.Lock()
-
-            def run(p):
-                if not hasattr(mine, "ws"):
-                    with take:
-                        mine.ws = bufs[free.pop()]
-                return self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w, ws=mine.ws)
+            def run(i):  # thread i: parts i, i + n, ... with buffer set i (the parts are equal)
+                return [self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w, ws=bufs[i])
+                        for p in parts[i::n]]
 
             with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
-                return torch.cat(list(ex.map(run, parts)))
+                done = list(ex.map(run, range(n)))
+            return torch.cat([done[j % n][j // n] for j in range(len(parts))])
 
     def _fast_weights(self, x: torch.Tensor) -> dict:
         """BatchNorm-folded, transposed weights of the fast path (once per `score` call)."""
@@ -592,22 +587,11 @@ class ZephyrScorer(nn.Module):
         c1_, c2_, c3_, c4_ = W1t.shape[1], W2l.shape[1], W3f.shape[1], W4t.shape[1]
         k = N_COORDS
         S1, R1 = grp.c1.shape[1], grp.n1.shape[1]
-        runs, off = [], 0  # (first centroid, last + 1, neighbours, first row) of each run
-        for a, e, kk in grp.buckets:
-            runs.append((a, e, kk, off))
-            off += (e - a) * kk
-        if off != R1 or grp.n1.ndim != 2:
-            raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
+        S2, R2 = grp.c2.shape[1], grp.n2.shape[1]
+        runs, runs2 = _run_rows(grp.buckets, grp.n1), _run_rows(grp.buckets2, grp.n2)
         out = torch.empty(M, device=dev)
         if M == 0:
             return out
-        S2, R2 = grp.c2.shape[1], grp.n2.shape[1]
-        runs2, off = [], 0
-        for a, e, kk in grp.buckets2:
-            runs2.append((a, e, kk, off))
-            off += (e - a) * kk
-        if off != R2 or grp.n2.ndim != 2:
-            raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
         xf = x.view(M * N, C)
         p1 = _buffer(ws, "p1", (M, S1, k), x)  # centroid (u, v) of every hypothesis
         f1 = _buffer(ws, "f1", (M, S1, c2_), x)  # SA1's output
@@ -622,7 +606,7 @@ class ZephyrScorer(nn.Module):
             v = {"ic": _buffer(ws, "ic", (b, S1), bins), "idx": _buffer(ws, "idx", (b, R1), bins),
                  "pc": _buffer(ws, "pc", (b * S1, C), x), "cen": _buffer(ws, "cen", (b, S1, c1_), x),
                  "a1": _buffer(ws, "a1", (b * N, c1_), x), "g1": _buffer(ws, "g1", (b * R1, c1_), x, dt),
-                 "h1": _buffer(ws, "h1", (b * R1, c2_), x, dt), "m1": _buffer(ws, "m1", (b, S1, c2_), x, dt)}
+                 "m1": _buffer(ws, "m1", (b, S1, c2_), x, dt)}
             v["off1"] = (torch.arange(b, device=dev) * N)[:, None]
             v["pcu"], v["pcv"] = (v["pc"].view(b, S1, C)[..., i : i + 1] for i in (0, 1))
             v["pcuv"] = v["pc"].view(b, S1, C)[..., :k]
@@ -633,7 +617,7 @@ class ZephyrScorer(nn.Module):
                         for a, e, kk, o in runs]
             # second layer and max a sub-chunk at a time, so that its output stays in cache
             sb = max(1, min(_SUB, b))
-            h1 = v["h1"][: sb * R1]
+            h1 = _buffer(ws, "h1", (sb * R1, c2_), x, dt)
             v["sub"] = []
             for t in range(0, b, sb):
                 q = min(sb, b - t)
@@ -686,8 +670,7 @@ class ZephyrScorer(nn.Module):
                  "cen2": _buffer(ws, "cen2", (b * S2, c3_), x), "f2": _buffer(ws, "f2", (b, S2, c4_), x),
                  "q2": _buffer(ws, "q2", (b * S2, k), x), "h5": _buffer(ws, "h5", (b * S2, W5f.shape[1]), x),
                  "h6": _buffer(ws, "h6", (b * S2, W6t.shape[1]), x), "h7": _buffer(ws, "h7", (b, W6t.shape[1]), x)}
-            off = (torch.arange(b, device=dev) * S1)[:, None]
-            v["off2"] = off
+            v["off2"] = (torch.arange(b, device=dev) * S1)[:, None]
             g2, h2, c2 = v["g2"].view(b, R2, c3_), v["h2"].view(b, R2, c4_), v["cen2"].view(b, S2, c3_)
             v["max"] = [(g2[:, o : o + (e - a) * kk].view(b, e - a, kk, c3_), c2[:, a:e, None]) for a, e, kk, o in runs2]
             v["amax"] = [(h2[:, o : o + (e - a) * kk].view(b, e - a, kk, c4_), v["f2"][:, a:e]) for a, e, kk, o in runs2]
@@ -770,6 +753,18 @@ _PART = 1024
 """Hypotheses per `_fast` call at most: its per-hypothesis buffers grow with the count."""
 _WORK: list[dict] = []
 _WORK_LOCK = threading.Lock()
+
+
+def _run_rows(buckets: tuple, flat: torch.Tensor) -> list[tuple[int, int, int, int]]:
+    """(first centroid, last + 1, neighbours, first row) of each run of a `bucketed_grouping`
+    level, whose flat neighbour lists `flat` (V, R) the runs must fill exactly."""
+    runs, off = [], 0
+    for a, e, kk in buckets:
+        runs.append((a, e, kk, off))
+        off += (e - a) * kk
+    if flat.ndim != 2 or off != flat.shape[1]:
+        raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
+    return runs
 
 
 def _work_buffers(n: int) -> list[dict]:
