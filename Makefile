@@ -27,12 +27,13 @@ sysdeps:
 
 # constraints.txt pins the tested versions (simulated datasets depend on them); where they cannot
 # be installed, the newest matching ones are taken, with a warning.
+PINNED := $(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 $(STAMP): pyproject.toml constraints.txt | sysdeps
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	@echo "$(PY) -m pip install -q -c constraints.txt -e '.[dev]'"
-	@$(PY) -m pip install -q -c constraints.txt -e '.[dev]' || { \
+	@echo "$(PINNED)"
+	@$(PINNED) || { \
 		echo "warning: the versions pinned in constraints.txt do not install here; taking the newest matching ones"; \
 		echo "warning: simulated datasets (and the benchmark's figures) may then differ from docs/benchmark"; \
 		$(PY) -m pip install -q -e '.[dev]'; }
