@@ -83,6 +83,11 @@ def test_train_command_end_to_end(tmp_path):
     net = load_scorer(out)
     assert net.meta["selected_epoch"] in (1, 2)
     assert net.score(torch.randn(5, 128, 7)).shape == (5,)
+    # the recorded command can be run again: tuple defaults are written as plain values
+    cmdline = log["meta"]["command"]
+    assert "--milestones 0.3 0.8" in cmdline and "--color-jitter 0.2 0.2 0.2 0.05" in cmdline, cmdline
+    assert "(" not in cmdline
+    assert log["config"]["color_jitter"] == [0.2, 0.2, 0.2, 0.05]
 
 
 def test_train_command_rejects_bad_arguments(tmp_path):
@@ -95,6 +100,9 @@ def test_train_command_rejects_bad_arguments(tmp_path):
         cmd.run(parser.parse_args(["--out", str(tmp_path / "w.pt")]))
     with pytest.raises(AppError, match=".pt"):
         cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.bin")]))
+    with pytest.raises(AppError, match="--color-jitter"):
+        cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.pt"), "--color-jitter", "0.2", "0.2",
+                                   "1.5", "0.05"]))
 
 
 def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.sim import catalog
-from app.sim.procedural import KINDS, export_obj, generate
+from app.sim.procedural import BOX_SYMMETRY_TOL_M, KINDS, _sym_box, export_obj, generate
 
 YCB = Path(__file__).resolve().parents[1].parent / "shared" / "objects" / "ycb"
 
@@ -56,10 +56,43 @@ def test_procedural_deterministic_sized_and_symmetry_rule(kind):
     ext = a.mesh.extents
     assert 0.04 <= ext.max() <= 0.2 + 1e-6
     assert a.mesh.volume > 0  # faces point outwards
-    # The catalogue's symmetry rule agrees with the generator's.
+    # The catalogue's symmetry rule agrees with the generator's (a box's also depends on its extents).
     for style in ("label", "bands", "plain"):
         g = generate(kind, 5, style)
-        assert catalog._procedural_symmetry(kind, style) == g.visual_symmetry
+        if kind == "box":
+            assert g.visual_symmetry == (_sym_box(g.mesh.extents) if style == "plain" else None)
+        else:
+            assert catalog._procedural_symmetry(kind, style) == g.visual_symmetry
+
+
+def _rotations(sym: dict) -> np.ndarray:
+    return np.array([np.reshape(m, (4, 4))[:3, :3] for m in sym["symmetries_discrete"]])
+
+
+def test_box_symmetries_follow_its_extents():
+    from itertools import product
+
+    half = _rotations(_sym_box(np.array([0.05, 0.1, 0.15])))
+    assert len(half) == 3 and np.allclose([np.trace(R) for R in half], -1)  # the three half turns
+    for ext, n in (((0.0765, 0.0969, 0.0972), 7), ((0.1, 0.1, 0.1), 23), ((0.08, 0.09, 0.1), 3)):
+        ext = np.array(ext)
+        Rs = _rotations(_sym_box(ext))
+        assert len(Rs) == n, ext
+        corners = np.array(list(product((-1, 1), repeat=3))) * ext / 2
+        for R in Rs:  # every corner lands on a corner, within the tolerance
+            d = np.abs((corners @ R.T)[:, None] - corners[None]).max(-1).min(1)
+            assert d.max() <= BOX_SYMMETRY_TOL_M / 2 + 1e-9
+            assert np.isclose(np.linalg.det(R), 1.0) and not np.allclose(R, np.eye(3))
+
+
+def test_benchmark_plain_box_declares_its_quarter_turns():
+    # Regression: test_box_plain_0 is 76.5 x 96.9 x 97.2 mm, so a quarter turn about x looks the
+    # same; models_info had only the three half turns and MSSD counted the turned pose as wrong.
+    spec = next(s for s in catalog.list_objects("test") if s.name == "test_box_plain_0")
+    visual, geometric = catalog.object_symmetries(spec)
+    assert len(visual["symmetries_discrete"]) == 7 and visual == geometric
+    label = next(s for s in catalog.list_objects("test") if s.name == "test_box_label_0")
+    assert catalog.object_symmetries(label)[0] is None  # the print tells every turn apart
 
 
 def test_export_reads_back_with_texture_in_trimesh_and_pybullet(tmp_path):

@@ -79,6 +79,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mixed: views or exact, even odds per step")
     parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
                         help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
+    parser.add_argument("--color-jitter", type=float, nargs=4, default=(0.2, 0.2, 0.2, 0.05),
+                        metavar=("B", "C", "S", "H"),
+                        help="observation-only colour jitter: brightness, contrast, saturation, hue "
+                             "(method.md: 0.2 0.2 0.2 0.05). At the true pose it puts colour differences "
+                             "where the print agrees, which teaches the network to trust colour less")
     parser.add_argument("--no-augment", action="store_true")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -105,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         raise AppError("give exactly one of --data DIR... or --generate N (or --average WEIGHTS...)")
     if args.epochs < 1:
         raise AppError("--epochs must be at least 1")
+    if not all(0.0 <= v <= 1.0 for v in args.color_jitter) or args.color_jitter[3] > 0.5:
+        raise AppError("--color-jitter: brightness, contrast and saturation in [0, 1], hue in [0, 0.5]")
     if args.points < 16 or args.hypotheses_per_image < 2:
         raise AppError("--points must be >= 16 and --hypotheses-per-image >= 2")
     if args.out.suffix != ".pt":
@@ -152,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
                       max_hypotheses=args.hypotheses_per_step or None, select_by=args.select_by,
                       val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
                       lr=args.lr, loader_workers=max(0, args.loader_workers), milestones=tuple(args.milestones),
-                      init=str(args.init) if args.init else None)
+                      init=str(args.init) if args.init else None, color_jitter=tuple(args.color_jitter))
     meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va), "axis_negatives": n_axis,
             "aligned_hypotheses": n_aligned, "align_iterations": args.align,
             "objects": sorted(models), "data_prep_s": data_s,
@@ -179,7 +186,7 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
         flag = "--" + k.replace("_", "-")
         if v is True:
             out.append(flag)
-        elif isinstance(v, list):
+        elif isinstance(v, (list, tuple)):  # nargs defaults are tuples
             out += [flag, *map(str, v)]
         else:
             out += [flag, str(v)]

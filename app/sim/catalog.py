@@ -97,7 +97,9 @@ def _procedural_spec(name: str, kind: str, style: str, seed: int, split: str) ->
 
 
 def _procedural_symmetry(kind: str, style: str) -> dict | None:
-    """The same rule as app.sim.procedural.generate, without generating the mesh."""
+    """The same rule as app.sim.procedural.generate, without generating the mesh. Exact for
+    cans and bottles; for a box it is the set of distinct extents (180 deg about x, y, z):
+    one whose drawn extents nearly agree has more (`object_symmetries`)."""
     from app.sim import procedural as pr
 
     plain = style in _PLAIN_STYLES
@@ -108,6 +110,24 @@ def _procedural_symmetry(kind: str, style: str) -> dict | None:
             return pr._sym_cont_z(flip=(kind == "can"))
         return pr._sym_cont_z(flip=False) if style == "bands" else None
     return None
+
+
+def object_symmetries(spec: ObjectSpec) -> tuple[dict | None, dict | None]:
+    """(visual, geometric) BOP-style symmetries of a catalogue object: the visual ones are what
+    models_info gets (shape and print unchanged), the geometric ones ignore the print.
+
+    A procedural box's symmetries depend on its drawn extents (two that agree within
+    `procedural.BOX_SYMMETRY_TOL_M` add quarter turns), so a box is generated to read them;
+    everything else follows from the spec.
+    """
+    if spec.source != "procedural":
+        return spec.symmetries, None
+    if spec.params["kind"] == "box":
+        from app.sim import procedural
+
+        po = procedural.generate("box", int(spec.params["seed"]), spec.params["style"])
+        return po.visual_symmetry, po.geometric_symmetry or None
+    return spec.symmetries, _procedural_symmetry(spec.params["kind"], "plain")
 
 
 def _builtin_specs() -> list[ObjectSpec]:

@@ -311,12 +311,46 @@ def _sym_cont_z(flip: bool) -> dict:
     return out
 
 
-def _sym_box(ext: np.ndarray) -> dict:
-    """The proper rotations of a box with distinct extents (180 deg about x, y, z)."""
-    rx = [1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]
-    ry = [-1, 0, 0, 0, 0, 1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]
-    rz = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
-    return {"symmetries_discrete": [rx, ry, rz]}
+BOX_SYMMETRY_TOL_M = 0.002
+"""Two box extents closer than this count as equal for the box's symmetries: turning the box so
+that they swap moves its surface by at most half of it (1 mm), below any sensor's noise and
+every MSSD threshold, so the turned pose cannot be told apart and must not count as an error."""
+
+
+def _box_rotations() -> np.ndarray:
+    """The 24 proper rotations that map the axes onto the axes (signed permutation matrices)."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return np.array(out)
+
+
+def _sym_box(ext: np.ndarray, tol: float = BOX_SYMMETRY_TOL_M) -> dict:
+    """The proper rotations (other than the identity) that map a centred box of extents `ext`
+    (metres) onto itself: 180 deg about x, y and z when the extents are distinct, plus the
+    quarter turns about an axis whose two other extents agree within `tol`, up to the 23 of a
+    cube. The three half turns come first, in the order x, y, z."""
+    ext = np.asarray(ext, dtype=np.float64)
+    Rs = _box_rotations()
+    # R maps axis j onto axis perm(j); the box maps onto itself when those extents agree
+    maps = [R for R in Rs if not np.allclose(R, np.eye(3))
+            and np.all(np.abs(np.abs(R) @ ext - ext) <= tol)]
+    half = [R for R in maps if np.allclose(np.abs(R), np.eye(3))]
+    half.sort(key=lambda R: int(np.argmax(np.diag(R))))  # 180 about x, y, z: the +1 is at x, y, z
+    rest = [R for R in maps if not np.allclose(np.abs(R), np.eye(3))]
+
+    def bop(R):
+        T = np.eye(4)
+        T[:3, :3] = R
+        return [int(v) for v in T.ravel()]
+
+    return {"symmetries_discrete": [bop(R) for R in half + rest]}
 
 
 def generate(kind: str, seed: int, style: str = "label", size_range: tuple[float, float] = (0.05, 0.2),

@@ -164,6 +164,7 @@ def _write_models(root: Path, used: dict[int, ObjectSpec], cache_dir: Path | Non
     from scipy.spatial.distance import pdist
 
     from app.bop import io as bop_io
+    from app.sim.catalog import object_symmetries
     from app.sim.world import load_asset
 
     info, objects = {}, {}
@@ -173,15 +174,11 @@ def _write_models(root: Path, used: dict[int, ObjectSpec], cache_dir: Path | Non
         mesh = trimesh.load(mesh_path, force="mesh", process=False)
         bop_io.save_ply_model(root / "models" / f"obj_{obj_id:06d}.ply", mesh)
         diameter = float(pdist(asset.hull).max()) if len(asset.hull) > 1 else 0.0
-        sym = bop_io.symmetries_from_bop(spec.symmetries or {})
+        visual, geo = object_symmetries(spec)
+        sym = bop_io.symmetries_from_bop(visual or {})
         info[obj_id] = bop_io.models_info_entry(asset.vertices, diameter, sym if sym.is_symmetric else None)
-        geo = None
-        if spec.source == "procedural":
-            from app.sim.catalog import _procedural_symmetry
-
-            geo = _procedural_symmetry(spec.params["kind"], "plain")
         objects[obj_id] = {"name": spec.name, "source": spec.source, "split": spec.split, "textured": spec.textured,
-                           "mesh_path": str(mesh_path), "symmetries": spec.symmetries, "geometric_symmetries": geo,
+                           "mesh_path": str(mesh_path), "symmetries": visual, "geometric_symmetries": geo,
                            "params": spec.params}
     bop_io.save_models_info(root / "models" / "models_info.json", info)
     atomic_write_json(root / "objects.json", {str(k): v for k, v in objects.items()})
