@@ -106,3 +106,29 @@ def test_runner_shows_every_estimate_to_the_recorder_with_gt(toy, tmp_path):
     assert len(seen) == len(rows) == 7
     assert all(gt is not None and gt.shape == (4, 4) for _, _, gt, _ in seen)
     assert [i for *_, i in seen] == sorted(i for *_, i in seen)  # frame index follows the images
+
+
+def test_bop_command_passes_the_estimator_settings(tmp_path, monkeypatch):
+    import argparse
+
+    from app.commands import bop as cmd
+    from app.estimation.estimator import EstimatorConfig
+    from app.evaluation import runner
+
+    seen = {}
+
+    def fake_run_bop(*a, config=None, **k):
+        seen["config"] = config
+        return argparse.Namespace(out=a[2], n_rows=0, n_images=0, n_images_skipped=0, n_failed=0, seconds=0.0,
+                                  stage_seconds={})
+
+    monkeypatch.setattr(runner, "run_bop", fake_run_bop)
+    parser = argparse.ArgumentParser()
+    cmd.add_arguments(parser)
+    base = ["--dataset", str(tmp_path), "--method", "both+zephyr", "--out", str(tmp_path / "r.csv"), "--quiet"]
+    cmd.run(parser.parse_args(base))
+    assert seen["config"] is None  # the estimator's defaults
+    cmd.run(parser.parse_args(base + ["--no-support-plane", "--align", "1"]))
+    c = seen["config"]
+    assert c.support_plane_threshold is None and c.align_iterations == 1
+    assert c.refine_top_k == EstimatorConfig().refine_top_k

@@ -353,3 +353,32 @@ def test_exact_cascade_averages_over_point_subsets_deterministically():
     full = feats[[4, 3, 2], :, 0].mean(dim=1).numpy()
     assert not np.allclose(a[[4, 3, 2]], full)  # the subsets moved the scores ...
     assert np.allclose(a[[4, 3, 2]], full, atol=0.1)  # ... but only by their sampling noise
+
+
+def test_a_pose_sunk_into_the_table_is_pruned(scene):
+    """The support-plane rule: a pose that puts the box half into the table it stands on is
+    dropped (-inf) by the rated methods, the true pose is not, and the rule never drops all."""
+    from types import SimpleNamespace
+
+    from app.estimation.estimator import EstimatorConfig, rate_hypotheses
+    from app.estimation.support_plane import plane_penetration, support_plane
+
+    frame, model, T = scene
+    plane = support_plane(frame)
+    assert plane is not None and plane[3] > 0  # the camera on the positive side
+    T_world_cam = look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1))  # as in the fixture
+    down = T_world_cam[:3, :3].T @ np.array([0.0, 0.0, -1.0])  # world -z in the camera frame
+    assert abs(abs(float(plane[:3] @ down)) - 1.0) < 0.05  # the fitted plane is the table
+    sunk = _shift(T, down * EXTENTS[2] * 0.6)
+    pen = plane_penetration(model.points, np.stack([T, sunk]), plane)
+    assert pen[0] < 0.01 and pen[1] > 0.3
+    hyps = PoseHypotheses(np.stack([T, sunk, _shift(T, (0.002, 0, 0))]), np.zeros(3), np.zeros(3, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    timings: dict = {}
+    r = rate_hypotheses(frame, obj, hyps, "handcrafted", EstimatorConfig(free_space_threshold=None), timings)
+    assert np.isfinite(r[[0, 2]]).all() and r[1] == -np.inf and "support_plane" in timings
+    off = rate_hypotheses(frame, obj, hyps, "handcrafted",
+                          EstimatorConfig(free_space_threshold=None, support_plane_threshold=None), {})
+    assert np.isfinite(off).all()
+    only_sunk = PoseHypotheses(sunk[None], np.zeros(1), np.zeros(1, np.int8))
+    assert np.isfinite(rate_hypotheses(frame, obj, only_sunk, "handcrafted", EstimatorConfig(free_space_threshold=None), {})).all()

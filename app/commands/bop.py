@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--exact-subsets", type=int, default=None, metavar="R",
                         help="average each exact score over all points and R random 3/4 subsets "
                              "(default 4; 0 = all points once, ~4x faster exact stage)")
+    parser.add_argument("--no-support-plane", action="store_true",
+                        help="keep poses that sink into the scene's dominant plane (for scenes where the "
+                             "objects do not stand on it)")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -51,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         def on_estimate(frame, obj, est, gt_T, index):
             rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
     config = None
-    if any(v is not None for v in (args.refine_top_k, args.align, args.exact_top, args.exact_subsets)):
+    if any(v is not None for v in (args.refine_top_k, args.align, args.exact_top, args.exact_subsets)) or \
+            args.no_support_plane:
         from app.core.errors import AppError
         from app.estimation.estimator import EstimatorConfig
 
@@ -65,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k or d.refine_top_k,
                                  align_iterations=d.align_iterations if args.align is None else args.align,
                                  exact_top_n=d.exact_top_n if args.exact_top is None else args.exact_top,
-                                 exact_subsets=d.exact_subsets if args.exact_subsets is None else args.exact_subsets)
+                                 exact_subsets=d.exact_subsets if args.exact_subsets is None else args.exact_subsets,
+                                 support_plane_threshold=None if args.no_support_plane else d.support_plane_threshold)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
                     overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,

@@ -42,6 +42,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--exact-subsets", type=int, default=d.exact_subsets, metavar="R",
                    help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
                         "~4x faster exact stage)")
+    p.add_argument("--no-support-plane", action="store_true",
+                   help="keep poses that sink into the scene's dominant plane (for scenes where the object does "
+                        "not stand on it)")
     p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
     p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
@@ -124,7 +127,9 @@ def run(args) -> int:
     if args.exact_top < 0 or args.exact_subsets < 0:
         raise AppError("--exact-top and --exact-subsets must be >= 0")
     config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
-                             align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets)
+                             align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
+                             support_plane_threshold=None if args.no_support_plane
+                             else EstimatorConfig.support_plane_threshold)
     est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
     if est is None:
         raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")

@@ -28,6 +28,11 @@ class EstimatorConfig:
     free_space_threshold: float | None = 0.1
     """Drop a hypothesis when more than this share of its points lies > 2 cm in front of the
     observed surface (reference: 10 % on textured scenes); None disables pruning."""
+    support_plane_threshold: float | None = 0.05
+    """Drop a hypothesis when more than this share of its points lies > 1 cm inside the scene's
+    dominant plane (the table it stands on; `app.estimation.support_plane`); None disables.
+    Rated methods only (zephyr, handcrafted), as the free-space rule. A box sunk into the table
+    with its top face on the table top fits depth and normals; no object can be there."""
     icp: bool = True
     refine_top_k: int = 5
     """ICP-refine the k best-rated hypotheses, rate the refined poses again with the same rater
@@ -90,9 +95,10 @@ def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig,
 
 
 def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: EstimatorConfig, timings: dict,
-                    scorer=None, gt_T_cam_obj: np.ndarray | None = None, obs=None) -> np.ndarray:
+                    scorer=None, gt_T_cam_obj: np.ndarray | None = None, obs=None, plane=False) -> np.ndarray:
     """(M,) ratings, higher is better; -inf for pruned hypotheses. `obs`: the frame's
-    `prepare_observation`, when the caller already has it (it rates the same frame twice)."""
+    `prepare_observation`, `plane`: its `support_plane` (None: there is none), when the caller
+    already has them (it rates the same frame twice)."""
     if rater == "generator":
         return hyps.scores.astype(np.float64)
     if rater == "oracle":
@@ -138,6 +144,17 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         if pruned.all():  # never prune everything: keep the least-violating ones rated
             pruned = viol > viol.min()
         scores = np.where(pruned, -np.inf, scores)
+    if config.support_plane_threshold is not None:
+        t = time.perf_counter()
+        from app.estimation.support_plane import plane_penetration, support_plane
+
+        plane = support_plane(frame, config.seed) if plane is False else plane
+        if plane is not None:
+            pen = plane_penetration(obj.model.points, hyps.T_cam_obj, plane)
+            sunk = pen > config.support_plane_threshold
+            if not (sunk | ~np.isfinite(scores)).all():  # never prune everything
+                scores = np.where(sunk, -np.inf, scores)
+        timings["support_plane"] = timings.get("support_plane", 0.0) + time.perf_counter() - t
     if rater == "zephyr" and config.exact_top_n > 0:
         t = time.perf_counter()
         from app.scoring.network import exact_cascade
@@ -175,7 +192,14 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         t = time.perf_counter()
         obs = prepare_observation(frame)
         timings["observation"] = time.perf_counter() - t
-    ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj, obs=obs)
+    plane = False
+    if rater in RERATABLE and config.support_plane_threshold is not None:
+        from app.estimation.support_plane import support_plane
+
+        t = time.perf_counter()
+        plane = support_plane(frame, config.seed)  # found once: the top-k re-rating uses it again
+        timings["support_plane"] = time.perf_counter() - t
+    ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj, obs=obs, plane=plane)
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
     if config.icp:
@@ -184,7 +208,7 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         t = time.perf_counter()
         k = min(int(config.refine_top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and rater in RERATABLE:
-            chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer, obs)
+            chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer, obs, plane)
         else:
             res = refine_pose(frame, obj.model, T)
             if res.converged:
@@ -204,7 +228,7 @@ def align_generated(frame: RGBDFrame, obj, hyps: PoseHypotheses, iterations: int
 
 
 def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k: int, rater: str,
-                       config: EstimatorConfig, scorer, obs) -> tuple[int, np.ndarray]:
+                       config: EstimatorConfig, scorer, obs, plane=False) -> tuple[int, np.ndarray]:
     """(index of the kept hypothesis, its refined pose) among the k best-rated, re-rated after ICP."""
     from app.hypotheses.icp import refine_pose
 
@@ -214,7 +238,7 @@ def _refine_and_rerate(frame, obj, hyps: PoseHypotheses, ratings: np.ndarray, k:
         res = refine_pose(frame, obj.model, hyps.T_cam_obj[i])
         refined.append(res.T_cam_obj if res.converged else hyps.T_cam_obj[i])
     again = PoseHypotheses(np.stack(refined), hyps.scores[top], hyps.source[top])
-    r2 = rate_hypotheses(frame, obj, again, rater, config, {}, scorer, obs=obs)  # never all pruned
+    r2 = rate_hypotheses(frame, obj, again, rater, config, {}, scorer, obs=obs, plane=plane)  # never all pruned
     j = int(np.argmax(r2))
     return int(top[j]), again.T_cam_obj[j]
 

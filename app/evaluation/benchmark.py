@@ -52,7 +52,7 @@ QUICK = {"scenes": 1, "images_per_scene": 2}
 TABLE1 = ("ppf", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle")
 ABLATION_EXTRA = ("sift", "ppf+oracle")
 """Methods run only for the hypothesis ablation (generator ranking, per-source oracle)."""
-STAGES = ("sift", "ppf", "align", "projection", "scoring", "scoring_exact", "icp")
+STAGES = ("sift", "ppf", "align", "projection", "scoring", "support_plane", "scoring_exact", "icp")
 PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {})
 """PPF settings of the time-accuracy plot; {} = the defaults (ref_step 5), whose hypotheses the
 main runs already cached."""
@@ -324,6 +324,7 @@ def run_benchmark(
     defaults = EstimatorConfig()
     refine_k, align = defaults.refine_top_k, defaults.align_iterations
     exact_n, exact_r = defaults.exact_top_n, defaults.exact_subsets
+    plane_pct = None if defaults.support_plane_threshold is None else round(100 * defaults.support_plane_threshold)
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
         """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones
@@ -333,6 +334,8 @@ def run_benchmark(
             name += f".k{refine if refine is not None else refine_k}"
         if "+" in m and align:
             name += f".a{align}"
+        if ("+zephyr" in m or "+handcrafted" in m) and plane_pct is not None:
+            name += f".s{plane_pct}"  # the support-plane rule (EstimatorConfig.support_plane_threshold)
         if "+zephyr" in m and exact_n:
             name += f".x{exact_n}" + (f"r{exact_r}" if exact_r else "")
         return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
@@ -553,7 +556,8 @@ def report_markdown(report: dict) -> str:
                 break
     L += ["", "Stages: `ppf`/`sift` hypothesis generation, `align` the projective alignment of every hypothesis "
           "(`EstimatorConfig.align_iterations`), `projection` point differences (ZePHyR), `scoring` the rating "
-          "(network or hand-written score), `scoring_exact` the exact network on the best "
+          "(network or hand-written score), `support_plane` the rule that drops poses sunk into the table "
+          "(`EstimatorConfig.support_plane_threshold`), `scoring_exact` the exact network on the best "
           "`EstimatorConfig.exact_top_n` (ZePHyR), `icp` refinement; total is the image's wall time (it also holds "
           "the observation's preprocessing)."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
