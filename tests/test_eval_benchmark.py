@@ -94,6 +94,7 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     tag = f".a{a}" if a else ""
     sp = EstimatorConfig().support_plane_threshold
     tag += f".s{round(100 * sp)}" if sp is not None else ""  # runs are kept per support-plane setting
+    tag += ".t" if EstimatorConfig().turn_by_colour else ""  # and per turn setting
     assert (runs / f"both+handcrafted.k{k}{tag}.csv").is_file() and (runs / f"both+handcrafted.k1{tag}.csv").is_file()
     shipped = {p.name for p in runs.glob("both+zephyr.k*.w*.csv")}
     assert len(shipped) == 2  # k and k = 1, tagged with the shipped weights

@@ -382,3 +382,47 @@ def test_a_pose_sunk_into_the_table_is_pruned(scene):
     assert np.isfinite(off).all()
     only_sunk = PoseHypotheses(sunk[None], np.zeros(1), np.zeros(1, np.int8))
     assert np.isfinite(rate_hypotheses(frame, obj, only_sunk, "handcrafted", EstimatorConfig(free_space_threshold=None), {})).all()
+
+
+def test_shape_turns_follow_the_shape():
+    from app.estimation.turns import shape_turns
+
+    def turns(mesh):
+        sp = sample_model_points(mesh, seed=0)
+        return shape_turns(sp.points, sp.normals)
+
+    can = turns(trimesh.creation.cylinder(radius=0.03, height=0.1, sections=64))
+    axis_turns = [T for T in can if T[2, 2] > 0.999]  # about the can's z axis (the PCA axis, within 2.6 deg)
+    assert len(axis_turns) >= 20 and len(can) >= 22  # 23 about the axis, plus end-over-end flips
+    box = turns(textured_box())  # distinct extents: the three half turns
+    assert len(box) == 3 and np.allclose([np.trace(T[:3, :3]) for T in box], -1.0)
+    rng = np.random.default_rng(0)
+    blob = trimesh.convex.convex_hull(rng.normal(size=(60, 3)) * (0.05, 0.03, 0.02))
+    assert len(turns(blob)) == 0
+
+
+def test_the_colour_test_undoes_a_turn_the_shape_cannot_see(scene):
+    """The textured box (one colour per side) turned half way about an axis fits depth and
+    normals exactly; choose_turn brings back the true pose, and the estimator does the same
+    after refinement unless turn_by_colour is off."""
+    from types import SimpleNamespace
+
+    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+    from app.estimation.turns import choose_turn, shape_turns
+
+    frame, model, T = scene
+    turns = shape_turns(model.points, model.normals)
+    obs = prepare_observation(frame)
+    j, kept = choose_turn(obs, model, T, turns)
+    assert j == 0 and np.allclose(kept, T)
+    for S in turns:  # from every wrong turn, back to the truth (the turns form a group)
+        _, back = choose_turn(obs, model, T @ S, turns)
+        assert np.allclose(back, T, atol=1e-9)
+    wrong = np.stack([T @ turns[0]] * 2)
+    hyps = PoseHypotheses(wrong, np.zeros(2), np.zeros(2, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    cfg = dict(free_space_threshold=None, align_iterations=0, refine_top_k=1)
+    on = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(**cfg), {})
+    off = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(turn_by_colour=False, **cfg), {})
+    assert np.linalg.norm(on.T_cam_obj[:3, :3] - T[:3, :3]) < 0.05 and "turns" in on.timings_s
+    assert np.linalg.norm(off.T_cam_obj[:3, :3] - T[:3, :3]) > 1.0

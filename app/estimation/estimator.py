@@ -33,6 +33,13 @@ class EstimatorConfig:
     dominant plane (the table it stands on; `app.estimation.support_plane`); None disables.
     Rated methods only (zephyr, handcrafted), as the free-space rule. A box sunk into the table
     with its top face on the table top fits depth and normals; no object can be there."""
+    turn_by_colour: bool = True
+    """After refinement, compare the chosen pose with its shape turns (rotations that map the
+    model's points onto themselves: a can about its axis, a box half way about its axes;
+    `app.estimation.turns`) by colour alone and keep the best; depth and normals cannot tell
+    them apart. Rated methods on objects with colour; the oracle takes the turn closest to the
+    ground truth, so it stays the upper bound. On the ycbv-like benchmark it raised both+zephyr
+    from 0.664 to 0.735 AR (docs/notes/scorer.md, ninth session)."""
     icp: bool = True
     refine_top_k: int = 5
     """ICP-refine the k best-rated hypotheses, rate the refined poses again with the same rater
@@ -214,9 +221,32 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
             if res.converged:
                 T = res.T_cam_obj
         timings["icp"] = time.perf_counter() - t
+    if config.turn_by_colour and (rater == "oracle" or (rater in RERATABLE and getattr(obj.model, "has_color", True))):
+        t = time.perf_counter()
+        T = _best_turn(frame, obj, T, rater, obs, gt_T_cam_obj)
+        timings["turns"] = time.perf_counter() - t
     timings["total"] = generation_s + time.perf_counter() - t0
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
     return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+
+
+def _best_turn(frame, obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
+    """T or one of its shape turns: by colour for a rater, by the ground truth for the oracle."""
+    from app.estimation.turns import choose_turn, shape_turns
+
+    turns = shape_turns(obj.model.points, obj.model.normals)
+    if len(turns) == 0:
+        return T
+    if rater == "oracle":
+        from app.estimation.pose_error import adds_or_add
+
+        cand = np.concatenate([T[None], T[None] @ turns])
+        return cand[int(np.argmin(adds_or_add(obj.model, cand, gt_T_cam_obj)))]
+    if obs is None:
+        from app.scoring.features import prepare_observation
+
+        obs = prepare_observation(frame)
+    return choose_turn(obs, obj.model, T, turns)[1]
 
 
 def align_generated(frame: RGBDFrame, obj, hyps: PoseHypotheses, iterations: int) -> PoseHypotheses:

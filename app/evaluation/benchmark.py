@@ -52,7 +52,7 @@ QUICK = {"scenes": 1, "images_per_scene": 2}
 TABLE1 = ("ppf", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle")
 ABLATION_EXTRA = ("sift", "ppf+oracle")
 """Methods run only for the hypothesis ablation (generator ranking, per-source oracle)."""
-STAGES = ("sift", "ppf", "align", "projection", "scoring", "support_plane", "scoring_exact", "icp")
+STAGES = ("sift", "ppf", "align", "projection", "scoring", "support_plane", "scoring_exact", "icp", "turns")
 PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {})
 """PPF settings of the time-accuracy plot; {} = the defaults (ref_step 5), whose hypotheses the
 main runs already cached."""
@@ -325,6 +325,7 @@ def run_benchmark(
     refine_k, align = defaults.refine_top_k, defaults.align_iterations
     exact_n, exact_r = defaults.exact_top_n, defaults.exact_subsets
     plane_pct = None if defaults.support_plane_threshold is None else round(100 * defaults.support_plane_threshold)
+    turns = defaults.turn_by_colour
 
     def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
         """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones
@@ -336,6 +337,8 @@ def run_benchmark(
             name += f".a{align}"
         if ("+zephyr" in m or "+handcrafted" in m) and plane_pct is not None:
             name += f".s{plane_pct}"  # the support-plane rule (EstimatorConfig.support_plane_threshold)
+        if "+" in m and turns:
+            name += ".t"  # the chosen pose's shape turns compared (EstimatorConfig.turn_by_colour)
         if "+zephyr" in m and exact_n:
             name += f".x{exact_n}" + (f"r{exact_r}" if exact_r else "")
         return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
@@ -558,7 +561,8 @@ def report_markdown(report: dict) -> str:
           "(`EstimatorConfig.align_iterations`), `projection` point differences (ZePHyR), `scoring` the rating "
           "(network or hand-written score), `support_plane` the rule that drops poses sunk into the table "
           "(`EstimatorConfig.support_plane_threshold`), `scoring_exact` the exact network on the best "
-          "`EstimatorConfig.exact_top_n` (ZePHyR), `icp` refinement; total is the image's wall time (it also holds "
+          "`EstimatorConfig.exact_top_n` (ZePHyR), `icp` refinement, `turns` the choice among the refined pose's "
+          "shape turns by colour (`EstimatorConfig.turn_by_colour`); total is the image's wall time (it also holds "
           "the observation's preprocessing)."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
           "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",

@@ -1,0 +1,91 @@
+"""Shape turns: rotations that map the model's points onto themselves, and the colour test
+that chooses among them.
+
+A labelled can turned about its axis, or a printed box turned half way about one of its axes,
+puts the same surface in the same place: depth and normals cannot tell the turns apart, only
+the print can. The network was trained with colour jitter on the observation and gives the print
+too little weight for that (docs/notes/scorer.md, ninth session): given the ground truth and its
+turns, it ranks the truth first in 0.64 of the ycbv-like targets, a plain comparison of hue and
+saturation on the points whose depth agrees in 0.87. So after the best pose is chosen and
+refined, its turns are compared by colour alone (`choose_turn`); the geometry, which the
+network and ICP settled, stays.
+
+The turns are found from the model points, not from declared symmetries (a printed can has
+none): every rotation in 15-degree steps about each principal axis through the centroid whose
+turned points lie, on average, within 0.55 of the point spacing of the model's points, with
+normals that agree (mean cosine > 0.95). A can or bottle gets its 23 turns about the axis
+(plus the half turns that flip a can end over end), a box its half turns (and quarter turns
+about a square section), a mug or a blob none.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+STEP_DEG = 15
+MAX_GAP = 0.55
+"""Mean nearest-neighbour distance of the turned points, in units of the points' own spacing
+(cans and bottles: 0.2-0.52; the nearest non-symmetric turn of a blob or the duck: 0.62)."""
+MIN_NORMAL_COS = 0.95
+
+_CACHE: dict[str, np.ndarray] = {}
+
+
+def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(J, 4, 4) object-frame rotations (about axes through the centroid) other than the
+    identity that map the point set onto itself; cached by the points' bytes."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    key = hashlib.sha1(P.tobytes() + np.ascontiguousarray(normals, dtype=np.float64).tobytes()).hexdigest()
+    if key in _CACHE:
+        return _CACHE[key]
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    N = np.asarray(normals, dtype=np.float64)
+    c = P.mean(axis=0)
+    X = P - c
+    _, axes = np.linalg.eigh(np.cov(X.T))
+    tree = cKDTree(X)
+    spacing = float(tree.query(X, k=2)[0][:, 1].mean())
+    angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
+    R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()  # (3A, 3, 3)
+    Y = np.einsum("rij,nj->rni", R, X)
+    dist, idx = tree.query(Y.reshape(-1, 3))
+    dist, idx = dist.reshape(len(R), -1), idx.reshape(len(R), -1)
+    cos = np.einsum("rij,nj,rni->rn", R, N, N[idx])
+    ok = (dist.mean(axis=1) < MAX_GAP * spacing) & (cos.mean(axis=1) > MIN_NORMAL_COS)
+    T = np.tile(np.eye(4), (int(ok.sum()), 1, 1))
+    T[:, :3, :3] = R[ok]
+    T[:, :3, 3] = c - R[ok] @ c
+    if len(_CACHE) > 256:
+        _CACHE.clear()
+    _CACHE[key] = T
+    return T
+
+
+def colour_disagreement(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
+    """(M,) mean |H_diff| + |S_diff| over each pose's points that project into the image with a
+    depth within `depth_tol` of the observed one (inf where none does). V is left out: shading
+    moves it by 0.2-0.4 even at the true pose."""
+    from app.core.types import PoseHypotheses
+    from app.scoring.features import CHANNELS, point_differences
+
+    H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
+    M = len(T_cam_obj)
+    f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
+                                 return_valid=True)
+    f, valid = f.numpy(), valid.numpy()
+    m = valid & (np.abs(f[..., D]) < depth_tol)
+    n = m.sum(axis=1)
+    total = np.where(m, np.abs(f[..., H]) + np.abs(f[..., S]), 0.0).sum(axis=1)
+    return np.where(n > 0, total / np.maximum(n, 1), np.inf)
+
+
+def choose_turn(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[int, np.ndarray]:
+    """(j, pose): j = 0 keeps `T_cam_obj`, j > 0 is its turn by turns[j - 1], whichever has the
+    least colour disagreement (ties keep the pose)."""
+    cand = np.concatenate([T_cam_obj[None], T_cam_obj[None] @ turns])
+    j = int(np.argmin(colour_disagreement(obs, model, cand)))
+    return j, cand[j]
