@@ -32,7 +32,9 @@ class EstimatorConfig:
     """Drop a hypothesis when more than this share of its points lies > 1 cm inside the scene's
     dominant plane (the table it stands on; `app.estimation.support_plane`); None disables.
     Rated methods only (zephyr, handcrafted), as the free-space rule. A box sunk into the table
-    with its top face on the table top fits depth and normals; no object can be there."""
+    with its top face on the table top fits depth and normals; no object can be there. Benchmark
+    AR of both+zephyr with it: lmo-like 0.554 -> 0.562, ycbv-like 0.650 -> 0.664
+    (docs/notes/scorer.md, ninth session)."""
     turn_by_colour: bool = True
     """After refinement, compare the chosen pose with its shape turns (rotations that map the
     model's points onto themselves: a can about its axis, a box half way about its axes;
