@@ -130,5 +130,8 @@ def test_bop_command_passes_the_estimator_settings(tmp_path, monkeypatch):
     assert seen["config"] is None  # the estimator's defaults
     cmd.run(parser.parse_args(base + ["--no-support-plane", "--align", "1"]))
     c = seen["config"]
-    assert c.support_plane_threshold is None and c.align_iterations == 1
+    assert c.support_plane_threshold is None and c.align_iterations == 1 and c.turn_by_colour
+    cmd.run(parser.parse_args(base + ["--no-turns"]))
+    c = seen["config"]
+    assert not c.turn_by_colour and c.support_plane_threshold == EstimatorConfig().support_plane_threshold
     assert c.refine_top_k == EstimatorConfig().refine_top_k

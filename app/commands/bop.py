@@ -36,6 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-support-plane", action="store_true",
                         help="keep poses that sink into the scene's dominant plane (for scenes where the "
                              "objects do not stand on it)")
+    parser.add_argument("--no-turns", action="store_true",
+                        help="keep the refined pose instead of choosing among its shape turns by colour")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=index, gt=gt_T)
     config = None
     if any(v is not None for v in (args.refine_top_k, args.align, args.exact_top, args.exact_subsets)) or \
-            args.no_support_plane:
+            args.no_support_plane or args.no_turns:
         from app.core.errors import AppError
         from app.estimation.estimator import EstimatorConfig
 
@@ -70,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
                                  align_iterations=d.align_iterations if args.align is None else args.align,
                                  exact_top_n=d.exact_top_n if args.exact_top is None else args.exact_top,
                                  exact_subsets=d.exact_subsets if args.exact_subsets is None else args.exact_subsets,
-                                 support_plane_threshold=None if args.no_support_plane else d.support_plane_threshold)
+                                 support_plane_threshold=None if args.no_support_plane else d.support_plane_threshold,
+                                 turn_by_colour=d.turn_by_colour and not args.no_turns)
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
                     overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,

@@ -45,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-support-plane", action="store_true",
                    help="keep poses that sink into the scene's dominant plane (for scenes where the object does "
                         "not stand on it)")
+    p.add_argument("--no-turns", action="store_true",
+                   help="keep the refined pose instead of choosing among its shape turns by colour")
     p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
     p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
@@ -129,7 +131,8 @@ def run(args) -> int:
     config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
                              align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
                              support_plane_threshold=None if args.no_support_plane
-                             else EstimatorConfig.support_plane_threshold)
+                             else EstimatorConfig.support_plane_threshold,
+                             turn_by_colour=EstimatorConfig.turn_by_colour and not args.no_turns)
     est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
     if est is None:
         raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")
