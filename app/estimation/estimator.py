@@ -225,16 +225,17 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         timings["icp"] = time.perf_counter() - t
     if config.turn_by_colour and (rater == "oracle" or (rater in RERATABLE and getattr(obj.model, "has_color", True))):
         t = time.perf_counter()
-        T = _best_turn(frame, obj, T, rater, obs, gt_T_cam_obj)
+        T = _best_turn(obj, T, rater, obs, gt_T_cam_obj)  # obs: prepared above for the rated methods
         timings["turns"] = time.perf_counter() - t
     timings["total"] = generation_s + time.perf_counter() - t0
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
     return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
 
 
-def _best_turn(frame, obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
-    """T or one of its shape turns: by colour for a rater, by the ground truth for the oracle."""
-    from app.estimation.turns import choose_turn, shape_turns
+def _best_turn(obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
+    """T or one of its shape turns: by colour for a rater (`obs`: the frame's observation), by
+    the ground truth for the oracle."""
+    from app.estimation.turns import choose_turn, shape_turns, turn_candidates
 
     turns = shape_turns(obj.model.points, obj.model.normals)
     if len(turns) == 0:
@@ -242,12 +243,8 @@ def _best_turn(frame, obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.n
     if rater == "oracle":
         from app.estimation.pose_error import adds_or_add
 
-        cand = np.concatenate([T[None], T[None] @ turns])
+        cand = turn_candidates(T, turns)
         return cand[int(np.argmin(adds_or_add(obj.model, cand, gt_T_cam_obj)))]
-    if obs is None:
-        from app.scoring.features import prepare_observation
-
-        obs = prepare_observation(frame)
     return choose_turn(obs, obj.model, T, turns)[1]
 
 

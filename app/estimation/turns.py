@@ -83,9 +83,14 @@ def colour_disagreement(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.
     return np.where(n > 0, total / np.maximum(n, 1), np.inf)
 
 
+def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:
+    """(J + 1, 4, 4): the pose itself first, then the pose turned by each of `turns`."""
+    return np.concatenate([T_cam_obj[None], T_cam_obj[None] @ turns])
+
+
 def choose_turn(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[int, np.ndarray]:
     """(j, pose): j = 0 keeps `T_cam_obj`, j > 0 is its turn by turns[j - 1], whichever has the
     least colour disagreement (ties keep the pose)."""
-    cand = np.concatenate([T_cam_obj[None], T_cam_obj[None] @ turns])
+    cand = turn_candidates(T_cam_obj, turns)
     j = int(np.argmin(colour_disagreement(obs, model, cand)))
     return j, cand[j]
