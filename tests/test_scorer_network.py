@@ -143,6 +143,47 @@ def test_bucketed_grouping_keeps_each_group_and_drops_padding():
         net._fast(x, grp, bins, w=w)
 
 
+def test_scripted_fast_path_matches_its_plain_python_fallback(monkeypatch):
+    """The fast path's loops run as TorchScript (no GIL) and, where TorchScript cannot compile,
+    as the same functions in plain Python: identical scores either way, with two job threads,
+    partial chunks and blocks, and hypotheses of several viewing directions."""
+    import app.scoring.network as network
+
+    torch.manual_seed(0)
+    net = _randomise_bn(ZephyrScorer())
+    g = torch.Generator().manual_seed(3)
+    pts = torch.randn(400, 3, generator=g) * torch.tensor([0.08, 0.05, 0.03])
+    views = network.view_groupings(pts.numpy())
+    poses = np.tile(np.eye(4), (37, 1, 1))
+    poses[:, :3, :3] = torch.linalg.qr(torch.randn(37, 3, 3, generator=g))[0].numpy()
+    assert len(set(views.assign(poses).tolist())) > 5
+    x = _features(37, 400, seed=4)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        scripted = net.score(x, views=views, poses=poses, chunk=8)
+        assert isinstance(network._fast_sa1(), torch.jit.ScriptFunction)
+        monkeypatch.setattr(network, "USE_TORCHSCRIPT", False)
+        assert network._fast_sa1() is network._fast_sa1.__wrapped__
+        plain = net.score(x, views=views, poses=poses, chunk=8)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(scripted, plain)
+    # no source files to compile from (e.g. a zipped install): a warning, then plain Python
+    monkeypatch.setattr(network, "USE_TORCHSCRIPT", True)
+    monkeypatch.setattr(network, "_SCRIPTED", {})
+
+    def no_source(fn):
+        raise OSError("could not get source code")
+
+    monkeypatch.setattr(torch.jit, "script", no_source)
+    with pytest.warns(RuntimeWarning, match="plain Python"):
+        assert network._fast_sa1() is network._fast_sa1.__wrapped__
+    with torch.no_grad():
+        ref = net(x, views.per_hypothesis(poses))  # the training forward on the same groupings
+    assert torch.allclose(scripted, ref, atol=1e-5, rtol=1e-4), (scripted - ref).abs().max()
+
+
 def test_score_accepts_numpy_and_empty_and_rejects_bad_shapes():
     net = ZephyrScorer().eval()
     assert net.score(np.zeros((0, 50, 7), np.float32)).shape == (0,)

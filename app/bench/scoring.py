@@ -9,8 +9,10 @@ estimator spends per object, the fast scores plus the exact network on the best
 `exact_top_n` of them, each averaged over `exact_subsets` point subsets as well
 (`EstimatorConfig.exact_top_n`, `exact_subsets`), and `gemm_s`: a dense
 square float32 matrix multiply with the same number of multiply-adds as the network
-(`network_gmac`), timed in the same run with the same threads, the yardstick of the target
-(scoring 1100 <= 0.15 s and <= 2 x gemm). `peak_rss_mb` is the process's peak resident memory.
+(`network_gmac`), timed in the same run with the same threads, in turn with the 1100
+hypotheses' scoring (`scoring_over_gemm`: ratio of the medians; `scoring_over_gemm_paired`: median
+of the per-turn ratios), the yardstick of the target (scoring 1100 <= 0.15 s and <= 2 x gemm).
+`peak_rss_mb` is the process's peak resident memory.
 """
 
 from __future__ import annotations
@@ -53,6 +55,19 @@ def _median_time(fn, repeats: int) -> float:
     return float(np.median(ts))
 
 
+def _paired_median_times(fa, fb, repeats: int) -> tuple[float, float, float]:
+    """Medians of fa's and fb's times, run in turn, and the median of their per-turn ratio:
+    on a machine whose speed drifts, both see the same conditions."""
+    fa(), fb()  # warm-up
+    ta, tb = [], []
+    for _ in range(repeats):
+        for fn, ts in ((fa, ta), (fb, tb)):
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+    return float(np.median(ta)), float(np.median(tb)), float(np.median(np.array(ta) / np.array(tb)))
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -92,24 +107,27 @@ def run(args: argparse.Namespace) -> dict:
         fast = net.score(feats[m], views=views, poses=T).numpy().astype(np.float64)
         return exact_cascade(net, feats[m], fast, out["exact_top_n"], subsets=out["exact_subsets"])
 
-    for m in (100, 1100):
-        T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
-        out["features_s"][str(m)] = _median_time(lambda T=T: point_differences(obs, model, T), args.repeats)
-        feats[m] = point_differences(obs, model, T)
-        out["scoring_s"][str(m)] = _median_time(lambda m=m, T=T: net.score(feats[m], views=views, poses=T),
-                                                args.repeats)
-        out["rating_s"][str(m)] = _median_time(lambda m=m, T=T: rate(m, T), args.repeats)
-    if not args.no_exact:
-        out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
     macs = network_macs_per_hypothesis(n) * 1100
     k = int(round(macs ** (1 / 3)))
     a = torch.randn(k, k)
     b = torch.randn(k, k)
-    gemm = _median_time(lambda: a @ b, args.repeats)
+    for m in (100, 1100):
+        T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
+        out["features_s"][str(m)] = _median_time(lambda T=T: point_differences(obs, model, T), args.repeats)
+        feats[m] = point_differences(obs, model, T)
+        score = lambda m=m, T=T: net.score(feats[m], views=views, poses=T)  # noqa: E731
+        if m == 1100:  # scoring and the gemm taken in turn, so that both see the same machine
+            out["scoring_s"][str(m)], gemm, paired = _paired_median_times(score, lambda: a @ b, args.repeats)
+        else:
+            out["scoring_s"][str(m)] = _median_time(score, args.repeats)
+        out["rating_s"][str(m)] = _median_time(lambda m=m, T=T: rate(m, T), args.repeats)
+    if not args.no_exact:
+        out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
     out["network_gmac"] = {"1100": macs / 1e9}
     out["gemm_s"] = gemm * macs / k**3
     out["gemm_shape"] = [k, k, k]
     out["scoring_over_gemm"] = out["scoring_s"]["1100"] / out["gemm_s"]
+    out["scoring_over_gemm_paired"] = paired * k**3 / macs
     out["targets"] = {"scoring_1100_s": 0.15, "scoring_over_gemm": 2.0, "features_1100_s": 0.03}
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out["environment"] = environment()

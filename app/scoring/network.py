@@ -30,13 +30,15 @@ of the second layer moved after the max over neighbours (both are monotone), dup
 neighbours dropped and centroids run in groups of equal neighbour count with one run structure
 for all viewing directions (`bucketed_grouping`), so that hypotheses of any direction share a
 chunk, and work buffers reused across calls, so memory stays flat and no large allocation
-page-faults per call.
+page-faults per call. Its loops run as TorchScript, without the GIL, so that several job
+threads share the work (`USE_TORCHSCRIPT`).
 """
 
 from __future__ import annotations
 
 import pickle
 import threading
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,7 +205,9 @@ def bucketed_grouping(g: Grouping, step: int = 4, step2: int = 2) -> Grouping:
     n2 = torch.gather(inverse, 1, g.n2.reshape(V, -1)).view(g.n2.shape)
     order2, n2, runs2 = _runs(n2, step2)
     c2 = torch.gather(torch.gather(inverse, 1, g.c2), 1, order2)
-    return Grouping(torch.gather(g.c1, 1, order), n1, c2, n2, buckets=runs, buckets2=runs2)
+    i32 = torch.int32  # index_select takes int32 indices as fast, and they are half the bytes
+    return Grouping(torch.gather(g.c1, 1, order).to(i32), n1.to(i32), c2.to(i32), n2.to(i32), buckets=runs,
+                    buckets2=runs2)
 
 
 def _grouping_from_positions(pos: torch.Tensor, r1: float, r2: float) -> Grouping:
@@ -555,6 +559,10 @@ class ZephyrScorer(nn.Module):
         def T(m):
             return m.t().contiguous()
 
+        # the fast path keeps SA1's and SA2's outputs less their biases b2, b4 (see `_fast`);
+        # the next layer adds them back: W (f + b) = W f + W b
+        b3 = b3 + W3[:, k:] @ b2
+        b5 = b5 + W5[:, k:] @ b4
         return dict(lp=lp, dt=torch.bfloat16 if lp else x.dtype, b1=b1, b2=b2, b3=b3, b4=b4, b5=b5, b6=b6,
                     b7=b7, b8=b8, b9=self.out.bias.detach(), W1t=T(W1), W1uv=T(W1[:, :k]),
                     W2l=T(W2).to(torch.bfloat16 if lp else x.dtype), W3uv=T(W3[:, :k]), W3f=T(W3[:, k:]),
@@ -566,12 +574,13 @@ class ZephyrScorer(nn.Module):
         """Scores of x (M, N, C) on a `bucketed_grouping`; hypothesis i uses grouping bins[i]
         (all the first without `bins`).
 
-        SA1 runs a chunk of hypotheses at a time through work buffers that stay in cache; SA2,
-        SA3 and the head run on blocks of `_BLOCK` hypotheses. Every gather is one
-        `index_select` over a chunk flattened to rows, so hypotheses of different viewing
-        directions share a chunk. SA1's ReLU(a - c) is computed as max(a, c) - c: the
+        SA1 runs a chunk of hypotheses at a time through work buffers that stay in cache
+        (`_fast_sa1`); SA2, SA3 and the head run on blocks of `_BLOCK` hypotheses
+        (`_fast_sa2_head`). Both loops are TorchScript (see `USE_TORCHSCRIPT`). Every gather
+        is one `index_select` over a chunk flattened to rows, so hypotheses of different
+        viewing directions share a chunk. ReLU(a - c) is computed as max(a, c) - c: the
         max(a, c) pass replaces a subtraction and a ReLU pass over the widest tensor, and the
-        centroid's W2 c is subtracted once per group after the max over neighbours.
+        centroid's W c is subtracted once per group after the max over neighbours.
         `w`: `_fast_weights`; `ws`: work buffers kept between calls (one dict per thread).
         """
         w = w if w is not None else self._fast_weights(x)
@@ -593,122 +602,174 @@ class ZephyrScorer(nn.Module):
         if M == 0:
             return out
         xf = x.view(M * N, C)
-        p1 = _buffer(ws, "p1", (M, S1, k), x)  # centroid (u, v) of every hypothesis
-        f1 = _buffer(ws, "f1", (M, S1, c2_), x)  # SA1's output
         B = max(1, min(chunk, M))
-        views1: dict = {}
-
-        def sa1_views(b: int) -> dict:
-            """Views of the work buffers for a chunk of b, made once per call: every view or
-            slice is a torch call that gives up and takes back the GIL, which the other worker
-            thread then waits for (measured: ~85 calls per chunk cost 2 threads ~30 % of their
-            time against 2 processes)."""
-            v = {"ic": _buffer(ws, "ic", (b, S1), bins), "idx": _buffer(ws, "idx", (b, R1), bins),
-                 "pc": _buffer(ws, "pc", (b * S1, C), x), "cen": _buffer(ws, "cen", (b, S1, c1_), x),
-                 "a1": _buffer(ws, "a1", (b * N, c1_), x), "g1": _buffer(ws, "g1", (b * R1, c1_), x, dt),
-                 "m1": _buffer(ws, "m1", (b, S1, c2_), x, dt)}
-            v["off1"] = (torch.arange(b, device=dev) * N)[:, None]
-            v["pcu"], v["pcv"] = (v["pc"].view(b, S1, C)[..., i : i + 1] for i in (0, 1))
-            v["pcuv"] = v["pc"].view(b, S1, C)[..., :k]
-            v["a1l"] = _buffer(ws, "a1l", (b * N, c1_), x, dt) if lp else v["a1"]
-            v["cenl"] = _buffer(ws, "cenl", (b, S1, c1_), x, dt) if lp else v["cen"]
-            g1 = v["g1"].view(b, R1, c1_)
-            v["max"] = [(g1[:, o : o + (e - a) * kk].view(b, e - a, kk, c1_), v["cenl"][:, a:e, None])
-                        for a, e, kk, o in runs]
-            # second layer and max a sub-chunk at a time, so that its output stays in cache
-            sb = max(1, min(_SUB, b))
-            h1 = _buffer(ws, "h1", (sb * R1, c2_), x, dt)
-            v["sub"] = []
-            for t in range(0, b, sb):
-                q = min(sb, b - t)
-                hq = h1[: q * R1].view(q, R1, c2_)
-                v["sub"].append((v["g1"][t * R1 : (t + q) * R1], h1[: q * R1],
-                                 [(hq[:, o : o + (e - a) * kk].view(q, e - a, kk, c2_), v["m1"][t : t + q, a:e])
-                                  for a, e, kk, o in runs]))
-            v["idx_flat"], v["cen_flat"] = v["idx"].view(-1), v["cen"].view(b * S1, c1_)
-            v["ic_flat"] = v["ic"].view(-1)
-            return v
-
-        W1u, W1v, W2f = W1uv[0], W1uv[1], W2l.float()
-        nb1 = -b1
-        # SA1, a chunk at a time: first layer per point, gather, max(., centroid term), second
-        # layer, max over each group's neighbours. The first layer's bias b1 is folded into the
-        # centroid term: ReLU(a + b1 - c) = max(a, c - b1) - (c - b1).
-        for s in range(0, M, B):
-            b = min(B, M - s)
-            v = views1.get(b) or views1.setdefault(b, sa1_views(b))
-            bb = bins[s : s + b]
-            xc = xf[s * N : (s + b) * N]
-            torch.index_select(grp.c1, 0, bb, out=v["ic"]).add_(v["off1"])
-            torch.index_select(xc, 0, v["ic_flat"], out=v["pc"])
-            torch.addcmul(nb1, v["pcu"], W1u, out=v["cen"]).addcmul_(v["pcv"], W1v)
-            p1[s : s + b].copy_(v["pcuv"])
-            A1 = torch.mm(xc, W1t, out=v["a1"])
-            if lp:
-                A1 = v["a1l"].copy_(A1)
-                v["cenl"].copy_(v["cen"])
-            torch.index_select(grp.n1, 0, bb, out=v["idx"]).add_(v["off1"])
-            torch.index_select(A1, 0, v["idx_flat"], out=v["g1"])
-            for G4, C4 in v["max"]:
-                torch.maximum(G4, C4, out=G4)
-            for gq, hq, amax in v["sub"]:
-                torch.mm(gq, W2l, out=hq)
-                for H4, M4 in amax:
-                    torch.amax(H4, 2, out=M4)
-            F = f1[s : s + b]
-            F.copy_(v["m1"])
-            # the centroid term W2 (c - b1) and the bias, after the max
-            F.view(b * S1, c2_).addmm_(v["cen_flat"], W2f, alpha=-1).add_(b2).relu_()
-        # SA2, SA3 and the head, a block at a time; SA2 as SA1 (runs, max(., centroid term)).
-        P = min(_BLOCK, M)
-        views2: dict = {}
-
-        def sa2_views(b: int) -> dict:
-            v = {"i2": _buffer(ws, "i2", (b, R2), bins), "ic2": _buffer(ws, "ic2", (b, S2), bins),
-                 "a2": _buffer(ws, "a2", (b * S1, c3_), x), "u2": _buffer(ws, "u2", (b * S1, c3_), x),
-                 "g2": _buffer(ws, "g2", (b * R2, c3_), x), "h2": _buffer(ws, "h2", (b * R2, c4_), x),
-                 "cen2": _buffer(ws, "cen2", (b * S2, c3_), x), "f2": _buffer(ws, "f2", (b, S2, c4_), x),
-                 "q2": _buffer(ws, "q2", (b * S2, k), x), "h5": _buffer(ws, "h5", (b * S2, W5f.shape[1]), x),
-                 "h6": _buffer(ws, "h6", (b * S2, W6t.shape[1]), x), "h7": _buffer(ws, "h7", (b, W6t.shape[1]), x)}
-            v["off2"] = (torch.arange(b, device=dev) * S1)[:, None]
-            g2, h2, c2 = v["g2"].view(b, R2, c3_), v["h2"].view(b, R2, c4_), v["cen2"].view(b, S2, c3_)
-            v["max"] = [(g2[:, o : o + (e - a) * kk].view(b, e - a, kk, c3_), c2[:, a:e, None]) for a, e, kk, o in runs2]
-            v["amax"] = [(h2[:, o : o + (e - a) * kk].view(b, e - a, kk, c4_), v["f2"][:, a:e]) for a, e, kk, o in runs2]
-            v["i2_flat"], v["ic2_flat"], v["f2_flat"] = v["i2"].view(-1), v["ic2"].view(-1), v["f2"].view(b * S2, c4_)
-            v["q2u"], v["q2v"] = v["q2"][:, :1], v["q2"][:, 1:2]
-            v["h6v"] = v["h6"].view(b, S2, -1)
-            return v
-
-        f1f, p1f = f1.view(M * S1, c2_), p1.view(M * S1, k)
-        p1u, p1v = p1f[:, :1], p1f[:, 1:2]
-        W3u, W3v, W5u, W5v = W3uv[0], W3uv[1], W5uv[0], W5uv[1]
-        for s in range(0, M, P):
-            b = min(P, M - s)
-            v = views2.get(b) or views2.setdefault(b, sa2_views(b))
-            bb = bins[s : s + b]
-            r = slice(s * S1, (s + b) * S1)
-            U2 = torch.mul(p1u[r], W3u, out=v["u2"]).addcmul_(p1v[r], W3v)
-            torch.addmm(b3, f1f[r], W3f, out=v["a2"]).add_(U2)
-            torch.index_select(grp.n2, 0, bb, out=v["i2"]).add_(v["off2"])
-            torch.index_select(grp.c2, 0, bb, out=v["ic2"]).add_(v["off2"])
-            torch.index_select(v["a2"], 0, v["i2_flat"], out=v["g2"])
-            torch.index_select(U2, 0, v["ic2_flat"], out=v["cen2"])
-            for G4, C4 in v["max"]:
-                torch.maximum(G4, C4, out=G4)
-            torch.mm(v["g2"], W4t, out=v["h2"])
-            for H4, M4 in v["amax"]:
-                torch.amax(H4, 2, out=M4)
-            v["f2_flat"].addmm_(v["cen2"], W4t, alpha=-1).add_(b4).relu_()
-            # SA3 (group all, absolute positions) and the head.
-            h = torch.addmm(b5, v["f2_flat"], W5f, out=v["h5"])
-            torch.index_select(p1f[r], 0, v["ic2_flat"], out=v["q2"])
-            h.addcmul_(v["q2u"], W5u).addcmul_(v["q2v"], W5v).relu_()
-            torch.mm(h, W6t, out=v["h6"])
-            h = torch.amax(v["h6v"], 1, out=v["h7"]).add_(b6).relu_()
-            h = torch.addmm(b7, h, W7t).relu_()
-            h = torch.addmm(b8, h, W8t).relu_()
-            out[s : s + b] = torch.addmm(b9, h, W9t)[:, 0]
+        P = max(1, min(_BLOCK, M))
+        L = max(e - a for a, e, _, _ in runs) * max(kk for _, _, kk, _ in runs)
+        buf = {name: _buffer(ws, name, shape, like, dtype) for name, shape, like, dtype in (
+            ("p1", (M, S1, k), x, None), ("f1", (M, S1, c2_), x, None),
+            ("ic", (B, S1), grp.c1, None), ("idx", (B * R1,), grp.n1, None), ("pc", (B * S1, C), x, None),
+            ("cen", (B, S1, c1_), x, None), ("a1", (B * N, c1_), x, None), ("g1", (B * R1, c1_), x, dt),
+            ("h1", (B * L * c2_,), x, dt), ("m1", (B, S1, c2_), x, dt),
+            ("a1l", (B * N, c1_) if lp else (1,), x, dt), ("cenl", (B, S1, c1_) if lp else (1,), x, dt),
+            ("i2", (P, R2), grp.n2, None), ("ic2", (P, S2), grp.c2, None), ("a2", (P * S1, c3_), x, None),
+            ("g2", (P * R2, c3_), x, None), ("h2", (P * R2, c4_), x, None), ("cen2", (P * S2, c3_), x, None),
+            ("f2", (P, S2, c4_), x, None), ("q2", (P * S2, k), x, None),
+            ("h5", (P * S2, W5f.shape[1]), x, None), ("h6", (P * S2, W6t.shape[1]), x, None),
+            ("h7", (P, W6t.shape[1]), x, None))}
+        lead = [grp.n1[:, o : o + (e - a) * kk].view(-1, e - a, kk).permute(2, 0, 1).contiguous()
+                for a, e, kk, o in runs]  # each run's lists slot-major, (kk, V, centroids)
+        _fast_sa1()(xf, N, B, bins, grp.c1, grp.n1, [list(r) for r in runs], lead, W1t, W1uv, -b1, W2l, W2l.float(),
+                    -b2, buf, lp)
+        _fast_sa2_head()(buf["f1"].view(M * S1, c2_), buf["p1"].view(M * S1, k), P, bins, grp.c2, grp.n2,
+                         [list(r) for r in runs2], W3f, W3uv, -b3, W4t, -b4, W5f, W5uv, b5, W6t, b6, W7t, b7, W8t,
+                         b8, W9t, b9, buf, out)
         return out
+
+
+# The fast path's loops run as TorchScript: a scripted function runs its whole loop without the
+# GIL, so the job threads of `_fast_many` do not wait on each other between their hundreds of
+# small ops (measured: 40k tiny ops on each of 2 threads, 311 ms from Python, 89 ms scripted,
+# 79 ms for one thread alone; the scorer's 1100 hypotheses at 2 threads, docs/notes/scorer.md).
+# torch 2.13 marks torch.jit.script deprecated but ships it; where it is missing or cannot
+# compile (no source files, e.g. a zipped install), the same functions run as plain Python:
+# the same scores, only slower with several threads. Compiled once per process, on first use.
+USE_TORCHSCRIPT = True
+"""False: run the fast path's loops as plain Python (the fallback; tests compare the two)."""
+_SCRIPTED: dict = {}
+_SCRIPT_LOCK = threading.Lock()
+
+
+def _scripted(fn):
+    """`fn` compiled by TorchScript on first call of the returned getter (or `fn` itself)."""
+
+    def get():
+        if not USE_TORCHSCRIPT:
+            return fn
+        with _SCRIPT_LOCK:
+            if fn.__name__ not in _SCRIPTED:
+                try:
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", DeprecationWarning)
+                        _SCRIPTED[fn.__name__] = torch.jit.script(fn)
+                except (OSError, RuntimeError, AttributeError) as e:
+                    warnings.warn(f"TorchScript unavailable ({type(e).__name__}); the scorer's fast path runs as "
+                                  "plain Python (same scores, slower with several threads)", RuntimeWarning,
+                                  stacklevel=2)
+                    _SCRIPTED[fn.__name__] = fn
+            return _SCRIPTED[fn.__name__]
+
+    get.__wrapped__ = fn
+    return get
+
+
+@_scripted
+def _fast_sa1(xf: torch.Tensor, N: int, B: int, bins: torch.Tensor, c1: torch.Tensor, n1: torch.Tensor,
+              runs: list[list[int]], lead: list[torch.Tensor], W1t: torch.Tensor, W1uv: torch.Tensor, nb1: torch.Tensor, W2l: torch.Tensor,
+              W2f: torch.Tensor, nb2: torch.Tensor, buf: dict[str, torch.Tensor], lp: bool) -> None:
+    """SA1 of `ZephyrScorer._fast`, B hypotheses at a time, into buf["f1"] and buf["p1"].
+
+    First layer per point, gather, max(., centroid term), second layer, max over each group's
+    neighbours; one bmm and one amax per run of equal neighbour count, so that the run's output
+    stays in cache. The first layer's bias b1 is folded into the centroid term:
+    ReLU(a + b1 - c) = max(a, c - b1) - (c - b1). The output is kept less its bias b2:
+    ReLU(m - W2 c + b2) - b2 = max(m - W2 c, -b2), one pass; SA2's first layer adds it back
+    through its bias (`_fast_weights`).
+    """
+    M = bins.shape[0]
+    C = xf.shape[1]
+    S1, R1 = c1.shape[1], n1.shape[1]
+    c1_, c2_ = W1t.shape[1], W2l.shape[1]
+    W1u, W1v = W1uv[0], W1uv[1]
+    p1, f1 = buf["p1"], buf["f1"]
+    for s in range(0, M, B):
+        b = min(B, M - s)
+        bb = bins[s : s + b]
+        xc = xf[s * N : (s + b) * N]
+        A1 = torch.mm(xc, W1t, out=buf["a1"][: b * N])  # first: the gathers below then read xc from cache
+        off = (torch.arange(b, device=xf.device, dtype=n1.dtype) * N)[:, None]
+        ic = buf["ic"][:b]
+        torch.index_select(c1, 0, bb, out=ic).add_(off)
+        pc = torch.index_select(xc, 0, ic.view(-1), out=buf["pc"][: b * S1]).view(b, S1, C)
+        cen = buf["cen"][:b]
+        torch.addcmul(nb1, pc[:, :, 0:1], W1u, out=cen).addcmul_(pc[:, :, 1:2], W1v)
+        p1[s : s + b].copy_(pc[:, :, 0:2])
+        cenl = cen
+        if lp:
+            A1 = buf["a1l"][: b * N].copy_(A1)
+            cenl = buf["cenl"][:b].copy_(cen)
+        # the chunk's neighbour rows run by run, each run slot-major (kk, b, G): the max over a
+        # group's neighbours is then an elementwise max over kk contiguous slabs, and the
+        # centroid term broadcasts over the leading dimension (both ~20-40 % faster than over
+        # an inner dimension, measured)
+        idx = buf["idx"]
+        for j in range(len(runs)):
+            a, e, kk, o = runs[j][0], runs[j][1], runs[j][2], runs[j][3]
+            dst = idx[b * o : b * (o + (e - a) * kk)].view(kk, b, e - a)
+            torch.index_select(lead[j], 1, bb, out=dst).add_(off.view(1, b, 1))
+        G = torch.index_select(A1, 0, idx[: b * R1], out=buf["g1"][: b * R1])
+        F3 = f1[s : s + b]
+        m1 = buf["m1"][:b] if lp else F3  # the max over neighbours goes straight into f1
+        for r in runs:
+            a, e, kk, o = r[0], r[1], r[2], r[3]
+            GL = G[b * o : b * (o + (e - a) * kk)]
+            G4 = GL.view(kk, b, e - a, c1_)
+            torch.maximum(G4, cenl[:, a:e], out=G4)
+            H = torch.mm(GL, W2l, out=buf["h1"][: b * (e - a) * kk * c2_].view(b * (e - a) * kk, c2_))
+            torch.amax(H.view(kk, b, e - a, c2_), [0], False, out=m1[:, a:e])
+        # the centroid term W2 (c - b1) after the max, then ReLU less b2
+        F = F3.view(b * S1, c2_)
+        if lp:
+            F.copy_(m1.view(b * S1, c2_))
+        torch.maximum(F.addmm_(cen.view(b * S1, c1_), W2f, beta=1, alpha=-1), nb2, out=F)
+
+
+@_scripted
+def _fast_sa2_head(f1f: torch.Tensor, p1f: torch.Tensor, P: int, bins: torch.Tensor, c2: torch.Tensor,
+                   n2: torch.Tensor, runs2: list[list[int]], W3f: torch.Tensor, W3uv: torch.Tensor, nb3: torch.Tensor,
+                   W4t: torch.Tensor, nb4: torch.Tensor, W5f: torch.Tensor, W5uv: torch.Tensor, b5: torch.Tensor,
+                   W6t: torch.Tensor, b6: torch.Tensor, W7t: torch.Tensor, b7: torch.Tensor, W8t: torch.Tensor,
+                   b8: torch.Tensor, W9t: torch.Tensor, b9: torch.Tensor, buf: dict[str, torch.Tensor],
+                   out: torch.Tensor) -> None:
+    """SA2 (as SA1: runs, max(., centroid term), biases folded), SA3 and the head of
+    `ZephyrScorer._fast`, P hypotheses at a time, into `out`."""
+    M = bins.shape[0]
+    S2, R2 = c2.shape[1], n2.shape[1]
+    S1 = f1f.shape[0] // M
+    c3_, c4_ = W3f.shape[1], W4t.shape[1]
+    for s in range(0, M, P):
+        b = min(P, M - s)
+        bb = bins[s : s + b]
+        r0, r1 = s * S1, (s + b) * S1
+        f1, p1 = f1f[r0:r1], p1f[r0:r1]
+        a2 = torch.mm(f1, W3f, out=buf["a2"][: b * S1]).addmm_(p1, W3uv)  # first layer per point
+        off = (torch.arange(b, device=f1f.device, dtype=n2.dtype) * S1)[:, None]
+        i2 = buf["i2"][:b]
+        ic2 = buf["ic2"][:b]
+        torch.index_select(n2, 0, bb, out=i2).add_(off)
+        torch.index_select(c2, 0, bb, out=ic2).add_(off)
+        G = torch.index_select(a2, 0, i2.view(-1), out=buf["g2"][: b * R2])
+        q2 = torch.index_select(p1, 0, ic2.view(-1), out=buf["q2"][: b * S2])
+        cen2 = torch.addmm(nb3, q2, W3uv, out=buf["cen2"][: b * S2])
+        H = buf["h2"][: b * R2]
+        f2 = buf["f2"][:b]
+        G3, H3, C3 = G.view(b, R2, c3_), H.view(b, R2, c4_), cen2.view(b, S2, c3_)
+        for r in runs2:
+            a, e, kk, o = r[0], r[1], r[2], r[3]
+            G4 = G3[:, o : o + (e - a) * kk].view(b, e - a, kk, c3_)
+            torch.maximum(G4, C3[:, a:e].unsqueeze(2), out=G4)
+        torch.mm(G, W4t, out=H)
+        for r in runs2:
+            a, e, kk, o = r[0], r[1], r[2], r[3]
+            torch.amax(H3[:, o : o + (e - a) * kk].view(b, e - a, kk, c4_), [2], False, out=f2[:, a:e])
+        F2 = f2.view(b * S2, c4_)
+        torch.maximum(F2.addmm_(cen2, W4t, beta=1, alpha=-1), nb4, out=F2)  # ReLU less b4, as SA1
+        # SA3 (group all, absolute positions) and the head
+        h = torch.addmm(b5, F2, W5f, out=buf["h5"][: b * S2]).addmm_(q2, W5uv).relu_()
+        h6 = torch.mm(h, W6t, out=buf["h6"][: b * S2])
+        h = torch.amax(h6.view(b, S2, -1), [1], False, out=buf["h7"][:b]).add_(b6).relu_()
+        h = torch.addmm(b7, h, W7t).relu_()
+        h = torch.addmm(b8, h, W8t).relu_()
+        out[s : s + b] = torch.addmm(b9, h, W9t)[:, 0]
 
 
 def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, subset_fraction: float = 0.75,
@@ -747,8 +808,6 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
 
 _BLOCK = 128
 """Hypotheses per block of the fast path's SA2, SA3 and head."""
-_SUB = 8
-"""Hypotheses per sub-chunk of SA1's widest layer and its max (its output stays in the L2 cache)."""
 _PART = 1024
 """Hypotheses per `_fast` call at most: its per-hypothesis buffers grow with the count."""
 _WORK: list[dict] = []
