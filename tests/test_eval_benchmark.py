@@ -64,7 +64,10 @@ def test_benchmark_quick_writes_tables_plot_and_pictures(tmp_path):
     # a second call reuses datasets and finished runs
     rep2 = B.run_benchmark(tmp_path / "rep", quick=True, benchmarks=(spec,), make_dataset=_toy_maker,
                            estimator=stub, get_object=get_object, progress=False)
-    assert rep2["benchmarks"]["toy-like"]["methods"]["ppf"]["AR"] == m["ppf"]["AR"]
+    m2 = rep2["benchmarks"]["toy-like"]["methods"]
+    assert m2["ppf"]["AR"] == m["ppf"]["AR"]
+    # failures are counted from the run's file: a resumed run reports them too (it said 0)
+    assert m2["sift+zephyr"]["n_failed"] == m["sift+zephyr"]["n_failed"] == r["n_targets"]
 
 
 def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tmp_path):

@@ -194,9 +194,9 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
     from app.evaluation.runner import run_bop
 
     try:
-        summary = run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
-                          limit=limit, get_object=get_object, progress=progress, scorer=scorer)
-        return _evaluate_run(_subset_dataset(ds_dir, limit), out_csv, method, summary.n_failed)
+        run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
+                limit=limit, get_object=get_object, progress=progress, scorer=scorer)
+        return _evaluate_run(_subset_dataset(ds_dir, limit), out_csv, method)
     except (ImportError, NotImplementedError, AppError) as e:
         # A stage not built yet or missing weights: report it in the table, run the rest.
         return {"method": method, "error": f"{type(e).__name__}: {e}"}
@@ -355,7 +355,6 @@ def run_benchmark(
             now = time.perf_counter()
             bench_deadline = now + 0.85 * max(deadline - now, 0.0) / (len(benchmarks) - i_spec)
         errors: dict[str, str] = {}
-        failed: dict[str, int] = {m: 0 for m in methods}
         k = 0
         while k < len(images):
             k = min(k + chunk_images, len(images))
@@ -363,9 +362,8 @@ def run_benchmark(
                 if m in errors:
                     continue
                 try:
-                    s_ = run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
-                                 get_object=get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None)
-                    failed[m] += s_.n_failed
+                    run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
+                            get_object=get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None)
                 except (ImportError, NotImplementedError, AppError) as e:
                     errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
             if bench_deadline is not None and time.perf_counter() > bench_deadline:
@@ -380,7 +378,7 @@ def run_benchmark(
             if m in errors:
                 res["methods"][m] = {"method": m, "error": errors[m]}
             else:
-                res["methods"][m] = _evaluate_run(sub, csv(run_dir, m), m, failed[m])
+                res["methods"][m] = _evaluate_run(sub, csv(run_dir, m), m)
         # The paper refines only the top-rated pose; our default refines the best k and rates them
         # again (EstimatorConfig.refine_top_k). Both are reported, on the same hypotheses.
         res["refine_ablation"] = {"default_k": refine_k, "methods": {}}
@@ -414,11 +412,16 @@ def run_benchmark(
     return _write_report(out, report)
 
 
-def _evaluate_run(ds, csv: Path, method: str, n_failed: int) -> dict:
+def _evaluate_run(ds, csv: Path, method: str) -> dict:
+    """AR and stage times of one run's CSV. `n_failed`: targets with no estimate in the CSV,
+    counted from the file, so that a run resumed from its cache reports what a fresh one would."""
+    from app.bop import load_results_csv
     from app.evaluation.ar import evaluate
     from app.evaluation.runner import stages_path
 
     rep = evaluate(ds, csv, progress=False)
+    have = {(r.scene_id, r.im_id, r.obj_id) for r in load_results_csv(csv)}
+    n_failed = len({(t.scene_id, t.im_id, t.obj_id) for t in ds.targets("test")} - have)
     return {
         "method": method,
         "AR": rep["AR"], "AR_VSD": rep["AR_VSD"], "AR_MSSD": rep["AR_MSSD"], "AR_MSPD": rep["AR_MSPD"],
