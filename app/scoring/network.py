@@ -664,13 +664,15 @@ def _scripted(fn):
 
 @_scripted
 def _fast_sa1(xf: torch.Tensor, N: int, B: int, bins: torch.Tensor, c1: torch.Tensor, n1: torch.Tensor,
-              runs: list[list[int]], lead: list[torch.Tensor], W1t: torch.Tensor, W1uv: torch.Tensor, nb1: torch.Tensor, W2l: torch.Tensor,
-              W2f: torch.Tensor, nb2: torch.Tensor, buf: dict[str, torch.Tensor], lp: bool) -> None:
+              runs: list[list[int]], lead: list[torch.Tensor], W1t: torch.Tensor, W1uv: torch.Tensor,
+              nb1: torch.Tensor, W2l: torch.Tensor, W2f: torch.Tensor, nb2: torch.Tensor,
+              buf: dict[str, torch.Tensor], lp: bool) -> None:
     """SA1 of `ZephyrScorer._fast`, B hypotheses at a time, into buf["f1"] and buf["p1"].
 
     First layer per point, gather, max(., centroid term), second layer, max over each group's
-    neighbours; one bmm and one amax per run of equal neighbour count, so that the run's output
-    stays in cache. The first layer's bias b1 is folded into the centroid term:
+    neighbours; one matmul and one max per run of equal neighbour count, so that the run's
+    output stays in cache. `lead`: each run's neighbour lists slot-major, (kk, views,
+    centroids). The first layer's bias b1 is folded into the centroid term:
     ReLU(a + b1 - c) = max(a, c - b1) - (c - b1). The output is kept less its bias b2:
     ReLU(m - W2 c + b2) - b2 = max(m - W2 c, -b2), one pass; SA2's first layer adds it back
     through its bias (`_fast_weights`).
