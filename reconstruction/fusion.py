@@ -149,9 +149,27 @@ class TsdfFusion:
         self.n_frames += 1
 
     def extract_mesh(self, weight_threshold: float = 2.0):
-        """(vertices (V, 3), faces (F, 3), colours (V, 3) float 0-1) of the zero level set."""
+        """(vertices (V, 3), faces (F, 3), colours (V, 3) float 0-1) of the zero level set, in a
+        canonical order (`canonical_order`)."""
         mesh = self.vbg.extract_triangle_mesh(weight_threshold=weight_threshold).to_legacy()
         v = np.asarray(mesh.vertices)
         f = np.asarray(mesh.triangles)
         c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.zeros((len(v), 0))
-        return v, f, c
+        return canonical_order(v, f, c)
+
+
+def canonical_order(v: np.ndarray, f: np.ndarray, c: np.ndarray):
+    """The same mesh with vertices sorted by position (then colour) and faces by their vertex
+    indices, each face's winding kept. Open3D extracts the surface on several threads, so the
+    same frames gave the same surface in another vertex order on every run, and everything
+    seeded downstream (points sampled at registration, hence the poses) changed with it
+    (measured: two demo runs, identical scan metrics, different poses)."""
+    v, f = np.asarray(v), np.asarray(f, dtype=np.int64).reshape(-1, 3)
+    c = np.asarray(c).reshape(len(v), -1)
+    order = np.lexsort(tuple(c.T[::-1]) + (v[:, 2], v[:, 1], v[:, 0]))
+    rank = np.empty(len(v), dtype=np.int64)
+    rank[order] = np.arange(len(v))
+    f = rank[f]
+    f = np.take_along_axis(f, (np.argmin(f, 1)[:, None] + np.arange(3)) % 3, 1)  # smallest index first
+    f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
+    return v[order], f, c[order]

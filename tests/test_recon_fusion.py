@@ -41,6 +41,36 @@ def test_voxel_block_grid_gives_a_coloured_non_empty_mesh(frames):
     assert 0.0 < c.mean() < 1.0 and abs(c.mean() - true_c.mean()) < 0.15
 
 
+def test_extracted_mesh_does_not_depend_on_the_extraction_order(frames):
+    """Open3D extracts on several threads: the same surface came back in another vertex order
+    on every run, and the seeded sampling at registration (so the demo's poses) changed with
+    it. The extracted mesh is put in a canonical order: any permutation of its vertices and
+    faces, and any rotation of a face's corners, give the same arrays; each triangle and its
+    winding stay."""
+    from reconstruction.fusion import canonical_order
+
+    mesh, K, poses, imgs = frames
+    fusion = TsdfFusion(voxel_size=0.004)
+    for (rgb, depth), T in zip(imgs[:3], poses[:3], strict=False):
+        fusion.integrate(rgb, depth, K, np.linalg.inv(T))
+    v, f, c = fusion.extract_mesh(weight_threshold=1.0)
+    rng = np.random.default_rng(0)
+    pv, pf = rng.permutation(len(v)), rng.permutation(len(f))
+    inv = np.empty_like(pv)
+    inv[pv] = np.arange(len(v))
+    shuffled_f = np.roll(inv[f][pf], 1, axis=1)  # faces reordered, corners rotated (winding kept)
+    v2, f2, c2 = canonical_order(v[pv], shuffled_f, c[pv])
+    assert np.array_equal(v2, v) and np.array_equal(f2, f) and np.array_equal(c2, c)
+    raw = fusion.vbg.extract_triangle_mesh(weight_threshold=1.0).to_legacy()
+    rv, rf = np.asarray(raw.vertices), np.asarray(raw.triangles)
+
+    def face_normals(v, f):  # per triangle, blind to vertex numbering and corner rotation, not to winding
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return n[np.lexsort(np.round(n * 1e12).T[::-1])]
+
+    assert np.allclose(face_normals(v, f), face_normals(rv, rf), rtol=0, atol=1e-15)  # same triangles, same winding
+
+
 def test_mask_depth_matches_full_backprojection(frames):
     _, K, poses, imgs = frames
     depth = imgs[0][1]
