@@ -164,8 +164,10 @@ def canonical_order(v: np.ndarray, f: np.ndarray, c: np.ndarray):
     same frames gave the same surface in another vertex order on every run, and everything
     seeded downstream (points sampled at registration, hence the poses) changed with it
     (measured: two demo runs, identical scan metrics, different poses)."""
-    v, f = np.asarray(v), np.asarray(f, dtype=np.int64).reshape(-1, 3)
-    c = np.asarray(c).reshape(len(v), -1)
+    v, f, c = np.asarray(v), np.asarray(f, dtype=np.int64).reshape(-1, 3), np.asarray(c)
+    if len(v) == 0:  # nothing extracted: the caller reports the empty mesh
+        return v, f, c
+    c = c.reshape(len(v), -1)
     order = np.lexsort(tuple(c.T[::-1]) + (v[:, 2], v[:, 1], v[:, 0]))
     rank = np.empty(len(v), dtype=np.int64)
     rank[order] = np.arange(len(v))

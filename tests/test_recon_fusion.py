@@ -69,6 +69,8 @@ def test_extracted_mesh_does_not_depend_on_the_extraction_order(frames):
         return n[np.lexsort(np.round(n * 1e12).T[::-1])]
 
     assert np.allclose(face_normals(v, f), face_normals(rv, rf), rtol=0, atol=1e-15)  # same triangles, same winding
+    empty = canonical_order(np.zeros((0, 3)), np.zeros((0, 3), int), np.zeros((0, 0)))  # nothing extracted
+    assert [a.shape[0] for a in empty] == [0, 0, 0]
 
 
 def test_mask_depth_matches_full_backprojection(frames):
