@@ -527,7 +527,7 @@ class ZephyrScorer(nn.Module):
         """
         x = x.contiguous()
         M = x.shape[0]
-        w = self._fast_weights(x)
+        w, lead = self._fast_weights(x), _slot_major(grp)
         n = max(1, min(_workers(x), M))
         q = n * -(-M // (n * _PART))  # equal parts, a multiple of n, of at most _PART hypotheses
         parts = [slice(i * M // q, (i + 1) * M // q) for i in range(q)]
@@ -536,12 +536,12 @@ class ZephyrScorer(nn.Module):
             bufs = _work_buffers(n)
             if n <= 1 or len(parts) == 1:
                 return torch.cat([self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w,
-                                             ws=bufs[0]) for p in parts] or [x.new_empty(0)])
+                                             ws=bufs[0], lead=lead) for p in parts] or [x.new_empty(0)])
             from concurrent.futures import ThreadPoolExecutor
 
             def run(i):  # thread i: parts i, i + n, ... with buffer set i (the parts are equal)
-                return [self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w, ws=bufs[i])
-                        for p in parts[i::n]]
+                return [self._fast(x[p], grp, None if bins is None else bins[p], chunk=chunk, w=w, ws=bufs[i],
+                                   lead=lead) for p in parts[i::n]]
 
             with _single_threaded_ops(), ThreadPoolExecutor(n) as ex:
                 done = list(ex.map(run, range(n)))
@@ -570,7 +570,7 @@ class ZephyrScorer(nn.Module):
                     W9t=T(self.out.weight.detach()))
 
     def _fast(self, x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None = None, chunk: int = 32,
-              w: dict | None = None, ws: dict | None = None) -> torch.Tensor:
+              w: dict | None = None, ws: dict | None = None, lead: list | None = None) -> torch.Tensor:
         """Scores of x (M, N, C) on a `bucketed_grouping`; hypothesis i uses grouping bins[i]
         (all the first without `bins`).
 
@@ -581,7 +581,8 @@ class ZephyrScorer(nn.Module):
         viewing directions share a chunk. ReLU(a - c) is computed as max(a, c) - c: the
         max(a, c) pass replaces a subtraction and a ReLU pass over the widest tensor, and the
         centroid's W c is subtracted once per group after the max over neighbours.
-        `w`: `_fast_weights`; `ws`: work buffers kept between calls (one dict per thread).
+        `w`: `_fast_weights`; `ws`: work buffers kept between calls (one dict per thread);
+        `lead`: `_slot_major(grp)`, when the caller already has it (it scores in parts).
         """
         w = w if w is not None else self._fast_weights(x)
         ws = ws if ws is not None else {}
@@ -609,15 +610,14 @@ class ZephyrScorer(nn.Module):
             ("p1", (M, S1, k), x, None), ("f1", (M, S1, c2_), x, None),
             ("ic", (B, S1), grp.c1, None), ("idx", (B * R1,), grp.n1, None), ("pc", (B * S1, C), x, None),
             ("cen", (B, S1, c1_), x, None), ("a1", (B * N, c1_), x, None), ("g1", (B * R1, c1_), x, dt),
-            ("h1", (B * L * c2_,), x, dt), ("m1", (B, S1, c2_), x, dt),
+            ("h1", (B * L * c2_,), x, dt), ("m1", (B, S1, c2_) if lp else (1,), x, dt),
             ("a1l", (B * N, c1_) if lp else (1,), x, dt), ("cenl", (B, S1, c1_) if lp else (1,), x, dt),
             ("i2", (P, R2), grp.n2, None), ("ic2", (P, S2), grp.c2, None), ("a2", (P * S1, c3_), x, None),
             ("g2", (P * R2, c3_), x, None), ("h2", (P * R2, c4_), x, None), ("cen2", (P * S2, c3_), x, None),
             ("f2", (P, S2, c4_), x, None), ("q2", (P * S2, k), x, None),
             ("h5", (P * S2, W5f.shape[1]), x, None), ("h6", (P * S2, W6t.shape[1]), x, None),
             ("h7", (P, W6t.shape[1]), x, None))}
-        lead = [grp.n1[:, o : o + (e - a) * kk].view(-1, e - a, kk).permute(2, 0, 1).contiguous()
-                for a, e, kk, o in runs]  # each run's lists slot-major, (kk, V, centroids)
+        lead = lead if lead is not None else _slot_major(grp)
         _fast_sa1()(xf, N, B, bins, grp.c1, grp.n1, [list(r) for r in runs], lead, W1t, W1uv, -b1, W2l, W2l.float(),
                     -b2, buf, lp)
         _fast_sa2_head()(buf["f1"].view(M * S1, c2_), buf["p1"].view(M * S1, k), P, bins, grp.c2, grp.n2,
@@ -814,6 +814,13 @@ _PART = 1024
 """Hypotheses per `_fast` call at most: its per-hypothesis buffers grow with the count."""
 _WORK: list[dict] = []
 _WORK_LOCK = threading.Lock()
+
+
+def _slot_major(grp: Grouping) -> list[torch.Tensor]:
+    """SA1's neighbour lists of a `bucketed_grouping`, each run slot-major: (kk, V, centroids)
+    per run, as `_fast_sa1` gathers them."""
+    return [grp.n1[:, o : o + (e - a) * kk].view(-1, e - a, kk).permute(2, 0, 1).contiguous()
+            for a, e, kk, o in _run_rows(grp.buckets, grp.n1)]
 
 
 def _run_rows(buckets: tuple, flat: torch.Tensor) -> list[tuple[int, int, int, int]]:
