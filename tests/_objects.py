@@ -41,3 +41,31 @@ def textured_box(extents=EXTENTS, cell=32) -> trimesh.Trimesh:
     img = Image.fromarray(atlas)
     vis = trimesh.visual.TextureVisuals(uv=np.concatenate(uvs), image=img)
     return trimesh.Trimesh(np.concatenate(verts), np.array(faces), visual=vis, process=False)
+
+
+def box_on_plane(w: int = 160, h: int = 120):
+    """(frame, model, T_cam_obj) of `textured_box` standing on a grey plane, ray-cast obliquely
+    at ~0.36 m; the model is sampled from the same mesh as registration does."""
+    from scipy.spatial.transform import Rotation
+
+    from app.core.types import CameraIntrinsics, ObjectModel, RGBDFrame
+    from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+    from app.geometry.transforms import invert_T, look_at, make_T
+    from app.library.mesh import mesh_diameter, sample_model_points
+
+    mesh = textured_box()
+    cam = CameraIntrinsics.from_fov(w, h, 45.0)
+    T_cam_world = invert_T(look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1)))
+    T_world_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+    T_cam_obj = T_cam_world @ T_world_obj
+    rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T_cam_obj)
+    plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
+    plane.apply_translation([0, 0, -EXTENTS[2] / 2 - 0.005])
+    pd = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world)
+    use_plane = (pd > 0) & ((depth == 0) | (pd < depth))
+    depth = np.where(use_plane, pd, depth).astype(np.float32)
+    rgb = rgb.copy()
+    rgb[use_plane] = (150, 150, 150)
+    sp = sample_model_points(mesh, seed=0)
+    model = ObjectModel("box", sp.points, sp.normals, sp.colors, mesh_diameter(mesh))
+    return RGBDFrame(rgb, depth, cam), model, T_cam_obj

@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from _objects import EXTENTS, textured_box  # noqa: E402
+from _objects import EXTENTS, box_on_plane, textured_box  # noqa: E402
 from scipy.spatial.transform import Rotation
 
-from app.core.types import CameraIntrinsics, ObjectModel, PoseHypotheses, RGBDFrame
-from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-from app.geometry.transforms import invert_T, look_at, make_T
-from app.library.mesh import mesh_diameter, sample_model_points
+from app.core.types import PoseHypotheses
+from app.geometry.transforms import look_at
+from app.library.mesh import sample_model_points
 from app.scoring.features import (
     CHANNELS,
     augment_observation,
@@ -36,23 +35,7 @@ H_, S_, V_, D_, C_ = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "V_diff", 
 @pytest.fixture(scope="module")
 def scene():
     """(frame, model, T_cam_obj true) of the box on a plane, seen obliquely at ~0.36 m."""
-    w, h = 160, 120
-    mesh = textured_box()
-    cam = CameraIntrinsics.from_fov(w, h, 45.0)
-    T_cam_world = invert_T(look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1)))
-    T_world_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
-    T_cam_obj = T_cam_world @ T_world_obj
-    rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T_cam_obj)
-    plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
-    plane.apply_translation([0, 0, -EXTENTS[2] / 2 - 0.005])
-    pd = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world)
-    use_plane = (pd > 0) & ((depth == 0) | (pd < depth))
-    depth = np.where(use_plane, pd, depth).astype(np.float32)
-    rgb = rgb.copy()
-    rgb[use_plane] = (150, 150, 150)
-    sp = sample_model_points(mesh, seed=0)
-    model = ObjectModel("box", sp.points, sp.normals, sp.colors, mesh_diameter(mesh))
-    return RGBDFrame(rgb, depth, cam), model, T_cam_obj
+    return box_on_plane()
 
 
 def _jittered(T, n, seed, t_sigma, deg):

@@ -70,6 +70,12 @@ class EstimatorConfig:
     part of the grouping's dependence on which points farthest point sampling picks: pre-ICP
     top-1 within 0.1 d on validation 0.802 -> 0.816, lmo-like 0.664 -> 0.699, ycbv-like
     0.560 -> 0.577 (every 2nd target), at 4x the exact stage's time."""
+    min_support_ratio: float | None = 0.5
+    """Rank a rated hypothesis below all others when its visible support (the share of its
+    model points on observed depth within 2 cm, `app.scoring.visibility`) is under this ratio
+    of the best support in the set; None disables. Points off the image, over depth holes or
+    behind the observed surface then never make a pose look good (docs/notes/scorer.md,
+    eleventh session)."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
@@ -116,39 +122,31 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         from app.estimation.pose_error import adds_or_add
 
         return -adds_or_add(obj.model, hyps.T_cam_obj, gt_T_cam_obj)
-    from app.scoring.features import (
-        free_space_from_features,
-        free_space_violation,
-        point_differences,
-        prepare_observation,
-    )
+    from app.scoring.features import free_space_from_features, point_differences_full, prepare_observation
+    from app.scoring.handcrafted import scores_from_features
+    from app.scoring.visibility import demote_unsupported, visible_support
 
     if obs is None:
         t = time.perf_counter()
         obs = prepare_observation(frame)
         timings["observation"] = time.perf_counter() - t
-    viol = None
+    t = time.perf_counter()
+    pd = point_differences_full(obs, obj.model, hyps, need_mask=True)
+    feats, valid = pd.features, pd.valid
+    viol = free_space_from_features(feats, valid).numpy()  # one projection serves every check
+    support = visible_support(feats, valid)
+    timings["projection"] = time.perf_counter() - t
+    t = time.perf_counter()
     if rater == "handcrafted":
-        from app.scoring.handcrafted import handcrafted_scores
-
-        t = time.perf_counter()
-        scores = np.asarray(handcrafted_scores(obs, obj.model, hyps), dtype=np.float64)
-        timings["scoring"] = time.perf_counter() - t
+        scores = np.asarray(scores_from_features(feats, valid, obj.model), dtype=np.float64)
     else:
         if scorer is None:
             from app.scoring.network import load_scorer
 
             scorer = load_scorer()
-        t = time.perf_counter()
-        feats, valid = point_differences(obs, obj.model, hyps, return_valid=True)
-        viol = free_space_from_features(feats, valid).numpy()  # the projection is not done twice
-        timings["projection"] = time.perf_counter() - t
-        t = time.perf_counter()
         scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
-        timings["scoring"] = time.perf_counter() - t
+    timings["scoring"] = time.perf_counter() - t
     if config.free_space_threshold is not None:
-        if viol is None:
-            viol = np.asarray(free_space_violation(obs, obj.model, hyps))
         pruned = viol > config.free_space_threshold
         if pruned.all():  # never prune everything: keep the least-violating ones rated
             pruned = viol > viol.min()
@@ -164,12 +162,16 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
             if not (sunk | ~np.isfinite(scores)).all():  # never prune everything
                 scores = np.where(sunk, -np.inf, scores)
         timings["support_plane"] = timings.get("support_plane", 0.0) + time.perf_counter() - t
+    if config.min_support_ratio is not None:
+        scores = demote_unsupported(scores, support, config.min_support_ratio)
     if rater == "zephyr" and config.exact_top_n > 0:
         t = time.perf_counter()
         from app.scoring.network import exact_cascade
 
         scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
                                seed=config.seed)
+        if config.min_support_ratio is not None:  # the exact scores must not lift them back
+            scores = demote_unsupported(scores, support, config.min_support_ratio)
         timings["scoring_exact"] = time.perf_counter() - t
     return scores
 

@@ -30,6 +30,18 @@ def handcrafted_scores(
     obs: Observation,
     model: ObjectModel,
     hyps: PoseHypotheses | np.ndarray,
+    threads: int | None = DEFAULT_THREADS,
+    **weights,
+) -> np.ndarray:
+    """(M,) float64 scores, higher is better (about [-1, 1]); `weights` as `scores_from_features`."""
+    pd = point_differences_full(obs, model, hyps, need_mask=True, threads=threads)
+    return scores_from_features(pd.features, pd.valid, model, threads=threads, **weights)
+
+
+def scores_from_features(
+    f: torch.Tensor,
+    valid: torch.Tensor,
+    model: ObjectModel,
     depth_tol: float = 0.01,
     cos_min: float = 0.8,
     color_sigma: float = 0.2,
@@ -37,9 +49,8 @@ def handcrafted_scores(
     free_space_weight: float = 1.0,
     threads: int | None = DEFAULT_THREADS,
 ) -> np.ndarray:
-    """(M,) float64 scores, higher is better (about [-1, 1])."""
-    pd = point_differences_full(obs, model, hyps, need_mask=True, threads=threads)
-    f, valid = pd.features, pd.valid
+    """The score of already computed point differences (M, N, 7) and their validity (M, N), so
+    that a caller who also needs them for other checks projects the hypotheses once."""
     if f.shape[0] == 0:
         return np.zeros(0)
     sat = model_tensors(model).hsv[:, 1] if model.has_color else None  # (N,)

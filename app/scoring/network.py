@@ -47,6 +47,7 @@ import torch
 from torch import nn
 
 from app.core.errors import AppError
+from app.scoring.visibility import move_below
 
 N_COORDS = 2
 """Leading feature channels used as positions (normalised u, v)."""
@@ -800,12 +801,10 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
             exact += scorer.score(f[:, idx], exact=True).cpu().numpy().astype(np.float64)
         exact /= 1 + int(subsets)
     out = scores.copy()
+    out[top] = exact
     rest = finite.copy()
     rest[top] = False
-    if rest.any():
-        out[rest] = scores[rest] - scores[rest].max() + exact.min() - 1.0
-    out[top] = exact
-    return out
+    return move_below(out, rest)
 
 
 _BLOCK = 128
