@@ -29,6 +29,13 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class _Parser(argparse.ArgumentParser):
+    """Argparse with its errors on one line, like every other user error of the CLI."""
+
+    def error(self, message: str):
+        self.exit(2, f"error: {message} (see '{self.prog} --help')\n")
+
+
 def _load(name: str):
     try:
         return importlib.import_module(f"app.commands.{name.replace('-', '_')}")
@@ -64,9 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         print(f"error: the '{name}' command is not built yet in this version", file=sys.stderr)
         return 3
-    cmd_parser = argparse.ArgumentParser(prog=f"python -m app {name}", description=module.HELP)
+    cmd_parser = _Parser(prog=f"python -m app {name}", description=module.HELP)
     module.add_arguments(cmd_parser)
-    args = cmd_parser.parse_args(argv[1:])
+    try:
+        args = cmd_parser.parse_args(argv[1:])
+    except SystemExit as e:  # --help (0) or a bad flag (2): a code for in-process callers too
+        return int(e.code or 0)
     try:
         return int(module.run(args) or 0)
     except AppError as e:

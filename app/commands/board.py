@@ -19,17 +19,18 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.validate import float_in
 
 HELP = "write a printable fiducial board (board --out), or detect it in an image (board detect)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=None, help="PNG to write (with DPI metadata)")
-    parser.add_argument("--dpi", type=float, default=300.0, help="print resolution (dots per inch)")
+    parser.add_argument("--dpi", type=float_in(30.0, 2400.0), default=300.0, help="print resolution (dots per inch)")
     parser.add_argument("--board", type=Path, default=None,
                         help="board JSON (default: assets/boards/charuco_5x7.json)")
     parser.add_argument("--pdf", type=Path, default=None, help="also write a true-scale PDF here")
-    parser.add_argument("--margin-mm", type=float, default=10.0,
+    parser.add_argument("--margin-mm", type=float_in(0.0, 100.0), default=10.0,
                         help="white border around the board (quiet zone and a scale caption)")
     sub = parser.add_subparsers(dest="action", metavar="detect")
     d = sub.add_parser("detect", help="detect the board in one image and print JSON")
@@ -58,8 +59,6 @@ def _write(args: argparse.Namespace) -> int:
     from reconstruction.board import DEFAULT_BOARD, board_image, board_size_m, load_board
 
     spec = load_board(args.board or DEFAULT_BOARD)
-    if not 30 <= args.dpi <= 2400:
-        raise AppError(f"--dpi {args.dpi} is out of range; use 150-600 for printing")
     ppm = args.dpi / 0.0254
     img = board_image(spec, ppm)
     m = int(round(args.margin_mm / 1000.0 * ppm))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import non_negative_int, positive_int
+
 HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
 
 
@@ -18,19 +20,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--library", type=Path, default=None,
                         help="object library folder (default: DATASET/library; missing objects are registered from "
                              "the dataset's models)")
-    parser.add_argument("--limit", type=int, default=None, help="only the first N target images")
+    parser.add_argument("--limit", type=positive_int, default=None, help="only the first N target images")
     parser.add_argument("--overwrite", action="store_true", help="start again instead of resuming an existing --out")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--refine-top-k", type=int, default=None, metavar="K",
+    parser.add_argument("--refine-top-k", type=positive_int, default=None, metavar="K",
                         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one "
                              "(default 5; 1 = the paper's single refinement)")
-    parser.add_argument("--align", type=int, default=None, metavar="ITERS",
+    parser.add_argument("--align", type=non_negative_int, default=None, metavar="ITERS",
                         help="projective alignment iterations for every hypothesis before rating "
                              "(default 3; 0 = the paper)")
-    parser.add_argument("--exact-top", type=int, default=None, metavar="N",
+    parser.add_argument("--exact-top", type=non_negative_int, default=None, metavar="N",
                         help="rate the N best again with the exact (per-hypothesis grouping) network "
                              "(default 16; 0 = fast only)")
-    parser.add_argument("--exact-subsets", type=int, default=None, metavar="R",
+    parser.add_argument("--exact-subsets", type=non_negative_int, default=None, metavar="R",
                         help="average each exact score over all points and R random 3/4 subsets "
                              "(default 4; 0 = all points once, ~4x faster exact stage)")
     parser.add_argument("--no-support-plane", action="store_true",
@@ -58,15 +60,8 @@ def run(args: argparse.Namespace) -> int:
     config = None
     if any(v is not None for v in (args.refine_top_k, args.align, args.exact_top, args.exact_subsets)) or \
             args.no_support_plane or args.no_turns:
-        from app.core.errors import AppError
         from app.estimation.estimator import EstimatorConfig
 
-        if args.refine_top_k is not None and args.refine_top_k < 1:
-            raise AppError("--refine-top-k must be at least 1")
-        if args.align is not None and args.align < 0:
-            raise AppError("--align must be >= 0")
-        if any(v is not None and v < 0 for v in (args.exact_top, args.exact_subsets)):
-            raise AppError("--exact-top and --exact-subsets must be >= 0")
         d = EstimatorConfig()
         config = EstimatorConfig(seed=args.seed, refine_top_k=args.refine_top_k or d.refine_top_k,
                                  align_iterations=d.align_iterations if args.align is None else args.align,

@@ -11,6 +11,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
+from app.core.validate import non_negative_int, positive_float, positive_int
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
@@ -24,22 +25,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_argument_group("input: a BOP dataset image, or image files")
     src.add_argument("--dataset", type=Path, help="BOP dataset folder")
     src.add_argument("--split", default="test")
-    src.add_argument("--scene", type=int, help="scene id (with --dataset)")
-    src.add_argument("--image", type=int, help="image id (with --dataset)")
+    src.add_argument("--scene", type=non_negative_int, help="scene id (with --dataset)")
+    src.add_argument("--image", type=non_negative_int, help="image id (with --dataset)")
     src.add_argument("--rgb", type=Path, help="RGB image file")
     src.add_argument("--depth", type=Path, help="16-bit depth PNG")
     src.add_argument("--camera", type=Path, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
-    src.add_argument("--depth-scale", type=float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
+    src.add_argument("--depth-scale", type=positive_float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
     p.add_argument("--method", default="both+zephyr", help="ppf, sift, ppf+zephyr, sift+zephyr, both+zephyr, both+handcrafted, both+oracle")
     p.add_argument("--scorer", type=Path, default=None, help="scorer weights (default: the shipped ones)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
-    p.add_argument("--refine-top-k", type=int, default=d.refine_top_k, metavar="K",
+    p.add_argument("--refine-top-k", type=positive_int, default=d.refine_top_k, metavar="K",
                    help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
-    p.add_argument("--align", type=int, default=d.align_iterations, metavar="ITERS",
+    p.add_argument("--align", type=non_negative_int, default=d.align_iterations, metavar="ITERS",
                    help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
-    p.add_argument("--exact-top", type=int, default=d.exact_top_n, metavar="N",
+    p.add_argument("--exact-top", type=non_negative_int, default=d.exact_top_n, metavar="N",
                    help="rate the N best again with the exact (per-hypothesis grouping) network (0 = fast only)")
-    p.add_argument("--exact-subsets", type=int, default=d.exact_subsets, metavar="R",
+    p.add_argument("--exact-subsets", type=non_negative_int, default=d.exact_subsets, metavar="R",
                    help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
                         "~4x faster exact stage)")
     p.add_argument("--no-support-plane", action="store_true",
@@ -124,11 +125,7 @@ def run(args) -> int:
         if not gts:
             raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
         gt_for_oracle = gts[0]
-    if args.align < 0:
-        raise AppError("--align must be >= 0")
-    if args.exact_top < 0 or args.exact_subsets < 0:
-        raise AppError("--exact-top and --exact-subsets must be >= 0")
-    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
+    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=args.refine_top_k,
                              align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
                              support_plane_threshold=None if args.no_support_plane
                              else EstimatorConfig.support_plane_threshold,

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import finite_float, fraction, non_negative_float, non_negative_int, positive_int
 
 HELP = "rehearse grasps of an object in simulated cluttered scenes"
 
@@ -21,7 +22,7 @@ HELP = "rehearse grasps of an object in simulated cluttered scenes"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--library", type=Path, required=True, help="object library folder")
     parser.add_argument("--object", required=True, help="object name in the library")
-    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (one trial each)")
+    parser.add_argument("--scenes", type=positive_int, default=10, help="number of scenes (one trial each)")
     parser.add_argument(
         "--pose-source",
         choices=("estimated", "gt", "ppf"),
@@ -43,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--distractors",
-        type=int,
+        type=non_negative_int,
         nargs=2,
         default=(2, 4),
         metavar=("MIN", "MAX"),
@@ -51,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--camera-eye",
-        type=float,
+        type=finite_float,
         nargs=3,
         default=None,
         metavar=("X", "Y", "Z"),
@@ -59,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--camera-target",
-        type=float,
+        type=finite_float,
         nargs=3,
         default=None,
         metavar=("X", "Y", "Z"),
@@ -67,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--min-visib",
-        type=float,
+        type=fraction,
         default=0.1,
         metavar="FRACTION",
         help="draw a scene again while the camera sees less than this share of the target's "
@@ -83,7 +84,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--pose-noise",
-        type=float,
+        type=non_negative_float,
         nargs=2,
         default=(0.0, 0.0),
         metavar=("T_MM", "R_DEG"),
@@ -97,12 +98,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from grasping.trials import run_trials, summary_markdown
+    import numpy as np
 
-    if args.scenes < 1:
-        raise AppError(f"--scenes must be at least 1, got {args.scenes}")
-    if not 0.0 <= args.min_visib <= 1.0:
-        raise AppError(f"--min-visib is a fraction between 0 and 1, got {args.min_visib}")
+    from grasping.trials import CellConfig, run_trials, summary_markdown
+
+    if args.distractors[0] > args.distractors[1]:
+        raise AppError(f"--distractors MIN MAX: MIN {args.distractors[0]} is above MAX {args.distractors[1]}")
+    eye = CellConfig.camera_eye_base if args.camera_eye is None else tuple(args.camera_eye)
+    target = CellConfig.camera_target_base if args.camera_target is None else tuple(args.camera_target)
+    if np.linalg.norm(np.subtract(eye, target)) < 1e-3:
+        raise AppError(f"--camera-eye {eye} and --camera-target {target} are the same point; "
+                       "the camera needs a direction to look in")
     if not Path(args.library).is_dir():
         raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
     summary = run_trials(

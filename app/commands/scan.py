@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import float_in, int_in, positive_float, positive_int
 
 HELP = "reconstruct a textured mesh from a scan folder"
 
@@ -23,14 +24,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="board JSON (default: SCAN_DIR/board.json)")
     parser.add_argument("--out", type=Path, required=True, help="output folder (written atomically)")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
-    parser.add_argument("--voxel-mm", type=float, default=2.0, help="TSDF voxel size in mm (1-3)")
-    parser.add_argument("--min-frames", type=int, default=5, help="accepted frames needed")
-    parser.add_argument("--min-corners", type=int, default=8, help="board corners a frame needs")
-    parser.add_argument("--max-reproj-px", type=float, default=1.5,
+    parser.add_argument("--voxel-mm", type=float_in(0.5, 20.0), default=2.0, help="TSDF voxel size in mm (1-3; 0.5-20 accepted)")
+    parser.add_argument("--min-frames", type=positive_int, default=5, help="accepted frames needed")
+    parser.add_argument("--min-corners", type=int_in(4), default=8, help="board corners a frame needs")
+    parser.add_argument("--max-reproj-px", type=positive_float, default=1.5,
                         help="reject frames whose board reprojection error is above this")
-    parser.add_argument("--max-height", type=float, default=0.4, help="tallest object expected (m)")
-    parser.add_argument("--faces", type=int, default=20000, help="simplify to about this many triangles")
-    parser.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    parser.add_argument("--max-height", type=positive_float, default=0.4, help="tallest object expected (m)")
+    parser.add_argument("--faces", type=int_in(4), default=20000, help="simplify to about this many triangles")
+    parser.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame")
     parser.add_argument("--register", metavar="NAME", default=None,
                         help="also register the mesh under NAME in --library")
     parser.add_argument("--library", type=Path, default=None, help="object library folder for --register")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import int_in, positive_int
+
 HELP = "render a BOP-format dataset of simulated scenes (presets lmo-like, ycbv-like, scan, train)"
 
 
@@ -14,15 +16,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=list(PRESETS), default="ycbv-like",
                         help="; ".join(f"{k}: {v.description}" for k, v in PRESETS.items()))
     parser.add_argument("--out", type=Path, required=True, help="output dataset folder (BOP layout)")
-    parser.add_argument("--scenes", type=int, default=1, help="number of scenes")
-    parser.add_argument("--images-per-scene", type=int, default=None,
+    parser.add_argument("--scenes", type=positive_int, default=1, help="number of scenes")
+    parser.add_argument("--images-per-scene", type=positive_int, default=None,
                         help="images per scene (default 5; 48 for --preset scan)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--objects", type=Path, default=None,
                         help="folder of extra TRAINING objects (<name>.urdf, <name>/textured.obj or mesh files), "
                              "e.g. ../shared/objects/ycb; used by --preset train (and as distractors)")
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
+    parser.add_argument("--width", type=int_in(16, 4096), default=640)
+    parser.add_argument("--height", type=int_in(16, 4096), default=480)
     parser.add_argument("--split", default=None, help="split folder name (default: test; train for --preset train)")
     parser.add_argument("--board", default=None, help="board JSON for --preset scan (default assets/boards/charuco_5x7.json)")
     parser.add_argument("--scan-object", default="duck", help="catalogue object for --preset scan")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import port_number
+
 HELP = "serve the viser page for a run folder"
 
 
@@ -16,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="run folder written by `estimate --out` or run_demo.py (holds frames/)",
     )
     parser.add_argument(
-        "--port", type=int, default=8080, help="port to serve on; the next free one is used (and said) if it is taken"
+        "--port", type=port_number, default=8080, help="port to serve on; the next free one is used (and said) if it is taken"
     )
     parser.add_argument(
         "--host",

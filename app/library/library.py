@@ -15,6 +15,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel
+from app.core.validate import check_object_name, mapping, number, require_keys
 from app.library.register import symmetries_from_json
 
 
@@ -102,6 +103,7 @@ class ObjectLibrary:
         return (self.root / name / "manifest.json").is_file()
 
     def load(self, name: str) -> LibraryObject:
+        check_object_name(name)
         d = self.root / name
         mf = d / "manifest.json"
         if not mf.is_file():
@@ -117,12 +119,21 @@ class ObjectLibrary:
                 points, normals, colors = z["points"], z["normals"], z["colors"]
         except (OSError, ValueError, KeyError) as e:
             raise AppError(f"object '{name}' in {self.root} is damaged ({e}); register it again with --force") from None
+        try:
+            mapping(manifest, str(mf))
+            require_keys(manifest, ("name", "diameter", "mesh_file"), str(mf))
+            diameter = number(manifest, "diameter", str(mf), lo=0.0, lo_open=True)
+            mesh_file = manifest["mesh_file"]
+            if not isinstance(mesh_file, str) or Path(mesh_file).name != mesh_file or mesh_file in ("", ".", ".."):
+                raise AppError(f"{mf}: 'mesh_file' must be a file name inside the object folder, got {mesh_file!r}")
+        except AppError as e:
+            raise AppError(f"{e}; object '{name}' is damaged: register it again with --force") from None
         model = ObjectModel(
             name=manifest["name"],
             points=points.astype(np.float32),
             normals=normals.astype(np.float32),
             colors=colors.astype(np.float32),
-            diameter=float(manifest["diameter"]),
+            diameter=diameter,
             symmetries=symmetries_from_json(manifest.get("symmetries", {})),
             mesh_path=str(d / manifest["mesh_file"]),
             has_color=bool(manifest.get("has_color", True)),

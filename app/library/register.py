@@ -12,7 +12,6 @@ from __future__ import annotations
 import importlib
 import json
 import logging
-import re
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -23,13 +22,13 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import ObjectModel, Symmetries
+from app.core.validate import check_object_name
 from app.library.mesh import MAX_POINTS, VOXEL_LEAF_M, load_mesh, mesh_diameter, sample_model_points
 
 log = logging.getLogger(__name__)
 
 MANIFEST_VERSION = 1
 EXTRAS = ("ppf", "sift", "grasps")
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
 @dataclass
@@ -148,11 +147,7 @@ def register_object(
     from tqdm import tqdm
 
     t_start = time.perf_counter()
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise AppError(
-            f"object name {name!r} is not allowed; use letters, digits, '_', '-' or '.' "
-            "(starting with a letter or digit)"
-        )
+    check_object_name(name)
     library_dir = Path(library_dir)
     final = library_dir / name
     if final.exists() and not force:

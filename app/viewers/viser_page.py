@@ -517,7 +517,7 @@ def serve(
     """
     run = load_run(run_dir)
     if not 0 <= int(port) <= 65535:
-        raise AppError(f"port {port} is out of range; choose one between 1024 and 65535")
+        raise AppError(f"port {port} is out of range; choose one between 1024 and 65535 (0: any free port)")
     notes: list[str] = []
     requested = int(port)
     if requested != 0 and not port_is_free(host, requested):
