@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop.io import load_scene_camera, read_image
 from app.core.errors import AppError
+from app.core.validate import check_intrinsics
 from reconstruction.board import BoardSpec, T_up_board, board_size_m
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
@@ -78,14 +80,10 @@ def read_scan_folder(root: Path) -> ScanFolder:
     if not cam_path.is_file():
         raise AppError(f"{root} has no scene_camera.json; a scan folder is one BOP scene folder "
                        "(rgb/, depth/, scene_camera.json with cam_K and depth_scale)")
-    try:
-        cams = json.loads(cam_path.read_text())
-    except json.JSONDecodeError as e:
-        raise AppError(f"{cam_path} is not valid JSON ({e})") from None
+    cams = load_scene_camera(cam_path)
     ids, rgbs, depths, Ks, scales, gts = [], [], [], [], [], []
-    for key in sorted(cams, key=lambda k: int(k)):
-        i = int(key)
-        entry = cams[key]
+    for i in sorted(cams):
+        entry = cams[i]
         rgb = next((root / "rgb" / f"{i:06d}{ext}" for ext in (".png", ".jpg", ".jpeg")
                     if (root / "rgb" / f"{i:06d}{ext}").is_file()), None)
         dep = root / "depth" / f"{i:06d}.png"
@@ -94,18 +92,13 @@ def read_scan_folder(root: Path) -> ScanFolder:
         if not dep.is_file():
             raise AppError(f"{root}/depth has no {i:06d}.png listed in scene_camera.json; a scan "
                            "needs depth for every frame")
-        if "cam_K" not in entry:
-            raise AppError(f"{cam_path}: image {i} has no cam_K")
         ids.append(i)
         rgbs.append(rgb)
         depths.append(dep)
-        Ks.append(np.asarray(entry["cam_K"], np.float64).reshape(3, 3))
-        scales.append(float(entry.get("depth_scale", 1.0)))
-        if "cam_R_w2c" in entry and "cam_t_w2c" in entry:
-            T = np.eye(4)
-            T[:3, :3] = np.asarray(entry["cam_R_w2c"], np.float64).reshape(3, 3)
-            T[:3, 3] = np.asarray(entry["cam_t_w2c"], np.float64) / 1000.0
-            gts.append(T)
+        Ks.append(entry["K"])
+        scales.append(entry["depth_scale"])
+        if "T_cam_world" in entry:
+            gts.append(entry["T_cam_world"])
     if not ids:
         raise AppError(f"{cam_path} lists no images")
     return ScanFolder(root, ids, rgbs, depths, Ks, scales, gts if len(gts) == len(ids) else None)
@@ -115,16 +108,17 @@ def load_frame(folder: ScanFolder, k: int) -> tuple[np.ndarray, np.ndarray]:
     """(rgb uint8 HxWx3, depth float32 metres) of the k-th frame; checks their sizes agree."""
     import cv2
 
-    bgr = cv2.imread(str(folder.rgb_paths[k]), cv2.IMREAD_COLOR)
-    d = cv2.imread(str(folder.depth_paths[k]), cv2.IMREAD_UNCHANGED)
-    if bgr is None:
-        raise AppError(f"{folder.rgb_paths[k]} could not be read as an image")
-    if d is None or d.ndim != 2:
+    bgr = read_image(folder.rgb_paths[k], cv2.IMREAD_COLOR)
+    d = read_image(folder.depth_paths[k])
+    if d.ndim != 2:
         raise AppError(f"{folder.depth_paths[k]} is not a single-channel depth PNG (uint16, BOP)")
     if d.shape != bgr.shape[:2]:
         raise AppError(
             f"frame {folder.im_ids[k]}: depth is {d.shape[1]}x{d.shape[0]} but rgb is "
             f"{bgr.shape[1]}x{bgr.shape[0]}; depth must be registered to the colour image (same size)")
+    K = folder.Ks[k]
+    check_intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], bgr.shape[1], bgr.shape[0],
+                     f"{folder.root / 'scene_camera.json'}, image {folder.im_ids[k]} (cam_K)")
     depth = d.astype(np.float32) * np.float32(folder.depth_scales[k] / 1000.0)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth
 

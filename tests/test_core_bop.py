@@ -27,7 +27,7 @@ def _write_raw_bop(root, rgb_ext=".png"):
     sd = root / "test" / "000048"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (sd / sub).mkdir(parents=True)
-    K = [572.4, 0.0, 325.3, 0.0, 573.6, 242.0, 0.0, 0.0, 1.0]
+    K = [57.24, 0.0, 32.53, 0.0, 57.36, 24.2, 0.0, 0.0, 1.0]  # LM-O's camera scaled to the 64x48 image
     (sd / "scene_camera.json").write_text(json.dumps({"3": {"cam_K": K, "depth_scale": 0.1}}))
     gt = {"3": [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [10.0, -20.0, 700.0], "obj_id": 1},
                 {"cam_R_m2c": [1, 0, 0, 0, -1, 0, 0, 0, -1], "cam_t_m2c": [0.0, 0.0, 900.0], "obj_id": 5}]}
@@ -60,7 +60,7 @@ def test_reader_loads_raw_bop_files(tmp_path, ext):
     f = ds.load_frame("test", 48, 3)
     assert f.depth.dtype == np.float32 and np.allclose(f.depth, 0.7)
     assert f.rgb[0, 0, 0] > 150 and f.rgb[0, 0, 2] < 50
-    assert f.camera.fx == pytest.approx(572.4) and f.camera.width == 64
+    assert f.camera.fx == pytest.approx(57.24) and f.camera.width == 64
     gt = ds.gt("test", 48, 3)
     assert np.allclose(gt[0].T_cam_obj[:3, 3], [0.01, -0.02, 0.7]) and gt[1].obj_id == 5
     assert ds.load_mask("test", 48, 3, 0).sum() == 100

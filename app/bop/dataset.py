@@ -11,6 +11,7 @@ import numpy as np
 from app.bop import io, layout
 from app.core.errors import AppError
 from app.core.types import CameraIntrinsics, RGBDFrame, Symmetries
+from app.core.validate import check_intrinsics, json_repr, mapping, number
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,10 @@ def load_scene_frame(scene_dir: Path, im_id: int, cameras: dict[int, dict], scen
     if depth.shape != rgb.shape[:2]:
         raise AppError(f"{depth_path}: depth is {depth.shape[::-1]} but rgb is {rgb.shape[1::-1]}; they must match")
     h, w = depth.shape
-    return RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cam["K"], w, h), scene_id=scene_id, im_id=im_id)
+    camera = CameraIntrinsics.from_K(cam["K"], w, h)
+    check_intrinsics(camera.fx, camera.fy, camera.cx, camera.cy, w, h,
+                     f"{scene_dir / layout.SCENE_CAMERA}, image {im_id} (cam_K)")
+    return RGBDFrame(rgb, depth, camera, scene_id=scene_id, im_id=im_id)
 
 
 class BopDataset:
@@ -139,8 +143,13 @@ class BopDataset:
         gts = self.scene_gt(split, scene_id).get(im_id, [])
         infos = self.scene_gt_info(split, scene_id).get(im_id, [])
         out = []
+        where = f"{self.scene_dir(split, scene_id) / layout.SCENE_GT_INFO}, image {im_id}"
+        if not isinstance(infos, list):
+            raise AppError(f"{where}: expected a list of per-pose entries, got {json_repr(infos)}")
         for i, g in enumerate(gts):
-            vf = float(infos[i]["visib_fract"]) if i < len(infos) and "visib_fract" in infos[i] else None
+            vf = None
+            if i < len(infos) and "visib_fract" in mapping(infos[i], f"{where}, pose {i}"):
+                vf = number(infos[i], "visib_fract", f"{where}, pose {i}", lo=0.0, hi=1.0)
             out.append(GtInstance(g["obj_id"], i, g["T_cam_obj"], vf))
         return out
 

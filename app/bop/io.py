@@ -8,13 +8,16 @@ from __future__ import annotations
 
 import io as _io
 import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes, atomic_write_json
-from app.core.types import Symmetries
+from app.core.types import CameraIntrinsics, Symmetries
+from app.core.validate import check_intrinsics, json_repr, mapping, number, numbers, require_keys, warn
 
 
 def load_json(path: Path, keys_to_int: bool = False):
@@ -22,13 +25,30 @@ def load_json(path: Path, keys_to_int: bool = False):
     if not path.is_file():
         raise AppError(f"missing file {path}")
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             data = json.load(f)
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise AppError(f"{path} is not valid JSON ({e})") from None
-    if keys_to_int and isinstance(data, dict):
-        data = {int(k): v for k, v in data.items()}
+    if keys_to_int:
+        mapping(data, str(path))
+        try:
+            data = {int(k): v for k, v in data.items()}
+        except ValueError:
+            bad = next(k for k in data if not k.strip().lstrip("-").isdigit())
+            raise AppError(f"{path}: key {bad!r} is not an integer id; BOP files are keyed by image or object id") from None
     return data
+
+
+def load_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
+    """A BOP camera.json: the intrinsics (checked) and its depth_scale, None where it has none."""
+    where = str(path)
+    cam = mapping(load_json(path), where)
+    require_keys(cam, ("fx", "fy", "cx", "cy", "width", "height"), where)
+    fx, fy, cx, cy = (number(cam, k, where) for k in ("fx", "fy", "cx", "cy"))
+    width, height = (number(cam, k, where, lo=1, integer=True) for k in ("width", "height"))
+    check_intrinsics(fx, fy, cx, cy, width, height, where)
+    scale = number(cam, "depth_scale", where, lo=0.0, lo_open=True) if "depth_scale" in cam else None
+    return CameraIntrinsics(fx, fy, cx, cy, width, height), scale
 
 
 def save_json(path: Path, data) -> None:
@@ -40,17 +60,30 @@ def save_json(path: Path, data) -> None:
 
 # ---------------------------------------------------------------- scene_camera.json
 def load_scene_camera(path: Path) -> dict[int, dict]:
-    """im_id -> {"K": (3,3), "depth_scale": float, optional "T_cam_world": (4,4) metres}."""
+    """im_id -> {"K": (3,3), "depth_scale": float, optional "T_cam_world": (4,4) metres}.
+
+    A missing depth_scale is taken as 1.0 (depth PNG in mm), with a warning: a dataset in
+    0.1 mm read that way is ten times too far, and nothing later could tell.
+    """
     raw = load_json(path, keys_to_int=True)
     out = {}
+    no_scale = []
     for im_id, c in raw.items():
-        entry = {"K": np.asarray(c["cam_K"], dtype=np.float64).reshape(3, 3), "depth_scale": float(c.get("depth_scale", 1.0))}
+        where = f"{path}, image {im_id}"
+        mapping(c, where)
+        if "depth_scale" not in c:
+            no_scale.append(im_id)
+        entry = {"K": numbers(c, "cam_K", where, 9).reshape(3, 3),
+                 "depth_scale": number(c, "depth_scale", where, lo=0.0, lo_open=True, default=1.0)}
         if "cam_R_w2c" in c and "cam_t_w2c" in c:
             T = np.eye(4)
-            T[:3, :3] = np.asarray(c["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
-            T[:3, 3] = np.asarray(c["cam_t_w2c"], dtype=np.float64).reshape(3) / 1000.0
+            T[:3, :3] = numbers(c, "cam_R_w2c", where, 9).reshape(3, 3)
+            T[:3, 3] = numbers(c, "cam_t_w2c", where, 3) / 1000.0
             entry["T_cam_world"] = T
         out[im_id] = entry
+    if no_scale:
+        warn(f"{path}: {len(no_scale)} of {len(raw)} images have no depth_scale (first: image {no_scale[0]}); "
+             "taking 1.0, depth PNG values in millimetres; add \"depth_scale\" if not (0.1 for 0.1 mm)")
     return out
 
 
@@ -73,12 +106,16 @@ def load_scene_gt(path: Path) -> dict[int, list[dict]]:
     raw = load_json(path, keys_to_int=True)
     out = {}
     for im_id, lst in raw.items():
+        if not isinstance(lst, list):
+            raise AppError(f"{path}, image {im_id}: expected a list of ground-truth poses, got {json_repr(lst)}")
         items = []
-        for g in lst:
+        for gt_id, g in enumerate(lst):
+            where = f"{path}, image {im_id}, pose {gt_id}"
+            mapping(g, where)
             T = np.eye(4)
-            T[:3, :3] = np.asarray(g["cam_R_m2c"], dtype=np.float64).reshape(3, 3)
-            T[:3, 3] = np.asarray(g["cam_t_m2c"], dtype=np.float64).reshape(3) / 1000.0
-            items.append({"obj_id": int(g["obj_id"]), "T_cam_obj": T})
+            T[:3, :3] = numbers(g, "cam_R_m2c", where, 9).reshape(3, 3)
+            T[:3, 3] = numbers(g, "cam_t_m2c", where, 3) / 1000.0
+            items.append({"obj_id": number(g, "obj_id", where, lo=0, integer=True), "T_cam_obj": T})
         out[im_id] = items
     return out
 
@@ -116,10 +153,31 @@ def load_models_info(path: Path) -> dict[int, dict]:
     raw = load_json(path, keys_to_int=True)
     out = {}
     for obj_id, info in raw.items():
+        where = f"{path}, object {obj_id}"
+        mapping(info, where)
+        number(info, "diameter", where, lo=0.0, lo_open=True)
+        for k in ("min_x", "min_y", "min_z", "size_x", "size_y", "size_z"):
+            if k in info:
+                number(info, k, where)
+        _check_symmetries(info, where)
         e = {k: (float(v) / 1000.0 if k in ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z") else v) for k, v in info.items()}
         e["symmetries"] = symmetries_from_bop(info)
         out[obj_id] = e
     return out
+
+
+def _check_symmetries(info: dict, where: str) -> None:
+    disc = info.get("symmetries_discrete", [])
+    cont = info.get("symmetries_continuous", [])
+    if not isinstance(disc, list) or not isinstance(cont, list):
+        raise AppError(f"{where}: symmetries_discrete and symmetries_continuous must be lists")
+    for i, s in enumerate(disc):
+        numbers({"symmetries_discrete": s}, "symmetries_discrete", f"{where}, discrete symmetry {i}", 16)
+    for i, c in enumerate(cont):
+        w = f"{where}, continuous symmetry {i}"
+        numbers(mapping(c, w), "axis", w, 3)
+        if "offset" in c:
+            numbers(c, "offset", w, 3)
 
 
 def symmetries_from_bop(info: dict) -> Symmetries:
@@ -166,13 +224,62 @@ def save_models_info(path: Path, info: dict[int, dict]) -> None:
 
 
 # ---------------------------------------------------------------- images
-def load_image(path: Path) -> np.ndarray:
+class _NativeStderr:
+    """Captures what C libraries write to file descriptor 2 inside a `with` block.
+
+    libpng and libjpeg print their own complaints ("libpng error: IDAT: CRC error") straight
+    to fd 2, ahead of and unlike our one-line error; captured, they become part of our message.
+    """
+
+    text = ""
+
+    def __enter__(self):
+        import tempfile
+
+        self._saved = None
+        try:
+            sys.stderr.flush()
+            self._tmp = tempfile.TemporaryFile()
+            self._saved = os.dup(2)
+            os.dup2(self._tmp.fileno(), 2)
+        except (OSError, ValueError):  # no usable fd 2 (embedded interpreters): leave it alone
+            self._saved = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            os.dup2(self._saved, 2)
+            os.close(self._saved)
+            self._tmp.seek(0)
+            self.text = self._tmp.read().decode("utf-8", "replace").strip()
+            self._tmp.close()
+        return False
+
+
+def read_image(path: Path, flags: int | None = None) -> np.ndarray:
+    """`cv2.imread` with a clear error for a folder, a missing or an undecodable file."""
     import cv2
 
     path = Path(path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if path.is_dir():
+        raise AppError(f"{path} is a folder, not an image file; give a PNG or JPG")
+    if not path.is_file():
+        raise AppError(f"image {path} does not exist")
+    with _NativeStderr() as native:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    said = native.text.splitlines()[-1] if native.text else ""
     if img is None:
-        raise AppError(f"cannot read image {path} (missing or corrupt)")
+        raise AppError(f"cannot read image {path}: corrupt or not an image{f' ({said})' if said else ''}; "
+                       "give a PNG or JPG")
+    if said:
+        warn(f"{path}: the image decoder said '{said}'")
+    return img
+
+
+def load_image(path: Path) -> np.ndarray:
+    import cv2
+
+    img = read_image(path)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     return img
@@ -226,7 +333,14 @@ def save_mask(path: Path, mask: np.ndarray) -> None:
 # ---------------------------------------------------------------- targets
 def load_targets(path: Path) -> list[dict]:
     raw = load_json(path)
-    return [{k: int(v) for k, v in t.items()} for t in raw]
+    if not isinstance(raw, list):
+        raise AppError(f"{path}: expected a list of targets (scene_id, im_id, obj_id, inst_count)")
+    out = []
+    for i, t in enumerate(raw):
+        where = f"{path}, target {i}"
+        require_keys(mapping(t, where), ("scene_id", "im_id", "obj_id"), where)
+        out.append({k: number(t, k, where, lo=0, integer=True) for k in t})
+    return out
 
 
 def save_targets(path: Path, targets: list[dict]) -> None:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
-from app.core.validate import float_in
+from app.core.validate import check_intrinsics, float_in
 
 HELP = "write a printable fiducial board (board --out), or detect it in an image (board detect)"
 
@@ -93,15 +93,12 @@ def _write(args: argparse.Namespace) -> int:
 def _detect(args: argparse.Namespace) -> int:
     import cv2
 
+    from app.bop.io import read_image
     from reconstruction.board import load_board
     from reconstruction.detect import BoardDetector, load_camera
 
     spec = load_board(args.board)
-    if not args.image.is_file():
-        raise AppError(f"image {args.image} does not exist")
-    img = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise AppError(f"image {args.image} could not be read; give a PNG or JPG")
+    img = read_image(args.image, cv2.IMREAD_GRAYSCALE)
     detector = BoardDetector(spec)
     det = detector.detect(img)
     out = det.to_json()
@@ -110,6 +107,8 @@ def _detect(args: argparse.Namespace) -> int:
         if cam.width and cam.height and (cam.width, cam.height) != (img.shape[1], img.shape[0]):
             raise AppError(f"camera file is for {cam.width}x{cam.height} images but {args.image} is "
                            f"{img.shape[1]}x{img.shape[0]}; use the matching calibration")
+        check_intrinsics(cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], img.shape[1], img.shape[0],
+                         str(args.camera))
         pose = detector.pose(det, cam)
         out["T_cam_board"] = None if pose is None else pose.T_cam_board.tolist()
         out["reprojection_error_px"] = None if pose is None else pose.reprojection_error_px

@@ -11,7 +11,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
-from app.core.validate import non_negative_int, positive_float, positive_int
+from app.core.validate import non_negative_int, positive_float, positive_int, warn
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
@@ -58,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def load_input(args):
     from app.bop import BopDataset
     from app.bop import io as bio
-    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.core.types import RGBDFrame
 
     if args.dataset is not None:
         if args.scene is None or args.image is None:
@@ -69,17 +69,17 @@ def load_input(args):
         return frame, gt
     if not (args.rgb and args.depth and args.camera):
         raise AppError("give either --dataset/--scene/--image or --rgb, --depth and --camera")
-    cam = bio.load_json(args.camera)
-    try:
-        camera = CameraIntrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                                  int(cam["width"]), int(cam["height"]))
-    except KeyError as e:
-        raise AppError(f"{args.camera}: missing key {e} (need fx, fy, cx, cy, width, height)") from None
-    scale = args.depth_scale if args.depth_scale is not None else float(cam.get("depth_scale", 1.0))
+    camera, file_scale = bio.load_camera_json(args.camera)
+    scale = args.depth_scale if args.depth_scale is not None else file_scale
+    if scale is None:
+        warn(f"{args.camera} has no depth_scale and no --depth-scale was given; taking 1.0 "
+             "(depth PNG values in millimetres)")
+        scale = 1.0
     rgb = bio.load_rgb(args.rgb)
     depth = bio.load_depth(args.depth, scale)
     if rgb.shape[:2] != depth.shape or depth.shape != (camera.height, camera.width):
-        raise AppError(f"rgb {rgb.shape[1::-1]}, depth {depth.shape[::-1]} and camera {camera.width}x{camera.height} must have the same size")
+        raise AppError(f"{args.rgb} is {rgb.shape[1]}x{rgb.shape[0]}, {args.depth} is {depth.shape[1]}x{depth.shape[0]} "
+                       f"and {args.camera} says {camera.width}x{camera.height}; they must be the same size")
     return RGBDFrame(rgb, depth, camera), []
 
 

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import float_in, int_in, positive_float, positive_int
+from app.core.validate import check_object_name, float_in, int_in, positive_float, positive_int
 
 HELP = "reconstruct a textured mesh from a scan folder"
 
@@ -42,8 +42,15 @@ def run(args: argparse.Namespace) -> int:
     from reconstruction.board import load_board
     from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
-    if args.register and args.library is None:
-        raise AppError("--register NAME needs --library DIR (the object library folder)")
+    if args.register is not None:  # judged now, not after minutes of reconstruction
+        if args.library is None:
+            raise AppError("--register NAME needs --library DIR (the object library folder)")
+        from app.library.library import ObjectLibrary
+
+        check_object_name(args.register)
+        if args.register in ObjectLibrary(args.library):
+            raise AppError(f"object '{args.register}' is already in the library {args.library}; choose another "
+                           "--register NAME, or register the mesh later with 'python -m app register ... --force'")
     board = args.board
     if board is None:
         board = args.scan_dir / "board.json"

@@ -113,13 +113,30 @@ def numbers(d: dict, key: str, where: str, size: int) -> np.ndarray:
     if key not in d:
         raise AppError(f"{where}: missing key {key!r}")
     v = d[key]
-    ok = isinstance(v, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-    a = np.asarray(v, dtype=np.float64).reshape(-1) if ok else None
+    flat = _flatten(v) if isinstance(v, (list, tuple)) else None
+    a = np.asarray(flat, dtype=np.float64) if flat is not None else None
     if a is None or a.size != size:
         raise AppError(f"{where}: {key!r} must be a list of {size} numbers, got {json_repr(v)}")
     if not np.isfinite(a).all():
         raise AppError(f"{where}: {key!r} holds NaN or infinite values")
     return a
+
+
+def _flatten(v) -> list | None:
+    """The numbers of a (nested) JSON list in order, or None where anything else is in it."""
+    out: list = []
+    stack = [iter(v)]
+    while stack:
+        for x in stack[-1]:
+            if isinstance(x, (list, tuple)):
+                stack.append(iter(x))
+                break
+            if isinstance(x, bool) or not isinstance(x, (int, float)):
+                return None
+            out.append(x)
+        else:
+            stack.pop()
+    return out
 
 
 def json_repr(v) -> str:

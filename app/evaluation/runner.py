@@ -54,11 +54,16 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
     from app.library import ObjectLibrary, register_object
 
     lib = ObjectLibrary(library_dir)
+    missing = [o for o in obj_ids if library_name(o) not in lib]
+    for obj_id in missing:  # all checked before the first (slow) registration
+        ds.symmetries(obj_id)
+        if not ds.model_path(obj_id).is_file():
+            raise AppError(f"object {obj_id} is a target of {ds.root} but has no model {ds.model_path(obj_id)}; "
+                           f"add the model, or drop the object from the targets ({ds.root / 'test_targets_bop19.json'})")
     for obj_id in obj_ids:
         name = library_name(obj_id)
         if name not in lib:
-            info = ds.models_info[obj_id]
-            register_object(ds.model_path(obj_id), name, library_dir, symmetries=info["symmetries"], seed=seed,
+            register_object(ds.model_path(obj_id), name, library_dir, symmetries=ds.symmetries(obj_id), seed=seed,
                             progress=progress, units="mm", skip=skip)
     return lib
 
@@ -123,6 +128,10 @@ def run_bop(
             stages["images"] = prev.get("images", {})
     done = {(r.scene_id, r.im_id) for r in rows} | {tuple(int(x) for x in k.split("_")) for k in stages["images"]}
     todo = [k for k in images if k not in done]
+    for scene_id, im_id in todo:  # a target without its image fails now, not after hours of work
+        if im_id not in ds.scene_camera(split, scene_id):
+            raise AppError(f"target image {im_id} of scene {scene_id} is not in "
+                           f"{ds.scene_dir(split, scene_id) / 'scene_camera.json'}; fix the targets or the scene")
 
     # Only our own estimators rate with the learned scorer; an injected one brings its own.
     wants_scorer = estimator is None or getattr(estimator, "needs_scorer", False)

@@ -57,6 +57,8 @@ def load_mesh(path: str | Path, units: str = "m"):
     path = Path(path)
     if units not in ("m", "mm"):
         raise AppError(f"units must be 'm' or 'mm', got {units!r}")
+    if path.is_dir():
+        raise AppError(f"{path} is a folder, not a mesh file; give the path of an OBJ, PLY or GLB file")
     if not path.is_file():
         raise AppError(f"mesh file {path} does not exist; give the path of an OBJ, PLY or GLB file")
     if path.suffix.lower() not in MESH_SUFFIXES:
@@ -69,6 +71,7 @@ def load_mesh(path: str | Path, units: str = "m"):
     except Exception as e:  # trimesh raises many types for corrupt files
         raise AppError(f"cannot read mesh {path}: {type(e).__name__}: {e}; check the file is a valid mesh") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(getattr(loaded, "faces", ())) == 0:
+        _refuse_non_finite(path)
         raise AppError(f"mesh {path} has no triangles (a point cloud or an empty scene?); give a triangle mesh")
     mesh = loaded
     if not np.all(np.isfinite(mesh.vertices)):
@@ -84,6 +87,21 @@ def load_mesh(path: str | Path, units: str = "m"):
             "pass --units mm (units='mm') to convert it, or scale it to metres"
         )
     return mesh
+
+
+def _refuse_non_finite(path: Path) -> None:
+    """trimesh's processing drops faces on NaN vertices, so a file whose only fault is a NaN
+    reads as "no triangles"; the unprocessed vertices tell the real fault."""
+    import trimesh
+
+    try:
+        with np.errstate(invalid="ignore"):
+            raw = trimesh.load(str(path), force="mesh", process=False)
+        bad = not np.all(np.isfinite(np.asarray(raw.vertices, dtype=np.float64)))
+    except Exception:  # noqa: BLE001 - unreadable either way; the caller's message stands
+        return
+    if bad:
+        raise AppError(f"mesh {path} has non-finite (NaN or infinite) vertex coordinates; repair or re-export it")
 
 
 def _face_colors_and_kind(mesh, face_index: np.ndarray, bary: np.ndarray, uv_bary_ok: bool):
