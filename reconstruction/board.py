@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.validate import number
 
 _TYPES = ("charuco", "grid")
 
@@ -158,22 +159,17 @@ def load_board(source: str | Path | dict | BoardSpec) -> BoardSpec:
     if missing:
         raise AppError(f"{where}: missing keys {missing} for a {btype} board")
     kw = dict(source)
-    try:
-        for k in ("squares_x", "squares_y", "markers_x", "markers_y", "first_id"):
-            if k in kw:
-                if isinstance(kw[k], bool) or float(kw[k]) != int(kw[k]):
-                    raise ValueError(k)
-                kw[k] = int(kw[k])
-        for k in ("square_length", "marker_length", "marker_separation"):
-            if k in kw:
-                if isinstance(kw[k], bool):
-                    raise ValueError(k)
-                kw[k] = float(kw[k])
-        if "legacy_pattern" in kw:
-            kw["legacy_pattern"] = bool(kw["legacy_pattern"])
-        kw["dictionary"] = str(kw.get("dictionary", "DICT_6X6_250"))
-    except (TypeError, ValueError):
-        raise AppError(f"{where}: counts must be integers and lengths numbers (metres)") from None
+    for k in ("squares_x", "squares_y", "markers_x", "markers_y", "first_id"):
+        if k in kw:
+            kw[k] = number(kw, k, f"{where} (counts are integers)", lo=0, integer=True)
+    for k in ("square_length", "marker_length", "marker_separation"):
+        if k in kw:
+            kw[k] = number(kw, k, f"{where} (lengths in metres)", lo=0.0, lo_open=True)
+    if not isinstance(kw.get("legacy_pattern", False), bool):
+        raise AppError(f"{where}: 'legacy_pattern' must be true or false")
+    if not isinstance(kw.get("dictionary", ""), str):
+        raise AppError(f"{where}: 'dictionary' must be an OpenCV dictionary name such as 'DICT_6X6_250'")
+    kw.setdefault("dictionary", "DICT_6X6_250")
     return BoardSpec(**kw)
 
 

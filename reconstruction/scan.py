@@ -116,8 +116,7 @@ def load_frame(folder: ScanFolder, k: int) -> tuple[np.ndarray, np.ndarray]:
         raise AppError(
             f"frame {folder.im_ids[k]}: depth is {d.shape[1]}x{d.shape[0]} but rgb is "
             f"{bgr.shape[1]}x{bgr.shape[0]}; depth must be registered to the colour image (same size)")
-    K = folder.Ks[k]
-    check_intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], bgr.shape[1], bgr.shape[0],
+    check_intrinsics(folder.Ks[k], bgr.shape[1], bgr.shape[0],
                      f"{folder.root / 'scene_camera.json'}, image {folder.im_ids[k]} (cam_K)")
     depth = d.astype(np.float32) * np.float32(folder.depth_scales[k] / 1000.0)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth

@@ -46,9 +46,10 @@ def load_camera_json(path: Path) -> tuple[CameraIntrinsics, float | None]:
     require_keys(cam, ("fx", "fy", "cx", "cy", "width", "height"), where)
     fx, fy, cx, cy = (number(cam, k, where) for k in ("fx", "fy", "cx", "cy"))
     width, height = (number(cam, k, where, lo=1, integer=True) for k in ("width", "height"))
-    check_intrinsics(fx, fy, cx, cy, width, height, where)
+    camera = CameraIntrinsics(fx, fy, cx, cy, width, height)
+    check_intrinsics(camera.K, width, height, where)
     scale = number(cam, "depth_scale", where, lo=0.0, lo_open=True) if "depth_scale" in cam else None
-    return CameraIntrinsics(fx, fy, cx, cy, width, height), scale
+    return camera, scale
 
 
 def save_json(path: Path, data) -> None:

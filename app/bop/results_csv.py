@@ -68,7 +68,7 @@ def load_results_with_lines(path: Path) -> list[tuple[int, ResultRow]]:
     if not path.is_file():
         raise AppError(f"results file {path} not found")
     rows = []
-    with open(path) as f:
+    with open(path, encoding="utf-8", errors="replace") as f:  # a binary file fails as unparsable lines
         for lineno, line in enumerate(f, start=1):
             if not line.strip():
                 continue

@@ -107,8 +107,7 @@ def _detect(args: argparse.Namespace) -> int:
         if cam.width and cam.height and (cam.width, cam.height) != (img.shape[1], img.shape[0]):
             raise AppError(f"camera file is for {cam.width}x{cam.height} images but {args.image} is "
                            f"{img.shape[1]}x{img.shape[0]}; use the matching calibration")
-        check_intrinsics(cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2], img.shape[1], img.shape[0],
-                         str(args.camera))
+        check_intrinsics(cam.K, img.shape[1], img.shape[0], str(args.camera))
         pose = detector.pose(det, cam)
         out["T_cam_board"] = None if pose is None else pose.T_cam_board.tolist()
         out["reprojection_error_px"] = None if pose is None else pose.reprojection_error_px

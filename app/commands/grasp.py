@@ -100,17 +100,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from grasping.trials import CellConfig, run_trials, summary_markdown
-
     if args.distractors[0] > args.distractors[1]:
         raise AppError(f"--distractors MIN MAX: MIN {args.distractors[0]} is above MAX {args.distractors[1]}")
-    eye = CellConfig.camera_eye_base if args.camera_eye is None else tuple(args.camera_eye)
-    target = CellConfig.camera_target_base if args.camera_target is None else tuple(args.camera_target)
-    if np.linalg.norm(np.subtract(eye, target)) < 1e-3:
-        raise AppError(f"--camera-eye {eye} and --camera-target {target} are the same point; "
+    if args.camera_eye is not None and args.camera_target is not None and \
+            np.linalg.norm(np.subtract(args.camera_eye, args.camera_target)) < 1e-3:
+        raise AppError(f"--camera-eye {args.camera_eye} and --camera-target {args.camera_target} are the same point; "
                        "the camera needs a direction to look in")
     if not Path(args.library).is_dir():
         raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
+    from app.library.library import ObjectLibrary
+
+    ObjectLibrary(args.library).load(args.object)  # name and files judged before the simulator starts
+    from grasping.trials import run_trials, summary_markdown
+
     summary = run_trials(
         library_dir=args.library,
         object_name=args.object,

@@ -144,13 +144,15 @@ def json_repr(v) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
-def check_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, height: int, where: str) -> None:
-    """Finite positive focal lengths and a principal point inside a non-empty image.
+def check_intrinsics(K, width: int, height: int, where: str) -> None:
+    """A 3x3 `K` with finite positive focal lengths and its principal point inside the image.
 
     A negative or zero focal length flips or collapses the projection, and a principal point
     far outside the image puts the optical axis off the sensor: either gives poses that look
     plausible and are wrong, so they are refused here instead of being estimated with.
     """
+    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     for name, v in (("fx", fx), ("fy", fy)):
         if not (math.isfinite(v) and v > 0):
             raise AppError(f"{where}: focal length {name} = {v} must be a finite positive number of pixels")

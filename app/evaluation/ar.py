@@ -34,6 +34,7 @@ from app.bop import BopDataset, ResultRow, layout
 from app.bop import io as bop_io
 from app.bop.results_csv import load_results_with_lines
 from app.core.errors import AppError
+from app.core.validate import check_intrinsics
 from app.evaluation import metrics
 
 VSD_THRESHOLDS = list(np.arange(0.05, 0.51, 0.05))
@@ -252,6 +253,7 @@ def compute_errors(
                 if depth is None and "vsd" in cfg.errors:
                     depth = bop_io.load_depth(ds.scene_dir(split, scene_id) / layout.DEPTH_FILE.format(im_id=im_id), cam["depth_scale"])
                 h, w = depth.shape if depth is not None else _image_size(ds, split, scene_id, im_id)
+                check_intrinsics(cam["K"], w, h, f"{ds.scene_dir(split, scene_id) / layout.SCENE_CAMERA}, image {im_id}")
                 obj = _object_data(ds, obj_id, cfg, cache)
                 vsd, mssd, mspd = target_errors(
                     np.stack([r.T_cam_obj for r in sel]), np.stack([g.T_cam_obj for g in obj_gts]), valid, obj,
