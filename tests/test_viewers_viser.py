@@ -190,9 +190,10 @@ def test_empty_run_folder_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "holds no results" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_bad_port_is_a_clear_error(run_dir):
-    with pytest.raises(AppError, match="out of range"):
-        serve(run_dir, port=70000, block=False)
+@pytest.mark.parametrize("port", [70000, 80, -1])
+def test_bad_port_is_a_clear_error(run_dir, port):
+    with pytest.raises(AppError, match="out of range; choose one between 1024 and 65535"):
+        serve(run_dir, port=port, block=False)
 
 
 def test_controls_rebuild_the_scene(run_dir):

@@ -516,7 +516,7 @@ def serve(
     `.stop()`). Raises AppError for a run folder without results or an impossible port.
     """
     run = load_run(run_dir)
-    if not 0 <= int(port) <= 65535:
+    if not (int(port) == 0 or 1024 <= int(port) <= 65535):  # below 1024 needs root; 0 picks a free one
         raise AppError(f"port {port} is out of range; choose one between 1024 and 65535 (0: any free port)")
     notes: list[str] = []
     requested = int(port)
