@@ -474,7 +474,8 @@ def _case_target_without_model(w, c):
     toy = _toy_copy(w, c)
     (toy / "test_targets_bop19.json").write_text(json.dumps([{"scene_id": 1, "im_id": 0, "obj_id": 9,
                                                               "inst_count": 1}]))
-    return ["bop", "--dataset", toy, "--method", "ppf", "--out", c / "r.csv", "--quiet"], "object 9 is not in"
+    return ["bop", "--dataset", toy, "--method", "ppf", "--out", c / "r.csv", "--quiet"], \
+        "object 9 is a target of"
 
 
 def _case_models_info_without_diameters(w, c):

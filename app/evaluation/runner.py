@@ -55,11 +55,15 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
 
     lib = ObjectLibrary(library_dir)
     missing = [o for o in obj_ids if library_name(o) not in lib]
+    targets_file = ds.root / "test_targets_bop19.json"
     for obj_id in missing:  # all checked before the first (slow) registration
-        ds.symmetries(obj_id)
+        if obj_id not in ds.models_info:
+            raise AppError(f"object {obj_id} is a target of {ds.root} but has no entry in "
+                           f"{ds.root / ds.models_dir / 'models_info.json'}; add its model, or drop the object "
+                           f"from the targets ({targets_file})")
         if not ds.model_path(obj_id).is_file():
             raise AppError(f"object {obj_id} is a target of {ds.root} but has no model {ds.model_path(obj_id)}; "
-                           f"add the model, or drop the object from the targets ({ds.root / 'test_targets_bop19.json'})")
+                           f"add the model, or drop the object from the targets ({targets_file})")
     for obj_id in obj_ids:
         name = library_name(obj_id)
         if name not in lib:
