@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import positive_float
+
 HELP = "regenerate the benchmark datasets and the report with the paper's tables"
 
 
@@ -17,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", choices=("lmo-like", "ycbv-like"), default=None, help="run one benchmark only")
     parser.add_argument("--methods", default=None,
                         help="comma-separated subset of methods (default: the Table 1 methods + ablation extras)")
-    parser.add_argument("--budget-minutes", type=float, default=None,
+    parser.add_argument("--budget-minutes", type=positive_float, default=None,
                         help="stop adding images when this much time is spent (methods advance together, so the "
                              "report covers the same first images for all); a rerun resumes")
     parser.add_argument("--report-only", action="store_true",

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import fraction, int_in, non_negative_int, positive_float, positive_int
 
 HELP = "train the zero-shot scorer on simulated scenes of training objects"
 
@@ -25,51 +26,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--data", type=Path, nargs="+", default=None,
                      help="sample cache folder(s) of this command, or BOP dataset(s) of training objects "
                           "(e.g. `synth --preset train`)")
-    src.add_argument("--generate", type=int, default=None, metavar="N",
+    src.add_argument("--generate", type=positive_int, default=None, metavar="N",
                      help="render N training images here (procedural training objects, or --objects)")
     src.add_argument("--average", type=Path, nargs="+", default=None, metavar="WEIGHTS",
                      help="no training: write the mean of these saved scorers' weights (a model soup; "
                           "the shipped weights are run 5 and run 10 averaged, see the model card)")
     parser.add_argument("--objects", type=Path, default=None,
                         help="with --generate: a folder of meshes / an object library to use as training objects")
-    parser.add_argument("--n-objects", type=int, default=24, help="with --generate: procedural objects to make")
+    parser.add_argument("--n-objects", type=positive_int, default=24, help="with --generate: procedural objects to make")
     parser.add_argument("--cache", type=Path, default=None,
                         help="where generated / converted samples are cached (default: next to --out)")
     parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
-    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--epochs", type=positive_int, default=20)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--hypotheses-per-image", type=int, default=96,
+    parser.add_argument("--hypotheses-per-image", type=int_in(2), default=96,
                         help="hypotheses cached per image (one ground-truth-like, the rest perturbed)")
-    parser.add_argument("--hypotheses-per-step", type=int, default=32,
+    parser.add_argument("--hypotheses-per-step", type=non_negative_int, default=32,
                         help="random subset (GT-like always in) used per step; 0 = all")
-    parser.add_argument("--points", type=int, default=600, help="model points per hypothesis")
-    parser.add_argument("--ppf", type=int, default=0, metavar="K",
+    parser.add_argument("--points", type=int_in(16), default=600, help="model points per hypothesis")
+    parser.add_argument("--ppf", type=non_negative_int, default=0, metavar="K",
                         help="with --generate: replace the last K perturbed hypotheses of each image by the "
                              "top-K PPF hypotheses (app.hypotheses.ppf)")
-    parser.add_argument("--real", type=int, nargs=2, default=None, metavar=("PPF", "SIFT"),
+    parser.add_argument("--real", type=non_negative_int, nargs=2, default=None, metavar=("PPF", "SIFT"),
                         help="with a BOP --data: add the estimator's own hypotheses to every sample, the top "
                              "PPF poses and SIFT random single-match poses (the training objects are "
                              "registered into DATA/library first)")
-    parser.add_argument("--axis-negatives", type=int, default=0, metavar="N",
+    parser.add_argument("--axis-negatives", type=non_negative_int, default=0, metavar="N",
                         help="add N hard negatives per training sample: the ground truth turned about a "
                         "principal axis of the model (depth-perfect on cans and boxes, wrong print)")
-    parser.add_argument("--align", type=int, default=0, metavar="ITERS",
+    parser.add_argument("--align", type=non_negative_int, default=0, metavar="ITERS",
                         help="align every hypothesis onto the observed surface first, as the estimator "
                         "does before rating (EstimatorConfig.align_iterations; the shipped weights: 3)")
-    parser.add_argument("--workers", type=int, default=1,
+    parser.add_argument("--workers", type=positive_int, default=1,
                         help="processes for converting a BOP --data (registration, hypotheses)")
     parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
                         help="epoch selection on the validation images: recall of the top-1 at 0.1 d "
                              "(ties: mean error), or mean top-1 error")
     parser.add_argument("--init", type=Path, default=None, metavar="WEIGHTS",
                         help="start from these weights (fine-tuning) instead of a random initialisation")
-    parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate (method.md: 3e-4)")
-    parser.add_argument("--milestones", type=float, nargs=2, default=(0.3, 0.8), metavar=("F1", "F2"),
+    parser.add_argument("--lr", type=positive_float, default=3e-4, help="Adam learning rate (method.md: 3e-4)")
+    parser.add_argument("--milestones", type=fraction, nargs=2, default=(0.3, 0.8), metavar=("F1", "F2"),
                         help="fractions of the epochs after which the learning rate drops x0.1 "
                              "(method.md: after 30 and 80 of 100 epochs)")
-    parser.add_argument("--val-fraction", type=float, default=0.15)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (the machine is shared)")
-    parser.add_argument("--loader-workers", type=int, default=1,
+    parser.add_argument("--val-fraction", type=fraction, default=0.15)
+    parser.add_argument("--threads", type=positive_int, default=2, help="torch threads (the machine is shared)")
+    parser.add_argument("--loader-workers", type=non_negative_int, default=1,
                         help="1: a second thread computes the next steps' features during each step (0: inline)")
     parser.add_argument("--variant", choices=("pointnet2", "pointnet"), default="pointnet2")
     parser.add_argument("--grouping", choices=("views", "model", "exact", "mixed"), default="views",
@@ -79,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "mixed: views or exact, even odds per step")
     parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
                         help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
-    parser.add_argument("--color-jitter", type=float, nargs=4, default=(0.2, 0.2, 0.2, 0.05),
+    parser.add_argument("--color-jitter", type=fraction, nargs=4, default=(0.2, 0.2, 0.2, 0.05),
                         metavar=("B", "C", "S", "H"),
                         help="observation-only colour jitter: brightness, contrast, saturation, hue "
                              "(method.md: 0.2 0.2 0.2 0.05). At the true pose it puts colour differences "
@@ -108,12 +109,8 @@ def run(args: argparse.Namespace) -> int:
         return _average(args)
     if (args.data is None) == (args.generate is None):
         raise AppError("give exactly one of --data DIR... or --generate N (or --average WEIGHTS...)")
-    if args.epochs < 1:
-        raise AppError("--epochs must be at least 1")
     if not all(0.0 <= v <= 1.0 for v in args.color_jitter) or args.color_jitter[3] > 0.5:
         raise AppError("--color-jitter: brightness, contrast and saturation in [0, 1], hue in [0, 0.5]")
-    if args.points < 16 or args.hypotheses_per_image < 2:
-        raise AppError("--points must be >= 16 and --hypotheses-per-image >= 2")
     if args.out.suffix != ".pt":
         raise AppError(f"--out {args.out} must end in .pt")
     torch.set_num_threads(max(1, args.threads))
@@ -142,10 +139,6 @@ def run(args: argparse.Namespace) -> int:
             samples += s
             models.update(m)
             metas.append({"source": str(d), **meta})
-    if args.axis_negatives < 0:
-        raise AppError("--axis-negatives must be >= 0")
-    if args.align < 0:
-        raise AppError("--align must be >= 0")
     n_aligned = align_samples(samples, models, args.align, progress=not args.quiet)
     n_axis = add_axis_negatives(samples, models, args.axis_negatives, args.seed)
     data_s = time.perf_counter() - t0
