@@ -375,6 +375,16 @@ def generate_cases(w: Path, base: Path, seed: int = SEED) -> list[Case]:
     cases.append(Case("grasp --object outside the library", ["grasp", "--library", w / "lib", "--object", "../lib/box",
                                                              "--scenes", "1", "--quiet"], "object name", (c, w)))
 
+    for cmd, flag, kind in (("estimate", "--json", "under a file"), ("estimate", "--picture", "a folder"),
+                            ("estimate", "--out", "a file"), ("bop", "--out", "a folder"), ("scan", "--out", "a file"),
+                            ("synth", "--out", "under a file"), ("grasp", "--markdown", "under a file"),
+                            ("board", "--out", "a folder"), ("evaluate", "--json", "under a file")):
+        c = folder()
+        (c / "file").write_text("x")
+        target = {"under a file": c / "file" / "x.out", "a folder": c, "a file": c / "file"}[kind]
+        argv = _base_argv(cmd, w, c) if cmd != "evaluate" else ["evaluate", "--dataset", w / "toy", "--results",
+                                                                 w / "gt.csv", "--quiet"]
+        cases.append(Case(f"{cmd} {flag} {kind}", [*argv, flag, target], flag, (c, w)))
     for cmd, flag, values in _flag_cases(rng):
         c = folder()
         cases.append(Case(f"{cmd} {flag} {' '.join(values)}", [*_base_argv(cmd, w, c), flag, *values], flag, (c, w)))

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-from pathlib import Path
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, to_jsonable
-from app.core.validate import positive_int
+from app.core.validate import output_file, positive_int
 
 HELP = "microbenchmarks (synth, features, scoring, hypotheses, scan), JSON out"
 TARGETS = ("synth", "features", "scoring", "hypotheses", "scan")
@@ -19,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="target", metavar="TARGET", required=True)
     for name in TARGETS:
         p = sub.add_parser(name, help=f"benchmark {name}")
-        p.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+        p.add_argument("--json", type=output_file, default=None, help="also write the JSON here")
         p.add_argument("--repeats", type=positive_int, default=5, help="repeats; medians are reported")
         p.add_argument("--seed", type=int, default=0)
         try:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import positive_float
+from app.core.validate import output_folder, positive_float
 
 HELP = "regenerate the benchmark datasets and the report with the paper's tables"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
+    parser.add_argument("--out", type=output_folder, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
     parser.add_argument("--quick", action="store_true", help="a few images per benchmark: a smoke test of the whole chain")
     parser.add_argument("--datasets", type=Path, default=None,
                         help="where the benchmark datasets live (default: OUT/datasets); existing ones are reused")

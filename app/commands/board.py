@@ -19,17 +19,17 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
-from app.core.validate import check_intrinsics, float_in
+from app.core.validate import check_intrinsics, float_in, output_file
 
 HELP = "write a printable fiducial board (board --out), or detect it in an image (board detect)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=None, help="PNG to write (with DPI metadata)")
+    parser.add_argument("--out", type=output_file, default=None, help="PNG to write (with DPI metadata)")
     parser.add_argument("--dpi", type=float_in(30.0, 2400.0), default=300.0, help="print resolution (dots per inch)")
     parser.add_argument("--board", type=Path, default=None,
                         help="board JSON (default: assets/boards/charuco_5x7.json)")
-    parser.add_argument("--pdf", type=Path, default=None, help="also write a true-scale PDF here")
+    parser.add_argument("--pdf", type=output_file, default=None, help="also write a true-scale PDF here")
     parser.add_argument("--margin-mm", type=float_in(0.0, 100.0), default=10.0,
                         help="white border around the board (quiet zone and a scale caption)")
     sub = parser.add_subparsers(dest="action", metavar="detect")
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d.add_argument("--camera", type=Path, default=None,
                    help="BOP camera.json (fx, fy, cx, cy, width, height[, dist]) or OpenCV "
                         "calibration YAML (camera_matrix, distortion_coefficients)")
-    d.add_argument("--overlay", type=Path, default=None, help="write a PNG with the detections drawn")
+    d.add_argument("--overlay", type=output_file, default=None, help="write a PNG with the detections drawn")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import non_negative_int, positive_int
+from app.core.validate import non_negative_int, output_file, output_folder, positive_int
 
 HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
 
@@ -16,8 +16,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (real LM-O / YCB-V or synth output)")
     parser.add_argument("--split", default="test", help="dataset split (default: test)")
     parser.add_argument("--method", required=True, choices=METHODS, help="hypotheses + rating")
-    parser.add_argument("--out", type=Path, required=True, help="results CSV to write (resumed if it exists)")
-    parser.add_argument("--library", type=Path, default=None,
+    parser.add_argument("--out", type=output_file, required=True, help="results CSV to write (resumed if it exists)")
+    parser.add_argument("--library", type=output_folder, default=None,
                         help="object library folder (default: DATASET/library; missing objects are registered from "
                              "the dataset's models)")
     parser.add_argument("--limit", type=positive_int, default=None, help="only the first N target images")
@@ -40,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "objects do not stand on it)")
     parser.add_argument("--no-turns", action="store_true",
                         help="keep the refined pose instead of choosing among its shape turns by colour")
-    parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
+    parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

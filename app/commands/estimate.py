@@ -11,7 +11,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
-from app.core.validate import non_negative_int, positive_float, positive_int, warn
+from app.core.validate import non_negative_int, output_file, output_folder, positive_float, positive_int, warn
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
@@ -48,10 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "not stand on it)")
     p.add_argument("--no-turns", action="store_true",
                    help="keep the refined pose instead of choosing among its shape turns by colour")
-    p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
-    p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
-    p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
-    p.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd)")
+    p.add_argument("--json", type=output_file, default=None, help="write the result JSON here (default: stdout only)")
+    p.add_argument("--picture", type=output_file, default=None, help="PNG overlay of the hypotheses coloured by score")
+    p.add_argument("--out", type=output_folder, default=None, help="run folder for `python -m app view`")
+    p.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd)")
     p.add_argument("--seed", type=int, default=0)
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import output_file
+
 HELP = "AR report (VSD/MSSD/MSPD) of a results CSV against a BOP dataset"
 
 
@@ -12,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (models/, SPLIT/, ...)")
     parser.add_argument("--results", type=Path, required=True, help="BOP results CSV (scene_id,im_id,obj_id,score,R,t,time)")
     parser.add_argument("--split", default="test", help="dataset split (default: test)")
-    parser.add_argument("--json", type=Path, default=None,
+    parser.add_argument("--json", type=output_file, default=None,
                         help="where to write the JSON report (default: RESULTS with .eval.json); a .md is written beside it")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import finite_float, fraction, non_negative_float, non_negative_int, positive_int
+from app.core.validate import finite_float, fraction, non_negative_float, non_negative_int, output_file, positive_int
 
 HELP = "rehearse grasps of an object in simulated cluttered scenes"
 
@@ -91,9 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
         "to measure how much pose error the grasps tolerate",
     )
-    parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
-    parser.add_argument("--markdown", type=Path, default=None, help="write the markdown summary here")
-    parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the trials")
+    parser.add_argument("--json", type=output_file, default=None, help="write the summary JSON here")
+    parser.add_argument("--markdown", type=output_file, default=None, help="write the markdown summary here")
+    parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the trials")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -11,6 +11,7 @@ import logging
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import output_folder
 
 HELP = "add a mesh to an object library (points, PPF table, SIFT features, grasps)"
 
@@ -18,7 +19,7 @@ HELP = "add a mesh to an object library (points, PPF table, SIFT features, grasp
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("mesh", type=Path, help="OBJ, PLY or GLB mesh (texture or vertex colours), metres")
     parser.add_argument("--name", required=True, help="object name in the library")
-    parser.add_argument("--library", required=True, type=Path, help="library folder (created if missing)")
+    parser.add_argument("--library", required=True, type=output_folder, help="library folder (created if missing)")
     parser.add_argument(
         "--symmetries",
         default=None,

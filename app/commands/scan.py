@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import check_object_name, float_in, int_in, positive_float, positive_int
+from app.core.validate import check_object_name, float_in, int_in, output_folder, positive_float, positive_int
 
 HELP = "reconstruct a textured mesh from a scan folder"
 
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scan_dir", type=Path, help="BOP scene folder: rgb/, depth/, scene_camera.json")
     parser.add_argument("--board", type=Path, default=None,
                         help="board JSON (default: SCAN_DIR/board.json)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder (written atomically)")
+    parser.add_argument("--out", type=output_folder, required=True, help="output folder (written atomically)")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
     parser.add_argument("--voxel-mm", type=float_in(0.5, 20.0), default=2.0, help="TSDF voxel size in mm (1-3; 0.5-20 accepted)")
     parser.add_argument("--min-frames", type=positive_int, default=5, help="accepted frames needed")
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame")
     parser.add_argument("--register", metavar="NAME", default=None,
                         help="also register the mesh under NAME in --library")
-    parser.add_argument("--library", type=Path, default=None, help="object library folder for --register")
+    parser.add_argument("--library", type=output_folder, default=None, help="object library folder for --register")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import int_in, positive_int
+from app.core.validate import int_in, output_folder, positive_int
 
 HELP = "render a BOP-format dataset of simulated scenes (presets lmo-like, ycbv-like, scan, train)"
 
@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--preset", choices=list(PRESETS), default="ycbv-like",
                         help="; ".join(f"{k}: {v.description}" for k, v in PRESETS.items()))
-    parser.add_argument("--out", type=Path, required=True, help="output dataset folder (BOP layout)")
+    parser.add_argument("--out", type=output_folder, required=True, help="output dataset folder (BOP layout)")
     parser.add_argument("--scenes", type=positive_int, default=1, help="number of scenes")
     parser.add_argument("--images-per-scene", type=positive_int, default=None,
                         help="images per scene (default 5; 48 for --preset scan)")

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import fraction, int_in, non_negative_int, positive_float, positive_int
+from app.core.validate import fraction, int_in, non_negative_int, output_file, positive_float, positive_int
 
 HELP = "train the zero-shot scorer on simulated scenes of training objects"
 
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-objects", type=positive_int, default=24, help="with --generate: procedural objects to make")
     parser.add_argument("--cache", type=Path, default=None,
                         help="where generated / converted samples are cached (default: next to --out)")
-    parser.add_argument("--out", type=Path, required=True, help="weights file to write (.pt)")
+    parser.add_argument("--out", type=output_file, required=True, help="weights file to write (.pt)")
     parser.add_argument("--epochs", type=positive_int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--hypotheses-per-image", type=int_in(2), default=96,

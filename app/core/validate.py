@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -72,6 +74,31 @@ non_negative_int = int_in(0)
 positive_int = int_in(1)
 fraction = float_in(0.0, 1.0)
 port_number = int_in(1024, 65535)
+
+
+def _writable_place(text: str, folder: bool) -> Path:
+    p = Path(text)
+    if p.exists() and p.is_dir() != folder:
+        raise argparse.ArgumentTypeError(f"{p} is a {'file' if folder else 'folder'}; give a "
+                                         f"{'folder' if folder else 'file name'}")
+    a = p if folder and p.exists() else p.parent
+    while not a.exists() and a != a.parent:
+        a = a.parent
+    if not a.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot write {p}: {a} is a file, not a folder")
+    if not os.access(a, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"cannot write {p}: no write permission in {a}; choose another place")
+    return p
+
+
+def output_file(text: str) -> Path:
+    """An argparse `type=` for a file to write: refused at once, not after the work it records."""
+    return _writable_place(text, folder=False)
+
+
+def output_folder(text: str) -> Path:
+    """An argparse `type=` for a folder to write (created later, by the command)."""
+    return _writable_place(text, folder=True)
 
 
 # ---------------------------------------------------------------- values read from files
