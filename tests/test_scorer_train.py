@@ -100,9 +100,12 @@ def test_train_command_rejects_bad_arguments(tmp_path):
         cmd.run(parser.parse_args(["--out", str(tmp_path / "w.pt")]))
     with pytest.raises(AppError, match=".pt"):
         cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.bin")]))
+    with pytest.raises(SystemExit):  # a jitter above 1 is refused while parsing, before any work
+        parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.pt"), "--color-jitter", "0.2", "0.2",
+                           "1.5", "0.05"])
     with pytest.raises(AppError, match="--color-jitter"):
         cmd.run(parser.parse_args(["--generate", "4", "--out", str(tmp_path / "w.pt"), "--color-jitter", "0.2", "0.2",
-                                   "1.5", "0.05"]))
+                                   "0.2", "0.8"]))
 
 
 def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
