@@ -223,6 +223,9 @@ def _flag_cases(rng: random.Random):
         ("board", "--dpi", ["0", "nan", "1e9"]),
         ("board", "--margin-mm", ["-1", "inf"]),
         ("view", "--port", ["0", "80", "70000", "http"]),
+        ("estimate", "--seed", ["-1", str(2**64)]),
+        ("grasp", "--seed", ["-7"]),
+        ("synth", "--seed", ["-1", "1e3"]),
     ]
     for cmd, flag, values in flags:
         v = rng.choice(values)
@@ -356,6 +359,15 @@ def generate_cases(w: Path, base: Path, seed: int = SEED) -> list[Case]:
         c = folder()
         cases.append(Case(f"register --name {bad!r}", ["register", w / "box.obj", f"--name={bad}", "--library",
                                                          c / "lib", "--quiet"], "object name", (c, w)))
+
+    for text in ("[1, 2]", '{"symmetries_continuous": [{"axis": "z"}]}', "{nope"):
+        c = folder()
+        cases.append(Case(f"register --symmetries {text}", ["register", w / "box.obj", "--name", "m", "--library",
+                                                             c / "lib", "--symmetries", text, "--quiet"],
+                          "symmetries", (c, w)))
+    c = folder()
+    (c / "w.pt").write_bytes(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64))))
+    cases.append(Case("estimate --scorer a corrupt file", [*est(c), "--scorer", c / "w.pt"], "w.pt", (c, w)))
 
     for name, edit, mention in _board_cases(rng):
         c = folder()

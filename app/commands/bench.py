@@ -8,7 +8,7 @@ import json
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, to_jsonable
-from app.core.validate import output_file, positive_int
+from app.core.validate import output_file, positive_int, seed_value
 
 HELP = "microbenchmarks (synth, features, scoring, hypotheses, scan), JSON out"
 TARGETS = ("synth", "features", "scoring", "hypotheses", "scan")
@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=f"benchmark {name}")
         p.add_argument("--json", type=output_file, default=None, help="also write the JSON here")
         p.add_argument("--repeats", type=positive_int, default=5, help="repeats; medians are reported")
-        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--seed", type=seed_value, default=0)
         try:
             mod = importlib.import_module(f"app.bench.{name}")
         except ModuleNotFoundError as e:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import non_negative_int, output_file, output_folder, positive_int
+from app.core.validate import non_negative_int, output_file, output_folder, positive_int, seed_value
 
 HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
 
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the dataset's models)")
     parser.add_argument("--limit", type=positive_int, default=None, help="only the first N target images")
     parser.add_argument("--overwrite", action="store_true", help="start again instead of resuming an existing --out")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument("--refine-top-k", type=positive_int, default=None, metavar="K",
                         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one "
                              "(default 5; 1 = the paper's single refinement)")

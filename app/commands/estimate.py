@@ -11,7 +11,15 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
-from app.core.validate import non_negative_int, output_file, output_folder, positive_float, positive_int, warn
+from app.core.validate import (
+    non_negative_int,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    seed_value,
+    warn,
+)
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
@@ -52,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--picture", type=output_file, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=output_folder, default=None, help="run folder for `python -m app view`")
     p.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed_value, default=0)
 
 
 def load_input(args):

@@ -14,7 +14,15 @@ import sys
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import finite_float, fraction, non_negative_float, non_negative_int, output_file, positive_int
+from app.core.validate import (
+    finite_float,
+    fraction,
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    positive_int,
+    seed_value,
+)
 
 HELP = "rehearse grasps of an object in simulated cluttered scenes"
 
@@ -29,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="estimated",
         help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument(
         "--method",
         default=None,

@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import output_folder
+from app.core.validate import json_repr, output_folder, seed_value
 
 HELP = "add a mesh to an object library (points, PPF table, SIFT features, grasps)"
 
@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grasps", type=Path, default=None, help="grasps JSON to store instead of annotating")
     parser.add_argument("--units", choices=("m", "mm"), default="m", help="units of the mesh file (default m)")
     parser.add_argument("--force", action="store_true", help="replace an object of the same name")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the surface sampling and grasp annotation")
+    parser.add_argument("--seed", type=seed_value, default=0, help="seed of the surface sampling and grasp annotation")
     parser.add_argument(
         "--skip", default="", help="extras not to build now, comma-separated: ppf,sift,grasps (default: none)"
     )
@@ -45,9 +45,12 @@ def _parse_symmetries(text: str | None) -> dict | None:
             raise AppError(f"symmetries file {p} does not exist")
         text = p.read_text()
     try:
-        return json.loads(text)
+        sym = json.loads(text)
     except json.JSONDecodeError as e:
         raise AppError(f"--symmetries is not valid JSON ({e}); give a BOP models_info entry or a .json file") from None
+    if not isinstance(sym, dict):
+        raise AppError(f"--symmetries must be a JSON object (one BOP models_info entry), got {json_repr(sym)}")
+    return sym
 
 
 def run(args: argparse.Namespace) -> int:

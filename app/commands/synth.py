@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import int_in, output_folder, positive_int
+from app.core.validate import int_in, output_folder, positive_int, seed_value
 
 HELP = "render a BOP-format dataset of simulated scenes (presets lmo-like, ycbv-like, scan, train)"
 
@@ -19,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=positive_int, default=1, help="number of scenes")
     parser.add_argument("--images-per-scene", type=positive_int, default=None,
                         help="images per scene (default 5; 48 for --preset scan)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument("--objects", type=Path, default=None,
                         help="folder of extra TRAINING objects (<name>.urdf, <name>/textured.obj or mesh files), "
                              "e.g. ../shared/objects/ycb; used by --preset train (and as distractors)")

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from app.core.errors import AppError
-from app.core.validate import fraction, int_in, non_negative_int, output_file, positive_float, positive_int
+from app.core.validate import fraction, int_in, non_negative_int, output_file, positive_float, positive_int, seed_value
 
 HELP = "train the zero-shot scorer on simulated scenes of training objects"
 
@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where generated / converted samples are cached (default: next to --out)")
     parser.add_argument("--out", type=output_file, required=True, help="weights file to write (.pt)")
     parser.add_argument("--epochs", type=positive_int, default=20)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument("--hypotheses-per-image", type=int_in(2), default=96,
                         help="hypotheses cached per image (one ground-truth-like, the rest perturbed)")
     parser.add_argument("--hypotheses-per-step", type=non_negative_int, default=32,
@@ -78,7 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "rating of every hypothesis); model: one model-space grouping for all hypotheses; "
                              "exact: each hypothesis's own grouping, as the estimator re-rates its best ones; "
                              "mixed: views or exact, even odds per step")
-    parser.add_argument("--drop-channels", type=int, nargs="*", default=[],
+    parser.add_argument("--drop-channels", type=int_in(0, 6), nargs="*", default=[],
                         help="ablation: zero these feature channels (0-1 uv, 2-4 HSV, 5 depth, 6 normals)")
     parser.add_argument("--color-jitter", type=fraction, nargs=4, default=(0.2, 0.2, 0.2, 0.05),
                         metavar=("B", "C", "S", "H"),

@@ -74,6 +74,8 @@ non_negative_int = int_in(0)
 positive_int = int_in(1)
 fraction = float_in(0.0, 1.0)
 port_number = int_in(1024, 65535)
+seed_value = int_in(0, 2**32 - 1)
+"""numpy's generators refuse negative seeds and torch 64-bit overflow: one range for every --seed."""
 
 
 def _writable_place(text: str, folder: bool) -> Path:

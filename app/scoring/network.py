@@ -934,10 +934,13 @@ def load_scorer(path: str | Path | None = None, device: str | torch.device | Non
         raise AppError(f"scorer weights not found at {path}; train them with `python -m app train` "
                        "or pass the path of a saved scorer")
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001 - torch's unpickler raises many types for a foreign file
+            raise ValueError((str(e).strip().splitlines() or [type(e).__name__])[-1]) from None
         net = ZephyrScorer(in_channels=int(blob["in_channels"]), variant=str(blob["variant"]))
         net.load_state_dict(blob["state_dict"])
-    except (KeyError, RuntimeError, ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
+    except (KeyError, TypeError, RuntimeError, ValueError, OSError, EOFError, pickle.UnpicklingError) as e:
         raise AppError(f"{path} is not a saved ZePHyR scorer ({e}); re-train or re-download it") from None
     net.meta = dict(blob.get("meta", {}))
     if device == "auto":
