@@ -11,6 +11,7 @@ case of issue 25.
 from __future__ import annotations
 
 import json
+import os
 import random
 import shutil
 import sys
@@ -27,7 +28,8 @@ from app.bop import io as bio
 from app.cli import main
 from app.evaluation.toy import K_TOY, write_toy_dataset
 
-SEED = 25
+SEED = int(os.environ.get("FUZZ_SEED", "25"))
+"""Another seed draws other bad values: FUZZ_SEED=7 pytest tests/test_fuzz_cli.py."""
 ROOT = Path(__file__).resolve().parents[1]
 BOARD = ROOT / "assets" / "boards" / "charuco_5x7.json"
 NAN = float("nan")
@@ -422,6 +424,11 @@ def controls(w: Path, base: Path) -> list[tuple[str, list, str]]:
         ("register --units mm", ["register", w / "toy" / "models" / "obj_000001.ply", "--name", "obj1", "--library",
                                  c / "lib", "--units", "mm", "--skip", "ppf,sift,grasps", "--quiet"],
          c / "lib" / "obj1" / "manifest.json"),
+        ("register with PPF", ["register", w / "box.obj", "--name", "box", "--library", c / "ppf_lib", "--skip",
+                               "sift,grasps", "--quiet"], c / "ppf_lib" / "box" / "ppf.npz"),
+        ("estimate", ["estimate", "--library", c / "ppf_lib", "--object", "box", "--method", "ppf", "--no-icp",
+                      "--rgb", w / "rgb.png", "--depth", w / "depth.png", "--camera", w / "camera.json", "--json",
+                      c / "e.json"], c / "e.json"),
     ]
 
 
