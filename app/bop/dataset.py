@@ -57,9 +57,8 @@ def load_scene_frame(scene_dir: Path, im_id: int, cameras: dict[int, dict], scen
     if depth.shape != rgb.shape[:2]:
         raise AppError(f"{depth_path}: depth is {depth.shape[::-1]} but rgb is {rgb.shape[1::-1]}; they must match")
     h, w = depth.shape
-    camera = CameraIntrinsics.from_K(cam["K"], w, h)
     check_intrinsics(cam["K"], w, h, f"{scene_dir / layout.SCENE_CAMERA}, image {im_id} (cam_K)")
-    return RGBDFrame(rgb, depth, camera, scene_id=scene_id, im_id=im_id)
+    return RGBDFrame(rgb, depth, CameraIntrinsics.from_K(cam["K"], w, h), scene_id=scene_id, im_id=im_id)
 
 
 class BopDataset:
