@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.core.validate import output_folder, positive_float
+
 HELP = "regenerate the benchmark datasets and the report with the paper's tables"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
+    parser.add_argument("--out", type=output_folder, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
     parser.add_argument("--quick", action="store_true", help="a few images per benchmark: a smoke test of the whole chain")
     parser.add_argument("--datasets", type=Path, default=None,
                         help="where the benchmark datasets live (default: OUT/datasets); existing ones are reused")
@@ -17,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--only", choices=("lmo-like", "ycbv-like"), default=None, help="run one benchmark only")
     parser.add_argument("--methods", default=None,
                         help="comma-separated subset of methods (default: the Table 1 methods + ablation extras)")
-    parser.add_argument("--budget-minutes", type=float, default=None,
+    parser.add_argument("--budget-minutes", type=positive_float, default=None,
                         help="stop adding images when this much time is spent (methods advance together, so the "
                              "report covers the same first images for all); a rerun resumes")
     parser.add_argument("--report-only", action="store_true",

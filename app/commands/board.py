@@ -19,17 +19,18 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.validate import check_intrinsics, float_in, output_file
 
 HELP = "write a printable fiducial board (board --out), or detect it in an image (board detect)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=None, help="PNG to write (with DPI metadata)")
-    parser.add_argument("--dpi", type=float, default=300.0, help="print resolution (dots per inch)")
+    parser.add_argument("--out", type=output_file, default=None, help="PNG to write (with DPI metadata)")
+    parser.add_argument("--dpi", type=float_in(30.0, 2400.0), default=300.0, help="print resolution (dots per inch)")
     parser.add_argument("--board", type=Path, default=None,
                         help="board JSON (default: assets/boards/charuco_5x7.json)")
-    parser.add_argument("--pdf", type=Path, default=None, help="also write a true-scale PDF here")
-    parser.add_argument("--margin-mm", type=float, default=10.0,
+    parser.add_argument("--pdf", type=output_file, default=None, help="also write a true-scale PDF here")
+    parser.add_argument("--margin-mm", type=float_in(0.0, 100.0), default=10.0,
                         help="white border around the board (quiet zone and a scale caption)")
     sub = parser.add_subparsers(dest="action", metavar="detect")
     d = sub.add_parser("detect", help="detect the board in one image and print JSON")
@@ -39,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d.add_argument("--camera", type=Path, default=None,
                    help="BOP camera.json (fx, fy, cx, cy, width, height[, dist]) or OpenCV "
                         "calibration YAML (camera_matrix, distortion_coefficients)")
-    d.add_argument("--overlay", type=Path, default=None, help="write a PNG with the detections drawn")
+    d.add_argument("--overlay", type=output_file, default=None, help="write a PNG with the detections drawn")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -58,8 +59,6 @@ def _write(args: argparse.Namespace) -> int:
     from reconstruction.board import DEFAULT_BOARD, board_image, board_size_m, load_board
 
     spec = load_board(args.board or DEFAULT_BOARD)
-    if not 30 <= args.dpi <= 2400:
-        raise AppError(f"--dpi {args.dpi} is out of range; use 150-600 for printing")
     ppm = args.dpi / 0.0254
     img = board_image(spec, ppm)
     m = int(round(args.margin_mm / 1000.0 * ppm))
@@ -94,15 +93,12 @@ def _write(args: argparse.Namespace) -> int:
 def _detect(args: argparse.Namespace) -> int:
     import cv2
 
+    from app.bop.io import read_image
     from reconstruction.board import load_board
     from reconstruction.detect import BoardDetector, load_camera
 
     spec = load_board(args.board)
-    if not args.image.is_file():
-        raise AppError(f"image {args.image} does not exist")
-    img = cv2.imread(str(args.image), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise AppError(f"image {args.image} could not be read; give a PNG or JPG")
+    img = read_image(args.image, cv2.IMREAD_GRAYSCALE)
     detector = BoardDetector(spec)
     det = detector.detect(img)
     out = det.to_json()
@@ -111,6 +107,7 @@ def _detect(args: argparse.Namespace) -> int:
         if cam.width and cam.height and (cam.width, cam.height) != (img.shape[1], img.shape[0]):
             raise AppError(f"camera file is for {cam.width}x{cam.height} images but {args.image} is "
                            f"{img.shape[1]}x{img.shape[0]}; use the matching calibration")
+        check_intrinsics(cam.K, img.shape[1], img.shape[0], str(args.camera))
         pose = detector.pose(det, cam)
         out["T_cam_board"] = None if pose is None else pose.T_cam_board.tolist()
         out["reprojection_error_px"] = None if pose is None else pose.reprojection_error_px

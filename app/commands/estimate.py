@@ -11,6 +11,15 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
+from app.core.validate import (
+    non_negative_int,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+    seed_value,
+    warn,
+)
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
@@ -24,22 +33,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_argument_group("input: a BOP dataset image, or image files")
     src.add_argument("--dataset", type=Path, help="BOP dataset folder")
     src.add_argument("--split", default="test")
-    src.add_argument("--scene", type=int, help="scene id (with --dataset)")
-    src.add_argument("--image", type=int, help="image id (with --dataset)")
+    src.add_argument("--scene", type=non_negative_int, help="scene id (with --dataset)")
+    src.add_argument("--image", type=non_negative_int, help="image id (with --dataset)")
     src.add_argument("--rgb", type=Path, help="RGB image file")
     src.add_argument("--depth", type=Path, help="16-bit depth PNG")
     src.add_argument("--camera", type=Path, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
-    src.add_argument("--depth-scale", type=float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
+    src.add_argument("--depth-scale", type=positive_float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
     p.add_argument("--method", default="both+zephyr", help="ppf, sift, ppf+zephyr, sift+zephyr, both+zephyr, both+handcrafted, both+oracle")
     p.add_argument("--scorer", type=Path, default=None, help="scorer weights (default: the shipped ones)")
     p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
-    p.add_argument("--refine-top-k", type=int, default=d.refine_top_k, metavar="K",
+    p.add_argument("--refine-top-k", type=positive_int, default=d.refine_top_k, metavar="K",
                    help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
-    p.add_argument("--align", type=int, default=d.align_iterations, metavar="ITERS",
+    p.add_argument("--align", type=non_negative_int, default=d.align_iterations, metavar="ITERS",
                    help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
-    p.add_argument("--exact-top", type=int, default=d.exact_top_n, metavar="N",
+    p.add_argument("--exact-top", type=non_negative_int, default=d.exact_top_n, metavar="N",
                    help="rate the N best again with the exact (per-hypothesis grouping) network (0 = fast only)")
-    p.add_argument("--exact-subsets", type=int, default=d.exact_subsets, metavar="R",
+    p.add_argument("--exact-subsets", type=non_negative_int, default=d.exact_subsets, metavar="R",
                    help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
                         "~4x faster exact stage)")
     p.add_argument("--no-support-plane", action="store_true",
@@ -47,17 +56,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "not stand on it)")
     p.add_argument("--no-turns", action="store_true",
                    help="keep the refined pose instead of choosing among its shape turns by colour")
-    p.add_argument("--json", type=Path, default=None, help="write the result JSON here (default: stdout only)")
-    p.add_argument("--picture", type=Path, default=None, help="PNG overlay of the hypotheses coloured by score")
-    p.add_argument("--out", type=Path, default=None, help="run folder for `python -m app view`")
-    p.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=output_file, default=None, help="write the result JSON here (default: stdout only)")
+    p.add_argument("--picture", type=output_file, default=None, help="PNG overlay of the hypotheses coloured by score")
+    p.add_argument("--out", type=output_folder, default=None, help="run folder for `python -m app view`")
+    p.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd)")
+    p.add_argument("--seed", type=seed_value, default=0)
 
 
 def load_input(args):
     from app.bop import BopDataset
     from app.bop import io as bio
-    from app.core.types import CameraIntrinsics, RGBDFrame
+    from app.core.types import RGBDFrame
 
     if args.dataset is not None:
         if args.scene is None or args.image is None:
@@ -68,17 +77,17 @@ def load_input(args):
         return frame, gt
     if not (args.rgb and args.depth and args.camera):
         raise AppError("give either --dataset/--scene/--image or --rgb, --depth and --camera")
-    cam = bio.load_json(args.camera)
-    try:
-        camera = CameraIntrinsics(float(cam["fx"]), float(cam["fy"]), float(cam["cx"]), float(cam["cy"]),
-                                  int(cam["width"]), int(cam["height"]))
-    except KeyError as e:
-        raise AppError(f"{args.camera}: missing key {e} (need fx, fy, cx, cy, width, height)") from None
-    scale = args.depth_scale if args.depth_scale is not None else float(cam.get("depth_scale", 1.0))
+    camera, file_scale = bio.load_camera_json(args.camera)
+    scale = args.depth_scale if args.depth_scale is not None else file_scale
+    if scale is None:
+        warn(f"{args.camera} has no depth_scale and no --depth-scale was given; taking 1.0 "
+             "(depth PNG values in millimetres)")
+        scale = 1.0
     rgb = bio.load_rgb(args.rgb)
     depth = bio.load_depth(args.depth, scale)
     if rgb.shape[:2] != depth.shape or depth.shape != (camera.height, camera.width):
-        raise AppError(f"rgb {rgb.shape[1::-1]}, depth {depth.shape[::-1]} and camera {camera.width}x{camera.height} must have the same size")
+        raise AppError(f"{args.rgb} is {rgb.shape[1]}x{rgb.shape[0]}, {args.depth} is {depth.shape[1]}x{depth.shape[0]} "
+                       f"and {args.camera} says {camera.width}x{camera.height}; they must be the same size")
     return RGBDFrame(rgb, depth, camera), []
 
 
@@ -124,11 +133,7 @@ def run(args) -> int:
         if not gts:
             raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
         gt_for_oracle = gts[0]
-    if args.align < 0:
-        raise AppError("--align must be >= 0")
-    if args.exact_top < 0 or args.exact_subsets < 0:
-        raise AppError("--exact-top and --exact-subsets must be >= 0")
-    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=max(1, args.refine_top_k),
+    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=args.refine_top_k,
                              align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
                              support_plane_threshold=None if args.no_support_plane
                              else EstimatorConfig.support_plane_threshold,

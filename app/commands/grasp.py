@@ -14,6 +14,15 @@ import sys
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import (
+    finite_float,
+    fraction,
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    positive_int,
+    seed_value,
+)
 
 HELP = "rehearse grasps of an object in simulated cluttered scenes"
 
@@ -21,14 +30,14 @@ HELP = "rehearse grasps of an object in simulated cluttered scenes"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--library", type=Path, required=True, help="object library folder")
     parser.add_argument("--object", required=True, help="object name in the library")
-    parser.add_argument("--scenes", type=int, default=10, help="number of scenes (one trial each)")
+    parser.add_argument("--scenes", type=positive_int, default=10, help="number of scenes (one trial each)")
     parser.add_argument(
         "--pose-source",
         choices=("estimated", "gt", "ppf"),
         default="estimated",
         help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument(
         "--method",
         default=None,
@@ -43,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--distractors",
-        type=int,
+        type=non_negative_int,
         nargs=2,
         default=(2, 4),
         metavar=("MIN", "MAX"),
@@ -51,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--camera-eye",
-        type=float,
+        type=finite_float,
         nargs=3,
         default=None,
         metavar=("X", "Y", "Z"),
@@ -59,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--camera-target",
-        type=float,
+        type=finite_float,
         nargs=3,
         default=None,
         metavar=("X", "Y", "Z"),
@@ -67,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--min-visib",
-        type=float,
+        type=fraction,
         default=0.1,
         metavar="FRACTION",
         help="draw a scene again while the camera sees less than this share of the target's "
@@ -83,28 +92,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--pose-noise",
-        type=float,
+        type=non_negative_float,
         nargs=2,
         default=(0.0, 0.0),
         metavar=("T_MM", "R_DEG"),
         help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
         "to measure how much pose error the grasps tolerate",
     )
-    parser.add_argument("--json", type=Path, default=None, help="write the summary JSON here")
-    parser.add_argument("--markdown", type=Path, default=None, help="write the markdown summary here")
-    parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the trials")
+    parser.add_argument("--json", type=output_file, default=None, help="write the summary JSON here")
+    parser.add_argument("--markdown", type=output_file, default=None, help="write the markdown summary here")
+    parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the trials")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
-    from grasping.trials import run_trials, summary_markdown
+    import numpy as np
 
-    if args.scenes < 1:
-        raise AppError(f"--scenes must be at least 1, got {args.scenes}")
-    if not 0.0 <= args.min_visib <= 1.0:
-        raise AppError(f"--min-visib is a fraction between 0 and 1, got {args.min_visib}")
+    if args.distractors[0] > args.distractors[1]:
+        raise AppError(f"--distractors MIN MAX: MIN {args.distractors[0]} is above MAX {args.distractors[1]}")
+    if args.camera_eye is not None and args.camera_target is not None and \
+            np.linalg.norm(np.subtract(args.camera_eye, args.camera_target)) < 1e-3:
+        raise AppError(f"--camera-eye {args.camera_eye} and --camera-target {args.camera_target} are the same point; "
+                       "the camera needs a direction to look in")
     if not Path(args.library).is_dir():
         raise AppError(f"object library {args.library} does not exist; create it with python -m app register")
+    from app.library.library import ObjectLibrary
+
+    ObjectLibrary(args.library).load(args.object)  # name and files judged before the simulator starts
+    from grasping.trials import run_trials, summary_markdown
+
     summary = run_trials(
         library_dir=args.library,
         object_name=args.object,

@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 from app.core.errors import AppError
+from app.core.validate import check_object_name, float_in, int_in, output_folder, positive_float, positive_int
 
 HELP = "reconstruct a textured mesh from a scan folder"
 
@@ -21,19 +22,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scan_dir", type=Path, help="BOP scene folder: rgb/, depth/, scene_camera.json")
     parser.add_argument("--board", type=Path, default=None,
                         help="board JSON (default: SCAN_DIR/board.json)")
-    parser.add_argument("--out", type=Path, required=True, help="output folder (written atomically)")
+    parser.add_argument("--out", type=output_folder, required=True, help="output folder (written atomically)")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
-    parser.add_argument("--voxel-mm", type=float, default=2.0, help="TSDF voxel size in mm (1-3)")
-    parser.add_argument("--min-frames", type=int, default=5, help="accepted frames needed")
-    parser.add_argument("--min-corners", type=int, default=8, help="board corners a frame needs")
-    parser.add_argument("--max-reproj-px", type=float, default=1.5,
+    parser.add_argument("--voxel-mm", type=float_in(0.5, 20.0), default=2.0, help="TSDF voxel size in mm (1-3; 0.5-20 accepted)")
+    parser.add_argument("--min-frames", type=positive_int, default=5, help="accepted frames needed")
+    parser.add_argument("--min-corners", type=int_in(4), default=8, help="board corners a frame needs")
+    parser.add_argument("--max-reproj-px", type=positive_float, default=1.5,
                         help="reject frames whose board reprojection error is above this")
-    parser.add_argument("--max-height", type=float, default=0.4, help="tallest object expected (m)")
-    parser.add_argument("--faces", type=int, default=20000, help="simplify to about this many triangles")
-    parser.add_argument("--stride", type=int, default=1, help="use every N-th frame")
+    parser.add_argument("--max-height", type=positive_float, default=0.4, help="tallest object expected (m)")
+    parser.add_argument("--faces", type=int_in(4), default=20000, help="simplify to about this many triangles")
+    parser.add_argument("--stride", type=positive_int, default=1, help="use every N-th frame")
     parser.add_argument("--register", metavar="NAME", default=None,
                         help="also register the mesh under NAME in --library")
-    parser.add_argument("--library", type=Path, default=None, help="object library folder for --register")
+    parser.add_argument("--library", type=output_folder, default=None, help="object library folder for --register")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -41,8 +42,15 @@ def run(args: argparse.Namespace) -> int:
     from reconstruction.board import load_board
     from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
-    if args.register and args.library is None:
-        raise AppError("--register NAME needs --library DIR (the object library folder)")
+    if args.register is not None:  # judged now, not after minutes of reconstruction
+        if args.library is None:
+            raise AppError("--register NAME needs --library DIR (the object library folder)")
+        from app.library.library import ObjectLibrary
+
+        check_object_name(args.register)
+        if args.register in ObjectLibrary(args.library):
+            raise AppError(f"object '{args.register}' is already in the library {args.library}; choose another "
+                           "--register NAME, or register the mesh later with 'python -m app register ... --force'")
     board = args.board
     if board is None:
         board = args.scan_dir / "board.json"
