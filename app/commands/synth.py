@@ -9,6 +9,7 @@ HELP = "render a BOP-format dataset of simulated scenes (presets lmo-like, ycbv-
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS
     from app.sim.synth import PRESETS
 
     parser.add_argument("--preset", choices=list(PRESETS), default="ycbv-like",
@@ -28,18 +29,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scan-object", default="duck", help="catalogue object for --preset scan")
     parser.add_argument("--renderer", choices=("tiny", "raycast"), default="tiny",
                         help="PyBullet's CPU renderer (default) or Open3D ray casting")
-    parser.add_argument("--noise-free", action="store_true", help="switch the sensor model off")
+    parser.add_argument("--sensor", choices=[*SENSOR_PRESETS, "random"], default="default",
+                        help="sensor preset: default (the model every set so far used), ideal (no noise), "
+                             "kinect1, xtion, d435 (docs/notes/sim.md), or random: one of "
+                             f"{'/'.join(RANDOM_SENSORS)} per scene")
+    parser.add_argument("--noise-free", action="store_true", help="switch the sensor model off (= --sensor ideal)")
     parser.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.sim.sensor import SensorModel
     from app.sim.synth import synthesize
 
     report = synthesize(
         args.preset, args.out, scenes=args.scenes, images_per_scene=args.images_per_scene, seed=args.seed,
         width=args.width, height=args.height, objects_dir=args.objects, split_name=args.split, board=args.board,
-        scan_object=args.scan_object, sensor=SensorModel.noise_free() if args.noise_free else SensorModel(),
+        scan_object=args.scan_object, sensor="ideal" if args.noise_free else args.sensor,
         backend=args.renderer, overwrite=args.force,
     )
     print(f"wrote {report.n_images} images in {report.n_scenes} scenes to {report.out_dir} "

@@ -42,7 +42,7 @@ from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import CameraIntrinsics
 from app.geometry.transforms import invert_T
 from app.sim.catalog import ObjectSpec, list_objects, materialize
-from app.sim.sensor import SensorModel
+from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_preset
 
 DEPTH_SCALE = 0.1
 """BOP depth_scale of our depth PNGs: depth x 0.1 = mm (16 bit -> up to 6.5 m)."""
@@ -211,13 +211,18 @@ def synthesize(
     split_name: str | None = None,
     board=None,
     scan_object: str = "duck",
-    sensor: SensorModel | None = None,
+    sensor: SensorModel | str | None = None,
     backend: str = "tiny",
     overwrite: bool = False,
     cache_dir: Path | str | None = None,
     progress: bool = True,
 ) -> SynthReport:
-    """Render `scenes` x `images_per_scene` images of `preset` into the BOP dataset `out_dir`."""
+    """Render `scenes` x `images_per_scene` images of `preset` into the BOP dataset `out_dir`.
+
+    `sensor` is a `SensorModel`, a `SENSOR_PRESETS` name, or 'random': one of `RANDOM_SENSORS`
+    per scene, drawn from its own stream of (seed, scene), so that the scenes' objects and
+    cameras are those of any fixed-sensor set with the same seed.
+    """
     from tqdm import tqdm
 
     from app.bop import io as bop_io
@@ -237,6 +242,9 @@ def synthesize(
         raise AppError("--width and --height must be at least 16 pixels")
     split = split_name or P.split
     sensor = sensor if sensor is not None else SensorModel()
+    if isinstance(sensor, str) and sensor != "random":
+        sensor = sensor_preset(sensor)
+    scene_sensors: dict[int, str] = {}
     camera = default_camera(width, height)
     cache = Path(cache_dir) if cache_dir is not None else None
     objects_dir = Path(objects_dir) if objects_dir is not None else None
@@ -278,6 +286,12 @@ def synthesize(
         bar = tqdm(total=scenes * ips, desc=f"synth {preset}", unit="img", disable=not progress)
         for scene_id in range(scenes):
             srng = np.random.default_rng([seed, scene_id])
+            if isinstance(sensor, str):
+                name = RANDOM_SENSORS[int(np.random.default_rng([seed, scene_id, 20]).integers(len(RANDOM_SENSORS)))]
+                scene_sensors[scene_id] = name
+                scene_sensor = SENSOR_PRESETS[name]
+            else:
+                scene_sensor = sensor
             scene_dir = root / split / f"{scene_id:06d}"
             for sub in ("rgb", "depth", "mask", "mask_visib"):
                 (scene_dir / sub).mkdir(parents=True, exist_ok=True)
@@ -327,10 +341,10 @@ def synthesize(
                     T_world_cam = cams[im_id]
                     T_cam_world = invert_T(T_world_cam)
                     t0 = time.perf_counter()
-                    light = sensor.sample_lighting(srng)
+                    light = scene_sensor.sample_lighting(srng)
                     r = world.render(camera, T_world_cam, light, backend=backend)
                     t1 = time.perf_counter()
-                    rgb, depth = sensor.apply(r.rgb, r.depth, srng, fx=camera.fx)
+                    rgb, depth = scene_sensor.apply(r.rgb, r.depth, srng, fx=camera.fx)
                     t2 = time.perf_counter()
                     gts, infos, masks, visibs = [], [], [], []
                     for o in annotated:
@@ -387,13 +401,22 @@ def synthesize(
         atomic_write_json(root / "synth.json", {
             "preset": preset, "scenes": scenes, "images_per_scene": ips, "seed": seed, "width": width,
             "height": height, "split": split, "backend": backend, "objects_dir": str(objects_dir) if objects_dir else None,
-            "sensor": dataclasses.asdict(sensor),
+            **_sensor_record(sensor, scene_sensors),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
             "environment": environment(),
         })
         parts["writing"] += time.perf_counter() - t0
     total = time.perf_counter() - t_start
     return SynthReport(Path(out_dir), scenes, n_images, total, time.process_time() - c_start, parts, {i: s.name for i, s in used.items()})
+
+
+def _sensor_record(sensor: SensorModel | str, scene_sensors: dict[int, str]) -> dict:
+    """synth.json's account of the sensor: its parameters, and its preset name where it has one."""
+    if isinstance(sensor, str):
+        return {"sensor": "random", "scene_sensors": {str(k): v for k, v in scene_sensors.items()},
+                "sensor_presets": {n: dataclasses.asdict(SENSOR_PRESETS[n]) for n in sorted(set(scene_sensors.values()))}}
+    name = next((n for n, m in SENSOR_PRESETS.items() if m == sensor), None)
+    return {"sensor": dataclasses.asdict(sensor), "sensor_name": name}
 
 
 def load_objects_json(root: Path | str) -> dict[int, dict]:
