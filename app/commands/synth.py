@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "kinect1, xtion, d435 (docs/notes/sim.md), or random: one of "
                              f"{'/'.join(RANDOM_SENSORS)} per scene")
     parser.add_argument("--noise-free", action="store_true", help="switch the sensor model off (= --sensor ideal)")
+    parser.add_argument("--room", action="store_true",
+                        help="walls, floor and clutter around the table, cameras that cut objects at the border")
     parser.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
 
 
@@ -44,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         args.preset, args.out, scenes=args.scenes, images_per_scene=args.images_per_scene, seed=args.seed,
         width=args.width, height=args.height, objects_dir=args.objects, split_name=args.split, board=args.board,
         scan_object=args.scan_object, sensor="ideal" if args.noise_free else args.sensor,
-        backend=args.renderer, overwrite=args.force,
+        backend=args.renderer, room=args.room, overwrite=args.force,
     )
     print(f"wrote {report.n_images} images in {report.n_scenes} scenes to {report.out_dir} "
           f"({report.images_per_s:.2f} images/s; objects: {', '.join(report.obj_ids.values())})")

@@ -46,7 +46,7 @@ class ClutterScene:
 
 
 def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], texture: np.ndarray,
-                   uv_repeat: float = 1.0) -> Path:
+                   uv_repeat: float | tuple[float, float] = 1.0) -> Path:
     """A textured rectangle in the z = 0 plane, centred, normal +z, image row 0 at +y, column 0 at -x."""
     import trimesh
     from PIL import Image
@@ -55,52 +55,63 @@ def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], textu
 
     sx, sy = size_xy[0] / 2, size_xy[1] / 2
     v = np.array([[-sx, -sy, 0], [sx, -sy, 0], [sx, sy, 0], [-sx, sy, 0]], dtype=np.float64)
-    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64) * uv_repeat
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64) * np.asarray(uv_repeat, dtype=np.float64)
     f = np.array([[0, 1, 2], [0, 2, 3]])
     mesh = trimesh.Trimesh(v, f, visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(texture)),
                            process=False)
     return export_obj(mesh, texture, out_dir, name)
 
 
-def table_mesh(variant: int, cache_dir: Path | None = None) -> Path:
-    """One of N_TABLE_VARIANTS seeded table-top textures on a 3 m square (cached)."""
+def cached_mesh(key: str, build, cache_dir: Path | None = None) -> Path:
+    """CACHE/key/<obj> made once by `build(folder) -> obj path`, safe against concurrent builders."""
     import os
     import shutil
     import tempfile
 
-    from app.sim.procedural import _palette, _value_noise
-
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    target = cache / f"table_v2_{variant}"
-    obj = target / "table.obj"
-    if obj.is_file():
-        return obj
-    rng = np.random.default_rng([777, variant])
-    size = 512
-    base = _palette(rng, 2).astype(np.float32)
-    base[0] = base[0] * 0.5 + np.array([150, 120, 90]) * 0.5  # bias towards wood / grey tones
-    n = _value_noise(rng, size, 5)
-    yy = np.mgrid[0:size, 0:size][0].astype(np.float32) / size
-    if variant % 2 == 0:  # wood-like grain
-        w = 0.5 + 0.5 * np.sin(2 * np.pi * (yy * rng.uniform(6, 14) + 2.0 * n))
-    else:  # mottled
-        w = n
-    tex = (base[0][None, None] * (1 - 0.35 * w[..., None]) + base[1][None, None] * 0.35 * w[..., None]).astype(np.uint8)
+    target = cache / key
+    found = sorted(target.glob("*.obj")) if target.is_dir() else []
+    if found:
+        return found[0]
     cache.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".table.", dir=cache))
-    write_quad_obj(tmp, "table", (3.0, 3.0), tex, uv_repeat=10.0)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=cache))
+    name = build(tmp).name
     try:
         os.replace(tmp, target)
     except OSError:
         shutil.rmtree(tmp, ignore_errors=True)
-    return obj
+    return target / name
 
 
-def add_table(world, rng: np.random.Generator | None = None, cache_dir: Path | None = None, variant: int | None = None) -> int:
-    """A static table top at z = 0 (infinite plane collision, 3 m textured visual)."""
+def table_mesh(variant: int, cache_dir: Path | None = None, size: tuple[float, float] = (3.0, 3.0)) -> Path:
+    """One of N_TABLE_VARIANTS seeded table-top textures on a `size` rectangle (cached)."""
+    from app.sim.procedural import _palette, _value_noise
+
+    def build(folder: Path) -> Path:
+        rng = np.random.default_rng([777, variant])
+        n_px = 512
+        base = _palette(rng, 2).astype(np.float32)
+        base[0] = base[0] * 0.5 + np.array([150, 120, 90]) * 0.5  # bias towards wood / grey tones
+        n = _value_noise(rng, n_px, 5)
+        yy = np.mgrid[0:n_px, 0:n_px][0].astype(np.float32) / n_px
+        if variant % 2 == 0:  # wood-like grain
+            w = 0.5 + 0.5 * np.sin(2 * np.pi * (yy * rng.uniform(6, 14) + 2.0 * n))
+        else:  # mottled
+            w = n
+        tex = (base[0][None, None] * (1 - 0.35 * w[..., None]) + base[1][None, None] * 0.35 * w[..., None]).astype(np.uint8)
+        # 10 repeats over 3 m, whatever the size: the same texel size on every table.
+        return write_quad_obj(folder, "table", size, tex, uv_repeat=(10.0 * size[0] / 3.0, 10.0 * size[1] / 3.0))
+
+    key = f"table_v2_{variant}" if tuple(size) == (3.0, 3.0) else f"table_v2_{variant}_{size[0]:g}x{size[1]:g}"
+    return cached_mesh(key, build, cache_dir)
+
+
+def add_table(world, rng: np.random.Generator | None = None, cache_dir: Path | None = None, variant: int | None = None,
+              size: tuple[float, float] = (3.0, 3.0)) -> int:
+    """A static table top at z = 0 (infinite plane collision, a `size` textured visual)."""
     if variant is None:
         variant = int((rng or np.random.default_rng(0)).integers(N_TABLE_VARIANTS))
-    return world.add_object(table_mesh(variant, cache_dir), np.eye(4), static=True, plane_collision=True,
+    return world.add_object(table_mesh(variant, cache_dir, size), np.eye(4), static=True, plane_collision=True,
                             name="table", friction=0.9)
 
 
@@ -113,17 +124,31 @@ def build_clutter_scene(
     region: float = 0.3,
     table: bool = True,
     max_settle_steps: int = 2400,
+    room: bool = False,
 ) -> ClutterScene:
     """Drop `targets` (annotated) and `distractors` (clutter) onto a table and let them settle.
 
     Objects start over a disk of diameter `region` centred at the origin, 2-8 cm apart in
     height, with uniform random orientations; any that end more than 0.6 m from the centre
     (rolled off) are removed. Returns the bodies with their specs.
+
+    `room` (app.sim.room) makes the table a finite top on legs in a room with walls and
+    clutter at its edges; it draws the table as the plain scene does, so the objects land
+    exactly where they would without the room (bar those that end beyond the table's edge,
+    which are removed).
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     if isinstance(targets, ObjectSpec):
         targets = [targets]
-    table_body = add_table(world, rng, cache_dir) if table else -1
+    table_size = (3.0, 3.0)
+    if table and room:
+        from app.sim.room import ROOM_TABLE_SIZES
+
+        variant = int(rng.integers(N_TABLE_VARIANTS))
+        table_size = ROOM_TABLE_SIZES[variant % len(ROOM_TABLE_SIZES)]
+        table_body = add_table(world, cache_dir=cache_dir, variant=variant, size=table_size)
+    else:
+        table_body = add_table(world, rng, cache_dir) if table else -1
     items = [(s, True) for s in targets] + [(s, False) for s in distractors]
     order = rng.permutation(len(items))
     objs: list[SceneObject] = []
@@ -154,10 +179,16 @@ def build_clutter_scene(
     kept = []
     for o in objs:
         t = world.object_pose(o.body)[:3, 3]
-        if np.hypot(t[0], t[1]) > 0.6 or t[2] < -0.05:
+        off_table = room and (abs(t[0]) > table_size[0] / 2 or abs(t[1]) > table_size[1] / 2)
+        if np.hypot(t[0], t[1]) > 0.6 or t[2] < -0.05 or off_table:
             world.remove(o.body)
         else:
             kept.append(o)
+    if room:
+        from app.sim.room import add_room
+
+        reach = max((float(np.hypot(*world.object_pose(o.body)[:2, 3])) for o in kept), default=0.0)
+        add_room(world, rng, table_size, keep_clear=max(0.3, reach + 0.1), cache_dir=cache_dir)
     return ClutterScene(kept, table_body, np.zeros(3), steps)
 
 
@@ -170,8 +201,14 @@ def sample_camera_poses(
     azimuth_deg: tuple[float, float] = (0.0, 360.0),
     target_jitter: float = 0.03,
     roll_deg: float = 10.0,
+    off_centre: tuple[float, float] | None = None,
 ) -> np.ndarray:
-    """(n, 4, 4) T_world_cam of OpenCV cameras on a hemisphere around `target`, looking at it."""
+    """(n, 4, 4) T_world_cam of OpenCV cameras on a hemisphere around `target`, looking at it.
+
+    `off_centre` (lo, hi): each camera aims instead at a point a uniform lo-hi fraction of its
+    distance to one side of `target`, so that the clutter sits near the image border and
+    some objects are cut by it, as in hand-held real frames.
+    """
     target = np.asarray(target, dtype=np.float64)
     out = np.zeros((n, 4, 4))
     for i in range(n):
@@ -179,7 +216,11 @@ def sample_camera_poses(
         el = np.deg2rad(rng.uniform(*elevation_deg))
         az = np.deg2rad(rng.uniform(*azimuth_deg))
         eye = target + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        T = look_at(eye, target + rng.uniform(-target_jitter, target_jitter, 3))
+        aim = target + rng.uniform(-target_jitter, target_jitter, 3)
+        if off_centre is not None:
+            side = rng.uniform(0, 2 * np.pi)
+            aim = aim + r * rng.uniform(*off_centre) * np.array([np.cos(side), np.sin(side), 0.0])
+        T = look_at(eye, aim)
         a = np.deg2rad(rng.uniform(-roll_deg, roll_deg))
         Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
         T[:3, :3] = T[:3, :3] @ Rz

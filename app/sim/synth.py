@@ -213,6 +213,7 @@ def synthesize(
     scan_object: str = "duck",
     sensor: SensorModel | str | None = None,
     backend: str = "tiny",
+    room: bool = False,
     overwrite: bool = False,
     cache_dir: Path | str | None = None,
     progress: bool = True,
@@ -222,6 +223,8 @@ def synthesize(
     `sensor` is a `SensorModel`, a `SENSOR_PRESETS` name, or 'random': one of `RANDOM_SENSORS`
     per scene, drawn from its own stream of (seed, scene), so that the scenes' objects and
     cameras are those of any fixed-sensor set with the same seed.
+    `room` puts the table in a room (app.sim.room) and aims the cameras beside the clutter
+    (`sample_camera_poses(off_centre=...)`), so that some objects are cut by the image border.
     """
     from tqdm import tqdm
 
@@ -240,6 +243,8 @@ def synthesize(
         raise AppError("--images-per-scene must be at least 1")
     if width < 16 or height < 16:
         raise AppError("--width and --height must be at least 16 pixels")
+    if room and preset == "scan":
+        raise AppError("--room is for the clutter presets; the scan preset films a board on a table")
     split = split_name or P.split
     sensor = sensor if sensor is not None else SensorModel()
     if isinstance(sensor, str) and sensor != "random":
@@ -327,10 +332,10 @@ def synthesize(
                     chosen = [pool[i] for i in sorted(srng.choice(len(pool), size=k, replace=False))]
                     kd = min(int(srng.integers(P.n_distractors[0], P.n_distractors[1] + 1)), len(distractor_pool))
                     dist = [distractor_pool[i] for i in srng.choice(len(distractor_pool), size=kd, replace=False)] if kd else []
-                    sc = build_clutter_scene(world, chosen, dist, srng, cache_dir=cache, region=P.region)
+                    sc = build_clutter_scene(world, chosen, dist, srng, cache_dir=cache, region=P.region, room=room)
                     annotated = sorted(sc.targets, key=lambda o: obj_id_of[o.spec.name])
                     cams = sample_camera_poses(srng, ips, target=(0, 0, 0.03), radius=P.radius,
-                                               elevation_deg=P.elevation_deg)
+                                               elevation_deg=P.elevation_deg, off_centre=(0.15, 0.35) if room else None)
                 poses = {o.body: world.object_pose(o.body) for o in annotated}
                 for o in annotated:
                     used[obj_id_of[o.spec.name]] = o.spec
@@ -400,7 +405,7 @@ def synthesize(
         bop_io.save_targets(root / "test_targets_bop19.json", targets_all)
         atomic_write_json(root / "synth.json", {
             "preset": preset, "scenes": scenes, "images_per_scene": ips, "seed": seed, "width": width,
-            "height": height, "split": split, "backend": backend, "objects_dir": str(objects_dir) if objects_dir else None,
+            "height": height, "split": split, "backend": backend, "room": room, "objects_dir": str(objects_dir) if objects_dir else None,
             **_sensor_record(sensor, scene_sensors),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
             "environment": environment(),
