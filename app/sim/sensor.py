@@ -291,37 +291,35 @@ def shift_image(img: np.ndarray, dx: int, dy: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- presets
+# Kinect v1 (PrimeSense structured light): projector 7.5 cm to the side, 1/8-pixel disparity,
+# noisy depth, shadows left of every object, no depth on dark surfaces, a factory
+# depth-to-colour registration a couple of pixels off, a soft Bayer RGB streamed as JPEG.
+_KINECT1 = SensorModel(depth_sigma_at_half_m=0.0005, depth_sigma_floor_m=0.0015, baseline_m=0.075,
+                       disparity_step_px=1.0 / 8.0, min_depth_m=0.4, max_depth_m=4.0, edge_drop_prob=0.6,
+                       grazing_deg=75.0, dropout_prob=0.004, color_gain=0.1, brightness=15.0, contrast=0.15,
+                       gamma=0.15, rgb_noise_sigma=3.0, occlusion_baseline_m=0.075, dark_level=0.12,
+                       specular_level=0.97, depth_shift_px=(2, 1), rgb_blur_sigma_px=0.8, motion_blur_px=2.0,
+                       jpeg_quality=80)
 SENSOR_PRESETS: dict[str, SensorModel] = {
     # Today's model: every dataset and benchmark so far was rendered with it.
     "default": SensorModel(),
     "ideal": SensorModel.noise_free(),
-    # Kinect v1 (PrimeSense structured light): projector 7.5 cm to the side, 1/8-pixel
-    # disparity, noisy depth, shadows left of every object, no depth on dark surfaces, a
-    # factory depth-to-colour registration a couple of pixels off, a soft Bayer RGB.
-    "kinect1": SensorModel(depth_sigma_at_half_m=0.0005, depth_sigma_floor_m=0.0015, baseline_m=0.075, disparity_step_px=1.0 / 8.0,
-                           min_depth_m=0.4, max_depth_m=4.0, edge_drop_prob=0.6, grazing_deg=75.0,
-                           dropout_prob=0.004, color_gain=0.1, brightness=15.0, contrast=0.15, gamma=0.15,
-                           rgb_noise_sigma=3.0, occlusion_baseline_m=0.075, dark_level=0.12,
-                           specular_level=0.97, depth_shift_px=(2, 1), rgb_blur_sigma_px=0.8,
-                           motion_blur_px=2.0, jpeg_quality=80),
+    "kinect1": _KINECT1,
     # Asus Xtion Pro Live: the same PrimeSense design with a slightly shorter baseline and a
     # sharper, better-registered colour camera.
-    "xtion": SensorModel(depth_sigma_at_half_m=0.0005, depth_sigma_floor_m=0.001, baseline_m=0.07, disparity_step_px=1.0 / 8.0,
-                         min_depth_m=0.4, max_depth_m=3.5, edge_drop_prob=0.6, grazing_deg=76.0,
-                         dropout_prob=0.003, color_gain=0.08, brightness=12.0, contrast=0.12, gamma=0.12,
-                         rgb_noise_sigma=2.5, occlusion_baseline_m=0.07, dark_level=0.1,
-                         specular_level=0.97, depth_shift_px=(1, 1), rgb_blur_sigma_px=0.6,
-                         motion_blur_px=1.5, jpeg_quality=85),
+    "xtion": _KINECT1.replace(depth_sigma_floor_m=0.001, baseline_m=0.07, max_depth_m=3.5, grazing_deg=76.0,
+                              dropout_prob=0.003, color_gain=0.08, brightness=12.0, contrast=0.12, gamma=0.12,
+                              rgb_noise_sigma=2.5, occlusion_baseline_m=0.07, dark_level=0.1, depth_shift_px=(1, 1),
+                              rgb_blur_sigma_px=0.6, motion_blur_px=1.5, jpeg_quality=85),
     # RealSense D435 (active IR stereo, 5 cm baseline): sub-pixel matching (1/32 px), the
     # depth is in the left imager so the right one's blind zones (left of objects, and a band
     # at the image's left side) are holes, window matching leaves flying pixels at edges; works
     # better on dark surfaces thanks to ambient IR texture.
-    "d435": SensorModel(depth_sigma_at_half_m=0.001, depth_sigma_floor_m=0.0005, baseline_m=0.05, disparity_step_px=1.0 / 32.0,
-                        min_depth_m=0.2, max_depth_m=4.0, edge_drop_prob=0.35, grazing_deg=80.0,
-                        dropout_prob=0.003, color_gain=0.06, brightness=12.0, contrast=0.12, gamma=0.12,
-                        rgb_noise_sigma=2.0, occlusion_baseline_m=0.05, occlusion_view_clip=True,
-                        dark_level=0.06, specular_level=0.98, flying_pixel_prob=0.5, depth_shift_px=(1, 0),
-                        rgb_blur_sigma_px=0.5, motion_blur_px=1.5, jpeg_quality=90),
+    "d435": SensorModel(depth_sigma_at_half_m=0.001, depth_sigma_floor_m=0.0005, baseline_m=0.05,
+                        disparity_step_px=1.0 / 32.0, min_depth_m=0.2, max_depth_m=4.0, edge_drop_prob=0.35,
+                        grazing_deg=80.0, dropout_prob=0.003, rgb_noise_sigma=2.0, occlusion_baseline_m=0.05,
+                        occlusion_view_clip=True, dark_level=0.06, specular_level=0.98, flying_pixel_prob=0.5,
+                        depth_shift_px=(1, 0), rgb_blur_sigma_px=0.5, motion_blur_px=1.5, jpeg_quality=90),
 }
 RANDOM_SENSORS = ("kinect1", "xtion", "d435", "default")
 """What `--sensor random` draws from, one per scene."""
