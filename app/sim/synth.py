@@ -42,7 +42,7 @@ from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import CameraIntrinsics
 from app.geometry.transforms import invert_T
 from app.sim.catalog import ObjectSpec, list_objects, materialize
-from app.sim.sensor import SensorModel
+from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_preset
 
 DEPTH_SCALE = 0.1
 """BOP depth_scale of our depth PNGs: depth x 0.1 = mm (16 bit -> up to 6.5 m)."""
@@ -211,13 +211,21 @@ def synthesize(
     split_name: str | None = None,
     board=None,
     scan_object: str = "duck",
-    sensor: SensorModel | None = None,
+    sensor: SensorModel | str | None = None,
     backend: str = "tiny",
+    room: bool = False,
     overwrite: bool = False,
     cache_dir: Path | str | None = None,
     progress: bool = True,
 ) -> SynthReport:
-    """Render `scenes` x `images_per_scene` images of `preset` into the BOP dataset `out_dir`."""
+    """Render `scenes` x `images_per_scene` images of `preset` into the BOP dataset `out_dir`.
+
+    `sensor` is a `SensorModel`, a `SENSOR_PRESETS` name, or 'random': one of `RANDOM_SENSORS`
+    per scene, drawn from its own stream of (seed, scene), so that the scenes' objects and
+    cameras are those of any fixed-sensor set with the same seed.
+    `room` puts the table in a room (app.sim.room) and aims the cameras beside the clutter
+    (`sample_camera_poses(off_centre=...)`), so that some objects are cut by the image border.
+    """
     from tqdm import tqdm
 
     from app.bop import io as bop_io
@@ -235,8 +243,13 @@ def synthesize(
         raise AppError("--images-per-scene must be at least 1")
     if width < 16 or height < 16:
         raise AppError("--width and --height must be at least 16 pixels")
+    if room and preset == "scan":
+        raise AppError("--room is for the clutter presets; the scan preset films a board on a table")
     split = split_name or P.split
     sensor = sensor if sensor is not None else SensorModel()
+    if isinstance(sensor, str) and sensor != "random":
+        sensor = sensor_preset(sensor)
+    scene_sensors: dict[int, str] = {}
     camera = default_camera(width, height)
     cache = Path(cache_dir) if cache_dir is not None else None
     objects_dir = Path(objects_dir) if objects_dir is not None else None
@@ -278,6 +291,12 @@ def synthesize(
         bar = tqdm(total=scenes * ips, desc=f"synth {preset}", unit="img", disable=not progress)
         for scene_id in range(scenes):
             srng = np.random.default_rng([seed, scene_id])
+            if isinstance(sensor, str):
+                name = RANDOM_SENSORS[int(np.random.default_rng([seed, scene_id, 20]).integers(len(RANDOM_SENSORS)))]
+                scene_sensors[scene_id] = name
+                scene_sensor = SENSOR_PRESETS[name]
+            else:
+                scene_sensor = sensor
             scene_dir = root / split / f"{scene_id:06d}"
             for sub in ("rgb", "depth", "mask", "mask_visib"):
                 (scene_dir / sub).mkdir(parents=True, exist_ok=True)
@@ -313,10 +332,10 @@ def synthesize(
                     chosen = [pool[i] for i in sorted(srng.choice(len(pool), size=k, replace=False))]
                     kd = min(int(srng.integers(P.n_distractors[0], P.n_distractors[1] + 1)), len(distractor_pool))
                     dist = [distractor_pool[i] for i in srng.choice(len(distractor_pool), size=kd, replace=False)] if kd else []
-                    sc = build_clutter_scene(world, chosen, dist, srng, cache_dir=cache, region=P.region)
+                    sc = build_clutter_scene(world, chosen, dist, srng, cache_dir=cache, region=P.region, room=room)
                     annotated = sorted(sc.targets, key=lambda o: obj_id_of[o.spec.name])
                     cams = sample_camera_poses(srng, ips, target=(0, 0, 0.03), radius=P.radius,
-                                               elevation_deg=P.elevation_deg)
+                                               elevation_deg=P.elevation_deg, off_centre=(0.15, 0.35) if room else None)
                 poses = {o.body: world.object_pose(o.body) for o in annotated}
                 for o in annotated:
                     used[obj_id_of[o.spec.name]] = o.spec
@@ -327,10 +346,10 @@ def synthesize(
                     T_world_cam = cams[im_id]
                     T_cam_world = invert_T(T_world_cam)
                     t0 = time.perf_counter()
-                    light = sensor.sample_lighting(srng)
+                    light = scene_sensor.sample_lighting(srng)
                     r = world.render(camera, T_world_cam, light, backend=backend)
                     t1 = time.perf_counter()
-                    rgb, depth = sensor.apply(r.rgb, r.depth, srng, fx=camera.fx)
+                    rgb, depth = scene_sensor.apply(r.rgb, r.depth, srng, fx=camera.fx)
                     t2 = time.perf_counter()
                     gts, infos, masks, visibs = [], [], [], []
                     for o in annotated:
@@ -386,14 +405,23 @@ def synthesize(
         bop_io.save_targets(root / "test_targets_bop19.json", targets_all)
         atomic_write_json(root / "synth.json", {
             "preset": preset, "scenes": scenes, "images_per_scene": ips, "seed": seed, "width": width,
-            "height": height, "split": split, "backend": backend, "objects_dir": str(objects_dir) if objects_dir else None,
-            "sensor": dataclasses.asdict(sensor),
+            "height": height, "split": split, "backend": backend, "room": room, "objects_dir": str(objects_dir) if objects_dir else None,
+            **_sensor_record(sensor, scene_sensors),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
             "environment": environment(),
         })
         parts["writing"] += time.perf_counter() - t0
     total = time.perf_counter() - t_start
     return SynthReport(Path(out_dir), scenes, n_images, total, time.process_time() - c_start, parts, {i: s.name for i, s in used.items()})
+
+
+def _sensor_record(sensor: SensorModel | str, scene_sensors: dict[int, str]) -> dict:
+    """synth.json's account of the sensor: its parameters, and its preset name where it has one."""
+    if isinstance(sensor, str):
+        return {"sensor": "random", "scene_sensors": {str(k): v for k, v in scene_sensors.items()},
+                "sensor_presets": {n: dataclasses.asdict(SENSOR_PRESETS[n]) for n in sorted(set(scene_sensors.values()))}}
+    name = next((n for n, m in SENSOR_PRESETS.items() if m == sensor), None)
+    return {"sensor": dataclasses.asdict(sensor), "sensor_name": name}
 
 
 def load_objects_json(root: Path | str) -> dict[int, dict]:
