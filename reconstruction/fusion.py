@@ -175,3 +175,134 @@ def canonical_order(v: np.ndarray, f: np.ndarray, c: np.ndarray):
     f = np.take_along_axis(f, (np.argmin(f, 1)[:, None] + np.arange(3)) % 3, 1)  # smallest index first
     f = f[np.lexsort((f[:, 2], f[:, 1], f[:, 0]))]
     return v[order], f, c[order]
+
+
+# ----------------------------------------------------------------------------- colour
+@dataclass(frozen=True)
+class BoardReference:
+    """Per-channel levels of the board's white and black print in one frame (0-255).
+
+    The printed board is the scan's colour reference (a grey card): mapping its black to 0 and
+    its white to 255 removes the frame's exposure, white balance, light colour and offset, so
+    colours from frames under different lighting agree and read as albedo, which is what the
+    models of true meshes carry and what the scorer was trained with.
+    """
+
+    white: np.ndarray
+    black: np.ndarray
+    saturated: bool
+    """The white reaches the sensor's top: the frame's true exposure is unknown (brighter)."""
+
+
+def board_reference_points(spec, step: float = 0.002, inset: float = 0.002):
+    """(white (N, 3), black (M, 3)) board-frame points well inside white and black print.
+
+    `inset` keeps the samples off print edges, which blur in the image.
+    """
+    import cv2
+
+    from reconstruction.board import board_image
+
+    ppm = 1.0 / step
+    img = board_image(spec, 4 * ppm)  # drawn finer than sampled, so thin white rims survive
+    k = np.ones((2 * int(np.ceil(inset * 4 * ppm)) + 1,) * 2, np.uint8)
+    white = cv2.erode((img > 127).astype(np.uint8), k) > 0
+    black = cv2.erode((img <= 127).astype(np.uint8), k) > 0
+    rows, cols = np.mgrid[2:img.shape[0]:4, 2:img.shape[1]:4]  # sample centres every `step`
+    out = []
+    for m in (white, black):
+        ok = m[rows, cols]
+        out.append(np.stack([(cols[ok] + 0.5) / (4 * ppm), (rows[ok] + 0.5) / (4 * ppm), np.zeros(ok.sum())], 1))
+    return out[0], out[1]
+
+
+def board_reference(rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, T_cam_board: np.ndarray,
+                    white_pts: np.ndarray, black_pts: np.ndarray, saturation: float = 250.0) -> BoardReference | None:
+    """The board's white and black levels in one frame; None when too little of it is seen.
+
+    Print hidden by the object (observed depth well in front of the board) is left out; the
+    median ignores the object's shadow and specular spots.
+    """
+    levels = []
+    for pts in (white_pts, black_pts):
+        pc = pts @ T_cam_board[:3, :3].T + T_cam_board[:3, 3]
+        front = pc[:, 2] > 1e-3
+        pc = pc[front]
+        u = np.round(pc[:, 0] / pc[:, 2] * K[0, 0] + K[0, 2]).astype(int)
+        v = np.round(pc[:, 1] / pc[:, 2] * K[1, 1] + K[1, 2]).astype(int)
+        H, W = depth.shape
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        u, v, z = u[ok], v[ok], pc[ok, 2]
+        d = depth[v, u]
+        seen = (d == 0) | (d > z - 0.01)  # not hidden behind the object
+        if seen.sum() < 50:
+            return None
+        levels.append(np.median(rgb[v[seen], u[seen]].astype(np.float64), axis=0))
+    white, black = levels
+    if np.any(white - black < 30):
+        return None
+    return BoardReference(white, black, bool(np.any(white >= saturation)))
+
+
+def vertex_colours_from_frames(vertices: np.ndarray, normals: np.ndarray, frames, fallback: np.ndarray,
+                               min_cos: float = 0.25, depth_tol: float = 0.004,
+                               quantiles: tuple[float, float] = (0.5, 0.9)) -> tuple[np.ndarray, dict]:
+    """Per-vertex colour (0-1) from the frames that see each vertex, normalised to the board.
+
+    `frames`: (rgb, depth, K, T_cam_up, BoardReference) per frame. A vertex takes the pixels of
+    the frames where it is in view (observed depth at its own, no depth edge near) and faces the
+    camera, each mapped through its frame's board levels, weighted by the viewing cosine. The
+    colour is the weighted mean of the views between the `quantiles` of brightness: the TSDF's
+    plain mean mixes in every shadow and grazing, darker view (measured on the demo duck: value
+    0.66 against 1.0 for the true texture), while the brightest few are specular highlights.
+    Frames whose board white is saturated are used only when too few others are left, since
+    their exposure cannot be undone. Vertices no frame sees keep `fallback`.
+    """
+    import cv2
+
+    usable = [f for f in frames if f[4] is not None and not f[4].saturated]
+    if len(usable) < 3:
+        usable = [f for f in frames if f[4] is not None]
+    n = len(vertices)
+    obs, wts, idx = [], [], []
+    k5 = np.ones((5, 5), np.uint8)
+    for rgb, depth, K, T_cam_up, ref in usable:
+        p = vertices @ T_cam_up[:3, :3].T + T_cam_up[:3, 3]
+        nc = normals @ T_cam_up[:3, :3].T
+        z = np.maximum(p[:, 2], 1e-6)
+        cos = -np.sum(nc * p, axis=1) / np.linalg.norm(p, axis=1)
+        u = np.round(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
+        v = np.round(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
+        H, W = depth.shape
+        ok = (p[:, 2] > 1e-3) & (cos > min_cos) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        d32 = depth.astype(np.float32)
+        edge = (cv2.dilate(d32, k5) - cv2.erode(np.where(d32 > 0, d32, 1e3).astype(np.float32), k5)) > 0.01
+        i = np.nonzero(ok)[0]
+        d = depth[v[i], u[i]]
+        i = i[(d > 0) & (np.abs(d - p[i, 2]) < depth_tol) & ~edge[v[i], u[i]]]
+        c = (rgb[v[i], u[i]].astype(np.float64) - ref.black) / (ref.white - ref.black)
+        obs.append(c)
+        wts.append(cos[i])
+        idx.append(i)
+    colours = np.asarray(fallback, np.float64).copy()
+    if not obs:
+        return colours, {"frames_used": 0, "vertices_seen": 0}
+    obs, wts, idx = np.concatenate(obs), np.concatenate(wts), np.concatenate(idx)
+    # Weighted brightness quantiles per vertex: sort by (vertex, brightness), cumulate weights.
+    lum = obs.mean(1)
+    order = np.lexsort((lum, idx))
+    obs, wts, idx = obs[order], wts[order], idx[order]
+    total = np.bincount(idx, wts, minlength=n)
+    start = np.concatenate([[0], np.cumsum(np.bincount(idx, minlength=n))])[idx]
+    csum = np.cumsum(wts)
+    before = csum - wts - (csum - wts)[start]  # weight of the same vertex's darker views
+    mid = (before + wts / 2) / np.maximum(total[idx], 1e-12)
+    keep = (mid >= quantiles[0]) & (mid <= quantiles[1])
+    single = np.bincount(idx, minlength=n)[idx] < 3  # too few views for quantiles: take them all
+    keep |= single
+    w = wts * keep
+    wsum = np.bincount(idx, w, minlength=n)
+    seen = wsum > 0
+    for ch in range(3):
+        colours[seen, ch] = np.bincount(idx, w * obs[:, ch], minlength=n)[seen] / wsum[seen]
+    return np.clip(colours, 0.0, 1.0), {"frames_used": len(usable), "vertices_seen": int(seen.sum())}

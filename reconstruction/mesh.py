@@ -86,7 +86,7 @@ def boundary_vertices(f: np.ndarray) -> np.ndarray:
 
 def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarray,
                z_cut: float = 0.003, voxel: float = 0.002, target_faces: int = 20000,
-               hole_size: float = 0.01):
+               hole_size: float = 0.01, smooth_iterations: int = 0):
     """The steps of the module docstring except the texture; returns (v, f, c, normals).
 
     Raises AppError when nothing is left after the crop (an empty crop).
@@ -103,6 +103,8 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
     # The bottom rim (boundary vertices just above the cut) continues down to the board.
     b = boundary_vertices(f)
     rim = b[v[b, 2] < z_cut + 2.5 * voxel]
+    if smooth_iterations:
+        v = smooth_surface(v, f, smooth_iterations)
     v[rim, 2] = 0.0
     v, f, c = fill_small_holes(v, f, c, hole_size)
     m = _legacy(v, f, c)
@@ -112,15 +114,38 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
         m = m.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
         m.remove_unreferenced_vertices()
         m.remove_degenerate_triangles()
-    m.compute_vertex_normals()
     v, f, c = _arrays(m)
-    n = np.asarray(m.vertex_normals).copy()
-    # Marching cubes on a TSDF (positive outside) gives outward normals; make sure.
-    centre = np.array([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].mean()])
-    if np.mean(np.sum((v - centre) * n, axis=1)) < 0:
-        f = f[:, ::-1].copy()
-        n = -n
+    f, n = outward_normals(v, f)
     return v, f, c, n
+
+
+def outward_normals(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(faces, vertex normals) with the winding turned outward where it pointed inward.
+
+    Marching cubes on a TSDF (positive outside) winds outward already; the check guards the
+    rest (a mesh from elsewhere, an inverted winding): most normals must point away from the
+    centroid.
+    """
+    m = _legacy(v, f)
+    m.compute_vertex_normals()
+    n = np.asarray(m.vertex_normals).copy()
+    if np.mean(np.sum((v - v.mean(0)) * n, axis=1)) < 0:
+        return f[:, ::-1].copy(), -n
+    return f, n
+
+
+def smooth_surface(v: np.ndarray, f: np.ndarray, iterations: int) -> np.ndarray:
+    """Vertices after Open3D's Taubin filter (positions only; colours and faces untouched).
+
+    The fused surface carries the depth noise as millimetre bumps, which turn the normals that
+    PPF pairs and the scorer's normal channel read; Taubin's alternating shrink / inflate steps
+    remove them without the shrinkage of plain Laplacian smoothing, so the shape stays.
+    """
+    import open3d as o3d
+
+    m = _legacy(v, f).filter_smooth_taubin(number_of_iterations=int(iterations),
+                                           filter_scope=o3d.geometry.FilterScope.Vertex)
+    return np.asarray(m.vertices).copy()
 
 
 def fill_small_holes(v, f, c, hole_size: float = 0.01):

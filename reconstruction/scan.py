@@ -22,8 +22,15 @@ import numpy as np
 from app.core.errors import AppError
 from reconstruction.board import BoardSpec, T_up_board, board_size_m
 from reconstruction.detect import BoardDetector, Camera
-from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
-from reconstruction.mesh import ObjectMesh, bake_texture, clean_mesh, to_object_frame
+from reconstruction.fusion import (
+    TsdfFusion,
+    board_reference,
+    board_reference_points,
+    mask_depth,
+    object_footprint,
+    vertex_colours_from_frames,
+)
+from reconstruction.mesh import ObjectMesh, bake_texture, clean_mesh, outward_normals, to_object_frame
 from reconstruction.poses import FramePose, frame_pose, pose_errors, rejection_counts
 
 
@@ -52,6 +59,8 @@ class ScanOptions:
     """Use every stride-th frame."""
     depth_scale_tolerance: float = 0.1
     """Allowed relative disagreement between depth and the board's distance."""
+    smooth_iterations: int = 10
+    """Taubin smoothing steps on the fused surface (0 = none)."""
     texture_cell: int = 8
     """Texels per atlas cell side (two triangles per cell)."""
     weight_threshold: float = 0.0
@@ -188,6 +197,10 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
         poses.append(p)
     timings["load_and_board_poses_s"] = time.perf_counter() - t0
     n = len(poses)
+    if all(_is_grey(rgb) for rgb in rgbs):
+        raise AppError(f"the colour images of {scan_dir} are greyscale (R = G = B in all {n} frames); the "
+                       "estimator finds the object by its colours too, so a grey model would give wrong "
+                       "poses: scan with a colour camera, or save rgb/ as colour images")
     acc = [i for i, p in enumerate(poses) if p.accepted]
     counts = rejection_counts(poses)
     if counts["no_board"] == n:
@@ -225,9 +238,16 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
     timings["extract_s"] = time.perf_counter() - t0
     if len(df) and dc.shape[1] != 3:
         raise AppError("the fused mesh has no colours; the rgb images could not be fused")
+    t0 = time.perf_counter()
+    colour_report = {}
+    if len(df):
+        dc, colour_report = _colours_from_frames(dv, df, dc, spec, [rgbs[i] for i in acc], [depths[i] for i in acc],
+                                                 Ks, [poses[i].T_cam_board for i in acc], T_up_cams)
+    timings["colour_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces)
+    v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces,
+                              smooth_iterations=options.smooth_iterations)
     timings["clean_s"] = time.perf_counter() - t0
     T_up_obj = to_object_frame(v)
     v_obj = v - T_up_obj[:3, 3]
@@ -251,6 +271,7 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
         "depth_scale_ratio": ratio,
         "fusion_box_m": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
         "fusion_frames_per_s": len(acc) / max(t_fuse, 1e-9),
+        "colour": colour_report,
         "mesh": {"vertices": int(len(v_obj)), "faces": int(len(f)),
                  "size_m": (v_obj.max(0) - v_obj.min(0)).tolist(), "dense_faces": int(len(df)),
                  "texture_px": list(tex.shape[:2])},
@@ -267,6 +288,24 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
                                               "median_deg": float(np.median(dr)),
                                               "max_mm": float(dt.max() * 1000), "max_deg": float(dr.max())}
     return ScanResult(mesh, report, poses, (dv, df, dc))
+
+
+def _is_grey(rgb: np.ndarray) -> bool:
+    return bool((rgb[..., 0] == rgb[..., 1]).all() and (rgb[..., 1] == rgb[..., 2]).all())
+
+
+def _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_cams):
+    """The dense mesh's vertex colours from the frames, normalised to the board (see
+    `fusion.vertex_colours_from_frames`), and what the report says about it."""
+    wp, bp = board_reference_points(spec)
+    refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, d, K, T in zip(rgbs, depths, Ks, T_cam_boards, strict=True)]
+    _, dn = outward_normals(dv, df)
+    frames = [(rgb, d, K, np.linalg.inv(T), ref)
+              for rgb, d, K, T, ref in zip(rgbs, depths, Ks, T_up_cams, refs, strict=True)]
+    colours, info = vertex_colours_from_frames(dv, dn, frames, dc)
+    info["frames_with_board_reference"] = sum(r is not None for r in refs)
+    info["frames_saturated"] = sum(r is not None and r.saturated for r in refs)
+    return colours, info
 
 
 def _gt_board_pose(root: Path) -> np.ndarray | None:
