@@ -107,6 +107,8 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
         v = smooth_surface(v, f, smooth_iterations)
     v[rim, 2] = 0.0
     v, f, c = fill_small_holes(v, f, c, hole_size)
+    if stands_on_walls(v, f, rim, z_cut + 2.5 * voxel):
+        v, f, c = add_board_cap(v, f, c, rim)
     m = _legacy(v, f, c)
     m.remove_duplicated_vertices()
     m.remove_degenerate_triangles()
@@ -132,6 +134,49 @@ def outward_normals(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarra
     if np.mean(np.sum((v - v.mean(0)) * n, axis=1)) < 0:
         return f[:, ::-1].copy(), -n
     return f, n
+
+
+def stands_on_walls(v: np.ndarray, f: np.ndarray, rim: np.ndarray, band: float, max_nz: float = 0.3) -> bool:
+    """True when the surface meets the board in walls: the bottom is then the board-plane
+    footprint inside the rim, a real surface (box, can, bottle), and is closed there.
+
+    Otherwise (the lowest surface seen faces down and ends above the board, like a duck's belly
+    curving away under it) the bottom was never seen and is left open rather than faked: a
+    flat cap there would lie centimetres off the true underside. `rim`: boundary vertices
+    within `band` of the board; the walls are the vertices below `band`, whose mean |n_z|
+    must stay under `max_nz`.
+    """
+    if len(rim) < 3:
+        return False
+    _, n = outward_normals(v, f)
+    low = v[:, 2] < band
+    return bool(low.any() and np.abs(n[low, 2]).mean() < max_nz)
+
+
+def add_board_cap(v, f, c, rim: np.ndarray):
+    """The mesh plus a flat bottom on the board plane: the convex hull of the rim's footprint,
+    a fan facing down (-z), its colours those of the nearest rim vertices.
+
+    Its own vertices, not welded to the rim: the rim of a scan is ragged (holes in the lowest
+    wall reach into it), so closing the rim loop itself would fan across the walls; the model
+    points sampled from the surface do not need the cap welded.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    xy = v[rim, :2]
+    try:
+        hull = xy[ConvexHull(xy).vertices]  # counter-clockwise seen from +z
+    except QhullError:
+        return v, f, c
+    centre = hull.mean(0)
+    ring = np.concatenate([np.c_[hull, np.zeros(len(hull))], [[centre[0], centre[1], 0.0]]])
+    k, n0 = len(hull), len(v)
+    i = np.arange(k)
+    fan = np.stack([np.full(k, n0 + k), n0 + (i + 1) % k, n0 + i], 1)
+    if c is not None and len(c):
+        near = rim[np.argmin(np.linalg.norm(ring[:, None, :2] - xy[None], axis=2), axis=1)]
+        c = np.concatenate([c, c[near]])
+    return np.concatenate([v, ring]), np.concatenate([f, fan]), c
 
 
 def smooth_surface(v: np.ndarray, f: np.ndarray, iterations: int) -> np.ndarray:

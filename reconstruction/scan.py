@@ -197,10 +197,6 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
         poses.append(p)
     timings["load_and_board_poses_s"] = time.perf_counter() - t0
     n = len(poses)
-    if all(_is_grey(rgb) for rgb in rgbs):
-        raise AppError(f"the colour images of {scan_dir} are greyscale (R = G = B in all {n} frames); the "
-                       "estimator finds the object by its colours too, so a grey model would give wrong "
-                       "poses: scan with a colour camera, or save rgb/ as colour images")
     acc = [i for i, p in enumerate(poses) if p.accepted]
     counts = rejection_counts(poses)
     if counts["no_board"] == n:
@@ -213,6 +209,11 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
             f"rejected: {counts['no_board']} without board, {counts['few_corners']} with fewer than "
             f"{options.min_corners} corners, {counts['reprojection_error']} with reprojection error "
             f"> {options.max_reproj_px} px); scan with more of the board in view, or check --board")
+
+    if all(_is_grey(rgb) for rgb in rgbs):
+        raise AppError(f"the colour images of {scan_dir} are greyscale (R = G = B in all {n} frames); the "
+                       "estimator finds the object by its colours too, so a grey model would give wrong "
+                       "poses: scan with a colour camera, or save rgb/ as colour images")
 
     ratio = depth_scale_ratio(poses, depths)
     if ratio is not None and abs(ratio - 1.0) > options.depth_scale_tolerance:
