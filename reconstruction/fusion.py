@@ -10,6 +10,11 @@ Before integration each depth image is masked to the region of interest: points 
 object's footprint box (estimated from the frames, see `object_footprint`) and between
 `z_min` and `max_height` above the board. That is the "working range" truncation: background,
 table and far board never enter the volume, which keeps fusion fast and the mesh clean.
+
+The volume's colour is a plain running mean over every view, shadowed and grazing ones
+included, under each frame's own exposure; the colours the model keeps are therefore taken
+again from the frames after extraction, normalised to the board's print
+(`vertex_colours_from_frames`).
 """
 
 from __future__ import annotations

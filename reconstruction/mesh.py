@@ -1,9 +1,11 @@
 """From the fused TSDF mesh to a clean, textured object mesh in its own frame.
 
 Steps (all in the board-up frame, z up, board plane z = 0): crop to the board area above
-`z_cut` (removes the board), keep the largest connected component, drop the bottom boundary
-onto the board plane (the part of the object below the cut stands on the board), fill small
-holes, simplify by quadric decimation, compute normals, move the origin to the bottom centre.
+`z_cut` (removes the board), keep the largest connected component, smooth (Taubin), drop the
+bottom boundary onto the board plane (the part of the object below the cut stands on the
+board), fill small holes, close the bottom on the board plane where walls meet it (left open
+where the underside was never seen), simplify by quadric decimation, compute outward normals,
+move the origin to the bottom centre.
 Texture: a per-triangle atlas (two triangles per square cell, one-texel inset so bilinear
 lookups never bleed into a neighbour) baked from the dense mesh's interpolated vertex colours,
 so the simplified mesh keeps the detail of the 1-3 mm fused surface.
