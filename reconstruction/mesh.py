@@ -1,9 +1,11 @@
 """From the fused TSDF mesh to a clean, textured object mesh in its own frame.
 
 Steps (all in the board-up frame, z up, board plane z = 0): crop to the board area above
-`z_cut` (removes the board), keep the largest connected component, drop the bottom boundary
-onto the board plane (the part of the object below the cut stands on the board), fill small
-holes, simplify by quadric decimation, compute normals, move the origin to the bottom centre.
+`z_cut` (removes the board), keep the largest connected component, smooth (Taubin), drop the
+bottom boundary onto the board plane (the part of the object below the cut stands on the
+board), fill small holes, close the bottom on the board plane where walls meet it (left open
+where the underside was never seen), simplify by quadric decimation, compute outward normals,
+move the origin to the bottom centre.
 Texture: a per-triangle atlas (two triangles per square cell, one-texel inset so bilinear
 lookups never bleed into a neighbour) baked from the dense mesh's interpolated vertex colours,
 so the simplified mesh keeps the detail of the 1-3 mm fused surface.
@@ -86,7 +88,7 @@ def boundary_vertices(f: np.ndarray) -> np.ndarray:
 
 def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarray,
                z_cut: float = 0.003, voxel: float = 0.002, target_faces: int = 20000,
-               hole_size: float = 0.01):
+               hole_size: float = 0.01, smooth_iterations: int = 0):
     """The steps of the module docstring except the texture; returns (v, f, c, normals).
 
     Raises AppError when nothing is left after the crop (an empty crop).
@@ -103,8 +105,12 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
     # The bottom rim (boundary vertices just above the cut) continues down to the board.
     b = boundary_vertices(f)
     rim = b[v[b, 2] < z_cut + 2.5 * voxel]
+    if smooth_iterations:
+        v = smooth_surface(v, f, smooth_iterations)
     v[rim, 2] = 0.0
     v, f, c = fill_small_holes(v, f, c, hole_size)
+    if stands_on_walls(v, f, rim, z_cut + 2.5 * voxel):
+        v, f, c = add_board_cap(v, f, c, rim)
     m = _legacy(v, f, c)
     m.remove_duplicated_vertices()
     m.remove_degenerate_triangles()
@@ -112,15 +118,81 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
         m = m.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
         m.remove_unreferenced_vertices()
         m.remove_degenerate_triangles()
-    m.compute_vertex_normals()
     v, f, c = _arrays(m)
-    n = np.asarray(m.vertex_normals).copy()
-    # Marching cubes on a TSDF (positive outside) gives outward normals; make sure.
-    centre = np.array([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].mean()])
-    if np.mean(np.sum((v - centre) * n, axis=1)) < 0:
-        f = f[:, ::-1].copy()
-        n = -n
+    f, n = outward_normals(v, f)
     return v, f, c, n
+
+
+def outward_normals(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(faces, vertex normals) with the winding turned outward where it pointed inward.
+
+    Marching cubes on a TSDF (positive outside) winds outward already; the check guards the
+    rest (a mesh from elsewhere, an inverted winding): most normals must point away from the
+    centroid.
+    """
+    m = _legacy(v, f)
+    m.compute_vertex_normals()
+    n = np.asarray(m.vertex_normals).copy()
+    if np.mean(np.sum((v - v.mean(0)) * n, axis=1)) < 0:
+        return f[:, ::-1].copy(), -n
+    return f, n
+
+
+def stands_on_walls(v: np.ndarray, f: np.ndarray, rim: np.ndarray, band: float, max_nz: float = 0.3) -> bool:
+    """True when the surface meets the board in walls: the bottom is then the board-plane
+    footprint inside the rim, a real surface (box, can, bottle), and is closed there.
+
+    Otherwise (the lowest surface seen faces down and ends above the board, like a duck's belly
+    curving away under it) the bottom was never seen and is left open rather than faked: a
+    flat cap there would lie centimetres off the true underside. `rim`: boundary vertices
+    within `band` of the board; the walls are the vertices below `band`, whose mean |n_z|
+    must stay under `max_nz`.
+    """
+    if len(rim) < 3:
+        return False
+    _, n = outward_normals(v, f)
+    low = v[:, 2] < band
+    return bool(low.any() and np.abs(n[low, 2]).mean() < max_nz)
+
+
+def add_board_cap(v, f, c, rim: np.ndarray):
+    """The mesh plus a flat bottom on the board plane: the convex hull of the rim's footprint,
+    a fan facing down (-z), its colours those of the nearest rim vertices.
+
+    Its own vertices, not welded to the rim: the rim of a scan is ragged (holes in the lowest
+    wall reach into it), so closing the rim loop itself would fan across the walls; the model
+    points sampled from the surface do not need the cap welded.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    xy = v[rim, :2]
+    try:
+        hull = xy[ConvexHull(xy).vertices]  # counter-clockwise seen from +z
+    except QhullError:
+        return v, f, c
+    centre = hull.mean(0)
+    ring = np.concatenate([np.c_[hull, np.zeros(len(hull))], [[centre[0], centre[1], 0.0]]])
+    k, n0 = len(hull), len(v)
+    i = np.arange(k)
+    fan = np.stack([np.full(k, n0 + k), n0 + (i + 1) % k, n0 + i], 1)
+    if c is not None and len(c):
+        near = rim[np.argmin(np.linalg.norm(ring[:, None, :2] - xy[None], axis=2), axis=1)]
+        c = np.concatenate([c, c[near]])
+    return np.concatenate([v, ring]), np.concatenate([f, fan]), c
+
+
+def smooth_surface(v: np.ndarray, f: np.ndarray, iterations: int) -> np.ndarray:
+    """Vertices after Open3D's Taubin filter (positions only; colours and faces untouched).
+
+    The fused surface carries the depth noise as millimetre bumps, which turn the normals that
+    PPF pairs and the scorer's normal channel read; Taubin's alternating shrink / inflate steps
+    remove them without the shrinkage of plain Laplacian smoothing, so the shape stays.
+    """
+    import open3d as o3d
+
+    m = _legacy(v, f).filter_smooth_taubin(number_of_iterations=int(iterations),
+                                           filter_scope=o3d.geometry.FilterScope.Vertex)
+    return np.asarray(m.vertices).copy()
 
 
 def fill_small_holes(v, f, c, hole_size: float = 0.01):
