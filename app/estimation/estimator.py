@@ -70,7 +70,7 @@ class EstimatorConfig:
     part of the grouping's dependence on which points farthest point sampling picks: pre-ICP
     top-1 within 0.1 d on validation 0.802 -> 0.816, lmo-like 0.664 -> 0.699, ycbv-like
     0.560 -> 0.577 (every 2nd target), at 4x the exact stage's time."""
-    min_support_ratio: float | None = 0.5
+    min_support_ratio: float | None = 0.25
     """Rank a rated hypothesis below all others when its visible support (the share of its
     model points on observed depth within 2 cm, `app.scoring.visibility`) is under this ratio
     of the best support in the set; None disables. Points off the image, over depth holes or
