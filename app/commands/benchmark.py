@@ -9,6 +9,8 @@ HELP = "regenerate the benchmark datasets and the report with the paper's tables
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.evaluation import parallel
+
     parser.add_argument("--out", type=Path, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
     parser.add_argument("--quick", action="store_true", help="a few images per benchmark: a smoke test of the whole chain")
     parser.add_argument("--datasets", type=Path, default=None,
@@ -26,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scorer weights to rate with (default: the shipped ones); +zephyr runs are kept per "
                              "weights file, so new weights re-rate the cached hypotheses")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parallel.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -56,10 +59,14 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
         kw["methods"] = ms
+    from app.evaluation.parallel import pool_from_args
+
     try:
-        report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets, regenerate=args.regenerate,
-                                 time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
-                                 progress=not args.quiet, weights=args.weights, **kw)
+        with pool_from_args(args, progress=not args.quiet) as pool:
+            report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets,
+                                     regenerate=args.regenerate,
+                                     time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
+                                     progress=not args.quiet, weights=args.weights, pool=pool, **kw)
     except KeyboardInterrupt:
         print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",
               file=sys.stderr)

@@ -10,6 +10,7 @@ HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.estimation.estimator import METHODS
+    from app.evaluation import parallel
 
     parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (real LM-O / YCB-V or synth output)")
     parser.add_argument("--split", default="test", help="dataset split (default: test)")
@@ -40,14 +41,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep the refined pose instead of choosing among its shape turns by colour")
     parser.add_argument("--record", type=Path, default=None, help="write a rerun recording (.rrd) of the estimates")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parallel.add_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    from app.evaluation.parallel import pool_from_args, requested
     from app.evaluation.runner import run_bop
 
     rec, on_estimate = None, None
+    if args.record is not None and requested(args):
+        from app.core.errors import AppError
+
+        raise AppError("--record sees every estimate in this process; leave out --workers / --ray-address")
     if args.record is not None:
         from app.viewers import rerun_log
 
@@ -75,9 +82,10 @@ def run(args: argparse.Namespace) -> int:
                                  support_plane_threshold=None if args.no_support_plane else d.support_plane_threshold,
                                  turn_by_colour=d.turn_by_colour and not args.no_turns)
     try:
-        s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
-                    overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,
-                    config=config)
+        with pool_from_args(args, progress=not args.quiet) as pool:
+            s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library,
+                        limit=args.limit, overwrite=args.overwrite, seed=args.seed, progress=not args.quiet,
+                        on_estimate=on_estimate, config=config, pool=pool)
     except KeyboardInterrupt:
         print(f"interrupted; {args.out} holds every image finished so far; rerun the same command to resume",
               file=sys.stderr)

@@ -56,8 +56,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--align", type=int, default=0, metavar="ITERS",
                         help="align every hypothesis onto the observed surface first, as the estimator "
                         "does before rating (EstimatorConfig.align_iterations; the shipped weights: 3)")
-    parser.add_argument("--workers", type=int, default=1,
-                        help="processes for converting a BOP --data (registration, hypotheses)")
     parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
                         help="epoch selection on the validation images: recall of the top-1 at 0.1 d "
                              "(ties: mean error), or mean top-1 error")
@@ -86,6 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "where the print agrees, which teaches the network to trust colour less")
     parser.add_argument("--no-augment", action="store_true")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    from app.evaluation import parallel
+
+    parallel.add_arguments(parser)  # converting a BOP --data: registration and hypotheses, one part per worker
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,6 +109,12 @@ def run(args: argparse.Namespace) -> int:
         return _average(args)
     if (args.data is None) == (args.generate is None):
         raise AppError("give exactly one of --data DIR... or --generate N (or --average WEIGHTS...)")
+    from app.evaluation.parallel import requested
+
+    if args.generate is not None and requested(args):
+        raise AppError("--workers / --ray-address split the conversion of a BOP --data; --generate draws its "
+                       "scenes from one random stream and runs in process (render a BOP set with `synth --preset "
+                       "train` and pass it as --data to use workers)")
     if args.epochs < 1:
         raise AppError("--epochs must be at least 1")
     if not all(0.0 <= v <= 1.0 for v in args.color_jitter) or args.color_jitter[3] > 0.5:
@@ -135,13 +142,16 @@ def run(args: argparse.Namespace) -> int:
         samples, models = load_samples(folder), load_objects(folder)
         metas.append({"cache": str(folder), **json.loads((folder / "cache.json").read_text())})
     else:
-        for d in args.data:
-            s, m, meta = open_data(d, cache_root, args.seed, args.hypotheses_per_image, args.points,
-                                   progress=not args.quiet, real=tuple(args.real) if args.real else None,
-                                   workers=args.workers)
-            samples += s
-            models.update(m)
-            metas.append({"source": str(d), **meta})
+        from app.evaluation.parallel import pool_from_args
+
+        with pool_from_args(args, progress=not args.quiet) as pool:
+            for d in args.data:
+                s, m, meta = open_data(d, cache_root, args.seed, args.hypotheses_per_image, args.points,
+                                       progress=not args.quiet, real=tuple(args.real) if args.real else None,
+                                       pool=pool)
+                samples += s
+                models.update(m)
+                metas.append({"source": str(d), **meta})
     if args.axis_negatives < 0:
         raise AppError("--axis-negatives must be >= 0")
     if args.align < 0:

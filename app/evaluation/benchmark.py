@@ -73,6 +73,11 @@ class CachedEstimator:
         self.cache_dir = Path(cache_dir) if cache_dir else None
         self._mem: dict[tuple, tuple[PoseHypotheses, float]] = {}
 
+    def __getstate__(self) -> dict:
+        """Sent to Ray workers without the in-memory copies: they share hypotheses through the
+        disk cache, and the driver's copies would only fatten every job."""
+        return {**self.__dict__, "_mem": {}}
+
     def _key(self, frame, obj, source: str, config) -> tuple:
         settings = json.dumps({"s": config.ppf_settings, "k": config.ppf_top_k} if source == "ppf" else
                               {"m": config.sift_max}, sort_keys=True)
@@ -186,17 +191,20 @@ def _stage_breakdown(stages_file: Path) -> dict:
 
 
 def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir: Path, config=None, limit=None,
-               get_object=None, progress: bool = True, scorer=None) -> dict:
+               get_object=None, progress: bool = True, scorer=None, pool=None) -> dict:
     """Run + evaluate one method; a missing stage becomes {"error": why} instead of a crash.
 
     With `limit`, only the first `limit` target images are run and evaluated.
     """
+    from app.evaluation.parallel import WorkerLost
     from app.evaluation.runner import run_bop
 
     try:
         run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
-                limit=limit, get_object=get_object, progress=progress, scorer=scorer)
+                limit=limit, get_object=get_object, progress=progress, scorer=scorer, pool=pool)
         return _evaluate_run(_subset_dataset(ds_dir, limit), out_csv, method)
+    except WorkerLost:
+        raise  # not the method's fault: stop the benchmark, keep what is finished
     except (ImportError, NotImplementedError, AppError) as e:
         # A stage not built yet or missing weights: report it in the table, run the rest.
         return {"method": method, "error": f"{type(e).__name__}: {e}"}
@@ -292,6 +300,7 @@ def run_benchmark(
     chunk_images: int = 5,
     progress: bool = True,
     weights: Path | str | None = None,
+    pool=None,
 ) -> dict:
     """Everything above; returns the report dict (also written as report.json / report.md).
 
@@ -304,12 +313,20 @@ def run_benchmark(
     (shared fairly between the benchmarks) every method has been run on the same first images
     when time is up; the report then says on how many targets it was measured. Everything is
     resumable: a rerun continues where the last one stopped.
+
+    `pool` (an `app.evaluation.parallel.WorkerPool`): every run's images on its workers, which
+    load the objects from each dataset's library themselves (an injected `get_object` is sent
+    to them instead); a chunk is then `chunk_images` images per worker, so that all are busy.
+    The pictures are drawn in this process.
     """
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
+    from app.evaluation.parallel import WorkerLost
     from app.evaluation.runner import run_bop
 
     out = Path(out)
+    if pool is not None:
+        chunk_images *= pool.workers
     out.mkdir(parents=True, exist_ok=True)
     datasets_dir = Path(datasets_dir) if datasets_dir else out / "datasets"
     sweep = sweep if sweep is not None else (PPF_SWEEP_QUICK if quick else PPF_SWEEP)
@@ -350,6 +367,7 @@ def run_benchmark(
         est = estimator if estimator is not None else CachedEstimator(out / "cache" / spec.name)
         lib = ds_dir / "library"
         get = get_object or _library_getter(ds_dir, sorted({t.obj_id for t in targets}), progress)
+        run_get = get if pool is None else get_object  # workers load from the library themselves
         bench_deadline = None
         if deadline is not None:
             now = time.perf_counter()
@@ -363,7 +381,10 @@ def run_benchmark(
                     continue
                 try:
                     run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
-                            get_object=get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None)
+                            get_object=run_get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None,
+                            pool=pool)
+                except WorkerLost:
+                    raise
                 except (ImportError, NotImplementedError, AppError) as e:
                     errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
             if bench_deadline is not None and time.perf_counter() > bench_deadline:
@@ -386,7 +407,7 @@ def run_benchmark(
             for m in REFINE_ABLATION_METHODS:
                 if m in methods and m not in errors:
                     r = run_method(ds_dir, m, csv(run_dir, m, refine=1), est, lib, config=EstimatorConfig(refine_top_k=1),
-                                   limit=limit, get_object=get, progress=progress, scorer=scorer)
+                                   limit=limit, get_object=run_get, progress=progress, scorer=scorer, pool=pool)
                     res["refine_ablation"]["methods"][m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
         # Time-accuracy over PPF settings (Figure 4), on the first images.
         res["ppf_sweep"] = []
@@ -396,8 +417,8 @@ def run_benchmark(
             row = {"settings": st or {"ref_step": "5 (default)"}}
             for m in ("ppf", "ppf+zephyr"):
                 r = run_method(ds_dir, m, csv(run_dir / "sweep", f"{m}_{stag}"), est, lib, config=cfg,
-                               limit=sweep_images, get_object=get, progress=progress,
-                               scorer=scorer if m.endswith("+zephyr") else None)
+                               limit=sweep_images, get_object=run_get, progress=progress,
+                               scorer=scorer if m.endswith("+zephyr") else None, pool=pool)
                 row[m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
             res["ppf_sweep"].append(row)
         try:

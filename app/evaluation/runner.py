@@ -69,6 +69,113 @@ def _default_estimator():
     return estimate_pose
 
 
+@dataclass
+class ImageResult:
+    rows: list[ResultRow]
+    record: dict
+    """The image's entry in OUT.stages.json."""
+    n_failed: int
+
+
+def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_ids, get_object: Callable, estimator,
+                   method: str, scorer, config, on_estimate: Callable | None = None, index: int = 0) -> ImageResult:
+    """Every target object of one image: its rows and timings. The in-process loop and the Ray
+    workers both run this, so the two paths cannot drift apart."""
+    frame = ds.load_frame(split, scene_id, im_id)
+    gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
+    objs = {o: get_object(o) for o in obj_ids}
+    t0 = time.perf_counter()
+    ests = []
+    stage_sum: dict[str, float] = defaultdict(float)
+    n_hyps = 0
+    n_failed = 0
+    for obj_id in sorted(objs):
+        gt_T = None
+        if gts:
+            cand = [g for g in gts if g.obj_id == obj_id]
+            if cand:
+                gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
+        est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
+                        gt_T_cam_obj=gt_T if "oracle" in method else None)
+        if on_estimate is not None and est is not None:
+            on_estimate(frame, objs[obj_id], est, gt_T, index)
+        if est is None:
+            n_failed += 1
+            continue
+        ests.append((obj_id, est))
+        for k, v in est.timings_s.items():
+            if k != "replayed":
+                stage_sum[k] += float(v)
+        n_hyps += len(est.hypotheses)
+    # Stages an estimator served from a cache (the benchmark shares hypotheses between
+    # methods) report their original cost as "replayed"; the CSV shows a cold run's time.
+    elapsed = time.perf_counter() - t0 + sum(float(e.timings_s.get("replayed", 0.0)) for _, e in ests)
+    rows = [ResultRow(scene_id, im_id, o, float(e.score), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
+            for o, e in ests]
+    record = {"time": elapsed, "stages": dict(stage_sum), "n_hypotheses": n_hyps, "n_rows": len(ests)}
+    return ImageResult(rows, record, n_failed)
+
+
+_WORKER_OBJECTS: dict[tuple[str, int], object] = {}
+"""Library objects a worker process has loaded, kept across the jobs it runs (the benchmark
+sends one job per method and chunk of images, all on the same library)."""
+
+
+@dataclass
+class _ImageJob:
+    """One run's images as a job for `app.evaluation.parallel.WorkerPool`: sent once to each
+    worker, which opens the dataset and loads library objects on first use and keeps them."""
+
+    dataset: str
+    split: str
+    method: str
+    estimator: Callable
+    scorer: object
+    config: object
+    library_dir: str
+    get_object: Callable | None = None
+    _ds: BopDataset | None = field(default=None, repr=False)
+
+    def _object(self, obj_id: int):
+        key = (self.library_dir, obj_id)
+        if key not in _WORKER_OBJECTS:
+            from app.library import ObjectLibrary
+
+            _WORKER_OBJECTS[key] = ObjectLibrary(Path(self.library_dir)).load(library_name(obj_id))
+        return _WORKER_OBJECTS[key]
+
+    def __call__(self, item: tuple) -> ImageResult:
+        scene_id, im_id, obj_ids = item
+        if self._ds is None:
+            self._ds = BopDataset(self.dataset)
+        return estimate_image(self._ds, self.split, scene_id, im_id, obj_ids, self.get_object or self._object,
+                              self.estimator, self.method, self.scorer, self.config)
+
+
+def _run_on_pool(pool, job: _ImageJob, todo: list, by_image: dict, rows: list, stages: dict, out: Path,
+                 progress: bool) -> tuple[list[ResultRow], int]:
+    """The images of `todo` on the pool's workers. After each finished image the CSV and the
+    stages file are rewritten with every image finished so far, in `todo` order (so a complete
+    run writes what the in-process loop writes); a rerun skips them as it skips its own."""
+    from app.evaluation.parallel import WorkerLost
+
+    base_rows, base_images = list(rows), dict(stages["images"])
+    done: dict[int, ImageResult] = {}
+    items = [(s, i, tuple(by_image[(s, i)])) for s, i in todo]
+    try:
+        for j, res in pool.imap(job, items, desc=f"bop {job.method}" if progress else None):
+            done[j] = res
+            order = sorted(done)
+            rows = base_rows + [r for k in order for r in done[k].rows]
+            stages["images"] = {**base_images, **{f"{todo[k][0]}_{todo[k][1]}": done[k].record for k in order}}
+            save_results_csv(out, rows)
+            atomic_write_json(stages_path(out), stages)
+    except WorkerLost as e:
+        raise WorkerLost(f"{e}; {out} keeps the {len(base_images) + len(done)} images finished, rerun the same "
+                         "command to resume") from None
+    return rows, sum(r.n_failed for r in done.values())
+
+
 def run_bop(
     dataset: Path | str,
     method: str,
@@ -84,6 +191,7 @@ def run_bop(
     seed: int = 0,
     progress: bool = True,
     on_estimate: Callable | None = None,
+    pool=None,
 ) -> RunSummary:
     """Estimate every target of `dataset`/`split` with `method` into the CSV `out`.
 
@@ -92,9 +200,14 @@ def run_bop(
     (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
     models on first use). `limit`: only the first N target images. `on_estimate(frame, obj, est,
     gt_T_cam_obj, image_index)`, when given, sees every estimate (the `--record` recorder).
+    `pool` (an `app.evaluation.parallel.WorkerPool`): estimate the images on its workers, which
+    load the objects from the library themselves (or call an injected `get_object`); the
+    estimator, scorer and config are sent to them, so they must pickle.
     """
     from tqdm import tqdm
 
+    if pool is not None and on_estimate is not None:
+        raise AppError("--record sees the estimates in this process; run it with --workers 1")
     t_start = time.perf_counter()
     out = Path(out)
     ds = BopDataset(dataset)
@@ -128,6 +241,7 @@ def run_bop(
     wants_scorer = estimator is None or getattr(estimator, "needs_scorer", False)
     if estimator is None:
         estimator = _default_estimator()
+    injected_get = get_object
     if get_object is None:
         needed = sorted({o for k in todo for o in by_image[k]})
         lib = prepare_library(ds, needed, Path(library_dir) if library_dir else ds.root / "library", seed, progress)
@@ -147,43 +261,21 @@ def run_bop(
         config = EstimatorConfig(seed=seed)
 
     n_failed = 0
-    bar = tqdm(todo, desc=f"bop {method}", unit="img", disable=not progress)
-    for scene_id, im_id in bar:
-        frame = ds.load_frame(split, scene_id, im_id)
-        gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
-        objs = {o: get_object(o) for o in by_image[(scene_id, im_id)]}
-        t0 = time.perf_counter()
-        ests = []
-        stage_sum: dict[str, float] = defaultdict(float)
-        n_hyps = 0
-        for obj_id in sorted(objs):
-            gt_T = None
-            if gts:
-                cand = [g for g in gts if g.obj_id == obj_id]
-                if cand:
-                    gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
-            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
-                            gt_T_cam_obj=gt_T if "oracle" in method else None)
-            if on_estimate is not None and est is not None:
-                on_estimate(frame, objs[obj_id], est, gt_T, len(stages["images"]))
-            if est is None:
-                n_failed += 1
-                continue
-            ests.append((obj_id, est))
-            for k, v in est.timings_s.items():
-                if k != "replayed":
-                    stage_sum[k] += float(v)
-            n_hyps += len(est.hypotheses)
-        # Stages an estimator served from a cache (the benchmark shares hypotheses between
-        # methods) report their original cost as "replayed"; the CSV shows a cold run's time.
-        elapsed = time.perf_counter() - t0 + sum(float(e.timings_s.get("replayed", 0.0)) for _, e in ests)
-        rows += [ResultRow(scene_id, im_id, o, float(e.score), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
-                 for o, e in ests]
-        stages["images"][f"{scene_id}_{im_id}"] = {"time": elapsed, "stages": dict(stage_sum), "n_hypotheses": n_hyps,
-                                                   "n_rows": len(ests)}
-        save_results_csv(out, rows)
-        atomic_write_json(sp, stages)
-        bar.set_postfix_str(f"{elapsed:.2f}s/img")
+    if pool is None:
+        bar = tqdm(todo, desc=f"bop {method}", unit="img", disable=not progress)
+        for scene_id, im_id in bar:
+            res = estimate_image(ds, split, scene_id, im_id, by_image[(scene_id, im_id)], get_object, estimator, method,
+                                 scorer, config, on_estimate, len(stages["images"]))
+            n_failed += res.n_failed
+            rows += res.rows
+            stages["images"][f"{scene_id}_{im_id}"] = res.record
+            save_results_csv(out, rows)
+            atomic_write_json(sp, stages)
+            bar.set_postfix_str(f"{res.record['time']:.2f}s/img")
+    elif todo:
+        job = _ImageJob(str(ds.root), split, method, estimator, scorer, config,
+                        str(Path(library_dir) if library_dir else ds.root / "library"), injected_get)
+        rows, n_failed = _run_on_pool(pool, job, todo, by_image, rows, stages, out, progress)
     if not todo:  # nothing new: make sure the output exists even for an empty run
         if not out.exists():
             save_results_csv(out, rows)

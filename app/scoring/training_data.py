@@ -613,29 +613,26 @@ def cache_from_bop(
     return Path(out)
 
 
-def register_training_library(root: Path, library_dir: Path, workers: int = 1, progress: bool = True) -> Path:
+def register_training_library(root: Path, library_dir: Path, pool=None, progress: bool = True) -> Path:
     """Register the dataset's training objects (PPF table and SIFT views, no grasps) so the
-    estimator's generators can make hypotheses on the training images; `workers` processes."""
+    estimator's generators can make hypotheses on the training images; with a `pool` (anything
+    with `workers` and `map(fn, items)`, e.g. `app.evaluation.parallel.WorkerPool`) one share
+    of the objects per worker."""
     from app.bop.dataset import BopDataset
 
     ds = BopDataset(root)
     obj_ids = sorted({g.obj_id for _, _, g in _training_items(ds, _bop_split(root), None)})
-    chunks = [obj_ids[i::workers] for i in range(max(1, workers))]
-    if workers <= 1:
+    if pool is None:
         _register_ids(root, library_dir, obj_ids, progress)
     else:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers, mp_context=_spawn()) as pool:
-            list(pool.map(_register_ids, [root] * workers, [library_dir] * workers, chunks, [progress] + [False] * (workers - 1)))
+        n = pool.workers
+        pool.map(_register_part, [(root, library_dir, obj_ids[i::n], False) for i in range(n)],
+                 desc="registering training objects" if progress else None)
     return Path(library_dir)
 
 
-def _spawn():
-    """Fresh worker processes: forking one that already runs OpenMP / Open3D threads can deadlock."""
-    import multiprocessing
-
-    return multiprocessing.get_context("spawn")
+def _register_part(args: tuple) -> None:
+    _register_ids(*args)
 
 
 def _register_ids(root: Path, library_dir: Path, obj_ids: list[int], progress: bool) -> None:
@@ -658,23 +655,22 @@ def _cache_part(args: tuple) -> Path:
 
 
 def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, points: int,
-                    real: tuple[int, int] | None = None, workers: int = 1, progress: bool = True) -> list[Path]:
-    """`cache_from_bop` over `workers` processes (one cache part each, scenes split between
-    them); with real hypotheses the training objects are registered first into ROOT/library."""
+                    real: tuple[int, int] | None = None, pool=None, progress: bool = True) -> list[Path]:
+    """`cache_from_bop`, with a `pool` (see `register_training_library`) as one cache part per
+    worker (scenes split between them); with real hypotheses the training objects are
+    registered first into ROOT/library. The parts' random streams depend on the number of
+    parts, so a conversion is reproducible for a given number of workers."""
     target = Path(target)
     library_dir = Path(root) / "library" if real else None
     if real:
-        register_training_library(root, library_dir, workers, progress)
-    workers = max(1, workers)
-    if workers == 1:
+        register_training_library(root, library_dir, pool, progress)
+    if pool is None:
         return [cache_from_bop(root, target, seed, hyps_per_image, points, real=real, library_dir=library_dir,
                                progress=progress)]
-    from concurrent.futures import ProcessPoolExecutor
-
-    jobs = [(root, target / f"part_{i}", seed, hyps_per_image, points, real, library_dir, (i, workers), progress and i == 0)
-            for i in range(workers)]
-    with ProcessPoolExecutor(workers, mp_context=_spawn()) as pool:
-        parts = list(pool.map(_cache_part, jobs))
+    n = pool.workers
+    jobs = [(root, target / f"part_{i}", seed, hyps_per_image, points, real, library_dir, (i, n), False)
+            for i in range(n)]
+    parts = pool.map(_cache_part, jobs, desc=f"samples from {Path(root).name}" if progress else None)
     from app.core.io import atomic_write_json
 
     atomic_write_json(target / "parts.json", {"parts": [p.name for p in parts]})
@@ -694,10 +690,10 @@ def cache_folders(path: Path) -> list[Path]:
 
 def open_data(
     path: Path, cache_root: Path, seed: int, hyps_per_image: int, points: int, progress: bool = True,
-    real: tuple[int, int] | None = None, workers: int = 1,
+    real: tuple[int, int] | None = None, pool=None,
 ) -> tuple[list[Sample], dict[str, ObjectModel], dict]:
     """A cache folder as is, or a BOP dataset converted once into `cache_root/NAME` (with the
-    estimator's own hypotheses when `real = (n_ppf, n_sift)`, over `workers` processes)."""
+    estimator's own hypotheses when `real = (n_ppf, n_sift)`, over the `pool`'s workers)."""
     path = Path(path)
     if not path.is_dir():
         raise AppError(f"--data {path} is not a folder; give a sample cache or a BOP dataset")
@@ -707,7 +703,7 @@ def open_data(
         tag = f"_ppf{real[0]}_sift{real[1]}" if real else ""
         target = Path(cache_root) / f"{path.name}_h{hyps_per_image}{tag}_p{points}_s{seed}"
         if not (target / "cache.json").is_file() and not (target / "parts.json").is_file():
-            build_bop_cache(path, target, seed, hyps_per_image, points, real=real, workers=workers, progress=progress)
+            build_bop_cache(path, target, seed, hyps_per_image, points, real=real, pool=pool, progress=progress)
         path = target
     folders = cache_folders(path)
     samples, models = [], {}

@@ -1,0 +1,137 @@
+"""`bop --workers N` on Ray: the same rows as in process, resumed runs, clear errors.
+
+Small on purpose (CI): one tiny simulated set, at most two local Ray instances. The real
+estimator runs with SIFT hypotheses (`sift+zephyr`): PPF's hypotheses are not reproducible from
+one process to the next (docs/notes/scale_out.md), SIFT's and the rating are.
+"""
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from app.bop import BopDataset, load_results_csv
+from app.core.types import PoseEstimate, PoseHypotheses
+
+pytest.importorskip("ray")
+
+METHOD = "sift+zephyr"
+
+
+def _cli(argv):
+    from app.cli import main
+
+    return main(argv)
+
+
+def _poses_and_scores(csv):
+    return [(r.scene_id, r.im_id, r.obj_id, round(r.score, 6), np.round(r.T_cam_obj, 7).tolist())
+            for r in load_results_csv(csv)]
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """Three 320x240 ycbv-like images (four objects), their library without PPF tables and
+    grasps (SIFT features of 12 views instead of 60, to register quickly), and the in-process
+    run's CSV."""
+    import functools
+
+    import app.hypotheses.sift as sift
+    from app.evaluation.runner import prepare_library
+    from app.sim.synth import synthesize
+
+    root = tmp_path_factory.mktemp("par") / "ds"
+    synthesize("ycbv-like", root, scenes=1, images_per_scene=3, width=320, height=240, seed=0, progress=False)
+    ds = BopDataset(root)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(sift, "build_sift_model", functools.partial(sift.build_sift_model, n_views=12))
+        prepare_library(ds, sorted({t.obj_id for t in ds.targets("test")}), root / "library", progress=False,
+                        skip=("ppf", "grasps"))
+    serial = root.parent / "serial.csv"
+    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(serial), "--quiet"]) == 0
+    return root, serial
+
+
+class DyingEstimator:
+    """Answers at once, except on image `die_on`, where its worker process exits."""
+
+    def __init__(self, die_on):
+        self.die_on = die_on
+
+    def __call__(self, frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
+        if frame.im_id == self.die_on:
+            time.sleep(0.5)  # let the other worker finish its images first
+            os._exit(3)
+        T = np.eye(4)
+        T[2, 3] = 0.5
+        hyps = PoseHypotheses(T[None], np.ones(1), np.zeros(1, dtype=np.int8))
+        return PoseEstimate(str(obj), T, 0.5, hyps, np.ones(1), 0, {"ppf": 0.01})
+
+
+def test_unreachable_cluster_is_a_one_line_error(tmp_path, capsys):
+    from app.evaluation.toy import write_toy_dataset
+
+    ds = write_toy_dataset(tmp_path / "toy", n_images=1)
+    t0 = time.perf_counter()
+    rc = _cli(["bop", "--dataset", str(ds), "--method", "ppf", "--out", str(tmp_path / "r.csv"),
+               "--ray-address", "127.0.0.1:1", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error: cannot reach the Ray cluster at '127.0.0.1:1'")
+    assert "Traceback" not in "\n".join(err) and time.perf_counter() - t0 < 30
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_a_dead_worker_stops_the_run_and_keeps_the_finished_images(tmp_path):
+    from app.evaluation.parallel import WorkerLost, WorkerPool
+    from app.evaluation.runner import run_bop
+    from app.evaluation.toy import write_toy_dataset
+
+    ds = write_toy_dataset(tmp_path / "toy", n_images=4, seed=1)
+    out = tmp_path / "r.csv"
+    with WorkerPool(2, progress=False) as pool, pytest.raises(WorkerLost, match="rerun the same command"):
+        run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=2), get_object=lambda o: o, config=object(),
+                progress=False, pool=pool)
+    done = {r.im_id for r in load_results_csv(out)}
+    assert done and 2 not in done  # the CSV is whole and holds what finished before the crash
+    s = run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=None), get_object=lambda o: o, config=object(),
+                progress=False)
+    assert s.n_images_skipped == len(done) and {r.im_id for r in load_results_csv(out)} == {0, 1, 2, 3}
+
+
+def test_two_workers_write_the_rows_of_the_serial_run(scenes, tmp_path):
+    root, serial = scenes
+    out = tmp_path / "par.csv"
+    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(out), "--quiet",
+                 "--workers", "2"]) == 0
+    assert len(load_results_csv(serial)) > 0
+    assert _poses_and_scores(out) == _poses_and_scores(serial)  # identical poses and scores; times differ
+    # An interrupted run (only the first image done) completes the same on two workers.
+    part = tmp_path / "part.csv"
+    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(part), "--quiet",
+                 "--limit", "1"]) == 0
+    assert {r[1] for r in _poses_and_scores(part)} == {0}
+    first_time = load_results_csv(part)[0].time
+    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(part), "--quiet",
+                 "--workers", "2"]) == 0
+    assert _poses_and_scores(part) == _poses_and_scores(serial)
+    assert load_results_csv(part)[0].time == first_time  # image 0 was kept, not estimated again
+
+
+def test_the_flags_are_one_set_on_every_command():
+    import argparse
+
+    from app.cli import _load
+
+    for name in ("bop", "benchmark", "train"):
+        p = argparse.ArgumentParser()
+        _load(name).add_arguments(p)
+        a = p.parse_args(_required(name) + ["--workers", "3", "--ray-address", "auto"])
+        assert (a.workers, a.ray_address) == (3, "auto")
+        with pytest.raises(SystemExit):
+            p.parse_args(_required(name) + ["--workers", "0"])
+
+
+def _required(name):
+    return {"bop": ["--dataset", "d", "--method", "ppf", "--out", "o.csv"], "benchmark": ["--out", "o"],
+            "train": ["--out", "w.pt"]}[name]
