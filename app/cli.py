@@ -24,7 +24,7 @@ COMMANDS: dict[str, str] = {
     "train": "train the zero-shot scorer on simulated scenes of training objects",
     "grasp": "rehearse grasps of an object in simulated cluttered scenes",
     "view": "serve the viser page for a run folder",
-    "bench": "microbenchmarks (synth, features, scoring, hypotheses, scan), JSON out",
+    "bench": "microbenchmarks (synth, features, scoring, hypotheses, scan, workers), JSON out",
     "benchmark": "regenerate the benchmark datasets and the report with the paper's tables",
 }
 

@@ -10,8 +10,8 @@ from pathlib import Path
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, to_jsonable
 
-HELP = "microbenchmarks (synth, features, scoring, hypotheses, scan), JSON out"
-TARGETS = ("synth", "features", "scoring", "hypotheses", "scan")
+HELP = "microbenchmarks (synth, features, scoring, hypotheses, scan, workers), JSON out"
+TARGETS = ("synth", "features", "scoring", "hypotheses", "scan", "workers")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
