@@ -7,6 +7,7 @@ one process to the next (docs/notes/scale_out.md), SIFT's and the rating are.
 
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -82,23 +83,6 @@ def test_unreachable_cluster_is_a_one_line_error(tmp_path, capsys):
     assert not (tmp_path / "r.csv").exists()
 
 
-def test_a_dead_worker_stops_the_run_and_keeps_the_finished_images(tmp_path):
-    from app.evaluation.parallel import WorkerLost, WorkerPool
-    from app.evaluation.runner import run_bop
-    from app.evaluation.toy import write_toy_dataset
-
-    ds = write_toy_dataset(tmp_path / "toy", n_images=4, seed=1)
-    out = tmp_path / "r.csv"
-    with WorkerPool(2, progress=False) as pool, pytest.raises(WorkerLost, match="rerun the same command"):
-        run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=2), get_object=lambda o: o, config=object(),
-                progress=False, pool=pool)
-    done = {r.im_id for r in load_results_csv(out)}
-    assert done and 2 not in done  # the CSV is whole and holds what finished before the crash
-    s = run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=None), get_object=lambda o: o, config=object(),
-                progress=False)
-    assert s.n_images_skipped == len(done) and {r.im_id for r in load_results_csv(out)} == {0, 1, 2, 3}
-
-
 def test_two_workers_write_the_rows_of_the_serial_run(scenes, tmp_path):
     root, serial = scenes
     out = tmp_path / "par.csv"
@@ -106,16 +90,24 @@ def test_two_workers_write_the_rows_of_the_serial_run(scenes, tmp_path):
                  "--workers", "2"]) == 0
     assert len(load_results_csv(serial)) > 0
     assert _poses_and_scores(out) == _poses_and_scores(serial)  # identical poses and scores; times differ
-    # An interrupted run (only the first image done) completes the same on two workers.
+    # An interrupted run: the CSV and the stages file hold the first image only (the state
+    # the runner leaves after each image); two workers complete it as the serial run did.
+    import json
+
+    from app.bop import save_results_csv
+    from app.evaluation.runner import stages_path
+
     part = tmp_path / "part.csv"
-    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(part), "--quiet",
-                 "--limit", "1"]) == 0
-    assert {r[1] for r in _poses_and_scores(part)} == {0}
-    first_time = load_results_csv(part)[0].time
+    first = [r for r in load_results_csv(serial) if (r.scene_id, r.im_id) == (0, 0)]
+    stages = json.loads(stages_path(serial).read_text())
+    stages["images"] = {"0_0": stages["images"]["0_0"]}
+    save_results_csv(part, first)
+    stages_path(part).write_text(json.dumps(stages))
     assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(part), "--quiet",
                  "--workers", "2"]) == 0
     assert _poses_and_scores(part) == _poses_and_scores(serial)
-    assert load_results_csv(part)[0].time == first_time  # image 0 was kept, not estimated again
+    assert len(json.loads(stages_path(part).read_text())["images"]) == 3
+    assert [r.time for r in load_results_csv(part)][: len(first)] == [r.time for r in first]  # kept, not redone
 
 
 def test_the_flags_are_one_set_on_every_command():
@@ -135,3 +127,75 @@ def test_the_flags_are_one_set_on_every_command():
 def _required(name):
     return {"bop": ["--dataset", "d", "--method", "ppf", "--out", "o.csv"], "benchmark": ["--out", "o"],
             "train": ["--out", "w.pt"]}[name]
+
+
+@pytest.fixture(scope="module")
+def pool():
+    """One local Ray instance for the tests below (the CLI tests above start their own)."""
+    from app.evaluation.parallel import WorkerPool
+
+    with WorkerPool(2, progress=False) as p:
+        yield p
+
+
+def test_the_benchmark_on_two_workers_reports_what_it_reports_in_process(pool, tmp_path):
+    from test_eval_benchmark import Stub, _toy_maker
+
+    from app.evaluation import benchmark as B
+    from app.evaluation.toy import toy_meshes
+
+    meshes = toy_meshes()
+
+    def get_object(obj_id):
+        from types import SimpleNamespace
+
+        pts = np.asarray(meshes[obj_id][0].vertices, dtype=np.float32)
+        return SimpleNamespace(obj_id=obj_id, model=SimpleNamespace(points=pts))
+
+    spec = B.BenchSpec("toy-like", "toy", 1, 3, 7, 5, {"ppf": 0.5})
+    reps = {}
+    for name, p in (("serial", None), ("parallel", pool)):
+        stub = Stub()
+        stub.root = tmp_path / name / "datasets" / "toy-like"
+        reps[name] = B.run_benchmark(tmp_path / name, quick=True, benchmarks=(spec,), make_dataset=_toy_maker,
+                                     estimator=stub, get_object=get_object, progress=False, methods=B.TABLE1,
+                                     pool=p)
+    a, b = (reps[n]["benchmarks"]["toy-like"] for n in ("serial", "parallel"))
+    assert b["n_targets"] == a["n_targets"] >= 3
+    for m in B.TABLE1:
+        assert (b["methods"][m]["AR"], b["methods"][m]["n_failed"]) == (a["methods"][m]["AR"], a["methods"][m]["n_failed"])
+        csv = Path(b["methods"][m]["csv"])
+        assert _poses_and_scores(csv) == _poses_and_scores(Path(a["methods"][m]["csv"]))
+
+
+def test_training_samples_from_a_bop_set_are_the_same_parts_on_two_workers(pool, tmp_path):
+    from app.scoring.training_data import build_bop_cache, cache_from_bop, load_samples
+    from app.sim.synth import synthesize
+
+    data = tmp_path / "train"
+    synthesize("train", data, scenes=2, images_per_scene=1, width=160, height=120, seed=4, progress=False)
+    parts = build_bop_cache(data, tmp_path / "cache", 0, 8, 64, pool=pool, progress=False)
+    assert [p.name for p in parts] == ["part_0", "part_1"]
+    for i, p in enumerate(parts):
+        here = cache_from_bop(data, tmp_path / f"here_{i}", 0, 8, 64, part=(i, 2), progress=False)
+        a, b = load_samples(p), load_samples(here)
+        assert a and [s.image_key for s in a] == [s.image_key for s in b]
+        assert all(np.array_equal(x.T_hyps, y.T_hyps) and np.array_equal(x.errors, y.errors) for x, y in zip(a, b, strict=True))
+
+
+def test_a_dead_worker_stops_the_run_and_keeps_the_finished_images(pool, tmp_path):
+    """Last in the file: it leaves the module's pool with a dead worker."""
+    from app.evaluation.parallel import WorkerLost
+    from app.evaluation.runner import run_bop
+    from app.evaluation.toy import write_toy_dataset
+
+    ds = write_toy_dataset(tmp_path / "toy", n_images=4, seed=1)
+    out = tmp_path / "r.csv"
+    with pytest.raises(WorkerLost, match="rerun the same command"):
+        run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=2), get_object=lambda o: o, config=object(),
+                progress=False, pool=pool)
+    done = {r.im_id for r in load_results_csv(out)}
+    assert done and 2 not in done  # the CSV is whole and holds what finished before the crash
+    s = run_bop(ds, "ppf", out, estimator=DyingEstimator(die_on=None), get_object=lambda o: o, config=object(),
+                progress=False)
+    assert s.n_images_skipped == len(done) and {r.im_id for r in load_results_csv(out)} == {0, 1, 2, 3}

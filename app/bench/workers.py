@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> dict:
     ctx = multiprocessing.get_context("spawn")
     serial_s, parallel_s, startup_s, worker_rss, driver_rss, loads = [], [], [], [], [], []
     serial_rss, serial_threads = 0.0, None
-    for rep in range(max(1, args.repeats)):
+    for _ in range(max(1, args.repeats)):
         loads.append(os.getloadavg()[0])
         q = ctx.Queue()
         p = ctx.Process(target=_serial, args=(q, str(ds_dir), args.method, str(out / "serial.csv"), args.seed,
