@@ -84,7 +84,10 @@ class WorkerPool:
 
     def __init__(self, workers: int | None = None, address: str | None = None, threads: int = WORKER_THREADS,
                  progress: bool = True):
-        import ray
+        try:
+            import ray
+        except ImportError:
+            raise AppError("--workers / --ray-address need Ray: `make setup` installs it (or pip install ray)") from None
 
         self.address, self.progress = address, progress
         t0 = time.perf_counter()
