@@ -1,8 +1,11 @@
 """`bench workers`: the `bop` runner in process (`--workers 1`) against N Ray workers, same images.
 
-Both runs happen in this invocation, one after the other, on the same simulated set (rendered
-and registered first, untimed; reused when present). The in-process run goes to a fresh spawned
-process with `--serial-threads` torch threads, so its peak memory is its own; the Ray run uses
+All runs happen in this invocation, one after the other, on the same simulated set (rendered
+and registered first, untimed; reused when present). Each in-process run goes to a fresh spawned
+process with one of `--serial-threads` torch thread counts, so its peak memory is its own. With 2
+threads on a loaded machine the in-process run also loses time where its threads wait for each
+other (parallel sections end when the slowest, possibly descheduled, thread does); the 1-thread
+run shows what the second process alone adds. The Ray run uses
 `app.evaluation.parallel.WorkerPool` (one torch / OpenMP thread per worker), whose start-up
 (`ray.init` until every worker has imported the project) is timed on its own. Reported: the
 seconds of each run, the speed-up without and with the start-up, each worker's peak resident
@@ -26,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--method", default="both+zephyr")
     parser.add_argument("--workers", type=int, default=2, help="Ray workers of the parallel run")
-    parser.add_argument("--serial-threads", type=int, default=2, help="torch threads of the in-process run")
+    parser.add_argument("--serial-threads", type=int, nargs="+", default=[2, 1],
+                        help="torch threads of the in-process runs, one run each (2: what `make test` and a plain "
+                             "run use here; 1: the same work as one worker)")
     parser.add_argument("--dataset", type=Path, default=None,
                         help="dataset folder (default: runs/bench_workers/PRESET_..., rendered when missing)")
 
@@ -80,50 +85,56 @@ def run(args: argparse.Namespace) -> dict:
     out = ds_dir / "bench_workers"
     out.mkdir(exist_ok=True)
     ctx = multiprocessing.get_context("spawn")
-    serial_s, parallel_s, startup_s, worker_rss, driver_rss, loads = [], [], [], [], [], []
-    serial_rss, serial_threads = 0.0, None
+    threads = list(dict.fromkeys(args.serial_threads))
+    serial_s: dict[int, list] = {t: [] for t in threads}
+    serial_rss: dict[int, float] = dict.fromkeys(threads, 0.0)
+    parallel_s, startup_s, worker_rss, driver_rss, loads = [], [], [], [], []
     for _ in range(max(1, args.repeats)):
-        loads.append(os.getloadavg()[0])
-        q = ctx.Queue()
-        p = ctx.Process(target=_serial, args=(q, str(ds_dir), args.method, str(out / "serial.csv"), args.seed,
-                                              args.serial_threads))
-        p.start()
-        sec, rss, serial_threads = q.get()
-        p.join()
-        serial_s.append(sec)
-        serial_rss = max(serial_rss, rss)
+        for t in threads:
+            loads.append(os.getloadavg()[0])
+            q = ctx.Queue()
+            p = ctx.Process(target=_serial, args=(q, str(ds_dir), args.method, str(out / f"serial_t{t}.csv"),
+                                                  args.seed, t))
+            p.start()
+            sec, rss, _threads = q.get()
+            p.join()
+            serial_s[t].append(sec)
+            serial_rss[t] = max(serial_rss[t], rss)
         loads.append(os.getloadavg()[0])
         with WorkerPool(args.workers, progress=False) as pool:
             startup_s.append(pool.startup_s)
-            t = time.perf_counter()
+            t0 = time.perf_counter()
             run_bop(ds_dir, args.method, out / "parallel.csv", overwrite=True, seed=args.seed, progress=False,
                     pool=pool)
-            parallel_s.append(time.perf_counter() - t)
+            parallel_s.append(time.perf_counter() - t0)
             worker_rss.append(pool.peak_rss_mb())
         import resource
 
         driver_rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
         loads.append(os.getloadavg()[0])
-    a, b = _rows(out / "serial.csv"), _rows(out / "parallel.csv")
     med = statistics.median
+    rows = {"parallel": _rows(out / "parallel.csv"), **{f"serial_t{t}": _rows(out / f"serial_t{t}.csv") for t in threads}}
+    names = list(rows)
+    same = {f"{a}_vs_{b}": sum(1 for k, v in rows[a].items() if rows[b].get(k) == v)
+            for i, a in enumerate(names) for b in names[i + 1:]}
+    par, up = med(parallel_s), med(startup_s)
     return {
         "benchmark": "workers",
         "command": f"python -m app bench workers --preset {args.preset} --scenes {args.scenes} --images-per-scene "
                    f"{args.images_per_scene} --width {args.width} --height {args.height} --method {args.method} "
-                   f"--workers {args.workers} --serial-threads {args.serial_threads} --repeats {args.repeats}"
+                   f"--workers {args.workers} --serial-threads {' '.join(map(str, threads))} --repeats {args.repeats}"
                    + (f" --dataset {args.dataset}" if args.dataset else ""),
         "dataset": str(ds_dir), "method": args.method, "images": n_images, "targets": len(targets),
         "repeats": max(1, args.repeats),
-        "serial": {"seconds": med(serial_s), "seconds_per_image": med(serial_s) / max(n_images, 1),
-                   "torch_threads": serial_threads, "peak_rss_mb": serial_rss, "all_seconds": serial_s},
-        "parallel": {"workers": args.workers, "threads_per_worker": 1, "seconds": med(parallel_s),
-                     "seconds_per_image": med(parallel_s) / max(n_images, 1), "ray_startup_s": med(startup_s),
+        "serial": {f"{t}_threads": {"seconds": med(serial_s[t]), "seconds_per_image": med(serial_s[t]) / max(n_images, 1),
+                                    "peak_rss_mb": serial_rss[t], "all_seconds": serial_s[t]} for t in threads},
+        "parallel": {"workers": args.workers, "threads_per_worker": 1, "seconds": par,
+                     "seconds_per_image": par / max(n_images, 1), "ray_startup_s": up,
                      "worker_peak_rss_mb": worker_rss[-1], "driver_peak_rss_mb": max(driver_rss),
                      "all_seconds": parallel_s, "all_startup_s": startup_s},
-        "speedup": med(serial_s) / med(parallel_s),
-        "speedup_with_startup": med(serial_s) / (med(parallel_s) + med(startup_s)),
-        "rows": {"serial": len(a), "parallel": len(b),
-                 "same_pose_and_score": sum(1 for k, v in a.items() if b.get(k) == v)},
+        "speedup": {f"vs_{t}_threads": med(serial_s[t]) / par for t in threads},
+        "speedup_with_startup": {f"vs_{t}_threads": med(serial_s[t]) / (par + up) for t in threads},
+        "rows": {**{n: len(r) for n, r in rows.items()}, "same_pose_and_score": same},
         "load_average_1min": {"before_and_after_each_run": loads, "cores": os.cpu_count()},
         "environment": environment(),
     }
