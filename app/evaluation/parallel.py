@@ -85,7 +85,7 @@ class WorkerPool:
     def __init__(self, workers: int | None = None, address: str | None = None, threads: int = WORKER_THREADS,
                  progress: bool = True):
         try:
-            import ray
+            import ray  # here, not at the top: a heavy, optional import that --workers 1 never pays for
         except ImportError:
             raise AppError("--workers / --ray-address need Ray: `make setup` installs it (or pip install ray)") from None
 
