@@ -33,6 +33,9 @@ path in, a few poses out), and the machine is shared."""
 WORKER_THREADS = 1
 """torch / OpenMP threads per worker: N single-threaded workers on N cores do not oversubscribe
 them (the in-process path keeps its own setting)."""
+READY_TIMEOUT_S = 300.0
+"""How long the workers may take to start (12 s on this loaded machine) before the pool gives up:
+actors that ask for more CPUs than a cluster has would wait for ever."""
 THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
@@ -117,7 +120,12 @@ class WorkerPool:
         actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_Worker)
         self._actors = [actor.remote(threads) for _ in range(self.workers)]
         try:
-            self.worker_pids = ray.get([a.ready.remote() for a in self._actors])
+            self.worker_pids = ray.get([a.ready.remote() for a in self._actors], timeout=READY_TIMEOUT_S)
+        except ray.exceptions.GetTimeoutError:
+            cpus = ray.cluster_resources().get("CPU", 0)
+            self.close()
+            raise AppError(f"{self.workers} Ray workers did not all start within {READY_TIMEOUT_S:.0f} s (the "
+                           f"cluster has {cpus:g} CPUs, each worker takes one); ask for fewer --workers") from None
         except Exception as e:
             self.close()
             raise AppError(f"Ray workers did not start: {_one_line(e)}") from None
