@@ -105,24 +105,6 @@ def test_two_workers_write_the_rows_of_the_serial_run(scenes, tmp_path):
                  "--workers", "2"]) == 0
     assert len(load_results_csv(serial)) > 0
     assert _poses_and_scores(out) == _poses_and_scores(serial)  # identical poses and scores; times differ
-    # An interrupted run: the CSV and the stages file hold the first image only (the state
-    # the runner leaves after each image); two workers complete it as the serial run did.
-    import json
-
-    from app.bop import save_results_csv
-    from app.evaluation.runner import stages_path
-
-    part = tmp_path / "part.csv"
-    first = [r for r in load_results_csv(serial) if (r.scene_id, r.im_id) == (0, 0)]
-    stages = json.loads(stages_path(serial).read_text())
-    stages["images"] = {"0_0": stages["images"]["0_0"]}
-    save_results_csv(part, first)
-    stages_path(part).write_text(json.dumps(stages))
-    assert _cli(["bop", "--dataset", str(root), "--method", METHOD, "--out", str(part), "--quiet",
-                 "--workers", "2"]) == 0
-    assert _poses_and_scores(part) == _poses_and_scores(serial)
-    assert len(json.loads(stages_path(part).read_text())["images"]) == 3
-    assert [r.time for r in load_results_csv(part)][: len(first)] == [r.time for r in first]  # kept, not redone
 
 
 def test_the_flags_are_one_set_on_every_command():
@@ -151,6 +133,28 @@ def pool():
 
     with WorkerPool(2, progress=False) as p:
         yield p
+
+
+def test_a_partial_csv_is_completed_on_two_workers_as_in_process(scenes, pool, tmp_path):
+    """An interrupted run: the CSV and the stages file hold the first image only (the state the
+    runner leaves after each image); two workers complete it as the serial run did."""
+    import json
+
+    from app.bop import save_results_csv
+    from app.evaluation.runner import run_bop, stages_path
+
+    root, serial = scenes
+    part = tmp_path / "part.csv"
+    first = [r for r in load_results_csv(serial) if (r.scene_id, r.im_id) == (0, 0)]
+    stages = json.loads(stages_path(serial).read_text())
+    stages["images"] = {"0_0": stages["images"]["0_0"]}
+    save_results_csv(part, first)
+    stages_path(part).write_text(json.dumps(stages))
+    s = run_bop(root, METHOD, part, progress=False, pool=pool)
+    assert (s.n_images, s.n_images_skipped) == (2, 1)
+    assert _poses_and_scores(part) == _poses_and_scores(serial)
+    assert len(json.loads(stages_path(part).read_text())["images"]) == 3
+    assert [r.time for r in load_results_csv(part)][: len(first)] == [r.time for r in first]  # kept, not redone
 
 
 def test_the_benchmark_on_two_workers_reports_what_it_reports_in_process(pool, tmp_path):
