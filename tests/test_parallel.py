@@ -92,7 +92,7 @@ def test_one_worker_runs_in_process_without_importing_ray(tmp_path):
     ds = write_toy_dataset(tmp_path / "toy", n_images=1)
     code = ("import sys; from app.cli import main; "
             f"rc = main(['bop', '--dataset', {str(ds)!r}, '--method', 'ppf', '--out', {str(tmp_path / 'r.csv')!r}, "
-            "'--limit', '0', '--quiet', '--workers', '1']); print(rc, 'ray' in sys.modules)")
+            "'--limit', '1', '--quiet', '--workers', '1']); print(rc, 'ray' in sys.modules)")
     root = str(Path(__file__).resolve().parents[1])
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, timeout=120)
     assert out.stdout.split()[-2:] == ["0", "False"], out.stderr[-2000:]
