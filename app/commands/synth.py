@@ -38,6 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-free", action="store_true", help="switch the sensor model off (= --sensor ideal)")
     parser.add_argument("--room", action="store_true",
                         help="walls, floor and clutter around the table, cameras that cut objects at the border")
+    parser.add_argument("--absent", type=int_in(0, 100), default=0, metavar="N",
+                        help="also query N objects per image that are NOT in the scene (inst_count 0, in "
+                             "test_targets_absent.json), for the confidence's calibration and checks")
+    parser.add_argument("--copies", type=int_in(1, 5), default=1, metavar="N",
+                        help="each drawn object stands 1..N times in its scene (several instances)")
     parser.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
 
 
@@ -48,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         args.preset, args.out, scenes=args.scenes, images_per_scene=args.images_per_scene, seed=args.seed,
         width=args.width, height=args.height, objects_dir=args.objects, split_name=args.split, board=args.board,
         scan_object=args.scan_object, sensor="ideal" if args.noise_free else args.sensor,
-        backend=args.renderer, room=args.room, overwrite=args.force,
+        backend=args.renderer, room=args.room, overwrite=args.force, absent=args.absent, copies=args.copies,
     )
     print(f"wrote {report.n_images} images in {report.n_scenes} scenes to {report.out_dir} "
           f"({report.images_per_s:.2f} images/s; objects: {', '.join(report.obj_ids.values())})")

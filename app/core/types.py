@@ -233,6 +233,14 @@ class PoseEstimate:
     chosen_index: int
     timings_s: dict[str, float] = field(default_factory=dict)
     """Stage name -> seconds (e.g. ppf, sift, features, scoring, icp)."""
+    confidence: float | None = None
+    """Calibrated probability that the pose is right (MSSD < 0.1 d; `app.estimation.confidence`);
+    None where the rater has no calibration."""
+    found: bool = True
+    """confidence >= the estimator's min_confidence (True where there is no confidence): False
+    says "not here", and no one should act on the pose."""
+    evidence: dict[str, float] = field(default_factory=dict)
+    """The calibration's inputs for this pose (`app.estimation.confidence.FEATURES`)."""
 
     def __post_init__(self) -> None:
         _check_shape("T_cam_obj", self.T_cam_obj, (4, 4))

@@ -1,5 +1,5 @@
 """The estimator: hypotheses -> point differences -> scores -> ICP, for one object in one frame."""
 
-from app.estimation.estimator import METHODS, EstimatorConfig, estimate_pose
+from app.estimation.estimator import METHODS, EstimatorConfig, estimate_pose, estimate_poses
 
-__all__ = ["METHODS", "EstimatorConfig", "estimate_pose"]
+__all__ = ["METHODS", "EstimatorConfig", "estimate_pose", "estimate_poses"]

@@ -15,6 +15,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
+from app.estimation.confidence import DEFAULT_MIN_CONFIDENCE, NEIGHBOUR_RADIUS, centres
 
 METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
 
@@ -76,6 +77,14 @@ class EstimatorConfig:
     of the best support in the set; None disables. Points off the image, over depth holes or
     behind the observed surface then never make a pose look good (docs/notes/scorer.md,
     eleventh session)."""
+    min_confidence: float = DEFAULT_MIN_CONFIDENCE
+    """A pose counts as found when its calibrated confidence reaches this (`--min-confidence`;
+    `app.estimation.confidence`)."""
+    calibration: str | None = None
+    """Calibration JSON (None: the shipped assets/scorer/calibration.json)."""
+    instance_radius: float = NEIGHBOUR_RADIUS
+    """Several instances: hypotheses whose centre lies within this share of the diameter of a
+    kept instance's are suppressed (pose-space non-maximum suppression)."""
     seed: int = 0
     ppf_settings: dict = field(default_factory=dict)
 
@@ -191,8 +200,30 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
     """
     if len(hyps) == 0:
         return None
+    rated = _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+    return _refine_best(frame, obj, rated, rated.ratings, rater, config, timings, gt_T_cam_obj)
+
+
+@dataclass
+class _Rated:
+    """A rated hypothesis set and what rating it needed, kept for refining one or more of it."""
+
+    hyps: PoseHypotheses
+    ratings: np.ndarray
+    obs: object
+    plane: object
+    scorer: object
+    generation_s: float
+    t0: float
+
+
+def _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj) -> _Rated:
     t0 = time.perf_counter()
     generation_s = sum(timings.values())
+    if rater == "zephyr" and scorer is None:  # loaded here: the confidence scores with it too
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer()
     if config.align_iterations > 0 and rater != "generator":
         hyps = align_generated(frame, obj, hyps, config.align_iterations)
         timings["align"] = time.perf_counter() - t0
@@ -211,6 +242,15 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         plane = support_plane(frame, config.seed)  # found once: the top-k re-rating uses it again
         timings["support_plane"] = time.perf_counter() - t
     ratings = rate_hypotheses(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj, obs=obs, plane=plane)
+    return _Rated(hyps, ratings, obs, plane, scorer, generation_s, t0)
+
+
+def _refine_best(frame, obj, rated: _Rated, ratings: np.ndarray, rater: str, config: EstimatorConfig, timings: dict,
+                 gt_T_cam_obj, first: bool = True) -> PoseEstimate:
+    """The best of `ratings` (the set's ratings, or a copy with some set to -inf) refined, with
+    its confidence."""
+    hyps, obs, plane, scorer = rated.hyps, rated.obs, rated.plane, rated.scorer
+    t_start = time.perf_counter()
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
     if config.icp:
@@ -229,9 +269,21 @@ def rate_and_refine(frame: RGBDFrame, obj, hyps: PoseHypotheses, rater: str, con
         t = time.perf_counter()
         T = _best_turn(obj, T, rater, obs, gt_T_cam_obj)  # obs: prepared above for the rated methods
         timings["turns"] = time.perf_counter() - t
-    timings["total"] = generation_s + time.perf_counter() - t0
+    evidence, confidence = {}, None
+    if rater in RERATABLE:
+        from app.estimation.confidence import confidence_of, pose_evidence
+
+        t = time.perf_counter()
+        evidence = pose_evidence(obs, obj, T, hyps, ratings, chosen, rater, scorer)
+        confidence = confidence_of(evidence, rater, config.calibration)
+        timings["confidence"] = time.perf_counter() - t
+    if first:
+        timings["total"] = rated.generation_s + time.perf_counter() - rated.t0
+    else:  # a further instance of the same set: its own refinement's time
+        timings["total"] = time.perf_counter() - t_start
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
-    return PoseEstimate(obj.name, T, score, hyps, ratings, chosen, timings)
+    found = confidence is None or confidence >= config.min_confidence
+    return PoseEstimate(obj.name, T, score, hyps, rated.ratings, chosen, timings, confidence, found, evidence)
 
 
 def _best_turn(obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
@@ -287,3 +339,63 @@ def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=Non
     timings: dict[str, float] = {}
     hyps = generate_hypotheses(frame, obj, active_sources(obj, sources), config, timings)
     return rate_and_refine(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+
+
+MAX_AUTO_INSTANCES = 10
+
+
+def parse_instances(value: str | int) -> int | None:
+    """`--instances N|auto` -> N, or None for auto (as many as are found)."""
+    if isinstance(value, int) or str(value).isdigit():
+        n = int(value)
+        if n < 1:
+            raise AppError("--instances must be at least 1, or 'auto'")
+        return n
+    if str(value).lower() == "auto":
+        return None
+    raise AppError(f"--instances takes a number or 'auto', not {value!r}")
+
+
+def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances: int | None = 1, scorer=None,
+                   config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None) -> list[PoseEstimate]:
+    """Up to `instances` poses of `obj` (None: as many as are found, at most MAX_AUTO_INSTANCES),
+    best first, one per instance.
+
+    The hypotheses are generated and rated once; each instance is the best remaining one
+    refined as `estimate_pose` refines its single pose (so the first equals it), after which the
+    hypotheses within `instance_radius` x diameter of it are suppressed. Beyond the first, only
+    found poses are kept; the first is always returned (found or not) so a caller can say "not
+    found". A refined pose that lands on a kept instance is dropped, not counted.
+    """
+    config = config or EstimatorConfig()
+    sources, rater = parse_method(method)
+    frame.check_depth()
+    timings: dict[str, float] = {}
+    hyps = generate_hypotheses(frame, obj, active_sources(obj, sources), config, timings)
+    if len(hyps) == 0:
+        return []
+    rated = _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
+    limit = MAX_AUTO_INSTANCES if instances is None else int(instances)
+    radius = config.instance_radius * obj.model.diameter
+    c = centres(obj.model.points, rated.hyps.T_cam_obj)
+    r = rated.ratings.copy()
+    out: list[PoseEstimate] = []
+    kept_centres: list[np.ndarray] = []
+    for _ in range(3 * limit + 2):
+        if len(out) >= limit or not np.isfinite(r).any():
+            break
+        est = _refine_best(frame, obj, rated, r, rater, config, timings if not out else {}, gt_T_cam_obj,
+                           first=not out)
+        kc = centres(obj.model.points, est.T_cam_obj[None])[0]
+        near = (np.linalg.norm(c - kc, axis=1) < radius) | (np.linalg.norm(c - c[est.chosen_index], axis=1) < radius)
+        near[est.chosen_index] = True
+        r = np.where(near, -np.inf, r)
+        if any(np.linalg.norm(kc - k) < radius for k in kept_centres):
+            continue
+        if out and not est.found:
+            break
+        out.append(est)
+        kept_centres.append(kc)
+        if not est.found:
+            break
+    return out

@@ -46,6 +46,9 @@ from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_p
 
 DEPTH_SCALE = 0.1
 """BOP depth_scale of our depth PNGs: depth x 0.1 = mm (16 bit -> up to 6.5 m)."""
+ABSENT_TARGETS_FILE = "test_targets_absent.json"
+"""Side file of `synthesize(absent=N)`: queries for objects that are not in the image, inst_count
+0. Beside the BOP targets file, not in it, so BOP tools never see a target with no instance."""
 PARTS = ("physics", "render", "masks", "noise", "writing")
 
 
@@ -217,6 +220,8 @@ def synthesize(
     overwrite: bool = False,
     cache_dir: Path | str | None = None,
     progress: bool = True,
+    absent: int = 0,
+    copies: int = 1,
 ) -> SynthReport:
     """Render `scenes` x `images_per_scene` images of `preset` into the BOP dataset `out_dir`.
 
@@ -225,6 +230,11 @@ def synthesize(
     cameras are those of any fixed-sensor set with the same seed.
     `room` puts the table in a room (app.sim.room) and aims the cameras beside the clutter
     (`sample_camera_poses(off_centre=...)`), so that some objects are cut by the image border.
+    `absent`: per image, this many target-pool objects that are not in the scene are queried in
+    OUT/ABSENT_TARGETS_FILE (inst_count 0; their models are written too), so that a confidence
+    can learn, and be checked, to say "not here". `copies`: each drawn target stands 1..copies
+    times in its scene (inst_count counts them). Both draw from their own streams, so the scenes
+    of a set with the defaults are unchanged.
     """
     from tqdm import tqdm
 
@@ -287,6 +297,7 @@ def synthesize(
     # One writer thread: PNG encoding releases the GIL, so it overlaps the next render.
     with atomic_dir(Path(out_dir), overwrite=overwrite) as root, ThreadPoolExecutor(max_workers=1) as writer:
         targets_all = []
+        absent_all: list[dict] = []
         pending = []
         bar = tqdm(total=scenes * ips, desc=f"synth {preset}", unit="img", disable=not progress)
         for scene_id in range(scenes):
@@ -330,6 +341,9 @@ def synthesize(
                     k = int(srng.integers(P.n_targets[0], P.n_targets[1] + 1))
                     k = min(k, len(pool))
                     chosen = [pool[i] for i in sorted(srng.choice(len(pool), size=k, replace=False))]
+                    if copies > 1:
+                        crng = np.random.default_rng([seed, scene_id, 24])
+                        chosen = [s for s in chosen for _ in range(int(crng.integers(1, copies + 1)))]
                     kd = min(int(srng.integers(P.n_distractors[0], P.n_distractors[1] + 1)), len(distractor_pool))
                     dist = [distractor_pool[i] for i in srng.choice(len(distractor_pool), size=kd, replace=False)] if kd else []
                     sc = build_clutter_scene(world, chosen, dist, srng, cache_dir=cache, region=P.region, room=room)
@@ -352,6 +366,7 @@ def synthesize(
                     rgb, depth = scene_sensor.apply(r.rgb, r.depth, srng, fx=camera.fx)
                     t2 = time.perf_counter()
                     gts, infos, masks, visibs = [], [], [], []
+                    counts: dict[int, int] = {}
                     for o in annotated:
                         T_cam_obj = T_cam_world @ poses[o.body]
                         lone = lone_object_depth(load_asset(str(o.mesh_path.resolve())), camera, T_cam_obj)
@@ -361,8 +376,16 @@ def synthesize(
                         masks.append(m)
                         visibs.append(v)
                         if info["visib_fract"] >= 0.1:
-                            targets_all.append({"im_id": im_id, "inst_count": 1, "obj_id": obj_id_of[o.spec.name],
-                                                "scene_id": scene_id})
+                            counts[obj_id_of[o.spec.name]] = counts.get(obj_id_of[o.spec.name], 0) + 1
+                    targets_all += [{"im_id": im_id, "inst_count": c, "obj_id": i, "scene_id": scene_id}
+                                    for i, c in sorted(counts.items())]
+                    if absent > 0:
+                        here = {obj_id_of[o.spec.name] for o in annotated}
+                        others = [i for i in sorted(obj_id_of.values()) if i not in here]
+                        arng = np.random.default_rng([seed, scene_id, im_id, 23])
+                        for i in sorted(arng.choice(others, size=min(absent, len(others)), replace=False).tolist()):
+                            absent_all.append({"im_id": im_id, "inst_count": 0, "obj_id": int(i), "scene_id": scene_id})
+                            used[int(i)] = pool[int(i) - 1]
                     t3 = time.perf_counter()
                     pending.append(writer.submit(_write_image, scene_dir, im_id, rgb, depth, masks, visibs))
                     if len(pending) > 2:  # bounded queue: keep memory flat, surface errors early
@@ -403,10 +426,13 @@ def synthesize(
             shutil.rmtree(root / ".board")
         _write_models(root, used, cache)
         bop_io.save_targets(root / "test_targets_bop19.json", targets_all)
+        if absent > 0:
+            bop_io.save_targets(root / ABSENT_TARGETS_FILE, absent_all)
         atomic_write_json(root / "synth.json", {
             "preset": preset, "scenes": scenes, "images_per_scene": ips, "seed": seed, "width": width,
             "height": height, "split": split, "backend": backend, "room": room, "objects_dir": str(objects_dir) if objects_dir else None,
             **_sensor_record(sensor, scene_sensors),
+            **({"absent": absent} if absent else {}), **({"copies": copies} if copies > 1 else {}),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
             "environment": environment(),
         })

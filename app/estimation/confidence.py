@@ -1,0 +1,133 @@
+"""How far to trust a pose: a calibrated probability that it is right, and whether it is there.
+
+The rater's score ranks the hypotheses of one object in one image; across images and objects it
+has no absolute meaning (a wrong pose of an absent object can outscore a right one elsewhere).
+What tells a right pose from a wrong one is the evidence around the chosen, refined pose: how
+much of the model the observation explains there (visible support), how much of it floats in
+observed free space, its score, how far it stands out from the best hypothesis elsewhere in the
+image and how many hypotheses agree on its place. A logistic model of a few such features, fitted
+on held-out simulated scenes where half of the queries are objects that are not in the image
+(`app.evaluation.calibration`, `python -m app calibrate`), turns them into P(MSSD < 0.1 d).
+
+The fitted model lives beside the scorer's weights (CALIBRATION_PATH), one entry per rater, so a
+refit after the rater changes is one command; where there is no entry for a rater the estimate
+carries no confidence and counts as found (the behaviour before this module existed).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+
+CALIBRATION_PATH = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "calibration.json"
+
+DEFAULT_MIN_CONFIDENCE = 0.5
+"""A pose is `found` when its confidence reaches this; the commands' `--min-confidence`. A
+calibrated probability: 0.5 accepts a pose that is more likely right than wrong."""
+
+NEIGHBOUR_RADIUS = 0.2
+"""Hypotheses whose object centre lies within this share of the diameter of the chosen pose's
+centre count as the same place: for the agreement feature and for instance suppression."""
+
+FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreement", "log_hypotheses")
+"""Evidence of one chosen pose; `pose_evidence` computes them, the calibration weighs them."""
+
+
+def centres(model_points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(M, 3) the model's centroid under each of the (M, 4, 4) poses: where an instance is,
+    whatever its rotation, so that hypotheses of one instance fall together."""
+    c = np.asarray(model_points, dtype=np.float64).mean(axis=0)
+    return np.einsum("mij,j->mi", T[:, :3, :3], c) + T[:, :3, 3]
+
+
+def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: int, rater: str,
+                  scorer=None) -> dict[str, float]:
+    """The FEATURES of the final pose `T` of `obj`, chosen as hypothesis `chosen` of `hyps`
+    rated `ratings` (-inf: pruned). `obs`: the frame's `prepare_observation`."""
+    from app.core.types import PoseHypotheses
+    from app.scoring.features import free_space_from_features, point_differences_full
+    from app.scoring.visibility import visible_support
+
+    one = PoseHypotheses(np.asarray(T, dtype=np.float64)[None], np.zeros(1), np.zeros(1, dtype=np.int8))
+    pd = point_differences_full(obs, obj.model, one, need_mask=True)
+    support = float(visible_support(pd.features, pd.valid)[0])
+    free = float(free_space_from_features(pd.features, pd.valid).numpy()[0])
+    if rater == "zephyr" and scorer is not None:
+        refined = float(scorer.score(pd.features, model_points=obj.model.points, poses=one.T_cam_obj).cpu().numpy()[0])
+    else:
+        from app.scoring.handcrafted import scores_from_features
+
+        refined = float(np.asarray(scores_from_features(pd.features, pd.valid, obj.model))[0])
+    finite = np.isfinite(ratings)
+    score = float(ratings[chosen]) if finite[chosen] else refined
+    c = centres(obj.model.points, hyps.T_cam_obj)
+    near = np.linalg.norm(c - c[chosen], axis=1) < NEIGHBOUR_RADIUS * obj.model.diameter
+    far = finite & ~near
+    margin = score - float(ratings[far].max()) if far.any() else 10.0
+    return {
+        "support": support,
+        "free_space": free,
+        "score": score,
+        "refined_score": refined,
+        "margin": float(np.clip(margin, -10.0, 10.0)),
+        "agreement": float((near & finite).sum() / max(int(finite.sum()), 1)),
+        "log_hypotheses": float(np.log1p(finite.sum())),
+    }
+
+
+@dataclass(frozen=True)
+class LogisticCalibration:
+    """P(right) = sigmoid(w . (x - mean) / scale + b) over `features`."""
+
+    features: tuple[str, ...]
+    mean: np.ndarray
+    scale: np.ndarray
+    weights: np.ndarray
+    bias: float
+
+    def probability(self, evidence: dict[str, float]) -> float:
+        x = np.array([float(evidence[f]) for f in self.features])
+        z = float(((x - self.mean) / self.scale) @ self.weights + self.bias)
+        return float(1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0))))
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LogisticCalibration":
+        return cls(tuple(d["features"]), np.asarray(d["mean"], float), np.asarray(d["scale"], float),
+                   np.asarray(d["weights"], float), float(d["bias"]))
+
+    def to_json(self) -> dict:
+        return {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+                "weights": self.weights.tolist(), "bias": self.bias}
+
+
+@lru_cache(maxsize=8)
+def _load(path: str, mtime: float) -> dict:
+    try:
+        raw = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise AppError(f"cannot read the calibration {path}: {e}; refit it with `python -m app calibrate`") from e
+    return {r: LogisticCalibration.from_json(d) for r, d in raw.get("raters", {}).items()}
+
+
+def load_calibration(rater: str, path: Path | str | None = None) -> LogisticCalibration | None:
+    """The fitted model for `rater`, None where the file or the rater's entry is missing."""
+    p = Path(path) if path is not None else CALIBRATION_PATH
+    if not p.is_file():
+        if path is not None:
+            raise AppError(f"no calibration file {p}; fit one with `python -m app calibrate`")
+        return None
+    return _load(str(p), p.stat().st_mtime).get(rater)
+
+
+def confidence_of(evidence: dict[str, float] | None, rater: str, path: Path | str | None = None) -> float | None:
+    """`path` "" switches the confidence off (the calibration's own pass needs only evidence)."""
+    if not evidence or path == "":
+        return None
+    cal = load_calibration(rater, path)
+    return None if cal is None else cal.probability(evidence)

@@ -1,0 +1,226 @@
+"""Fit and check the pose confidence (`app.estimation.confidence`) on BOP datasets.
+
+One pass of the estimator over a dataset's queries caches, per query, the evidence of the
+chosen pose and whether it is right (MSSD < 0.1 d against the nearest ground-truth instance of
+that object; a query for an absent object is never right); fitting and checking then take
+seconds. Queries are the BOP targets plus objects that are not in the image: the simulator's
+side file (`synth --absent N`) or, for a real dataset, every other model of the dataset.
+The cache remembers the estimator's settings and the scorer it ran with and is rebuilt when
+they change, so a refit after the rater changes is the one command `python -m app calibrate`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.estimation.confidence import FEATURES, LogisticCalibration
+
+RIGHT_MSSD = 0.1
+"""A pose is right when its MSSD is under this share of the diameter (the issue's definition)."""
+
+
+def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, int, int, int]]:
+    """(scene_id, im_id, obj_id, inst_count) of the targets and of absent objects (inst_count 0).
+
+    `absent`: 'side' (the simulator's side file), 'all' (every model of the dataset not in the
+    image's ground truth), 'none', or 'auto' (side when the file is there, else all)."""
+    from app.sim.synth import ABSENT_TARGETS_FILE
+
+    out = [(t.scene_id, t.im_id, t.obj_id, t.inst_count) for t in ds.targets(split)]
+    side = ds.root / ABSENT_TARGETS_FILE
+    mode = ("side" if side.is_file() else "all") if absent == "auto" else absent
+    if mode == "side":
+        from app.bop import io as bio
+
+        out += [(t["scene_id"], t["im_id"], t["obj_id"], 0) for t in bio.load_targets(side)]
+    elif mode == "all":
+        for scene_id, im_id in sorted({(s, i) for s, i, _, _ in out}):
+            here = {g.obj_id for g in ds.gt(split, scene_id, im_id)}
+            out += [(scene_id, im_id, o, 0) for o in ds.obj_ids if o not in here]
+    elif mode != "none":
+        raise AppError(f"absent must be auto, side, all or none, not {absent!r}")
+    return sorted(out)
+
+
+def _settings_key(method: str, config) -> str:
+    from app.scoring.network import DEFAULT_WEIGHTS
+
+    w = Path(DEFAULT_WEIGHTS)
+    blob = json.dumps({"method": method, "config": asdict(config), "weights": w.stat().st_size if w.is_file() else 0},
+                      sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | None = None, method: str = "both+zephyr",
+            split: str = "test", absent: str = "auto", config=None, limit: int | None = None,
+            progress: bool = True) -> dict[str, np.ndarray]:
+    """The evidence and correctness of every query of `dataset`, cached in `cache` (.npz,
+    saved after each image, resumed; rebuilt when the estimator's settings changed)."""
+    from tqdm import tqdm
+
+    from app.bop import BopDataset
+    from app.estimation.estimator import EstimatorConfig, estimate_pose
+    from app.evaluation.metrics import mssd, symmetry_transforms
+    from app.evaluation.runner import library_name, prepare_library
+
+    config = config or EstimatorConfig(calibration="")  # the raw evidence; no confidence needed
+    ds = BopDataset(dataset)
+    qs = queries(ds, split, absent)
+    images = sorted({(s, i) for s, i, _, _ in qs})[: limit if limit is not None else None]
+    key = _settings_key(method, config)
+    cache = Path(cache)
+    rows: list[dict] = []
+    if cache.is_file():
+        old = dict(np.load(cache, allow_pickle=False))
+        if str(old.get("settings", "")) == key:
+            rows = [dict(zip(_COLUMNS, r, strict=True)) for r in zip(*(old[c] for c in _COLUMNS), strict=True)]
+    done = {(int(r["scene_id"]), int(r["im_id"])) for r in rows}
+    todo = [k for k in images if k not in done]
+    if not todo:
+        return _arrays(rows, key)
+    lib = prepare_library(ds, sorted({o for s, i, o, _ in qs if (s, i) in set(todo)}),
+                          Path(library_dir) if library_dir else ds.root / "library", config.seed, progress)
+    objs: dict[int, object] = {}
+    syms: dict[int, np.ndarray] = {}
+    scorer = None
+    if method.endswith("+zephyr"):
+        from app.scoring.network import load_scorer
+
+        scorer = load_scorer()
+    by_image: dict[tuple[int, int], list[tuple[int, int]]] = {}
+    for s, i, o, n in qs:
+        by_image.setdefault((s, i), []).append((o, n))
+    for scene_id, im_id in tqdm(todo, desc=f"calibration {Path(dataset).name}", unit="img", disable=not progress):
+        frame = ds.load_frame(split, scene_id, im_id)
+        gts = ds.gt(split, scene_id, im_id)
+        for obj_id, inst_count in by_image[(scene_id, im_id)]:
+            if obj_id not in objs:
+                objs[obj_id] = lib.load(library_name(obj_id))
+                syms[obj_id] = symmetry_transforms(objs[obj_id].model.symmetries)
+            obj = objs[obj_id]
+            est = estimate_pose(frame, obj, method, scorer=scorer, config=config)
+            err = np.inf
+            for g in gts:
+                if g.obj_id == obj_id and est is not None:
+                    err = min(err, mssd(est.T_cam_obj, g.T_cam_obj, obj.model.points, syms[obj_id]) / obj.model.diameter)
+            ev = est.evidence if est is not None and est.evidence else {}
+            rows.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "inst_count": inst_count,
+                         "present": any(g.obj_id == obj_id for g in gts), "mssd_d": err,
+                         "right": bool(err < RIGHT_MSSD), "has_pose": bool(ev),
+                         "x": np.array([ev.get(f, np.nan) for f in FEATURES], dtype=np.float64)})
+        _save(cache, rows, key)
+    return _arrays(rows, key)
+
+
+_COLUMNS = ("scene_id", "im_id", "obj_id", "inst_count", "present", "mssd_d", "right", "has_pose", "x")
+
+
+def _arrays(rows: list[dict], key: str) -> dict[str, np.ndarray]:
+    out = {c: np.array([r[c] for r in rows]) for c in _COLUMNS}
+    if not rows:
+        out["x"] = np.zeros((0, len(FEATURES)))
+    out["settings"] = np.array(key)
+    out["features"] = np.array(FEATURES)
+    return out
+
+
+def _save(path: Path, rows: list[dict], key: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **_arrays(rows, key))
+    tmp.replace(path)
+
+
+def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {c: np.concatenate([p[c] for p in parts]) for c in _COLUMNS}
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray, features=FEATURES, l2: float = 1e-2) -> LogisticCalibration:
+    """L2-regularised logistic regression on standardised features (scipy L-BFGS); rows
+    without a pose are left out (they get no confidence at all)."""
+    from scipy.optimize import minimize
+
+    ok = np.isfinite(x).all(axis=1)
+    x, y = x[ok], y[ok].astype(np.float64)
+    if len(np.unique(y)) < 2:
+        raise AppError(f"calibration needs right and wrong poses; got {int(y.sum())} right of {len(y)}")
+    mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-9
+    z = (x - mean) / scale
+
+    def loss(p):
+        w, b = p[:-1], p[-1]
+        s = z @ w + b
+        nll = np.mean(np.logaddexp(0.0, s) - y * s)
+        g = 1.0 / (1.0 + np.exp(-s)) - y
+        return nll + l2 * w @ w, np.append(z.T @ g / len(y) + 2 * l2 * w, g.mean())
+
+    res = minimize(loss, np.zeros(z.shape[1] + 1), jac=True, method="L-BFGS-B")
+    return LogisticCalibration(tuple(features), mean, scale, res.x[:-1], float(res.x[-1]))
+
+
+def probabilities(cal: LogisticCalibration, data: dict[str, np.ndarray]) -> np.ndarray:
+    """Confidence of every query; 0 where the estimator returned no pose."""
+    names = list(data.get("features", FEATURES))
+    cols = [names.index(f) for f in cal.features]
+    out = np.zeros(len(data["right"]))
+    for k, row in enumerate(data["x"]):
+        if np.isfinite(row[cols]).all():
+            out[k] = cal.probability(dict(zip(cal.features, row[cols], strict=True)))
+    return out
+
+
+def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> float:
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+    return float(sum(abs(p[idx == b].mean() - y[idx == b].mean()) * (idx == b).sum()
+                     for b in range(bins) if (idx == b).any()) / max(len(p), 1))
+
+
+def check(p: np.ndarray, data: dict[str, np.ndarray], min_confidence: float, recall: float = 0.95) -> dict:
+    """The figures the issue asks for: false accepts at the threshold that keeps `recall` of
+    the right poses, and at `min_confidence`; the expected calibration error."""
+    y = data["right"].astype(bool)
+    absent = ~data["present"].astype(bool)
+    wrong = ~y
+
+    def at(t):
+        acc = p >= t
+        return {"threshold": float(t), "recall_right": float(acc[y].mean()) if y.any() else float("nan"),
+                "false_accepts_absent": float(acc[absent].mean()) if absent.any() else float("nan"),
+                "false_accepts_wrong": float(acc[wrong].mean()) if wrong.any() else float("nan"),
+                "accepted_wrong_share": float((acc & wrong).sum() / max(int(acc.sum()), 1))}
+
+    t_recall = float(np.sort(p[y])[int(np.floor((1 - recall) * y.sum()))]) if y.any() else 1.0
+    return {"n_queries": int(len(y)), "n_absent": int(absent.sum()), "n_right": int(y.sum()),
+            "n_wrong_present": int((wrong & ~absent).sum()), "ece": expected_calibration_error(p, y.astype(float)),
+            f"at_recall_{recall:.2f}": at(t_recall), "at_min_confidence": at(min_confidence)}
+
+
+def reliability_diagram(p: np.ndarray, y: np.ndarray, path: Path | str, title: str, bins: int = 10) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+    fig, (a, b) = plt.subplots(2, 1, figsize=(4.5, 5.5), gridspec_kw={"height_ratios": [3, 1]}, sharex=True)
+    xs = [p[idx == k].mean() for k in range(bins) if (idx == k).any()]
+    ys = [y[idx == k].mean() for k in range(bins) if (idx == k).any()]
+    a.plot([0, 1], [0, 1], "k--", lw=0.8)
+    a.plot(xs, ys, "o-", color="C0")
+    a.set_ylabel("share right (MSSD < 0.1 d)")
+    a.set_title(f"{title}\nECE {expected_calibration_error(p, y):.3f}, n = {len(p)}", fontsize=9)
+    b.hist([p[y > 0.5], p[y <= 0.5]], bins=edges, stacked=True, color=["C2", "C3"], label=["right", "wrong/absent"])
+    b.set_xlabel("confidence")
+    b.legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
