@@ -37,6 +37,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--method", default="both+zephyr")
     p.add_argument("--min-fit", type=float, default=0.3, help="with --scene-dir: the least share of visible surface "
                    "on the observed depth for a pose to count as found")
+    from app.commands.calibrate import add_min_confidence
+
+    add_min_confidence(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing --out folder")
     return p.parse_args(argv)
@@ -121,7 +124,8 @@ def run(args) -> Path:
 
                 sim_spec = get_object(args.object)
             scenes = stages.simulated_scenes(obj, n_scenes, args.seed, scorer, args.method,
-                                             sim_spec=sim_spec, T_sim_obj=scan.T_true_scan)
+                                             sim_spec=sim_spec, T_sim_obj=scan.T_true_scan,
+                                             min_confidence=args.min_confidence)
         timings["scenes"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_all
         summary = write_outputs(tmp, args, obj, scan, reg, scenes, timings)

@@ -25,7 +25,9 @@ from grasping.execute import OUTCOMES, ExecConfig, PlanConfig, rehearse_grasp
 
 POSE_SOURCES = ("estimated", "ppf", "gt")
 SOURCE_METHOD = {"estimated": "both+zephyr", "ppf": "ppf"}
-TRIAL_OUTCOMES = OUTCOMES + ("no_estimate",)
+TRIAL_OUTCOMES = OUTCOMES + ("no_estimate", "not_found")
+NOT_ATTEMPTED = ("unreachable", "no_estimate", "not_found", "no_feasible_grasp")
+"""Outcomes where the robot never closed its hand on anything."""
 
 
 @dataclass(frozen=True)
@@ -149,8 +151,13 @@ def run_trial(
     observe=None,
     sim_spec=None,
     T_sim_obj: np.ndarray | None = None,
+    min_confidence: float | None = None,
 ) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
+
+    An estimate that is not found (its calibrated confidence under `min_confidence`, default
+    the estimator's) is not grasped: the trial ends as "not_found", as a robot must not reach
+    for a pose it does not trust.
 
     `observe`, when given, is called once the pose is known as
     `observe(frame, estimate_or_None, T_cam_obj_gt, T_world_cam)`, so a caller (the demo) can
@@ -183,12 +190,13 @@ def run_trial(
         else:
             from app.estimation.estimator import EstimatorConfig, estimate_pose
 
+            conf_kw = {} if min_confidence is None else {"min_confidence": float(min_confidence)}
             est = estimate_pose(
                 frame,
                 obj,
                 method if (method and pose_source == "estimated") else SOURCE_METHOD[pose_source],
                 scorer=scorer,
-                config=EstimatorConfig(seed=seed + scene_index),
+                config=EstimatorConfig(seed=seed + scene_index, **conf_kw),
                 gt_T_cam_obj=T_cam_obj_gt,  # used by the oracle methods only
             )
             T_cam_obj = None if est is None else est.T_cam_obj
@@ -208,6 +216,14 @@ def run_trial(
                 success=False,
                 total_s=time.perf_counter() - t0,
                 message="the estimator returned no pose",
+                **base,
+            )
+        if pose_source != "gt" and est is not None and not est.found:
+            return TrialRecord(
+                outcome="not_found",
+                success=False,
+                total_s=time.perf_counter() - t0,
+                message=f"not found: confidence {est.confidence:.2f} under the threshold; no grasp attempted",
                 **base,
             )
 
@@ -366,7 +382,7 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
     n = len(records)
     succ = sum(r.success for r in records)
     counts = {o: sum(r.outcome == o for r in records) for o in TRIAL_OUTCOMES}
-    attempted = [r for r in records if r.outcome not in ("unreachable", "no_estimate", "no_feasible_grasp")]
+    attempted = [r for r in records if r.outcome not in NOT_ATTEMPTED]
     bins = [(0.0, 0.01), (0.01, 0.02), (0.02, 0.05), (0.05, np.inf)]
     by_err = []
     for lo, hi in bins:
@@ -392,6 +408,7 @@ def summarize(records: list[TrialRecord], pose_source: str, object_name: str) ->
         "total_per_trial_s": med([r.total_s for r in records]),
         "estimate_s": med([r.estimate_s for r in records]),
         "outcomes": counts,
+        "not_found": int(counts["not_found"]),
         "success_rate_of_attempts": float(sum(r.success for r in attempted) / len(attempted)) if attempted else None,
         # unreachable is reported apart from failed grasps: the rate over the other trials
         "success_rate_reachable": float(succ / (n - counts["unreachable"])) if n > counts["unreachable"] else None,
@@ -411,6 +428,7 @@ def summary_markdown(s: dict) -> str:
         + (f" ({s['success_rate_reachable']:.1%} of the trials not reported unreachable)"
            if s.get("success_rate_reachable") is not None and s["outcomes"].get("unreachable") else ""),
         "- outcomes: " + ", ".join(f"{k} {v}" for k, v in s["outcomes"].items() if v),
+        f"- not found: {s['outcomes'].get('not_found', 0)} (no grasp attempted)",
         f"- time per trial (plan + execute, median) {s['time_per_trial_s'] or 0:.2f} s; "
         f"with scene + estimation {s['total_per_trial_s'] or 0:.2f} s (estimation {s['estimate_s'] or 0:.2f} s)",
         f"- target visible in view (BOP visib_fract, median) {s.get('median_visib_fract') or 0:.2f}; "
@@ -509,6 +527,7 @@ def run_trials(
     pose_noise: tuple[float, float] = (0.0, 0.0),
     scorer_path: Path | None = None,
     method: str | None = None,
+    min_confidence: float | None = None,
 ) -> dict:
     """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
     from app.library.library import ObjectLibrary
@@ -565,6 +584,7 @@ def run_trials(
                 pose_noise=pose_noise,
                 hull_points=hull_pts,
                 method=method,
+                min_confidence=min_confidence,
             )
             records.append(r)
             if rec is not None and r.trace.get("T_world_grasp") is not None:

@@ -41,6 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-turns", action="store_true",
                         help="keep the refined pose instead of choosing among its shape turns by colour")
     parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the estimates")
+    parser.add_argument("--single-instance", action="store_true",
+                        help="one estimate per target object even where inst_count says there are several "
+                             "(default: up to inst_count, one per instance, by pose-space suppression)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         s = run_bop(args.dataset, args.method, args.out, split=args.split, library_dir=args.library, limit=args.limit,
                     overwrite=args.overwrite, seed=args.seed, progress=not args.quiet, on_estimate=on_estimate,
-                    config=config)
+                    config=config, instances=not args.single_instance)
     except KeyboardInterrupt:
         print(f"interrupted; {args.out} holds every image finished so far; rerun the same command to resume",
               file=sys.stderr)

@@ -60,6 +60,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--picture", type=output_file, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=output_folder, default=None, help="run folder for `python -m app view`")
     p.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd)")
+    p.add_argument("--instances", default="1", metavar="N|auto",
+                   help="poses of up to N instances of the object (auto: as many as are found), one per instance, "
+                        "best first; the first is the top-level pose of the JSON")
+    p.add_argument("--calibration", type=Path, default=None,
+                   help="confidence calibration JSON (default: assets/scorer/calibration.json)")
+    from app.commands.calibrate import add_min_confidence
+
+    add_min_confidence(p)
     p.add_argument("--seed", type=seed_value, default=0)
 
 
@@ -91,6 +99,11 @@ def load_input(args):
     return RGBDFrame(rgb, depth, camera), []
 
 
+def not_found_json(name: str) -> dict:
+    """The answer when no generator produced a hypothesis: the object is not here."""
+    return {"object": name, "T_cam_obj": None, "score": None, "found": False, "confidence": 0.0, "n_hypotheses": 0}
+
+
 def estimate_to_json(est, gt_T=None, diameter=None) -> dict:
     from app.core.types import SOURCE_NAMES
 
@@ -98,6 +111,8 @@ def estimate_to_json(est, gt_T=None, diameter=None) -> dict:
         "object": est.obj_name,
         "T_cam_obj": est.T_cam_obj.tolist(),
         "score": est.score,
+        "found": bool(est.found),
+        "confidence": None if est.confidence is None else float(est.confidence),
         "chosen_source": SOURCE_NAMES.get(int(est.hypotheses.source[est.chosen_index]), "other"),
         "n_hypotheses": len(est.hypotheses),
         "timings_s": est.timings_s,
@@ -118,7 +133,8 @@ def closest_gt(est_T, gts):
 
 
 def run(args) -> int:
-    from app.estimation import EstimatorConfig, estimate_pose
+    from app.estimation import EstimatorConfig, estimate_pose, estimate_poses
+    from app.estimation.estimator import parse_instances
     from app.library.library import ObjectLibrary
 
     obj = ObjectLibrary(args.library).load(args.object)
@@ -137,20 +153,37 @@ def run(args) -> int:
                              align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
                              support_plane_threshold=None if args.no_support_plane
                              else EstimatorConfig.support_plane_threshold,
-                             turn_by_colour=EstimatorConfig.turn_by_colour and not args.no_turns)
-    est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
-    if est is None:
-        raise AppError(f"no pose hypotheses for '{args.object}' in this image: is the object in view?")
+                             turn_by_colour=EstimatorConfig.turn_by_colour and not args.no_turns,
+                             min_confidence=args.min_confidence,
+                             calibration=None if args.calibration is None else str(args.calibration))
+    instances = parse_instances(args.instances)
+    if instances == 1:
+        est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
+        ests = [] if est is None else [est]
+    else:
+        ests = estimate_poses(frame, obj, args.method, instances, scorer=scorer, config=config,
+                              gt_T_cam_obj=gt_for_oracle)
+    if not ests:
+        result = not_found_json(args.object)
+        print(json.dumps(result, indent=2))
+        if args.json:
+            atomic_write_json(args.json, result)
+        print(f"{args.object}: not found (no pose hypotheses in this image)", file=sys.stderr)
+        return 0
+    est = ests[0]
     gt_T = closest_gt(est.T_cam_obj, gts)
     result = estimate_to_json(est, gt_T)
+    if instances != 1:
+        result["instances"] = [estimate_to_json(e, closest_gt(e.T_cam_obj, gts)) for e in ests]
     print(json.dumps(result, indent=2))
     if args.json:
         atomic_write_json(args.json, result)
     if args.picture:
+        from app.viewers._common import confidence_text
         from app.viewers.pictures import hypotheses_overlay
 
         hypotheses_overlay(frame.rgb, frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
-                           chosen_T=est.T_cam_obj, out_path=args.picture)
+                           chosen_T=est.T_cam_obj, out_path=args.picture, label=confidence_text(est))
     if args.out:
         from app.viewers.run_folder import save_run_frame
 
@@ -161,6 +194,8 @@ def run(args) -> int:
         rec = rerun_log.open_recording(args.record, "zephyr-estimate")
         rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=0, gt=gt_T)
         rerun_log.close_recording(rec)
-    print(f"pose of {args.object}: score {est.score:.3f}, {len(est.hypotheses)} hypotheses, "
-          f"{est.timings_s.get('total', 0):.2f} s", file=sys.stderr)
+    conf = "n/a" if est.confidence is None else f"{est.confidence:.2f}"
+    print(f"pose of {args.object}: {'found' if est.found else 'NOT FOUND'} (confidence {conf}), score {est.score:.3f}, "
+          f"{len(ests)} instance(s), {len(est.hypotheses)} hypotheses, {est.timings_s.get('total', 0):.2f} s",
+          file=sys.stderr)
     return 0

@@ -99,6 +99,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
         "to measure how much pose error the grasps tolerate",
     )
+    from app.commands.calibrate import add_min_confidence
+
+    add_min_confidence(parser)
     parser.add_argument("--json", type=output_file, default=None, help="write the summary JSON here")
     parser.add_argument("--markdown", type=output_file, default=None, help="write the markdown summary here")
     parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the trials")
@@ -133,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
         min_visib_fract=args.min_visib,
         grasp_set=args.grasps,
         scorer_path=args.scorer,
+        min_confidence=args.min_confidence,
         method=args.method,
         record=args.record,
         pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]),

@@ -18,8 +18,10 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
     errs = [s.pose_error for s in scenes]
     with_gt = [e for e in errs if e.get("mssd_recall") is not None]
     grasps = [s.grasp for s in scenes if s.grasp]
-    attempted = [g for g in grasps if g.get("outcome") not in (None, "no_estimate", "unreachable", "no_feasible_grasp")]
-    found = sum(s.estimate is not None for s in scenes)
+    from grasping.trials import NOT_ATTEMPTED
+
+    attempted = [g for g in grasps if g.get("outcome") not in (None, *NOT_ATTEMPTED)]
+    found = sum(s.estimate is not None and s.estimate.found for s in scenes)
     return to_jsonable({
         "object": obj.name,
         "method": args.method,
@@ -38,6 +40,7 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
         "pose": {
             "scenes": len(scenes),
             "found": found,
+            "not_found": len(scenes) - found,
             "mssd_recall": float(np.mean([e["mssd_recall"] for e in with_gt])) if with_gt else None,
             "mssd_recall_at_0.1d": (float(np.mean([e["mssd_mm"] is not None and e["mssd_mm"] < 100 * obj.model.diameter
                                                     for e in with_gt])) if with_gt else None),
@@ -46,6 +49,8 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
             "median_re_deg": _median([e.get("re_deg") for e in with_gt]),
             "per_scene": [{"scene": s.scene, **s.pose_error,
                            "score": (s.estimate.score if s.estimate is not None else None),
+                           "confidence": (s.estimate.confidence if s.estimate is not None else None),
+                           "found": bool(s.estimate is not None and s.estimate.found),
                            "timings_s": (s.estimate.timings_s if s.estimate is not None else None)} for s in scenes],
         },
         "grasp": {
@@ -73,21 +78,23 @@ def summary_markdown(s: dict) -> str:
         f"| scan | {s['scan']['source']}; Chamfer {f(ch.get('scan_to_true'))} / {f(ch.get('true_to_scan'))} mm "
         f"(scan->true / true->scan); reprojection {f(s['scan']['reprojection_error_px'])} px |",
         f"| register | {f(s['register_s'], '{:.1f}')} s, {s['model']['points']} points, no training |",
-        f"| pose ({s['method']}) | found in {s['pose']['found']}/{s['pose']['scenes']} scenes; MSSD recall "
+        f"| pose ({s['method']}) | found in {s['pose']['found']}/{s['pose']['scenes']} scenes "
+        f"(not found: {s['pose'].get('not_found', 0)}); MSSD recall "
         f"{f(s['pose']['mssd_recall'])}; median MSSD {f(s['pose']['median_mssd_mm'], '{:.1f}')} mm, "
         f"te {f(s['pose']['median_te_mm'], '{:.1f}')} mm, re {f(s['pose']['median_re_deg'], '{:.1f}')} deg |",
-        f"| grasp | {s['grasp']['successes']}/{s['grasp']['trials']} lifted (success rate {f(s['grasp']['success_rate'])}) |",
+        f"| grasp | {s['grasp']['successes']}/{s['grasp']['trials']} lifted (success rate {f(s['grasp']['success_rate'])}); "
+        f"{s['grasp']['attempted']} attempted, none on a pose not found |",
         "",
         "| timing | seconds |",
         "|---|---|",
     ]
     lines += [f"| {k} | {v:.1f} |" for k, v in s["timings_s"].items()]
-    lines += ["", "| scene | MSSD mm | te mm | re deg | grasp |", "|---|---|---|---|---|"]
+    lines += ["", "| scene | MSSD mm | te mm | re deg | confidence | grasp |", "|---|---|---|---|---|---|"]
     grasp_by_scene = {g["scene"]: g for g in s["grasp"]["per_scene"]}
     for p in s["pose"]["per_scene"]:
         g = grasp_by_scene.get(p["scene"], {})
         lines.append(f"| {p['scene']} | {f(p.get('mssd_mm'), '{:.1f}')} | {f(p.get('te_mm'), '{:.1f}')} | "
-                     f"{f(p.get('re_deg'), '{:.1f}')} | {g.get('outcome', '-')} |")
+                     f"{f(p.get('re_deg'), '{:.1f}')} | {f(p.get('confidence'))} | {g.get('outcome', '-')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -96,6 +103,7 @@ def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
     from app.core.types import Grasp
     from app.geometry.transforms import invert_T
     from app.viewers import rerun_log
+    from app.viewers._common import confidence_text
     from app.viewers.pictures import hypotheses_overlay
     from app.viewers.run_folder import save_run_frame
 
@@ -112,7 +120,8 @@ def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
                 continue
             est = s.estimate
             hypotheses_overlay(s.frame.rgb, s.frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
-                               chosen_T=est.T_cam_obj, out_path=run_dir / "pictures" / f"scene_{s.scene:03d}.png")
+                               chosen_T=est.T_cam_obj, out_path=run_dir / "pictures" / f"scene_{s.scene:03d}.png",
+                               label=confidence_text(est))
             executed = None
             if s.trace.get("T_world_grasp") is not None and s.T_world_cam is not None:
                 T_world_obj = s.T_world_cam @ est.T_cam_obj  # the grasp was planned on the estimate

@@ -159,13 +159,14 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
 # ----------------------------------------------------------------------------- scenes
 def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr", sim_spec=None,
                      T_sim_obj: np.ndarray | None = None, min_visible: float = 0.1,
-                     progress: bool = True) -> list[SceneOutcome]:
+                     progress: bool = True, min_confidence: float | None = None) -> list[SceneOutcome]:
     """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
 
     `sim_spec` / `T_sim_obj`: the body the simulator drops (the real object behind a scan) and
     the pose of the library object's frame in it; default: the library mesh itself. A scene where
     the camera sees less than `min_visible` of the object (BOP's visib_fract) is drawn again by
-    the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`.
+    the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`. A pose that is
+    not found (confidence under `min_confidence`) is not grasped (`run_trial`).
 
     Grasps: the library's annotations that hold on the convex hull (the simulator's collision
     shape) plus those annotated on the hull, as `python -m app grasp` does by default.
@@ -188,7 +189,8 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
         rec = run_trial(obj, grasps, i, seed, "estimated", cell=cell, scorer=scorer, hull_points=hull_pts,
-                        method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True)
+                        method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True,
+                        min_confidence=min_confidence)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))

@@ -29,6 +29,11 @@ def library_name(obj_id: int) -> str:
     return f"obj_{obj_id:06d}"
 
 
+def result_score(est) -> float:
+    """The CSV's score: the calibrated confidence, or the rater's score where there is none."""
+    return float(est.score if est.confidence is None else est.confidence)
+
+
 def stages_path(out: Path) -> Path:
     return Path(out).with_suffix(".stages.json")
 
@@ -93,6 +98,7 @@ def run_bop(
     seed: int = 0,
     progress: bool = True,
     on_estimate: Callable | None = None,
+    instances: bool = True,
 ) -> RunSummary:
     """Estimate every target of `dataset`/`split` with `method` into the CSV `out`.
 
@@ -101,6 +107,10 @@ def run_bop(
     (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
     models on first use). `limit`: only the first N target images. `on_estimate(frame, obj, est,
     gt_T_cam_obj, image_index)`, when given, sees every estimate (the `--record` recorder).
+    `instances`: for a target with inst_count n > 1, up to n poses, one per instance
+    (`estimate_poses`; the default estimator only). The CSV's score is the calibrated
+    confidence where the rater has one (else the rater's score), so BOP's ranking of a
+    target's estimates and any threshold on it mean the same thing in every image.
     """
     from tqdm import tqdm
 
@@ -139,7 +149,10 @@ def run_bop(
 
     # Only our own estimators rate with the learned scorer; an injected one brings its own.
     wants_scorer = estimator is None or getattr(estimator, "needs_scorer", False)
+    multi = None
     if estimator is None:
+        from app.estimation.estimator import estimate_poses as multi
+
         estimator = _default_estimator()
     if get_object is None:
         needed = sorted({o for k in todo for o in by_image[k]})
@@ -175,22 +188,29 @@ def run_bop(
                 cand = [g for g in gts if g.obj_id == obj_id]
                 if cand:
                     gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
-            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
-                            gt_T_cam_obj=gt_T if "oracle" in method else None)
-            if on_estimate is not None and est is not None:
-                on_estimate(frame, objs[obj_id], est, gt_T, len(stages["images"]))
-            if est is None:
+            n_inst = by_image[(scene_id, im_id)][obj_id]
+            if instances and multi is not None and n_inst > 1:
+                found = multi(frame, objs[obj_id], method, n_inst, scorer=scorer, config=config,
+                              gt_T_cam_obj=gt_T if "oracle" in method else None)
+            else:
+                est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
+                                gt_T_cam_obj=gt_T if "oracle" in method else None)
+                found = [] if est is None else [est]
+            if not found:
                 n_failed += 1
                 continue
-            ests.append((obj_id, est))
-            for k, v in est.timings_s.items():
-                if k != "replayed":
-                    stage_sum[k] += float(v)
-            n_hyps += len(est.hypotheses)
+            for est in found:
+                if on_estimate is not None:
+                    on_estimate(frame, objs[obj_id], est, gt_T, len(stages["images"]))
+                ests.append((obj_id, est))
+                for k, v in est.timings_s.items():
+                    if k != "replayed":
+                        stage_sum[k] += float(v)
+            n_hyps += len(found[0].hypotheses)
         # Stages an estimator served from a cache (the benchmark shares hypotheses between
         # methods) report their original cost as "replayed"; the CSV shows a cold run's time.
         elapsed = time.perf_counter() - t0 + sum(float(e.timings_s.get("replayed", 0.0)) for _, e in ests)
-        rows += [ResultRow(scene_id, im_id, o, float(e.score), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
+        rows += [ResultRow(scene_id, im_id, o, result_score(e), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
                  for o, e in ests]
         stages["images"][f"{scene_id}_{im_id}"] = {"time": elapsed, "stages": dict(stage_sum), "n_hypotheses": n_hyps,
                                                    "n_rows": len(ests)}

@@ -135,3 +135,10 @@ def grasp_segments_batch(T_ref_grasp: np.ndarray, widths: np.ndarray) -> np.ndar
     flat = seg.reshape(len(T), -1, 3)  # (G, 10, 3)
     out = flat @ np.swapaxes(T[:, :3, :3], -1, -2) + T[:, None, :3, 3]
     return out.reshape(-1, 2, 3)
+
+
+def confidence_text(estimate) -> str:
+    """How the viewers and pictures state an estimate's trust: found or not, and the confidence."""
+    if estimate.confidence is None:
+        return f"score {estimate.score:.4g} (no calibrated confidence)"
+    return f"{'found' if estimate.found else 'NOT FOUND'}, confidence {estimate.confidence:.2f} (score {estimate.score:.4g})"

@@ -101,6 +101,7 @@ def hypotheses_overlay(
     max_points: int = 1500,
     colorbar: bool = True,
     seed: int = 0,
+    label: str | None = None,
 ) -> np.ndarray:
     """Draw the top-k hypotheses' outlines coloured by score and the chosen pose filled.
 
@@ -115,6 +116,7 @@ def hypotheses_overlay(
         top_k: how many of the best-scored hypotheses to outline (0 = none).
         out_path: where to write a PNG (atomically), or None.
         outline: "silhouette" (dilated splat contour, follows concave shapes) or "hull".
+        label: text for the top-left corner (`confidence_text`: found or not, the confidence).
     Returns:
         (H, W, 3) uint8 RGB picture.
     """
@@ -169,6 +171,9 @@ def hypotheses_overlay(
             cv2.drawContours(img, contours, -1, (255, 0, 0), thickness, cv2.LINE_AA)
     if colorbar:
         _draw_colorbar(img)
+    if label:
+        for col, th in (((0, 0, 0), 4), ((255, 255, 255), 1)):
+            cv2.putText(img, label, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, col, th, cv2.LINE_AA)
     if out_path is not None:
         save_png(out_path, img)
     return img

@@ -41,6 +41,7 @@ from app.core.io import ensure_writable_dir
 from app.core.types import SOURCE_NAMES, ObjectModel, PoseEstimate, RGBDFrame
 from app.viewers._common import (
     backproject_colored,
+    confidence_text,
     grasp_segments_batch,
     pose_errors,
     score_colors,
@@ -235,7 +236,7 @@ def log_estimate(
     )
     lines = [
         f"# {estimate.obj_name}: scene {frame.scene_id}, image {frame.im_id}",
-        f"- hypotheses: {M}, chosen #{estimate.chosen_index}, score {estimate.score:.4g}",
+        f"- hypotheses: {M}, chosen #{estimate.chosen_index}, {confidence_text(estimate)}",
     ]
     if gt is not None:
         rec.log("world/cam/gt", rr.Points3D(transform_points(gt, pts), colors=[0, 230, 0], radii=0.0012))

@@ -180,6 +180,8 @@ def save_run_frame(
         "im_id": int(frame.im_id),
         "camera": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "width": cam.width, "height": cam.height},
         "score": float(estimate.score),
+        "confidence": None if estimate.confidence is None else float(estimate.confidence),
+        "found": bool(estimate.found),
         "chosen_index": int(estimate.chosen_index),
         "timings_s": {k: float(v) for k, v in estimate.timings_s.items()},
         "model": {
@@ -282,6 +284,8 @@ def load_run_frame(folder: str | Path) -> RunFrame:
             hypothesis_scores=a["hyp_scores"],
             chosen_index=int(meta["chosen_index"]),
             timings_s=dict(meta.get("timings_s", {})),
+            confidence=meta.get("confidence"),
+            found=bool(meta.get("found", True)),
         )
     except (KeyError, ValueError, OSError) as e:
         raise AppError(

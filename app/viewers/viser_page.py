@@ -35,6 +35,7 @@ from app.core.errors import AppError
 from app.core.types import SOURCE_NAMES
 from app.viewers._common import (
     backproject_colored,
+    confidence_text,
     finite_range,
     grasp_segments_batch,
     pose_errors,
@@ -457,7 +458,7 @@ class _Page:
         lines = [
             f"**{rf.meta.get('obj_name', rf.model.name)}** - scene {rf.frame.scene_id}, image {rf.frame.im_id}",
             f"{len(est.hypothesis_scores)} hypotheses, {len(self._shown())} shown; chosen #{est.chosen_index} "
-            f"(score {est.score:.4g})",
+            f"({confidence_text(est)})",
         ]
         if rf.gt_T_cam_obj is not None:
             e = pose_errors(est.T_cam_obj, rf.gt_T_cam_obj, rf.model.points)

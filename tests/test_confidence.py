@@ -1,0 +1,161 @@
+"""The calibrated confidence, "not here" and several instances, on small ray-cast scenes.
+
+The scenes: the textured box of `_objects` on a grey plane, once (present), not at all (the
+plane alone: the object is absent) and twice (two instances). Hypotheses are handed to the
+estimator in place of the generators' (which need a registered library object), so each test
+runs the rating, refinement, confidence and suppression the commands run.
+"""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+from _objects import EXTENTS, box_on_plane, textured_box  # noqa: E402
+from scipy.spatial.transform import Rotation
+
+from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
+from app.estimation import estimator as est_mod
+from app.estimation.confidence import FEATURES, LogisticCalibration, load_calibration
+from app.estimation.estimator import EstimatorConfig, estimate_pose, estimate_poses
+
+
+def _render(T_list, w=160, h=120):
+    """RGB-D of the box at each pose of `T_list` (camera frame) on the plane of `box_on_plane`."""
+    from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+    from app.geometry.transforms import invert_T, look_at
+
+    _, _, T0 = box_on_plane(w, h)
+    from app.core.types import CameraIntrinsics
+
+    cam = CameraIntrinsics.from_fov(w, h, 45.0)
+    T_cam_world = invert_T(look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1)))
+    plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
+    plane.apply_translation([0, 0, -EXTENTS[2] / 2 - 0.005])
+    depth = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world).astype(np.float32)
+    rgb = np.full((h, w, 3), 150, np.uint8)
+    mesh = textured_box()
+    for T in T_list:
+        c, d, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T)
+        m = (d > 0) & ((depth == 0) | (d < depth))
+        depth = np.where(m, d, depth).astype(np.float32)
+        rgb[m] = c[m]
+    return RGBDFrame(rgb, depth, cam)
+
+
+def _jitter(T, n, seed, t_sigma=0.01, deg=20.0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        T2 = T.copy()
+        T2[:3, 3] += rng.normal(0, t_sigma, 3)
+        T2[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(np.radians(rng.uniform(0, deg)) * _unit(rng)).as_matrix()
+        out.append(T2)
+    return np.stack(out)
+
+
+def _unit(rng):
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def _hyps(T):
+    return PoseHypotheses(T, np.zeros(len(T)), np.zeros(len(T), np.int8))
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    frame, model, T = box_on_plane()
+    T2 = T.copy()
+    T2[:3, 3] += T[:3, :3] @ np.array([0.0, 0.12, 0.0])  # a second box 12 cm beside the first
+    return SimpleNamespace(present=frame, absent=_render([]), two=_render([T, T2]), model=model, T=T, T2=T2,
+                           obj=SimpleNamespace(name="box", model=model))
+
+
+@pytest.fixture()
+def calibration(tmp_path):
+    """A calibration that trusts visible support alone: P = sigmoid(12 (support - 0.3))."""
+    w = np.zeros(len(FEATURES))
+    w[FEATURES.index("support")] = 12.0
+    cal = LogisticCalibration(FEATURES, np.full(len(FEATURES), 0.0), np.ones(len(FEATURES)), w, -12.0 * 0.3)
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps({"raters": {"handcrafted": cal.to_json(), "zephyr": cal.to_json()}}))
+    return str(p)
+
+
+def _config(calibration, **kw):
+    return EstimatorConfig(calibration=calibration, turn_by_colour=False, **kw)
+
+
+def _given(monkeypatch, T):
+    monkeypatch.setattr(est_mod, "generate_hypotheses", lambda *a, **k: _hyps(T))
+
+
+@pytest.mark.parametrize("rater", ["handcrafted", "zephyr"])
+def test_an_absent_object_is_not_found_and_raises_nothing(scenes, calibration, monkeypatch, rater):
+    rng = np.random.default_rng(0)
+    scattered = _jitter(scenes.T, 40, 1, t_sigma=0.08, deg=180.0)  # what generators propose for nothing
+    scattered[:, :3, 3] += rng.normal(0, 0.02, (40, 3))
+    _given(monkeypatch, scattered)
+    absent = estimate_pose(scenes.absent, scenes.obj, f"both+{rater}", config=_config(calibration))
+    _given(monkeypatch, np.concatenate([_jitter(scenes.T, 20, 2, 0.004, 5.0), scattered]))
+    present = estimate_pose(scenes.present, scenes.obj, f"both+{rater}", config=_config(calibration))
+    assert absent is not None and present is not None
+    assert not absent.found and absent.confidence < 0.5
+    assert present.found and present.confidence > absent.confidence
+    assert set(absent.evidence) == set(FEATURES)
+
+
+def test_without_a_calibration_entry_there_is_no_confidence_and_the_pose_counts_as_found(scenes, tmp_path,
+                                                                                         monkeypatch):
+    p = tmp_path / "empty.json"
+    p.write_text(json.dumps({"raters": {}}))
+    assert load_calibration("zephyr", p) is None
+    _given(monkeypatch, _jitter(scenes.T, 10, 3, 0.004, 5.0))
+    est = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(str(p)))
+    assert est.confidence is None and est.found
+
+
+def test_the_confidence_leaves_the_chosen_pose_alone(scenes, calibration, monkeypatch):
+    _given(monkeypatch, _jitter(scenes.T, 30, 4, 0.006, 10.0))
+    a = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(calibration))
+    b = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(""))
+    assert b.confidence is None
+    np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
+    assert a.chosen_index == b.chosen_index and a.score == b.score
+
+
+def test_suppression_keeps_distinct_instances_and_one_pose_each(scenes, calibration, monkeypatch):
+    T = np.concatenate([_jitter(scenes.T, 15, 5, 0.004, 5.0), _jitter(scenes.T2, 15, 6, 0.004, 5.0)])
+    _given(monkeypatch, T)
+    ests = estimate_poses(scenes.two, scenes.obj, "both+handcrafted", instances=None, config=_config(calibration))
+    assert len(ests) == 2 and all(e.found for e in ests)
+    got = sorted(float(np.linalg.norm(e.T_cam_obj[:3, 3] - scenes.T[:3, 3])) for e in ests)
+    assert got[0] < 0.01 and abs(got[1] - 0.12) < 0.01  # one on each box
+    single = estimate_pose(scenes.two, scenes.obj, "both+handcrafted", config=_config(calibration))
+    np.testing.assert_array_equal(single.T_cam_obj, ests[0].T_cam_obj)  # the first is the single answer
+    one = estimate_poses(scenes.two, scenes.obj, "both+handcrafted", instances=1, config=_config(calibration))
+    assert len(one) == 1
+
+
+def test_the_bop_csv_score_is_the_confidence(tmp_path):
+    from app.bop import load_results_csv
+    from app.evaluation.runner import run_bop
+    from app.evaluation.toy import write_toy_dataset
+
+    toy = write_toy_dataset(tmp_path / "ds", n_images=2, seed=1)
+    from app.bop import BopDataset
+
+    ds = BopDataset(toy)
+
+    def stub(frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
+        T = next(g.T_cam_obj for g in ds.gt("test", frame.scene_id, frame.im_id) if g.obj_id == obj)
+        return PoseEstimate(str(obj), T, 7.5, _hyps(T[None]), np.ones(1), 0, {}, confidence=0.25 + 0.01 * obj,
+                            found=False)
+
+    run_bop(toy, "ppf", tmp_path / "r.csv", estimator=stub, get_object=lambda o: o, config=object(), progress=False)
+    rows = load_results_csv(tmp_path / "r.csv")
+    assert rows and all(abs(r.score - (0.25 + 0.01 * r.obj_id)) < 1e-6 for r in rows)
