@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "estimate": "estimate an object's pose in one RGB-D image; JSON out, optional pictures",
     "bop": "run the estimator on a BOP dataset and write a BOP results CSV",
     "evaluate": "AR report (VSD/MSSD/MSPD) of a results CSV against a BOP dataset",
+    "calibrate": "fit the pose confidence on simulated datasets (with absent queries), or check it on a dataset",
     "train": "train the zero-shot scorer on simulated scenes of training objects",
     "grasp": "rehearse grasps of an object in simulated cluttered scenes",
     "view": "serve the viser page for a run folder",

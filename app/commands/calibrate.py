@@ -40,6 +40,9 @@ def _probability(text: str) -> float:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from app.estimation.confidence import FEATURES
+    from app.evaluation import calibration as cal
+
     p.add_argument("--data", type=Path, nargs="+", help="simulated BOP datasets to fit on (synth --absent N)")
     p.add_argument("--check", type=Path, nargs="+", help="datasets to measure the shipped (or --calibration) fit on")
     p.add_argument("--out", type=output_file, default=None, help="calibration JSON to write (with --data)")
@@ -49,6 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--absent", choices=("auto", "side", "all", "none"), default="auto",
                    help="absent-object queries: the simulator's side file, every other model of the dataset, "
                         "or none (auto: side file when present, else all)")
+    p.add_argument("--features", default=",".join(cal.FIT_FEATURES),
+                   help=f"evidence to fit on, comma-separated, of: {', '.join(FEATURES)}")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where the per-dataset evidence caches go (default: the system temp folder)")
     p.add_argument("--figure", type=output_file, default=None, help="reliability diagram PNG (with --check)")
@@ -78,9 +83,14 @@ def run(args) -> int:
                 for d in dirs]
 
     if args.data:
+        from app.estimation.confidence import FEATURES
+
+        unknown = [f for f in args.features.split(",") if f not in FEATURES]
+        if unknown:
+            raise AppError(f"unknown --features {', '.join(unknown)}; choose from {', '.join(FEATURES)}")
         out = args.out or CALIBRATION_PATH
         data = cal.merge(gather(args.data))
-        model = cal.fit_logistic(data["x"], data["right"])
+        model = cal.fit_logistic(data["x"], data["right"], features=args.features.split(","))
         p = cal.probabilities(model, data)
         fig = cal.check(p, data, args.min_confidence)
         old = json.loads(Path(out).read_text()) if Path(out).is_file() else {}

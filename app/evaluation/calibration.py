@@ -21,6 +21,11 @@ import numpy as np
 from app.core.errors import AppError
 from app.estimation.confidence import FEATURES, LogisticCalibration
 
+FIT_FEATURES = ("support", "margin", "agreement", "log_hypotheses")
+"""The evidence the shipped fit weighs: chosen by leave-one-scene-out log loss on the fit set
+(docs/notes/calibration.md); the network's own score adds nothing there once the margin to the
+best hypothesis elsewhere is in."""
+
 RIGHT_MSSD = 0.1
 """A pose is right when its MSSD is under this share of the diameter (the issue's definition)."""
 
@@ -141,11 +146,13 @@ def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {c: np.concatenate([p[c] for p in parts]) for c in _COLUMNS}
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray, features=FEATURES, l2: float = 1e-2) -> LogisticCalibration:
+def fit_logistic(x: np.ndarray, y: np.ndarray, features=FEATURES, l2: float = 1e-2,
+                 columns=FEATURES) -> LogisticCalibration:
     """L2-regularised logistic regression on standardised features (scipy L-BFGS); rows
-    without a pose are left out (they get no confidence at all)."""
+    without a pose are left out (they get no confidence at all). `x`'s columns are `columns`."""
     from scipy.optimize import minimize
 
+    x = np.asarray(x, dtype=np.float64)[:, [list(columns).index(f) for f in features]]
     ok = np.isfinite(x).all(axis=1)
     x, y = x[ok], y[ok].astype(np.float64)
     if len(np.unique(y)) < 2:
