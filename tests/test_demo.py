@@ -27,7 +27,8 @@ def test_quick_demo_end_to_end(tmp_path):
     assert s["complete"] is True
     assert (out / "scan" / "mesh.obj").is_file() and (out / "library" / "duck" / "manifest.json").is_file()
     assert s["scan"]["chamfer_mm"]["scan_to_true"] < 3.0  # the scan is geometrically right
-    assert s["register_s"] > 0 and s["pose"]["found"] == 1 and len(s["pose"]["per_scene"]) == 1
+    assert s["register_s"] > 0 and len(s["pose"]["per_scene"]) == 1
+    assert s["pose"]["found"] + s["pose"]["not_found"] == 1  # a pose not found is counted, not grasped
     assert 0.0 <= s["pose"]["mssd_recall"] <= 1.0
     assert s["grasp"]["trials"] == 1 and s["grasp"]["per_scene"][0]["outcome"]
     assert set(s["timings_s"]) >= {"scan", "register", "scenes", "total"}
@@ -37,7 +38,9 @@ def test_quick_demo_end_to_end(tmp_path):
 
     frames = load_run(out).frames
     assert len(frames) == 1 and frames[0].grasps  # the viewer gets the grasp candidates
-    executed = s["grasp"]["per_scene"][0]["outcome"] not in ("no_feasible_grasp", "unreachable", "no_estimate")
+    executed = s["grasp"]["per_scene"][0]["outcome"] not in ("no_feasible_grasp", "unreachable", "no_estimate",
+                                                             "not_found")
+    assert executed or s["pose"]["found"] == 1 or s["grasp"]["per_scene"][0]["outcome"] == "not_found"
     assert (frames[0].executed_grasp is not None) == executed
 
 

@@ -357,7 +357,8 @@ def parse_instances(value: str | int) -> int | None:
 
 
 def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances: int | None = 1, scorer=None,
-                   config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None) -> list[PoseEstimate]:
+                   config: EstimatorConfig | None = None, gt_T_cam_obj: np.ndarray | None = None,
+                   require_found: bool = True) -> list[PoseEstimate]:
     """Up to `instances` poses of `obj` (None: as many as are found, at most MAX_AUTO_INSTANCES),
     best first, one per instance.
 
@@ -366,6 +367,9 @@ def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances
     hypotheses within `instance_radius` x diameter of it are suppressed. Beyond the first, only
     found poses are kept; the first is always returned (found or not) so a caller can say "not
     found". A refined pose that lands on a kept instance is dropped, not counted.
+    `require_found=False` keeps `instances` poses whatever their confidence: for a caller that
+    is told how many instances there are (BOP's inst_count), where a low-confidence pose of a
+    known instance still beats none (AR on the instance set: docs/notes/calibration.md).
     """
     config = config or EstimatorConfig()
     sources, rater = parse_method(method)
@@ -392,10 +396,10 @@ def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances
         r = np.where(near, -np.inf, r)
         if any(np.linalg.norm(kc - k) < radius for k in kept_centres):
             continue
-        if out and not est.found:
+        if require_found and out and not est.found:
             break
         out.append(est)
         kept_centres.append(kc)
-        if not est.found:
+        if require_found and not est.found:
             break
     return out

@@ -21,10 +21,10 @@ import numpy as np
 from app.core.errors import AppError
 from app.estimation.confidence import FEATURES, LogisticCalibration
 
-FIT_FEATURES = ("support", "margin", "agreement", "log_hypotheses")
-"""The evidence the shipped fit weighs: chosen by leave-one-scene-out log loss on the fit set
-(docs/notes/calibration.md); the network's own score adds nothing there once the margin to the
-best hypothesis elsewhere is in."""
+FIT_FEATURES = ("support", "free_space", "refined_score", "margin")
+"""The evidence the shipped fit weighs: of six sets named before looking, the one with the lowest
+leave-one-scene-out log loss on the fit set (tied with a five-feature set, lower ECE; the
+figures are in docs/notes/calibration.md)."""
 
 RIGHT_MSSD = 0.1
 """A pose is right when its MSSD is under this share of the diameter (the issue's definition)."""

@@ -107,8 +107,8 @@ def run_bop(
     (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
     models on first use). `limit`: only the first N target images. `on_estimate(frame, obj, est,
     gt_T_cam_obj, image_index)`, when given, sees every estimate (the `--record` recorder).
-    `instances`: for a target with inst_count n > 1, up to n poses, one per instance
-    (`estimate_poses`; the default estimator only). The CSV's score is the calibrated
+    `instances`: for a target with inst_count n > 1, n poses, one per instance, found or not, as
+    the count is given (`estimate_poses(require_found=False)`; the default estimator only). The CSV's score is the calibrated
     confidence where the rater has one (else the rater's score), so BOP's ranking of a
     target's estimates and any threshold on it mean the same thing in every image.
     """
@@ -191,7 +191,7 @@ def run_bop(
             n_inst = by_image[(scene_id, im_id)][obj_id]
             if instances and multi is not None and n_inst > 1:
                 found = multi(frame, objs[obj_id], method, n_inst, scorer=scorer, config=config,
-                              gt_T_cam_obj=gt_T if "oracle" in method else None)
+                              gt_T_cam_obj=gt_T if "oracle" in method else None, require_found=False)
             else:
                 est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
                                 gt_T_cam_obj=gt_T if "oracle" in method else None)
