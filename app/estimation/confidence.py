@@ -11,7 +11,7 @@ on held-out simulated scenes where half of the queries are objects that are not 
 
 The fitted model lives beside the scorer's weights (CALIBRATION_PATH), one entry per rater, so a
 refit after the rater changes is one command; where there is no entry for a rater the estimate
-carries no confidence and counts as found (the behaviour before this module existed).
+carries no confidence and counts as found.
 """
 
 from __future__ import annotations
