@@ -29,6 +29,11 @@ def library_name(obj_id: int) -> str:
     return f"obj_{obj_id:06d}"
 
 
+def result_score(est) -> float:
+    """The CSV's score: the calibrated confidence, or the rater's score where there is none."""
+    return float(est.score if est.confidence is None else est.confidence)
+
+
 def stages_path(out: Path) -> Path:
     return Path(out).with_suffix(".stages.json")
 
@@ -86,13 +91,15 @@ class ImageResult:
     n_failed: int
 
 
-def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_ids, get_object: Callable, estimator,
-                   method: str, scorer, config, on_estimate: Callable | None = None, index: int = 0) -> ImageResult:
-    """Every target object of one image: its rows and timings. The in-process loop and the Ray
-    workers both run this, so the two paths cannot drift apart."""
+def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_counts: dict[int, int],
+                   get_object: Callable, estimator, method: str, scorer, config, on_estimate: Callable | None = None,
+                   index: int = 0, multi: Callable | None = None) -> ImageResult:
+    """Every target object of one image (`obj_counts`: object id -> inst_count): its rows and
+    timings. The in-process loop and the Ray workers both run this, so the two paths cannot
+    drift apart. `multi` (`estimate_poses`): used for objects with several instances."""
     frame = ds.load_frame(split, scene_id, im_id)
     gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
-    objs = {o: get_object(o) for o in obj_ids}
+    objs = {o: get_object(o) for o in obj_counts}
     t0 = time.perf_counter()
     ests = []
     stage_sum: dict[str, float] = defaultdict(float)
@@ -104,22 +111,29 @@ def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_id
             cand = [g for g in gts if g.obj_id == obj_id]
             if cand:
                 gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
-        est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
-                        gt_T_cam_obj=gt_T if "oracle" in method else None)
-        if on_estimate is not None and est is not None:
-            on_estimate(frame, objs[obj_id], est, gt_T, index)
-        if est is None:
+        n_inst = obj_counts[obj_id]
+        if multi is not None and n_inst > 1:
+            found = multi(frame, objs[obj_id], method, n_inst, scorer=scorer, config=config,
+                          gt_T_cam_obj=gt_T if "oracle" in method else None, require_found=False)
+        else:
+            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
+                            gt_T_cam_obj=gt_T if "oracle" in method else None)
+            found = [] if est is None else [est]
+        if not found:
             n_failed += 1
             continue
-        ests.append((obj_id, est))
-        for k, v in est.timings_s.items():
-            if k != "replayed":
-                stage_sum[k] += float(v)
-        n_hyps += len(est.hypotheses)
+        for est in found:
+            if on_estimate is not None:
+                on_estimate(frame, objs[obj_id], est, gt_T, index)
+            ests.append((obj_id, est))
+            for k, v in est.timings_s.items():
+                if k != "replayed":
+                    stage_sum[k] += float(v)
+        n_hyps += len(found[0].hypotheses)
     # Stages an estimator served from a cache (the benchmark shares hypotheses between
     # methods) report their original cost as "replayed"; the CSV shows a cold run's time.
     elapsed = time.perf_counter() - t0 + sum(float(e.timings_s.get("replayed", 0.0)) for _, e in ests)
-    rows = [ResultRow(scene_id, im_id, o, float(e.score), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
+    rows = [ResultRow(scene_id, im_id, o, result_score(e), np.asarray(e.T_cam_obj, dtype=np.float64), elapsed)
             for o, e in ests]
     record = {"time": elapsed, "stages": dict(stage_sum), "n_hypotheses": n_hyps, "n_rows": len(ests)}
     return ImageResult(rows, record, n_failed)
@@ -143,6 +157,7 @@ class _ImageJob:
     config: object
     library_dir: str
     get_object: Callable | None = None
+    multi: Callable | None = None
     _ds: BopDataset | None = field(default=None, repr=False)
 
     def _object(self, obj_id: int):
@@ -158,7 +173,7 @@ class _ImageJob:
         if self._ds is None:
             self._ds = BopDataset(self.dataset)
         return estimate_image(self._ds, self.split, scene_id, im_id, obj_ids, self.get_object or self._object,
-                              self.estimator, self.method, self.scorer, self.config)
+                              self.estimator, self.method, self.scorer, self.config, multi=self.multi)
 
 
 def _run_on_pool(pool, job: _ImageJob, todo: list, by_image: dict, rows: list, stages: dict, out: Path,
@@ -170,7 +185,7 @@ def _run_on_pool(pool, job: _ImageJob, todo: list, by_image: dict, rows: list, s
 
     base_rows, base_images = list(rows), dict(stages["images"])
     done: dict[int, ImageResult] = {}
-    items = [(s, i, tuple(by_image[(s, i)])) for s, i in todo]
+    items = [(s, i, dict(by_image[(s, i)])) for s, i in todo]
     try:
         for j, res in pool.imap(job, items, desc=f"bop {job.method}" if progress else None):
             done[j] = res
@@ -201,6 +216,7 @@ def run_bop(
     progress: bool = True,
     on_estimate: Callable | None = None,
     pool=None,
+    instances: bool = True,
 ) -> RunSummary:
     """Estimate every target of `dataset`/`split` with `method` into the CSV `out`.
 
@@ -212,6 +228,10 @@ def run_bop(
     `pool` (an `app.evaluation.parallel.WorkerPool`): estimate the images on its workers, which
     load the objects from the library themselves (or call an injected `get_object`); the
     estimator, scorer and config are sent to them, so they must pickle.
+    `instances`: for a target with inst_count n > 1, n poses, one per instance, found or not, as
+    the count is given (`estimate_poses(require_found=False)`; the default estimator only). The CSV's score is the calibrated
+    confidence where the rater has one (else the rater's score), so BOP's ranking of a
+    target's estimates and any threshold on it mean the same thing in every image.
     """
     from tqdm import tqdm
 
@@ -252,7 +272,11 @@ def run_bop(
 
     # Only our own estimators rate with the learned scorer; an injected one brings its own.
     wants_scorer = estimator is None or getattr(estimator, "needs_scorer", False)
+    multi = None
     if estimator is None:
+        if instances:
+            from app.estimation.estimator import estimate_poses as multi
+
         estimator = _default_estimator()
     injected_get = get_object
     if get_object is None:
@@ -278,7 +302,7 @@ def run_bop(
         bar = tqdm(todo, desc=f"bop {method}", unit="img", disable=not progress)
         for scene_id, im_id in bar:
             res = estimate_image(ds, split, scene_id, im_id, by_image[(scene_id, im_id)], get_object, estimator, method,
-                                 scorer, config, on_estimate, len(stages["images"]))
+                                 scorer, config, on_estimate, len(stages["images"]), multi)
             n_failed += res.n_failed
             rows += res.rows
             stages["images"][f"{scene_id}_{im_id}"] = res.record
@@ -287,7 +311,7 @@ def run_bop(
             bar.set_postfix_str(f"{res.record['time']:.2f}s/img")
     elif todo:
         job = _ImageJob(str(ds.root), split, method, estimator, scorer, config,
-                        str(Path(library_dir) if library_dir else ds.root / "library"), injected_get)
+                        str(Path(library_dir) if library_dir else ds.root / "library"), injected_get, multi)
         rows, n_failed = _run_on_pool(pool, job, todo, by_image, rows, stages, out, progress)
     if not todo:  # nothing new: make sure the output exists even for an empty run
         if not out.exists():
