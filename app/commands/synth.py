@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", default=None, help="split folder name (default: test; train for --preset train)")
     parser.add_argument("--board", default=None, help="board JSON for --preset scan (default assets/boards/charuco_5x7.json)")
     parser.add_argument("--scan-object", default="duck", help="catalogue object for --preset scan")
+    parser.add_argument("--scan-pose", default="upright", choices=("upright", "side", "flipped"),
+                        help="--preset scan: the object standing, or turned over (a two-sided scan's second pass)")
     parser.add_argument("--renderer", choices=("tiny", "raycast"), default="tiny",
                         help="PyBullet's CPU renderer (default) or Open3D ray casting")
     parser.add_argument("--sensor", choices=[*SENSOR_PRESETS, "random"], default="default",
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     report = synthesize(
         args.preset, args.out, scenes=args.scenes, images_per_scene=args.images_per_scene, seed=args.seed,
         width=args.width, height=args.height, objects_dir=args.objects, split_name=args.split, board=args.board,
-        scan_object=args.scan_object, sensor="ideal" if args.noise_free else args.sensor,
+        scan_object=args.scan_object, scan_pose=args.scan_pose, sensor="ideal" if args.noise_free else args.sensor,
         backend=args.renderer, room=args.room, overwrite=args.force,
     )
     print(f"wrote {report.n_images} images in {report.n_scenes} scenes to {report.out_dir} "

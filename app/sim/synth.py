@@ -12,7 +12,10 @@ Presets (Python objects, not files):
   training sees lmo-like occlusion too; split 'train'.
 - `scan`: one object standing on a ChArUco board, the camera orbiting it (48 frames by
   default at 0.35-0.6 m, elevation 35-70 deg); world frame = the board-up frame of
-  `reconstruction.board`; camera poses and the board pose are ground truth.
+  `reconstruction.board`; camera poses and the board pose are ground truth. `scan_pose`
+  'flipped' (upside down) or 'side' drops the object turned over and lets it settle, for the
+  second pass of a two-sided scan: its underside, which no camera of an upright scan sees, faces
+  up. scene_gt.json holds the settled object pose of every pass.
 
 Layout (docs: ../shared/docs/architecture.md): OUT/models/obj_XXXXXX.ply (mm, vertex colours,
 texture PNG beside) + models_info.json; OUT/<split>/<scene:06d>/{rgb,depth,mask,mask_visib}/,
@@ -46,6 +49,8 @@ from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_p
 
 DEPTH_SCALE = 0.1
 """BOP depth_scale of our depth PNGs: depth x 0.1 = mm (16 bit -> up to 6.5 m)."""
+SCAN_POSES = {"upright": 0.0, "side": np.pi / 2, "flipped": np.pi}
+"""Rotation (radians, about the object's x axis) before the object is dropped on the scan board."""
 PARTS = ("physics", "render", "masks", "noise", "writing")
 
 
@@ -211,6 +216,7 @@ def synthesize(
     split_name: str | None = None,
     board=None,
     scan_object: str = "duck",
+    scan_pose: str = "upright",
     sensor: SensorModel | str | None = None,
     backend: str = "tiny",
     room: bool = False,
@@ -243,6 +249,8 @@ def synthesize(
         raise AppError("--images-per-scene must be at least 1")
     if width < 16 or height < 16:
         raise AppError("--width and --height must be at least 16 pixels")
+    if scan_pose not in SCAN_POSES:
+        raise AppError(f"unknown scan pose {scan_pose!r}; choose one of {', '.join(SCAN_POSES)}")
     if room and preset == "scan":
         raise AppError("--room is for the clutter presets; the scan preset films a board on a table")
     split = split_name or P.split
@@ -314,17 +322,23 @@ def synthesize(
                     asset = load_asset(str(Path(mesh).resolve()))
                     yaw = srng.uniform(0, 2 * np.pi)
                     R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+                    a = SCAN_POSES[scan_pose]
+                    R = R @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
                     zmin = float((asset.vertices @ R.T)[:, 2].min())
                     T = np.eye(4)
                     T[:3, :3] = R
                     T[:3, 3] = [0.0, 0.0, -zmin + 0.002]
                     body = world.add_object(mesh, T, mass=spec.mass, name=spec.name)
-                    world.settle(max_steps=1200)
+                    world.settle(max_steps=1200 if a == 0.0 else 2400)
                     from app.sim.scenes import SceneObject
 
                     annotated = [SceneObject(body, spec, Path(mesh), True)]
                     height_obj = float(np.ptp(asset.vertices[:, 2]))
-                    cams = orbit_camera_poses(srng, ips, target=(0, 0, 0.35 * height_obj), radius=P.radius,
+                    aim = np.array([0.0, 0.0, 0.35 * height_obj])
+                    if a != 0.0:  # a turned-over object may roll: aim at where it came to rest
+                        placed = asset.vertices @ world.object_pose(body)[:3, :3].T + world.object_pose(body)[:3, 3]
+                        aim = np.array([*(placed.max(0) + placed.min(0))[:2] / 2, 0.35 * np.ptp(placed[:, 2])])
+                    cams = orbit_camera_poses(srng, ips, target=aim, radius=P.radius,
                                               elevation_deg=P.elevation_deg)
                 else:
                     k = int(srng.integers(P.n_targets[0], P.n_targets[1] + 1))
@@ -405,7 +419,7 @@ def synthesize(
         bop_io.save_targets(root / "test_targets_bop19.json", targets_all)
         atomic_write_json(root / "synth.json", {
             "preset": preset, "scenes": scenes, "images_per_scene": ips, "seed": seed, "width": width,
-            "height": height, "split": split, "backend": backend, "room": room, "objects_dir": str(objects_dir) if objects_dir else None,
+            "height": height, "split": split, "backend": backend, "scan_pose": scan_pose if preset == "scan" else None, "room": room, "objects_dir": str(objects_dir) if objects_dir else None,
             **_sensor_record(sensor, scene_sensors),
             "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy},
             "environment": environment(),
