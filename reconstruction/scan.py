@@ -25,6 +25,7 @@ from app.core.validate import check_intrinsics
 from reconstruction.board import BoardSpec, T_up_board, board_size_m
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import (
+    FusionBox,
     TsdfFusion,
     board_reference,
     board_reference_points,
@@ -67,6 +68,12 @@ class ScanOptions:
     """Texels per atlas cell side (two triangles per cell)."""
     weight_threshold: float = 0.0
     """Keep TSDF surface seen at least this often; 0 = auto (1 below 16 frames, else 2)."""
+    min_alignment_fitness: float = 0.4
+    """A later pass is fused only if this share of its surface fits the first pass's."""
+    max_seen_through: float = 0.05
+    """... and at most this share of either pass lies where the other pass saw empty space."""
+    alignment_tries: int = 8
+    """RANSAC seeds tried per later pass."""
 
 
 @dataclass
@@ -166,18 +173,42 @@ class ScanResult:
     """(vertices, faces, colours) of the fused mesh in the board-up frame, before cleaning."""
 
 
-def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOptions(),
-                progress: bool = True) -> ScanResult:
-    """Run the whole scan pipeline; nothing is written here."""
+@dataclass
+class _Pass:
+    """One scan folder's accepted frames, each in that pass's own board-up frame."""
+
+    scan_dir: Path
+    folder: ScanFolder
+    sel: list[int]
+    poses: list[FramePose]
+    acc: list[int]
+    counts: dict
+    ratio: float | None
+    rgbs: list[np.ndarray]
+    depths: list[np.ndarray]
+    Ks: list[np.ndarray]
+    T_up_cams: list[np.ndarray]
+    box: FusionBox
+
+    def frames(self, T_fuse_up: np.ndarray | None = None, z_min: float | None = None):
+        """(rgb, depth masked to the object's box, K, T_fuse_cam) per accepted frame; `z_min`
+        also drops what lies lower in this pass's board-up frame (its board)."""
+        box = self.box
+        if z_min is not None:
+            box = FusionBox(np.array([*box.lo[:2], z_min]), box.hi)
+        for rgb, d, K, T in zip(self.rgbs, self.depths, self.Ks, self.T_up_cams, strict=True):
+            yield rgb, mask_depth(d, K, T, box), K, T if T_fuse_up is None else T_fuse_up @ T
+
+
+def _load_pass(scan_dir: Path, spec: BoardSpec, options: ScanOptions, progress: bool,
+               timings: dict[str, float]) -> _Pass:
+    """Board pose per frame and the input checks of the module docstring."""
     from tqdm import tqdm
 
-    t_all = time.perf_counter()
     folder = read_scan_folder(scan_dir)
     sel = list(range(0, len(folder.im_ids), max(1, options.stride)))
     detector = BoardDetector(spec)
     T_up_b = T_up_board(spec)
-    T_b_up = np.linalg.inv(T_up_b)
-    timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
     rgbs, depths, poses = [], [], []
@@ -188,7 +219,7 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
         rgbs.append(rgb)
         depths.append(depth)
         poses.append(p)
-    timings["load_and_board_poses_s"] = time.perf_counter() - t0
+    timings["load_and_board_poses_s"] = timings.get("load_and_board_poses_s", 0.0) + time.perf_counter() - t0
     n = len(poses)
     acc = [i for i, p in enumerate(poses) if p.accepted]
     counts = rejection_counts(poses)
@@ -217,29 +248,121 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
     T_up_cams = [T_up_b @ np.linalg.inv(poses[i].T_cam_board) for i in acc]
     Ks = [folder.Ks[sel[i]] for i in acc]
     box = object_footprint([depths[i] for i in acc], Ks, T_up_cams, half, max_height=options.max_height)
-    timings["footprint_s"] = time.perf_counter() - t0
+    timings["footprint_s"] = timings.get("footprint_s", 0.0) + time.perf_counter() - t0
+    return _Pass(Path(scan_dir), folder, sel, poses, acc, counts, ratio, [rgbs[i] for i in acc],
+                 [depths[i] for i in acc], Ks, T_up_cams, box)
+
+
+def _fuse(frames, options: ScanOptions, progress: bool):
+    """(dense vertices, faces, colours, frames fused, seconds) of a TSDF over `frames`."""
+    from tqdm import tqdm
 
     t0 = time.perf_counter()
     fusion = TsdfFusion(options.voxel_size, max(options.trunc_voxels, 0.005 / options.voxel_size))
-    for j, i in enumerate(tqdm(acc, desc="fusion", disable=not progress, leave=False)):
-        T_cam_up = np.linalg.inv(T_up_cams[j])
-        fusion.integrate(rgbs[i], mask_depth(depths[i], Ks[j], T_up_cams[j], box), Ks[j], T_cam_up)
+    n = 0
+    for rgb, depth, K, T_up_cam in tqdm(frames, desc="fusion", disable=not progress, leave=False):
+        fusion.integrate(rgb, depth, K, np.linalg.inv(T_up_cam))
+        n += 1
     t_fuse = time.perf_counter() - t0
-    timings["fusion_s"] = t_fuse
-    t0 = time.perf_counter()
-    wt = options.weight_threshold or (1.0 if len(acc) < 16 else 2.0)
+    wt = options.weight_threshold or (1.0 if n < 16 else 2.0)
     dv, df, dc = fusion.extract_mesh(wt)
-    timings["extract_s"] = time.perf_counter() - t0
+    return dv, df, dc, n, t_fuse
+
+
+def _partial_surface(p: _Pass, spec: BoardSpec, options: ScanOptions, progress: bool):
+    """(points, outward normals) of one pass's fused surface above its board, for alignment."""
+    dv, df, _, _, _ = _fuse(p.frames(), options, progress)
+    if len(df) < 20:
+        raise AppError(f"the scan {p.scan_dir} fused to no surface; check that the object is on the board")
+    _, dn = outward_normals(dv, df)
+    half = np.array(board_size_m(spec)) / 2
+    keep = (dv[:, 2] > options.z_cut + 2 * options.voxel_size) & (np.abs(dv[:, :2]) < half).all(1)
+    return dv[keep], dn[keep]
+
+
+def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, progress: bool) -> list[dict]:
+    """T_up0_upk (pass k's board-up frame into pass 0's) per pass, from their shared surface;
+    AppError when a pass does not fit the first well enough.
+
+    RANSAC is run from several seeds; each refined hypothesis is judged by its fitness and by
+    how much of either pass it puts where the other pass's cameras saw empty space
+    (`align.seen_through`), the least contradicted one wins."""
+    from reconstruction.align import align_partial_scans, seen_through
+
+    surfaces = [_partial_surface(p, spec, options, progress) for p in passes]
+    p0, (pts0, nrm0) = passes[0], surfaces[0]
+    out = [{"scan_dir": str(p0.scan_dir), "T_pass0_pass": np.eye(4), "fitness": 1.0, "rmse_mm": 0.0}]
+    for p, (pts, nrm) in zip(passes[1:], surfaces[1:], strict=True):
+        best = None
+        for seed in range(options.alignment_tries):
+            a = align_partial_scans(pts, nrm, pts0, nrm0, voxel=options.voxel_size, seed=seed)
+            T_inv = np.linalg.inv(a.T)
+            seen = max(
+                seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3],
+                             [(d, K, np.linalg.inv(T)) for d, K, T in zip(p0.depths, p0.Ks, p0.T_up_cams, strict=True)]),
+                seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3],
+                             [(d, K, np.linalg.inv(T)) for d, K, T in zip(p.depths, p.Ks, p.T_up_cams, strict=True)]))
+            if best is None or a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
+                best = (a, seen)
+        a, seen = best
+        rec = {"scan_dir": str(p.scan_dir), "T_pass0_pass": a.T, "fitness": a.fitness,
+               "rmse_mm": a.rmse_m * 1000, "ransac_fitness": a.ransac_fitness,
+               "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen}
+        if a.fitness < options.min_alignment_fitness or seen > options.max_seen_through:
+            raise AppError(
+                f"could not align the scan {p.scan_dir} to {p0.scan_dir}: after registration {a.fitness:.0%} of "
+                f"its surface lies within {a.max_distance_m * 1000:.0f} mm of the first pass's (need "
+                f"{options.min_alignment_fitness:.0%}) and {seen:.0%} lies where the other pass saw empty space "
+                f"(at most {options.max_seen_through:.0%}); both passes must show the same object, turned over "
+                "but with its sides in view in both (scan the sides, not only the top and the underside)")
+        out.append(rec)
+    return out
+
+
+def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptions = ScanOptions(),
+                progress: bool = True) -> ScanResult:
+    """Run the whole scan pipeline; nothing is written here.
+
+    Several scan folders are passes over one object resting in different poses on the board:
+    each is posed on its own board, the later passes are aligned to the first by their shared
+    surface and all frames are fused in the first pass's frame, so that the underside the first
+    pass could not see is closed by the others.
+    """
+    t_all = time.perf_counter()
+    dirs = [Path(d) for d in scan_dir] if isinstance(scan_dir, list | tuple) else [Path(scan_dir)]
+    T_b_up = np.linalg.inv(T_up_board(spec))
+    timings: dict[str, float] = {}
+    passes = [_load_pass(d, spec, options, progress, timings) for d in dirs]
+    alignment = None
+    if len(passes) > 1:
+        t0 = time.perf_counter()
+        alignment = _align_passes(passes, spec, options, progress)
+        timings["alignment_s"] = time.perf_counter() - t0
+
+    def all_frames():
+        yield from passes[0].frames()
+        for p, a in zip(passes[1:], (alignment or [])[1:], strict=False):
+            # A later pass's board is a plane through the object in the first pass's frame.
+            yield from p.frames(a["T_pass0_pass"], z_min=options.z_cut)
+
+    dv, df, dc, n_fused, t_fuse = _fuse(all_frames(), options, progress)
+    timings["fusion_s"] = t_fuse
     if len(df) and dc.shape[1] != 3:
         raise AppError("the fused mesh has no colours; the rgb images could not be fused")
+    T_fuse = [np.eye(4)] + [a["T_pass0_pass"] for a in (alignment or [])[1:]]
+    rgbs = [r for p in passes for r in p.rgbs]
+    depths = [d for p in passes for d in p.depths]
+    Ks = [K for p in passes for K in p.Ks]
+    T_cam_boards = [p.poses[i].T_cam_board for p in passes for i in p.acc]
+    T_up_cams = [T0 @ T for p, T0 in zip(passes, T_fuse, strict=True) for T in p.T_up_cams]
     t0 = time.perf_counter()
     colour_report = {}
     if len(df):
-        dc, colour_report = _colours_from_frames(dv, df, dc, spec, [rgbs[i] for i in acc], [depths[i] for i in acc],
-                                                 Ks, [poses[i].T_cam_board for i in acc], T_up_cams)
+        dc, colour_report = _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_cams)
     timings["colour_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
+    half = np.array(board_size_m(spec)) / 2
     v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces,
                               smooth_iterations=options.smooth_iterations)
     timings["clean_s"] = time.perf_counter() - t0
@@ -251,20 +374,24 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
     mesh = ObjectMesh(v_obj, f, c, nrm, T_up_obj, face_uv, tex)
     timings["total_s"] = time.perf_counter() - t_all
 
-    errs = np.array([poses[i].reprojection_error_px for i in acc])
+    p0 = passes[0]
+    poses = [q for p in passes for q in p.poses]
+    acc_poses = [p.poses[i] for p in passes for i in p.acc]
+    counts = {k: sum(p.counts[k] for p in passes) for k in p0.counts}
+    n = len(poses)
+    errs = np.array([q.reprojection_error_px for q in acc_poses])
     report = {
-        "scan_dir": str(scan_dir),
+        "scan_dir": str(p0.scan_dir),
         "board": spec.to_json(),
         "options": asdict(options),
-        "frames": {"total": n, "used": len(acc), "rejected": n - len(acc), "rejected_by_reason": counts,
-                   "rejected_frames": [{"im_id": p.index, "reason": p.rejected, "corners": p.n_corners}
-                                       for p in poses if not p.accepted]},
+        "frames": {"total": n, "used": len(acc_poses), "rejected": n - len(acc_poses), "rejected_by_reason": counts,
+                   "rejected_frames": [{"im_id": q.index, "reason": q.rejected, "corners": q.n_corners}
+                                       for q in poses if not q.accepted]},
         "reprojection_error_px": {"median": float(np.median(errs)), "max": float(errs.max()),
-                                  "per_frame": {str(poses[i].index): float(poses[i].reprojection_error_px)
-                                                for i in acc}},
-        "depth_scale_ratio": ratio,
-        "fusion_box_m": {"lo": box.lo.tolist(), "hi": box.hi.tolist()},
-        "fusion_frames_per_s": len(acc) / max(t_fuse, 1e-9),
+                                  "per_frame": {str(q.index): float(q.reprojection_error_px) for q in acc_poses}},
+        "depth_scale_ratio": p0.ratio,
+        "fusion_box_m": {"lo": p0.box.lo.tolist(), "hi": p0.box.hi.tolist()},
+        "fusion_frames_per_s": n_fused / max(t_fuse, 1e-9),
         "colour": colour_report,
         "mesh": {"vertices": int(len(v_obj)), "faces": int(len(f)),
                  "size_m": (v_obj.max(0) - v_obj.min(0)).tolist(), "dense_faces": int(len(df)),
@@ -272,16 +399,26 @@ def reconstruct(scan_dir: Path, spec: BoardSpec, options: ScanOptions = ScanOpti
         "T_board_obj": (T_b_up @ T_up_obj).tolist(),
         "timings_s": timings,
     }
-    if folder.T_cam_world_gt is not None:
-        gt_board = _gt_board_pose(folder.root)
-        if gt_board is not None:
-            T_gt = np.stack([folder.T_cam_world_gt[sel[i]] @ gt_board for i in acc])
-            T_est = np.stack([poses[i].T_cam_board for i in acc])
-            dt, dr = pose_errors(T_est, T_gt)
-            report["gt_camera_pose_error"] = {"median_mm": float(np.median(dt) * 1000),
-                                              "median_deg": float(np.median(dr)),
-                                              "max_mm": float(dt.max() * 1000), "max_deg": float(dr.max())}
+    if alignment is not None:
+        report["passes"] = [{**a, "frames_total": len(p.poses), "frames_used": len(p.acc)}
+                            for p, a in zip(passes, alignment, strict=True)]
+    gt = _gt_camera_errors(p0)
+    if gt is not None:
+        report["gt_camera_pose_error"] = gt
     return ScanResult(mesh, report, poses, (dv, df, dc))
+
+
+def _gt_camera_errors(p: _Pass) -> dict | None:
+    if p.folder.T_cam_world_gt is None:
+        return None
+    gt_board = _gt_board_pose(p.folder.root)
+    if gt_board is None:
+        return None
+    T_gt = np.stack([p.folder.T_cam_world_gt[p.sel[i]] @ gt_board for i in p.acc])
+    T_est = np.stack([p.poses[i].T_cam_board for i in p.acc])
+    dt, dr = pose_errors(T_est, T_gt)
+    return {"median_mm": float(np.median(dt) * 1000), "median_deg": float(np.median(dr)),
+            "max_mm": float(dt.max() * 1000), "max_deg": float(dr.max())}
 
 
 def _is_grey(rgb: np.ndarray) -> bool:

@@ -43,7 +43,9 @@ def procedural_object(kind: str, seed: int = 0):
     """A coloured trimesh in the object frame (bottom centre at the origin, z up, metres).
 
     kinds: 'box' (12 x 8 x 16 cm, painted stripes), 'can' (7 cm x 12 cm cylinder, checker),
-    'bottle' (a revolved profile, 9 x 20 cm, colour bands). Vertex colours carry the pattern.
+    'bottle' (a revolved profile, 9 x 20 cm, colour bands), 'overhang' (a 10 x 6 x 10 cm
+    block on a 4 cm column: the arm's underside faces the board, which no camera of an upright
+    scan sees). Vertex colours carry the pattern.
     """
     import trimesh
 
@@ -63,12 +65,21 @@ def procedural_object(kind: str, seed: int = 0):
         profile = np.concatenate([[[0, 0]], np.stack([r, z], 1), [[0, 0.2]]])
         m = trimesh.creation.revolve(profile, sections=96)
         m = m.subdivide_to_size(0.004)
+    elif kind == "overhang":
+        from shapely.geometry import Polygon
+
+        # Profile in (x, z), extruded along y: column x -5..-1 cm, arm x -5..5 cm at z 6..10 cm.
+        profile = Polygon([(-0.05, 0), (-0.01, 0), (-0.01, 0.06), (0.05, 0.06), (0.05, 0.10), (-0.05, 0.10)])
+        m = trimesh.creation.extrude_polygon(profile, 0.06)
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        m.apply_translation((0, 0.03, 0))
+        m = m.subdivide_to_size(0.004)
     else:
         raise ValueError(f"unknown procedural object {kind!r}")
     v = m.vertices
     base = rng.uniform(40, 215, (3, 3))
     ang = np.arctan2(v[:, 1], v[:, 0])
-    if kind == "box":
+    if kind in ("box", "overhang"):
         band = (np.floor(v[:, 2] / 0.02).astype(int) + np.floor((v[:, 0] + v[:, 1]) / 0.03).astype(int)) % 3
     elif kind == "can":
         band = (np.floor(v[:, 2] / 0.015).astype(int) + np.floor(ang / (np.pi / 8)).astype(int)) % 2
@@ -211,18 +222,25 @@ class ScanRenderer:
 
 def write_synthetic_scan(out_dir: Path, mesh, spec: BoardSpec, n_frames: int = 30, seed: int = 0,
                          camera: ScanCamera = ScanCamera(), noise: bool = True, supersample: int = 2,
-                         **orbit) -> Path:
-    """Render `n_frames` around `mesh` (object frame = board-up frame) into a scan folder."""
+                         T_world_obj: np.ndarray | None = None, **orbit) -> Path:
+    """Render `n_frames` around `mesh` into a scan folder.
+
+    `T_world_obj` places the object on the board (default: object frame = board-up frame), e.g.
+    turned over for a second pass; scene_gt.json holds that pose and gt/mesh.obj the object.
+    """
     import cv2
 
     out_dir = Path(out_dir)
     for sub in ("rgb", "depth", "gt"):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    height = float(mesh.bounds[1][2])
+    T_world_obj = np.eye(4) if T_world_obj is None else np.asarray(T_world_obj, np.float64)
+    placed = mesh.copy()
+    placed.apply_transform(T_world_obj)
+    height = float(placed.bounds[1][2])
     orbit.setdefault("target_z", 0.35 * height)
     poses = orbit_poses(n_frames, seed=seed, **orbit)
-    renderer = ScanRenderer(mesh, spec, camera, supersample=supersample)
+    renderer = ScanRenderer(placed, spec, camera, supersample=supersample)
     scene_camera, scene_gt = {}, {}
     for i, T_world_cam in enumerate(poses):
         rgb, depth = renderer.render(T_world_cam, rng, noise=noise)
@@ -232,8 +250,9 @@ def write_synthetic_scan(out_dir: Path, mesh, spec: BoardSpec, n_frames: int = 3
         scene_camera[str(i)] = {"cam_K": camera.K.reshape(-1).tolist(), "depth_scale": 0.1,
                                 "cam_R_w2c": T_cam_world[:3, :3].reshape(-1).tolist(),
                                 "cam_t_w2c": (T_cam_world[:3, 3] * 1000).tolist()}
-        scene_gt[str(i)] = [{"obj_id": 1, "cam_R_m2c": T_cam_world[:3, :3].reshape(-1).tolist(),
-                             "cam_t_m2c": (T_cam_world[:3, 3] * 1000).tolist()}]
+        T_cam_obj = T_cam_world @ T_world_obj
+        scene_gt[str(i)] = [{"obj_id": 1, "cam_R_m2c": T_cam_obj[:3, :3].reshape(-1).tolist(),
+                             "cam_t_m2c": (T_cam_obj[:3, 3] * 1000).tolist()}]
     (out_dir / "scene_camera.json").write_text(json.dumps(scene_camera))
     (out_dir / "scene_gt.json").write_text(json.dumps(scene_gt))
     (out_dir / "board.json").write_text(json.dumps(spec.to_json()))
