@@ -64,14 +64,17 @@ def align_partial_scans(source_pts: np.ndarray, source_nrm: np.ndarray, target_p
                      float(ransac.fitness))
 
 
-def seen_through(points: np.ndarray, frames, tol: float = 0.006, window: int = 5, min_frames: int = 2) -> float:
+def seen_through(points: np.ndarray, normals: np.ndarray, frames, tol: float = 0.006, window: int = 5,
+                 min_frames: int = 2, min_cos: float = 0.5) -> float:
     """Share of `points` that lie in space the `frames` saw to be empty, in `min_frames` or more.
 
     A correct alignment puts the second pass's surface on the first pass's surface or where the
     first pass could not look (under the object); a wrong one puts some of it in front of what
     the first pass's camera saw, which no fitness on the shared surface reveals (a box slid
-    along one of its faces fits as well). `frames`: (depth metres, K, T_cam_points) per frame;
-    the depth is the smallest in a `window` neighbourhood, so that silhouettes do not count.
+    along one of its faces fits as well). `frames`: (depth metres, K, T_cam_points) per frame.
+    Only frames that face a point (cosine >= `min_cos` to its outward normal) judge it: along a
+    grazing ray a wall a millimetre off looks centimetres deep. The depth is the smallest in a
+    `window` neighbourhood, so that silhouettes do not count.
     """
     import cv2
 
@@ -80,7 +83,9 @@ def seen_through(points: np.ndarray, frames, tol: float = 0.006, window: int = 5
     for depth, K, T_cam in frames:
         dmin = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), kernel)
         pc = points @ T_cam[:3, :3].T + T_cam[:3, 3]
-        idx = np.flatnonzero(pc[:, 2] > 0.05)
+        nc = normals @ T_cam[:3, :3].T
+        facing = -np.sum(nc * pc, axis=1) >= min_cos * np.linalg.norm(pc, axis=1)
+        idx = np.flatnonzero((pc[:, 2] > 0.05) & facing)
         uv = np.round(pc[idx, :2] / pc[idx, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
         h, w = depth.shape
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)

@@ -298,9 +298,9 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
             a = align_partial_scans(pts, nrm, pts0, nrm0, voxel=options.voxel_size, seed=seed)
             T_inv = np.linalg.inv(a.T)
             seen = max(
-                seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3],
+                seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3], nrm @ a.T[:3, :3].T,
                              [(d, K, np.linalg.inv(T)) for d, K, T in zip(p0.depths, p0.Ks, p0.T_up_cams, strict=True)]),
-                seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3],
+                seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3], nrm0 @ T_inv[:3, :3].T,
                              [(d, K, np.linalg.inv(T)) for d, K, T in zip(p.depths, p.Ks, p.T_up_cams, strict=True)]))
             if best is None or a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
                 best = (a, seen)

@@ -43,8 +43,8 @@ def procedural_object(kind: str, seed: int = 0):
     """A coloured trimesh in the object frame (bottom centre at the origin, z up, metres).
 
     kinds: 'box' (12 x 8 x 16 cm, painted stripes), 'can' (7 cm x 12 cm cylinder, checker),
-    'bottle' (a revolved profile, 9 x 20 cm, colour bands), 'overhang' (a 10 x 6 x 10 cm
-    block on a 4 cm column: the arm's underside faces the board, which no camera of an upright
+    'bottle' (a revolved profile, 9 x 20 cm, colour bands), 'overhang' (a 10 x 6 x 3 cm
+    arm on a 4 x 6 x 7 cm column: the arm's underside faces the board, which no camera of an upright
     scan sees). Vertex colours carry the pattern.
     """
     import trimesh
@@ -68,8 +68,10 @@ def procedural_object(kind: str, seed: int = 0):
     elif kind == "overhang":
         from shapely.geometry import Polygon
 
-        # Profile in (x, z), extruded along y: column x -5..-1 cm, arm x -5..5 cm at z 6..10 cm.
-        profile = Polygon([(-0.05, 0), (-0.01, 0), (-0.01, 0.06), (0.05, 0.06), (0.05, 0.10), (-0.05, 0.10)])
+        # Profile in (x, z), extruded along y: a column (x -4.5..-1 cm) under an arm (z 7..10 cm)
+        # of another thickness (else the block is symmetric about its diagonal), the outer walls
+        # leaning, so that the sides both passes see fix the height too (no sliding along planes).
+        profile = Polygon([(-0.045, 0), (-0.01, 0), (-0.01, 0.07), (0.05, 0.07), (0.04, 0.10), (-0.055, 0.10)])
         m = trimesh.creation.extrude_polygon(profile, 0.06)
         m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
         m.apply_translation((0, 0.03, 0))

@@ -1,0 +1,85 @@
+"""A two-sided scan: the object standing, then turned over, fused into one model (`scan DIR1 DIR2`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from app.cli import main as cli
+from app.core.errors import AppError
+from reconstruction.board import DEFAULT_BOARD, T_up_board, load_board
+from reconstruction.evaluate import reconstruction_errors
+from reconstruction.scan import ScanOptions, reconstruct
+from reconstruction.synthetic import procedural_object, write_synthetic_scan
+
+SPEC = load_board(DEFAULT_BOARD)
+OBJECT = procedural_object("overhang", seed=3)
+
+
+def _turned_over() -> np.ndarray:
+    """Upside down on the arm's top face, turned a little about the vertical."""
+    flip = trimesh.transformations.rotation_matrix(np.pi, [1, 0, 0])
+    flip[2, 3] = OBJECT.bounds[1][2]
+    return trimesh.transformations.rotation_matrix(0.6, [0, 0, 1]) @ flip
+
+
+@pytest.fixture(scope="module")
+def passes(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("two_pass")
+    standing = write_synthetic_scan(root / "standing", OBJECT, SPEC, n_frames=10, seed=3, supersample=1)
+    over = write_synthetic_scan(root / "over", OBJECT, SPEC, n_frames=10, seed=4, supersample=1,
+                                T_world_obj=_turned_over())
+    return standing, over
+
+
+def _arm_underside(n: int = 400) -> np.ndarray:
+    """Points on the arm's underside (z = 7 cm, facing the board in the standing pass)."""
+    rng = np.random.default_rng(0)
+    return np.stack([rng.uniform(-0.005, 0.04, n), rng.uniform(-0.025, 0.025, n), np.full(n, 0.07)], 1)
+
+
+def _distance_mm(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    return trimesh.proximity.closest_point(mesh, points)[1] * 1000
+
+
+def test_two_passes_fuse_into_one_model_with_its_underside(passes, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert cli(["scan", str(passes[0]), str(passes[1]), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    rep = json.loads((out / "report.json").read_text())
+    assert [p["scan_dir"] for p in rep["passes"]] == [str(passes[0]), str(passes[1])]
+    assert rep["passes"][1]["fitness"] >= 0.6 and rep["passes"][1]["rmse_mm"] < 2.0, rep["passes"][1]
+    assert rep["passes"][1]["seen_through"] < 0.02
+    assert rep["frames"]["total"] == 20 and summary["passes"][1]["alignment_fitness"] == rep["passes"][1]["fitness"]
+    mesh = trimesh.load(out / "mesh.obj", force="mesh")
+    T_up_obj = T_up_board(SPEC) @ np.asarray(rep["T_board_obj"])
+    mesh.apply_transform(T_up_obj)  # into the standing pass's board-up frame = the object's frame
+    e = reconstruction_errors(mesh.vertices, mesh.faces, np.asarray(mesh.visual.to_color().vertex_colors)[:, :3] / 255,
+                              OBJECT)
+    assert e["chamfer_rec_to_true_mm"]["mean"] < 1.2 and e["chamfer_true_to_rec_mm"]["mean"] < 1.2, e
+    under = _distance_mm(mesh, _arm_underside())
+    assert np.percentile(under, 95) < 5.0, np.percentile(under, 95)
+    # what is left open (the column's foot under the board cut, small holes): 0.53 m of edges here
+    mesh.merge_vertices(merge_tex=True, merge_norm=True)
+    edges = mesh.edges_sorted[trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)]
+    open_length = np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1).sum()
+    assert open_length < 0.8, open_length
+
+
+def test_one_pass_misses_the_underside_that_the_second_pass_adds(passes):
+    one = reconstruct(passes[0], SPEC, ScanOptions(), progress=False)
+    m = one.mesh
+    mesh = trimesh.Trimesh(m.vertices + m.T_up_obj[:3, 3], m.faces, process=False)
+    assert np.percentile(_distance_mm(mesh, _arm_underside()), 95) > 10.0
+    assert "passes" not in one.report
+
+
+def test_a_second_pass_of_another_object_is_refused(passes, tmp_path):
+    can = write_synthetic_scan(tmp_path / "can", procedural_object("can", seed=1), SPEC, n_frames=10, seed=4,
+                               supersample=1)
+    with pytest.raises(AppError, match="could not align the scan .*same object"):
+        reconstruct([passes[0], can], SPEC, ScanOptions(), progress=False)
