@@ -8,7 +8,11 @@ simulated Franka Panda from the estimated pose. Everything lands in one run fold
 `summary.json`, `summary.md`, `scan/` (mesh + report), `library/`, `pictures/`, `run.rrd`,
 `frames/` (for `python -m app view RUN_DIR`).
 
-Your own data: `--scan-dir DIR --board board.json` (real scan frames), `--mesh FILE` (skip
+The simulated scan has two passes, the duck standing and then turned over, aligned and fused
+into one closed model (`--single-pass`: standing only, the underside missing).
+
+Your own data: `--scan-dir DIR [DIR2 ...] --board board.json` (real scan frames, one folder per
+pass), `--mesh FILE` (skip
 scanning), `--scene-dir DIR` (your cluttered frames, one BOP scene folder).
 """
 
@@ -28,12 +32,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--object", default="duck", help="simulated object to scan (a test object of the catalogue)")
     p.add_argument("--name", default=None, help="name in the object library (default: --object or the mesh name)")
-    p.add_argument("--scan-dir", type=Path, default=None, help="your scan folder (BOP scene folder with the board)")
+    p.add_argument("--scan-dir", type=Path, nargs="+", default=None,
+                   help="your scan folder(s) (BOP scene folders with the board): one per pass, the object "
+                   "turned over between passes; all are fused in the first one's frame")
+    p.add_argument("--single-pass", action="store_true", help="simulated scan: the object standing only")
     p.add_argument("--board", type=Path, default=None, help="board definition JSON (with --scan-dir)")
     p.add_argument("--mesh", type=Path, default=None, help="use this mesh instead of scanning")
     p.add_argument("--scene-dir", type=Path, default=None, help="your cluttered frames (one BOP scene folder)")
     p.add_argument("--scenes", type=int, default=None, help="number of simulated cluttered scenes")
-    p.add_argument("--frames", type=int, default=None, help="number of simulated scan frames")
+    p.add_argument("--frames", type=int, default=None, help="simulated scan frames per pass")
     p.add_argument("--method", default="both+zephyr")
     p.add_argument("--min-fit", type=float, default=0.3, help="with --scene-dir: the least share of visible surface "
                    "on the observed depth for a pose to count as found")
@@ -67,15 +74,18 @@ def run(args) -> Path:
     from app.demo import stages
     from app.demo.report import write_outputs
 
-    if args.scan_dir is not None and not args.scan_dir.is_dir():
-        raise AppError(f"scan folder {args.scan_dir} does not exist")
+    for d in args.scan_dir or []:
+        if not d.is_dir():
+            raise AppError(f"scan folder {d} does not exist")
     if args.mesh is not None:
         stages.check_mesh_file(args.mesh)
     if args.scene_dir is not None and not args.scene_dir.is_dir():
         raise AppError(f"scene folder {args.scene_dir} does not exist")
     quick = args.quick
     n_scenes = args.scenes if args.scenes is not None else (2 if quick else 8)
-    n_frames = args.frames if args.frames is not None else (16 if quick else 36)
+    n_passes = 1 if args.single_pass else 2
+    n_frames = args.frames if args.frames is not None else ((16 if quick else 36) if n_passes == 1 else
+                                                            (12 if quick else 24))
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     name = args.name or (args.mesh.stem if args.mesh is not None and args.scan_dir is None else args.object)
     timings: dict[str, float] = {}
@@ -91,7 +101,8 @@ def run(args) -> Path:
         else:
             scan_dir = args.scan_dir
             if scan_dir is None:
-                scan_dir = stages.simulate_scan(tmp / "work" / "scan_data", args.object, n_frames, args.seed, 640, 480)
+                scan_dir = [stages.simulate_scan(tmp / "work" / f"scan_data_{pose}", args.object, n_frames, args.seed,
+                                                 640, 480, pose=pose) for pose in ("upright", "flipped")[:n_passes]]
                 timings["scan_render"] = time.perf_counter() - t
             t_rec = time.perf_counter()
             scan = stages.reconstruct_scan(scan_dir, args.board, tmp / "scan")

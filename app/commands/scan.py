@@ -1,7 +1,10 @@
-"""`scan SCAN_DIR --board board.json --out OUT_DIR`: reconstruct a textured mesh from a scan folder.
+"""`scan SCAN_DIR [SCAN_DIR2 ...] --board board.json --out OUT_DIR`: reconstruct a textured mesh.
 
 A scan folder is one BOP scene folder (rgb/, depth/, scene_camera.json) plus the board
-definition (`--board`, or SCAN_DIR/board.json when present). Writes OUT_DIR/mesh.obj (+ .mtl and
+definition (`--board`, or SCAN_DIR/board.json when present). Several folders are passes over
+one object turned over between them (standing, then on its side or upside down): they are
+aligned by their shared surface and fused into one model in the first pass's frame, so that
+the underside is closed too; report.json's "passes" gives each alignment's fitness and RMSE. Writes OUT_DIR/mesh.obj (+ .mtl and
 mesh_texture.png), mesh.ply (vertex colours), report.json and preview.png; with --register NAME
 also adds the mesh to an object library (--library DIR).
 """
@@ -19,9 +22,11 @@ HELP = "reconstruct a textured mesh from a scan folder"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("scan_dir", type=Path, help="BOP scene folder: rgb/, depth/, scene_camera.json")
+    parser.add_argument("scan_dir", type=Path, nargs="+",
+                        help="BOP scene folder(s): rgb/, depth/, scene_camera.json; one per pass, the object "
+                        "turned over between passes")
     parser.add_argument("--board", type=Path, default=None,
-                        help="board JSON (default: SCAN_DIR/board.json)")
+                        help="board JSON (default: the first SCAN_DIR's board.json)")
     parser.add_argument("--out", type=output_folder, required=True, help="output folder (written atomically)")
     parser.add_argument("--force", action="store_true", help="replace an existing output folder")
     parser.add_argument("--voxel-mm", type=float_in(0.5, 20.0), default=2.0, help="TSDF voxel size in mm (1-3; 0.5-20 accepted)")
@@ -53,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
                            "--register NAME, or register the mesh later with 'python -m app register ... --force'")
     board = args.board
     if board is None:
-        board = args.scan_dir / "board.json"
+        board = args.scan_dir[0] / "board.json"
         if not board.is_file():
             raise AppError(f"no --board given and {board} does not exist; pass --board board.json "
                            "with the printed board's definition")
@@ -71,6 +76,9 @@ def run(args: argparse.Namespace) -> int:
         "median_reprojection_error_px": result.report["reprojection_error_px"]["median"],
         "size_m": result.report["mesh"]["size_m"], "total_s": result.report["timings_s"]["total_s"],
     }
+    if "passes" in result.report:
+        summary["passes"] = [{"scan_dir": a["scan_dir"], "alignment_fitness": a["fitness"],
+                              "alignment_rmse_mm": a["rmse_mm"]} for a in result.report["passes"]]
     if "gt_camera_pose_error" in result.report:
         summary["gt_camera_pose_error"] = result.report["gt_camera_pose_error"]
     if args.register:

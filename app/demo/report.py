@@ -30,6 +30,8 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
             "frames": scan.report.get("frames"),
             "camera_pose_error": scan.report.get("gt_camera_pose_error"),
             "reprojection_error_px": (scan.report.get("reprojection_error_px") or {}).get("median"),
+            "passes": [{"scan_dir": a["scan_dir"], "alignment_fitness": a["fitness"], "alignment_rmse_mm": a["rmse_mm"]}
+                       for a in scan.report.get("passes", [])],
             "seconds": scan.seconds,
         },
         "register_s": float(reg.timings_s.get("total", timings.get("register", 0.0))),
@@ -71,7 +73,9 @@ def summary_markdown(s: dict) -> str:
         "| stage | result |",
         "|---|---|",
         f"| scan | {s['scan']['source']}; Chamfer {f(ch.get('scan_to_true'))} / {f(ch.get('true_to_scan'))} mm "
-        f"(scan->true / true->scan); reprojection {f(s['scan']['reprojection_error_px'])} px |",
+        f"(scan->true / true->scan); reprojection {f(s['scan']['reprojection_error_px'])} px"
+        + "".join(f"; pass {k + 2} aligned, fitness {f(a['alignment_fitness'])}, RMSE {f(a['alignment_rmse_mm'])} mm"
+                  for k, a in enumerate(s["scan"].get("passes", [])[1:])) + " |",
         f"| register | {f(s['register_s'], '{:.1f}')} s, {s['model']['points']} points, no training |",
         f"| pose ({s['method']}) | found in {s['pose']['found']}/{s['pose']['scenes']} scenes; MSSD recall "
         f"{f(s['pose']['mssd_recall'])}; median MSSD {f(s['pose']['median_mssd_mm'], '{:.1f}')} mm, "

@@ -52,29 +52,35 @@ def check_mesh_file(path: Path) -> Path:
     return path
 
 
-def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: int, height: int) -> Path:
-    """Render a scan of `object_name` on the default ChArUco board; returns the scene folder."""
+def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: int, height: int,
+                  pose: str = "upright") -> Path:
+    """Render a scan of `object_name` on the default ChArUco board; returns the scene folder.
+
+    `pose` 'flipped' turns the object over first (the second pass of a two-sided scan)."""
     from app.sim.synth import synthesize
 
     synthesize("scan", work, scenes=1, images_per_scene=frames, seed=seed, width=width, height=height,
-               scan_object=object_name, split_name="test", progress=True)
+               scan_object=object_name, scan_pose=pose, split_name="test", progress=True)
     return work / "test" / "000000"
 
 
-def reconstruct_scan(scan_dir: Path, board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
+def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
+    """Reconstruct one scan folder, or several passes over one object (fused in the first's frame)."""
     from reconstruction.board import load_board
     from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
     t0 = time.perf_counter()
-    scan_dir = Path(scan_dir)
-    if not scan_dir.is_dir():
-        raise AppError(f"scan folder {scan_dir} does not exist")
+    dirs = [Path(d) for d in scan_dirs] if isinstance(scan_dirs, list | tuple) else [Path(scan_dirs)]
+    for d in dirs:
+        if not d.is_dir():
+            raise AppError(f"scan folder {d} does not exist")
+    scan_dir = dirs[0]
     if board is None:
         if not (scan_dir / "board.json").is_file():
             raise AppError(f"{scan_dir} has no board.json; pass --board board.json (the board you printed)")
         board = scan_dir / "board.json"
     spec = load_board(board)
-    result = reconstruct(scan_dir, spec, ScanOptions(voxel_size=voxel), progress=True)
+    result = reconstruct(dirs, spec, ScanOptions(voxel_size=voxel), progress=True)
     write_outputs(result, out_dir, overwrite=True)
     chamfer, T_true_scan = None, None
     if (scan_dir / "scene_gt.json").is_file() and (scan_dir / "gt" / "board_pose.json").is_file():
