@@ -96,6 +96,20 @@ def test_scan_and_lmo_presets(tmp_path):
     assert len(ds.gt("test", 0, 0)) >= 4
 
 
+def test_scan_second_pass_lies_turned_over(tmp_path):
+    from app.bop import io as bio
+
+    synthesize("scan", tmp_path / "scan", scenes=1, images_per_scene=2, width=160, height=120,
+               scan_pose="flipped", progress=False)
+    sd = tmp_path / "scan/test/000000"
+    T_wc = np.asarray(json.loads((sd / "scene_camera_gt.json").read_text())["0"]["T_world_cam"])
+    T_wo = T_wc @ bio.load_scene_gt(sd / "scene_gt.json")[0][0]["T_cam_obj"]
+    assert T_wo[2, 2] < 0.5  # the object's up axis is more than 60 deg from the board's: underside up
+    assert json.loads((tmp_path / "scan/synth.json").read_text())["scan_pose"] == "flipped"
+    with pytest.raises(AppError, match="scan pose"):
+        synthesize("scan", tmp_path / "bad", scan_pose="sideways", progress=False)
+
+
 def _cli(argv):
     from app.cli import main
 
