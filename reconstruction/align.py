@@ -35,60 +35,116 @@ def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float):
     return pc.voxel_down_sample(voxel)
 
 
+class PartialScanAligner:
+    """Candidate poses of a source surface (points with outward normals) on a target surface.
+
+    Two kinds of start: RANSAC on FPFH matches (`ransac`, one per seed), and ICP from rotations
+    spread over the sphere about the centroids (`rotation_starts`). RANSAC alone kept returning
+    the same wrong pose on sparse scans (a duck turned 180 deg fits its own outline well), so the
+    caller judges both kinds with a test fitness cannot do (`seen_through`). The normals must
+    face outwards (as the fused meshes' do): FPFH depends on their sign.
+    """
+
+    def __init__(self, source_pts, source_nrm, target_pts, target_nrm, voxel: float = 0.002,
+                 feature_voxel: float = 0.004):
+        self.voxel, self.feature_voxel = voxel, feature_voxel
+        self.src = _cloud(source_pts, source_nrm, voxel)
+        self.tgt = _cloud(target_pts, target_nrm, voxel)
+        self.src_c = _cloud(source_pts, source_nrm, feature_voxel)
+        self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel)
+        self._features = None
+
+    def refine(self, T0: np.ndarray, start_distance: float | None = None, ransac_fitness: float = 0.0) -> Alignment:
+        """Point-to-plane ICP from `T0`, coarse to fine."""
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        T = np.asarray(T0, np.float64)
+        steps = [start_distance] if start_distance else []
+        for i, dist in enumerate([*steps, 4 * self.voxel, 2 * self.voxel]):
+            src, tgt = (self.src_c, self.tgt_c) if i < len(steps) else (self.src, self.tgt)
+            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
+                                     reg.ICPConvergenceCriteria(max_iteration=60)).transformation
+        ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, T)
+        return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
+                         ransac_fitness)
+
+    def ransac(self, seed: int = 0) -> Alignment:
+        import open3d as o3d
+
+        reg = o3d.pipelines.registration
+        if self._features is None:
+            feat = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.feature_voxel, max_nn=100)
+            self._features = (reg.compute_fpfh_feature(self.src_c, feat), reg.compute_fpfh_feature(self.tgt_c, feat))
+        o3d.utility.random.seed(seed)
+        d = 1.5 * self.feature_voxel
+        r = reg.registration_ransac_based_on_feature_matching(
+            self.src_c, self.tgt_c, *self._features, True, d, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+            reg.RANSACConvergenceCriteria(200000, 0.9995))
+        return self.refine(r.transformation, ransac_fitness=float(r.fitness))
+
+    def rotation_starts(self) -> list[Alignment]:
+        """ICP from the 60 rotations of the icosahedral group (neighbours ~ 40 deg apart)."""
+        from scipy.spatial.transform import Rotation
+
+        cs = np.asarray(self.src_c.get_center())
+        ct = np.asarray(self.tgt_c.get_center())
+        out = []
+        for R in Rotation.create_group("I").as_matrix():
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = ct - R @ cs
+            out.append(self.refine(T, start_distance=10 * self.feature_voxel))
+        return out
+
+
 def align_partial_scans(source_pts: np.ndarray, source_nrm: np.ndarray, target_pts: np.ndarray,
                         target_nrm: np.ndarray, voxel: float = 0.002, feature_voxel: float = 0.004,
                         seed: int = 0) -> Alignment:
-    """Align the source surface (points with outward normals) onto the target surface.
-
-    The normals must face outwards (as the fused meshes' do): FPFH depends on their sign.
-    """
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    o3d.utility.random.seed(seed)
-    src, tgt = _cloud(source_pts, source_nrm, feature_voxel), _cloud(target_pts, target_nrm, feature_voxel)
-    feat = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * feature_voxel, max_nn=100)
-    fs, ft = reg.compute_fpfh_feature(src, feat), reg.compute_fpfh_feature(tgt, feat)
-    d = 1.5 * feature_voxel
-    ransac = reg.registration_ransac_based_on_feature_matching(
-        src, tgt, fs, ft, True, d, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-        reg.RANSACConvergenceCriteria(200000, 0.9995))
-    src_f, tgt_f = _cloud(source_pts, source_nrm, voxel), _cloud(target_pts, target_nrm, voxel)
-    T = ransac.transformation
-    for dist in (4 * voxel, 2 * voxel):  # coarse to fine: RANSAC leaves a few mm
-        T = reg.registration_icp(src_f, tgt_f, dist, T, reg.TransformationEstimationPointToPlane(),
-                                 reg.ICPConvergenceCriteria(max_iteration=60)).transformation
-    ev = reg.evaluate_registration(src_f, tgt_f, 2 * voxel, T)
-    return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * voxel,
-                     float(ransac.fitness))
+    """One RANSAC + ICP alignment of the source surface onto the target surface."""
+    return PartialScanAligner(source_pts, source_nrm, target_pts, target_nrm, voxel, feature_voxel).ransac(seed)
 
 
-def seen_through(points: np.ndarray, normals: np.ndarray, frames, tol: float = 0.006, window: int = 5,
-                 min_frames: int = 2, min_cos: float = 0.5) -> float:
+def window_min_depth(depth: np.ndarray, window: int = 5) -> np.ndarray:
+    """The smallest depth in a `window` neighbourhood (inf where none), for `seen_through`:
+    a point just beside a silhouette is not seen through."""
+    import cv2
+
+    return cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), np.ones((window, window), np.uint8))
+
+
+def seen_through(points: np.ndarray, normals: np.ndarray, frames, tol: float = 0.006, min_frames: int = 2,
+                 min_cos: float = 0.5) -> float:
     """Share of `points` that lie in space the `frames` saw to be empty, in `min_frames` or more.
 
     A correct alignment puts the second pass's surface on the first pass's surface or where the
     first pass could not look (under the object); a wrong one puts some of it in front of what
     the first pass's camera saw, which no fitness on the shared surface reveals (a box slid
-    along one of its faces fits as well). `frames`: (depth metres, K, T_cam_points) per frame.
-    Only frames that face a point (cosine >= `min_cos` to its outward normal) judge it: along a
-    grazing ray a wall a millimetre off looks centimetres deep. The depth is the smallest in a
-    `window` neighbourhood, so that silhouettes do not count.
+    along one of its faces fits as well). `frames`: (`window_min_depth` of the depth, K,
+    T_cam_points) per frame. Only frames that face a point (cosine >= `min_cos` to its outward
+    normal) judge it: along a grazing ray a wall a millimetre off looks centimetres deep.
     """
-    import cv2
-
     bad = np.zeros(len(points), np.int32)
-    kernel = np.ones((window, window), np.uint8)
-    for depth, K, T_cam in frames:
-        dmin = cv2.erode(np.where(depth > 0, depth, np.inf).astype(np.float32), kernel)
+    for dmin, K, T_cam in frames:
         pc = points @ T_cam[:3, :3].T + T_cam[:3, 3]
         nc = normals @ T_cam[:3, :3].T
         facing = -np.sum(nc * pc, axis=1) >= min_cos * np.linalg.norm(pc, axis=1)
         idx = np.flatnonzero((pc[:, 2] > 0.05) & facing)
         uv = np.round(pc[idx, :2] / pc[idx, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]).astype(int)
-        h, w = depth.shape
+        h, w = dmin.shape
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
         idx, uv = idx[inside], uv[inside]
         bad[idx] += dmin[uv[:, 1], uv[:, 0]] > pc[idx, 2] + tol
     return float(np.mean(bad >= min_frames)) if len(points) else 0.0
+
+
+def distinct(alignments: list[Alignment], max_mm: float = 5.0, max_deg: float = 5.0) -> list[Alignment]:
+    """The alignments, best fitness first, without those within `max_mm` / `max_deg` of a kept one."""
+    kept: list[Alignment] = []
+    for a in sorted(alignments, key=lambda c: -c.fitness):
+        if all(np.linalg.norm(a.T[:3, 3] - k.T[:3, 3]) * 1000 > max_mm
+               or np.degrees(np.arccos(np.clip((np.trace(a.T[:3, :3].T @ k.T[:3, :3]) - 1) / 2, -1, 1))) > max_deg
+               for k in kept):
+            kept.append(a)
+    return kept

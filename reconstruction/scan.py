@@ -73,7 +73,7 @@ class ScanOptions:
     max_seen_through: float = 0.05
     """... and at most this share of either pass lies where the other pass saw empty space."""
     alignment_tries: int = 8
-    """RANSAC seeds tried per later pass."""
+    """RANSAC seeds tried per later pass (besides ICP from 60 rotations)."""
 
 
 @dataclass
@@ -284,24 +284,27 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
     """T_up0_upk (pass k's board-up frame into pass 0's) per pass, from their shared surface;
     AppError when a pass does not fit the first well enough.
 
-    RANSAC is run from several seeds; each refined hypothesis is judged by its fitness and by
-    how much of either pass it puts where the other pass's cameras saw empty space
-    (`align.seen_through`), the least contradicted one wins."""
-    from reconstruction.align import align_partial_scans, seen_through
+    Candidates come from RANSAC (several seeds) and from ICP started at rotations spread over
+    the sphere; each is judged by its fitness and by how much of either pass it puts where the
+    other pass's cameras saw empty space (`align.seen_through`), the least contradicted wins."""
+    from reconstruction.align import PartialScanAligner, distinct, seen_through, window_min_depth
+
+    def views(q: _Pass):
+        return [(window_min_depth(d), K, np.linalg.inv(T)) for d, K, T in zip(q.depths, q.Ks, q.T_up_cams, strict=True)]
 
     surfaces = [_partial_surface(p, spec, options, progress) for p in passes]
     p0, (pts0, nrm0) = passes[0], surfaces[0]
+    views0 = views(p0)
     out = [{"scan_dir": str(p0.scan_dir), "T_pass0_pass": np.eye(4), "fitness": 1.0, "rmse_mm": 0.0}]
     for p, (pts, nrm) in zip(passes[1:], surfaces[1:], strict=True):
+        aligner = PartialScanAligner(pts, nrm, pts0, nrm0, voxel=options.voxel_size)
+        candidates = [aligner.ransac(seed) for seed in range(options.alignment_tries)] + aligner.rotation_starts()
+        views_p = views(p)
         best = None
-        for seed in range(options.alignment_tries):
-            a = align_partial_scans(pts, nrm, pts0, nrm0, voxel=options.voxel_size, seed=seed)
+        for a in distinct(candidates):
             T_inv = np.linalg.inv(a.T)
-            seen = max(
-                seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3], nrm @ a.T[:3, :3].T,
-                             [(d, K, np.linalg.inv(T)) for d, K, T in zip(p0.depths, p0.Ks, p0.T_up_cams, strict=True)]),
-                seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3], nrm0 @ T_inv[:3, :3].T,
-                             [(d, K, np.linalg.inv(T)) for d, K, T in zip(p.depths, p.Ks, p.T_up_cams, strict=True)]))
+            seen = max(seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3], nrm @ a.T[:3, :3].T, views0),
+                       seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3], nrm0 @ T_inv[:3, :3].T, views_p))
             if best is None or a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
                 best = (a, seen)
         a, seen = best
