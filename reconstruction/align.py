@@ -2,11 +2,12 @@
 
 The object was turned over between the passes, so the board is no common frame: only the
 surface both passes saw (the sides) ties them together. Open3D's global registration (FPFH
-features, RANSAC on feature matches) finds the rough pose without an initial guess; point-to-
-plane ICP refines it. Fitness is the share of the second pass's points that end within `2 x
-voxel` of the first pass's surface: an alignment onto the wrong object, or onto too little
-shared surface, scores low and is refused rather than fused into a wrong mesh.
-"""
+features, RANSAC on feature matches) and ICP started from rotations spread over the sphere give
+candidate poses without an initial guess; point-to-plane ICP refines each. Fitness is the share
+of the second pass's points that end within `2 x voxel` of the first pass's surface; it does not
+separate right from wrong (a wrong pose may fit the shared outline better), `seen_through` does:
+an alignment onto the wrong object, or a twin pose, puts surface where the other pass's cameras
+saw empty space, and is refused rather than fused into a wrong mesh."""
 
 from __future__ import annotations
 

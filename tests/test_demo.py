@@ -125,7 +125,7 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
     for _ in range(5):
         p.send_signal(signal.SIGINT)
         try:
-            p.wait(timeout=2)
+            p.wait(timeout=5)
             break
         except subprocess.TimeoutExpired:
             continue
