@@ -49,7 +49,7 @@ def test_support_is_the_explained_share_of_all_points(holey_scene):
     pd = point_differences_full(prepare_observation(frame), obj.model, hyps, need_mask=True)
     s = visible_support(pd.features, pd.valid)
     assert s[0] > 0.3  # about the camera-facing half of the box
-    assert np.all(s[1:] < 0.05)  # off the image, over the hole or behind the surface: nothing explained
+    assert np.all(s[1:] < 0.025)  # off the image, over the hole or behind the surface: nothing explained
 
 
 @pytest.mark.parametrize("rater", ["zephyr", "handcrafted"])
@@ -73,14 +73,21 @@ def test_move_below_keeps_order_and_pruned():
 def test_demote_unsupported_relative_to_the_best():
     s = np.array([1.0, 5.0, 4.0, -np.inf])
     sup = np.array([0.40, 0.10, 0.30, 0.9])  # the pruned one's support does not count
-    out = demote_unsupported(s, sup, 0.5)
+    out = demote_unsupported(s, sup, ratio=0.5)
     assert np.argsort(-out).tolist()[:3] == [2, 0, 1]
-    assert np.array_equal(demote_unsupported(s, np.zeros(4), 0.5), s)  # nothing supported: as it was
+    assert np.array_equal(demote_unsupported(s, np.zeros(4), ratio=0.5), s)  # nothing supported: as it was
+
+
+def test_demote_unsupported_below_the_least_support():
+    s = np.array([1.0, 5.0, 4.0, 3.0])
+    sup = np.array([0.30, 0.01, 0.02, 0.03])
+    assert np.argsort(-demote_unsupported(s, sup, least=0.025)).tolist() == [3, 0, 1, 2]
+    assert np.array_equal(demote_unsupported(s, sup), s)  # both rules off
 
 
 def test_gate_off_leaves_the_scores_alone(holey_scene):
     frame, obj, hyps = holey_scene
-    cfg = EstimatorConfig(free_space_threshold=None, support_plane_threshold=None, min_support_ratio=None,
+    cfg = EstimatorConfig(free_space_threshold=None, support_plane_threshold=None, min_support=None,
                           exact_top_n=0)
     a = rate_hypotheses(frame, obj, hyps, "handcrafted", cfg, {})
     from app.scoring.handcrafted import handcrafted_scores

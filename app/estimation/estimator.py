@@ -71,12 +71,16 @@ class EstimatorConfig:
     part of the grouping's dependence on which points farthest point sampling picks: pre-ICP
     top-1 within 0.1 d on validation 0.802 -> 0.816, lmo-like 0.664 -> 0.699, ycbv-like
     0.560 -> 0.577 (every 2nd target), at 4x the exact stage's time."""
-    min_support_ratio: float | None = 0.25
+    min_support: float | None = 0.025
     """Rank a rated hypothesis below all others when its visible support (the share of its
-    model points on observed depth within 2 cm, `app.scoring.visibility`) is under this ratio
-    of the best support in the set; None disables. Points off the image, over depth holes or
-    behind the observed surface then never make a pose look good (docs/notes/scorer.md,
-    eleventh session)."""
+    model points on observed depth within 2 cm, `app.scoring.visibility`) is under this share;
+    None disables. Points off the image, over depth holes or behind the observed surface then
+    never make a pose look good. 0.025 from the targets' own definition, not from data: a BOP
+    target is at least 10 % visible, about half of a model faces the camera, and half of that
+    may fall on depth holes (docs/notes/scorer.md, eleventh session)."""
+    min_support_ratio: float | None = None
+    """The same, relative: under this ratio of the best support in the set (None: off). 0.25
+    and more cost partly hidden objects their place on simulated rooms (scorer.md)."""
     min_confidence: float = DEFAULT_MIN_CONFIDENCE
     """A pose counts as found when its calibrated confidence reaches this (`--min-confidence`;
     `app.estimation.confidence`)."""
@@ -171,16 +175,15 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
             if not (sunk | ~np.isfinite(scores)).all():  # never prune everything
                 scores = np.where(sunk, -np.inf, scores)
         timings["support_plane"] = timings.get("support_plane", 0.0) + time.perf_counter() - t
-    if config.min_support_ratio is not None:
-        scores = demote_unsupported(scores, support, config.min_support_ratio)
+    scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
     if rater == "zephyr" and config.exact_top_n > 0:
         t = time.perf_counter()
         from app.scoring.network import exact_cascade
 
         scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
                                seed=config.seed)
-        if config.min_support_ratio is not None:  # the exact scores must not lift them back
-            scores = demote_unsupported(scores, support, config.min_support_ratio)
+        # The exact scores must not lift the unsupported back.
+        scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
         timings["scoring_exact"] = time.perf_counter() - t
     return scores
 

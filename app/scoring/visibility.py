@@ -6,8 +6,8 @@ behind the observed surface (a pose floating behind a wall or under the table). 
 was trained on renders where such poses are rare and reads those points as occlusion; it gave
 exactly them its highest scores on real frames. The support of a hypothesis is the share of
 *all* its model points that project into the image, in front of the camera, onto observed depth
-within `tol` of their own depth. A hypothesis whose support falls well short of the best in the
-set cannot outrank one that explains the frame (`demote_unsupported`).
+within `tol` of their own depth. A hypothesis that explains almost nothing cannot outrank one
+that explains the frame (`demote_unsupported`).
 """
 
 from __future__ import annotations
@@ -42,12 +42,16 @@ def move_below(scores: np.ndarray, low: np.ndarray) -> np.ndarray:
     return out
 
 
-def demote_unsupported(scores: np.ndarray, support: np.ndarray, ratio: float) -> np.ndarray:
-    """`scores` with every finite hypothesis whose support is below `ratio` x the best finite
-    support moved below the others (order kept), so the ranking starts with those that explain
-    the frame. A set where nothing is supported keeps its order."""
+def demote_unsupported(scores: np.ndarray, support: np.ndarray, least: float | None = None,
+                       ratio: float | None = None) -> np.ndarray:
+    """`scores` with every finite hypothesis whose support is below `least`, or below `ratio` x
+    the best finite support, moved below the others (order kept), so that the ranking starts
+    with those that explain the frame. None switches a rule off; a set where nothing passes
+    keeps its order."""
     finite = np.isfinite(scores)
-    if not finite.any():
-        return np.array(scores, dtype=np.float64, copy=True)
-    best = float(support[finite].max())
-    return move_below(scores, support < ratio * best) if best > 0 else np.array(scores, dtype=np.float64, copy=True)
+    low = np.zeros(len(scores), dtype=bool)
+    if least is not None:
+        low |= support < least
+    if ratio is not None and finite.any():
+        low |= support < ratio * float(support[finite].max())
+    return move_below(scores, low)
