@@ -1,8 +1,8 @@
 """`bop --workers N` on Ray: the same rows as in process, resumed runs, clear errors.
 
 Small on purpose (CI): one tiny simulated set, at most two local Ray instances. The real
-estimator runs with SIFT hypotheses (`sift+zephyr`): PPF's hypotheses are not reproducible from
-one process to the next (docs/notes/scale_out.md), SIFT's and the rating are.
+estimator runs with SIFT hypotheses (`sift+zephyr`), which need no PPF table (quick to register);
+PPF's poses are reproducible between processes too since docs/notes/determinism.md.
 """
 
 import os

@@ -15,6 +15,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, RGBDFrame
+from app.geometry.threads import one_open3d_thread
 
 
 @dataclass(frozen=True)
@@ -105,9 +106,11 @@ def refine_pose(
 
     crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
     cur = T
-    for dist in ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]:
-        cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
-    final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr), reg.ICPConvergenceCriteria(max_iteration=1))
+    with one_open3d_thread():  # the threaded reduction is not reproducible
+        for dist in ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]:
+            cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
+        final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr),
+                                     reg.ICPConvergenceCriteria(max_iteration=1))
     step = np.linalg.inv(cur) @ final.transformation
     ang = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
     converged = bool(final.fitness > 0 and np.linalg.norm(step[:3, 3]) < 5e-4 and ang < 0.1)

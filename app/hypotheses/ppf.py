@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_PPF, ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.threads import one_open3d_thread
 from app.hypotheses._scene import SceneCloud, scene_cloud
 
 TWO_PI = 2.0 * np.pi
@@ -656,7 +657,8 @@ def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2)
     small = pc.voxel_down_sample(max(voxel, 0.005))
     if len(small.points) < 50:
         return None
-    plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
+    with one_open3d_thread():  # threaded RANSAC draws depend on the thread count
+        plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
     if len(inl) < min_share * len(small.points):
         return None
     plane = np.asarray(plane, dtype=np.float64)

@@ -1,0 +1,30 @@
+"""One Open3D thread around the calls whose result depends on the thread count.
+
+Open3D 0.20 runs ICP's normal equations and RANSAC plane fitting on TBB threads; their
+reductions (and RANSAC's shared random stream) are combined in whatever order the threads
+finish, so the same input gives a pose that differs in the last bits from run to run, and a
+plane that differs between a 1-thread Ray worker and a 2-thread process. A pose must not depend
+on the machine it ran on, so these calls run on one thread (ICP costs about 0.6 ms more per call:
+docs/notes/determinism.md).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+
+_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def one_open3d_thread():
+    """Open3D limited to one thread inside the block; the previous limit restored after."""
+    import open3d as o3d  # deferred: open3d takes ~1 s to import and most callers of geometry never need it
+
+    with _lock:
+        before = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            yield
+        finally:
+            o3d.utility.set_max_threads(before)
