@@ -13,6 +13,7 @@ demo: $(STAMP)
 	$(PY) run_demo.py $(ARGS)
 
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache
 	OMP_NUM_THREADS=2 $(PY) -m pytest -q $(ARGS)
 
 setup: $(STAMP)

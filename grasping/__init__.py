@@ -6,5 +6,5 @@ Modules (imported on use, so annotating a mesh never loads PyBullet):
 - `grasping.hand`: the Panda hand as boxes in the grasp frame (approach +z, fingers along +-x).
 - `grasping.panda`: `Panda(client, T_world_base)`: IK, joint-space motion, gripper force control.
 - `grasping.execute`: `plan_grasp`, `execute_plan`, `rehearse_grasp` (one grasp of a posed object).
-- `grasping.trials`: `run_trials` (scenes from app.sim, poses, statistics) behind `python -m app grasp`.
+- `app.studies.grasp_trials`: `run_trials` (scenes from app.sim, poses, statistics) behind `python -m app grasp`.
 """

@@ -65,3 +65,8 @@ def load_grasps(path: str | Path) -> list[Grasp]:
             raise AppError(f"{where}: quality {quality} must be in [0, 1]")
         grasps.append(Grasp(T_obj_grasp=T, width=width, quality=quality))
     return grasps
+
+
+def library_grasps(obj) -> list[Grasp]:
+    """The grasps registered with a library object (`app.library.LibraryObject`), read once."""
+    return obj.extra("grasps.json", "grasps", load_grasps)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
-from reconstruction.board import (
+from app.geometry.board import (
     BoardSpec,
     charuco_black_squares,
     charuco_object_corners,

@@ -206,7 +206,7 @@ def board_reference_points(spec, step: float = 0.002, inset: float = 0.002):
     """
     import cv2
 
-    from reconstruction.board import board_image
+    from app.geometry.board import board_image
 
     ppm = 1.0 / step
     img = board_image(spec, 4 * ppm)  # drawn finer than sampled, so thin white rims survive

@@ -39,7 +39,7 @@ def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
 def true_pose_of_bop_scene(scene_dir: Path, obj_id: int = 1):
     """(T_up_obj, model PLY path, board spec): the GT object's pose in the board-up frame of a
     simulated scan scene."""
-    from reconstruction.board import T_up_board, load_board
+    from app.geometry.board import T_up_board, load_board
 
     scene_dir = Path(scene_dir)
     gt = json.loads((scene_dir / "scene_gt.json").read_text())
@@ -72,7 +72,7 @@ def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
 def main(argv=None) -> int:
     import trimesh
 
-    from reconstruction.board import DEFAULT_BOARD, load_board
+    from app.geometry.board import DEFAULT_BOARD, load_board
     from reconstruction.synthetic import procedural_object, standing, write_synthetic_scan
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from reconstruction.board import BoardSpec
+from app.geometry.board import BoardSpec
 from reconstruction.detect import BoardDetector, Camera
 
 REJECT_NO_BOARD = "no_board"

@@ -22,7 +22,7 @@ import numpy as np
 from app.bop.io import load_scene_camera, read_image
 from app.core.errors import AppError
 from app.core.validate import check_intrinsics
-from reconstruction.board import BoardSpec, T_up_board, board_size_m
+from app.geometry.board import BoardSpec, T_up_board, board_size_m
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import (
     FusionBox,

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.geometry.board import BoardSpec, T_up_board, board_image, board_size_m
 from app.geometry.transforms import look_at
-from reconstruction.board import BoardSpec, T_up_board, board_image, board_size_m
 
 
 def orbit_poses(n: int, distance=(0.45, 0.65), elevation_deg=(35.0, 70.0), target_z: float = 0.05,

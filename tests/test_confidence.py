@@ -143,8 +143,8 @@ def test_suppression_keeps_distinct_instances_and_one_pose_each(scenes, calibrat
 
 def test_the_bop_csv_score_is_the_confidence(tmp_path):
     from app.bop import load_results_csv
-    from app.evaluation.runner import run_bop
     from app.evaluation.toy import write_toy_dataset
+    from app.studies.bop_runner import run_bop
 
     toy = write_toy_dataset(tmp_path / "ds", n_images=2, seed=1)
     from app.bop import BopDataset

@@ -140,8 +140,8 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
 def test_demo_object_and_benchmark_objects_never_train_the_shipped_scorer():
     """The shipped weights' training objects (recorded in their log) are disjoint from the demo's
     duck and from every catalogue test object used by the benchmarks."""
-    from app.scoring.training_data import KIND_STYLES, TRAIN_SEED_BASE
     from app.sim.catalog import is_test_procedural, is_training_object, list_objects
+    from app.studies.training_data import KIND_STYLES, TRAIN_SEED_BASE
 
     log = json.loads((ROOT / "assets" / "scorer" / "training_log.json").read_text())
     trained = list(log["meta"]["objects"])  # the catalogue names of every object in the training samples

@@ -7,8 +7,8 @@ import numpy as np
 
 from app.bop import BopDataset
 from app.core.types import PoseEstimate, PoseHypotheses
-from app.evaluation import benchmark as B
 from app.evaluation.toy import toy_meshes, write_toy_dataset
+from app.studies import benchmark as B
 
 
 def _toy_maker(spec, out_dir, scenes, images_per_scene):

@@ -9,8 +9,8 @@ from app.bop import BopDataset, load_results_csv
 from app.core.errors import AppError
 from app.core.types import PoseEstimate, PoseHypotheses
 from app.evaluation import ar
-from app.evaluation.runner import run_bop, stages_path
 from app.evaluation.toy import write_toy_dataset
+from app.studies.bop_runner import run_bop, stages_path
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def test_bop_command_passes_the_estimator_settings(tmp_path, monkeypatch):
 
     from app.commands import bop as cmd
     from app.estimation.estimator import EstimatorConfig
-    from app.evaluation import runner
+    from app.studies import bop_runner as runner
 
     seen = {}
 

@@ -38,7 +38,7 @@ NAN = float("nan")
 # ---------------------------------------------------------------- the small world the cases mutate
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> Path:
-    from app.library import register_object
+    from app.registration import register_object
 
     w = tmp_path_factory.mktemp("world")
     textured_box().export(w / "box.obj")
@@ -617,7 +617,7 @@ def test_bop_registers_nothing_when_a_target_has_no_model(world, tmp_path, capfd
 
 
 def test_missing_depth_scale_is_taken_as_mm_with_a_warning(world, tmp_path, capfd):
-    from app.evaluation.runner import run_bop
+    from app.studies.bop_runner import run_bop
 
     toy = _toy_copy(world, tmp_path)
     _json_edit(toy / "test/000001/scene_camera.json", lambda d: [e.pop("depth_scale") for e in d.values()])

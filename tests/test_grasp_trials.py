@@ -121,7 +121,7 @@ def test_grasp_command_bad_input(can_library, tmp_path, capsys):
 
 
 def test_summary_counts_unreachable_apart():
-    from grasping.trials import TrialRecord, summarize, summary_markdown
+    from app.studies.grasp_trials import TrialRecord, summarize, summary_markdown
 
     err = {"add_m": 0.004, "te_m": 0.003, "re_deg": 1.0}
     recs = [
@@ -143,7 +143,7 @@ def test_summary_counts_unreachable_apart():
 
 def test_scene_is_drawn_again_while_the_target_is_out_of_view(can_library):
     from app.library.library import ObjectLibrary
-    from grasping.trials import CellConfig, _observed_scene
+    from app.studies.grasp_trials import CellConfig, _observed_scene
 
     obj = ObjectLibrary(can_library).load("small_can")
     cell = CellConfig(n_distractors=(1, 1), width=160, height=120, sensor_noise=False)
@@ -166,7 +166,7 @@ def test_target_rolling_off_the_table_is_drawn_again_not_an_abort(can_library, m
     """Bug: one target rolling off the table ended a whole `grasp --scenes N` run with an error."""
     import app.sim.scenes as scenes
     from app.library.library import ObjectLibrary
-    from grasping.trials import CellConfig, _observed_scene
+    from app.studies.grasp_trials import CellConfig, _observed_scene
 
     real, calls = scenes.build_clutter_scene, []
 
@@ -192,7 +192,7 @@ def test_only_grasps_with_contacts_on_the_hull_go_to_the_simulator():
     """Two 4 cm cubes joined by a 1 cm bar: the simulator's body is their convex hull, so a
     grasp across the bar touches nothing and is dropped; one across a cube is kept."""
     from app.core.types import Grasp
-    from grasping.trials import grasps_on_hull
+    from app.studies.grasp_trials import grasps_on_hull
 
     parts = [trimesh.creation.box((0.04, 0.04, 0.04)), trimesh.creation.box((0.04, 0.04, 0.04)),
              trimesh.creation.box((0.06, 0.01, 0.01))]

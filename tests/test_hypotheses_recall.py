@@ -7,7 +7,7 @@ import numpy as np
 from app.core.types import Symmetries
 from app.evaluation.metrics import mssd, symmetry_transforms
 from app.geometry.transforms import random_rotation
-from app.hypotheses.evaluate_recall import mssd_batch
+from app.studies.recall import mssd_batch
 
 
 def test_mssd_batch_matches_reference():

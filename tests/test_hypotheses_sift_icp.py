@@ -10,8 +10,8 @@ from app.core.errors import AppError
 from app.core.types import SOURCE_SIFT, RGBDFrame
 from app.geometry.transforms import rotation_error_deg
 from app.hypotheses.icp import refine_pose, refine_poses
-from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
 from app.hypotheses.sift import SiftModel, build_sift_model, poses_from_matches, sift_hypotheses
+from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,10 @@ import trimesh
 from _objects import EXTENTS, SIDE_COLORS, textured_box  # noqa: E402
 
 from app.core.errors import AppError
-from app.library import ObjectLibrary, register_object
+from app.hypotheses.ppf import PPFModel
+from app.library import ObjectLibrary
+from app.registration import register_object
+from grasping.io import library_grasps
 
 NO_EXTRAS = ("ppf", "sift", "grasps")  # registration's own steps only: keeps these tests fast
 
@@ -52,7 +55,7 @@ def test_register_then_load_round_trip(box_obj, tmp_path):
     assert set(manifest["skipped"]) == set(NO_EXTRAS)
     # An extra that was not built says so clearly.
     with pytest.raises(AppError, match="no PPF table"):
-        _ = obj.ppf
+        obj.extra("ppf.npz", "PPF table", PPFModel.load)
 
 
 def test_same_seed_same_points(box_obj, tmp_path):
@@ -159,7 +162,7 @@ def test_grasps_file_is_validated_and_stored(box_obj, tmp_path):
     register_object(
         box_obj, "box", tmp_path / "lib", grasps_file=tmp_path / "g.json", progress=False, skip=("ppf", "sift")
     )
-    grasps = ObjectLibrary(tmp_path / "lib").load("box").grasps
+    grasps = library_grasps(ObjectLibrary(tmp_path / "lib").load("box"))
     assert len(grasps) == 2 and grasps[0].width == pytest.approx(0.05) and grasps[0].T_obj_grasp[2, 3] == 0.1
     (tmp_path / "bad.json").write_text('{"not": "a list"}')
     with pytest.raises(AppError, match="list of grasps"):

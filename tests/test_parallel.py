@@ -39,8 +39,8 @@ def scenes(tmp_path_factory):
     import functools
 
     import app.hypotheses.sift as sift
-    from app.evaluation.runner import prepare_library
     from app.sim.synth import synthesize
+    from app.studies.bop_runner import prepare_library
 
     root = tmp_path_factory.mktemp("par") / "ds"
     synthesize("ycbv-like", root, scenes=1, images_per_scene=3, width=320, height=240, seed=0, progress=False)
@@ -129,7 +129,7 @@ def _required(name):
 @pytest.fixture(scope="module")
 def pool():
     """One local Ray instance for the tests below (the CLI tests above start their own)."""
-    from app.evaluation.parallel import WorkerPool
+    from app.studies.parallel import WorkerPool
 
     with WorkerPool(2, progress=False) as p:
         yield p
@@ -141,7 +141,7 @@ def test_a_partial_csv_is_completed_on_two_workers_as_in_process(scenes, pool, t
     import json
 
     from app.bop import save_results_csv
-    from app.evaluation.runner import run_bop, stages_path
+    from app.studies.bop_runner import run_bop, stages_path
 
     root, serial = scenes
     part = tmp_path / "part.csv"
@@ -160,8 +160,8 @@ def test_a_partial_csv_is_completed_on_two_workers_as_in_process(scenes, pool, t
 def test_the_benchmark_on_two_workers_reports_what_it_reports_in_process(pool, tmp_path):
     from test_eval_benchmark import Stub, _toy_maker
 
-    from app.evaluation import benchmark as B
     from app.evaluation.toy import toy_meshes
+    from app.studies import benchmark as B
 
     meshes = toy_meshes()
 
@@ -188,8 +188,9 @@ def test_the_benchmark_on_two_workers_reports_what_it_reports_in_process(pool, t
 
 
 def test_training_samples_from_a_bop_set_are_the_same_parts_on_two_workers(pool, tmp_path):
-    from app.scoring.training_data import build_bop_cache, cache_from_bop, load_samples
+    from app.scoring.samples import load_samples
     from app.sim.synth import synthesize
+    from app.studies.training_data import build_bop_cache, cache_from_bop
 
     data = tmp_path / "train"
     synthesize("train", data, scenes=2, images_per_scene=1, width=160, height=120, seed=4, progress=False)
@@ -204,9 +205,9 @@ def test_training_samples_from_a_bop_set_are_the_same_parts_on_two_workers(pool,
 
 def test_a_dead_worker_stops_the_run_and_keeps_the_finished_images(pool, tmp_path):
     """Last in the file: it leaves the module's pool with a dead worker."""
-    from app.evaluation.parallel import WorkerLost
-    from app.evaluation.runner import run_bop
     from app.evaluation.toy import write_toy_dataset
+    from app.studies.bop_runner import run_bop
+    from app.studies.parallel import WorkerLost
 
     ds = write_toy_dataset(tmp_path / "toy", n_images=4, seed=1)
     out = tmp_path / "r.csv"

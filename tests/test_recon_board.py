@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.core.errors import AppError
-from reconstruction.board import (
+from app.geometry.board import (
     DEFAULT_BOARD,
     T_up_board,
     board_image,

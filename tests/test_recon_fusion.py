@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reconstruction.board import load_board
+from app.geometry.board import load_board
 from reconstruction.fusion import FusionBox, TsdfFusion, backproject, mask_depth
 from reconstruction.mesh import ObjectMesh, bake_texture, boundary_vertices, fill_small_holes, write_obj
 from reconstruction.synthetic import ScanCamera, ScanRenderer, orbit_poses, procedural_object

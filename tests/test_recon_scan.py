@@ -13,7 +13,7 @@ import pytest
 
 from app.cli import main as cli
 from app.core.errors import AppError
-from reconstruction.board import DEFAULT_BOARD, load_board
+from app.geometry.board import DEFAULT_BOARD, load_board
 from reconstruction.scan import ScanOptions, reconstruct
 from reconstruction.synthetic import procedural_object, write_synthetic_scan
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from app.core.errors import AppError
-from reconstruction.board import DEFAULT_BOARD, load_board
+from app.geometry.board import DEFAULT_BOARD, load_board
 from reconstruction.evaluate import reconstruction_errors
 from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 from reconstruction.synthetic import ScanCamera, ScanRenderer, procedural_object, write_synthetic_scan
@@ -50,7 +50,7 @@ def test_scanned_box_registers_and_is_found_in_a_scene(scanned, box, tmp_path):
     from app.estimation import estimate_pose
     from app.geometry.transforms import look_at
     from app.library.library import ObjectLibrary
-    from app.library.register import register_object
+    from app.registration import register_object
 
     write_outputs(scanned, tmp_path / "scan")
     register_object(tmp_path / "scan" / "mesh.obj", "box", tmp_path / "lib", progress=False, skip=("sift", "grasps"))
@@ -110,7 +110,7 @@ def test_inverted_mesh_registers_with_outward_normals(scanned, tmp_path):
     """A scanned mesh written with its faces wound inwards: its model normals still point out."""
     import trimesh
 
-    from app.library.register import register_object
+    from app.registration import register_object
 
     m = scanned.mesh
     good = trimesh.Trimesh(m.vertices, m.faces, process=False)

@@ -11,7 +11,7 @@ import trimesh
 
 from app.cli import main as cli
 from app.core.errors import AppError
-from reconstruction.board import DEFAULT_BOARD, T_up_board, load_board
+from app.geometry.board import DEFAULT_BOARD, T_up_board, load_board
 from reconstruction.evaluate import reconstruction_errors
 from reconstruction.scan import ScanOptions, reconstruct
 from reconstruction.synthetic import procedural_object, write_synthetic_scan

@@ -11,8 +11,8 @@ import torch
 
 from app.core.types import ObjectModel, Symmetries
 from app.scoring.network import ZephyrScorer, load_scorer, model_grouping
+from app.scoring.samples import perturbed_poses, pose_errors
 from app.scoring.train import dsac_loss
-from app.scoring.training_data import perturbed_poses, pose_errors
 
 
 def test_dsac_loss_is_expected_log_error():
@@ -113,8 +113,9 @@ def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
     estimator's own generators appended to every sample, validation by whole scenes, and
     fine-tuning from saved weights."""
     from app.commands import train as cmd
-    from app.scoring.training_data import load_samples, object_names
+    from app.scoring.samples import load_samples
     from app.sim.synth import synthesize
+    from app.studies.training_data import object_names
 
     data = tmp_path / "sim"
     synthesize("train", data, scenes=2, images_per_scene=1, width=160, height=120, seed=4, progress=False)
@@ -236,7 +237,7 @@ def _can_model(symmetric: bool) -> ObjectModel:
 def test_axis_negatives_turn_the_shape_onto_itself_but_not_the_print():
     from scipy.spatial import cKDTree
 
-    from app.scoring.training_data import axis_rotations
+    from app.scoring.samples import axis_rotations
 
     m = _can_model(symmetric=False)
     T_gt = np.eye(4)
@@ -262,7 +263,7 @@ def test_axis_negatives_turn_the_shape_onto_itself_but_not_the_print():
 
 
 def test_axis_negatives_are_added_to_training_samples_only():
-    from app.scoring.training_data import Sample, add_axis_negatives
+    from app.scoring.samples import Sample, add_axis_negatives
 
     m = _can_model(symmetric=False)
 
@@ -280,9 +281,10 @@ def test_validate_compares_weights_on_the_validation_samples_only(tmp_path, caps
     """`ablations validate`: the held-out samples of a cache, aligned and rated fast and with the
     exact top-n; the ground-truth-like hypothesis is left out unless asked for; bad input is an
     error message, not a traceback."""
-    from app.scoring.ablations import main, validate
     from app.scoring.network import ZephyrScorer, save_scorer
-    from app.scoring.training_data import generate_cache, load_samples
+    from app.scoring.samples import load_samples
+    from app.studies.ablations import main, validate
+    from app.studies.training_data import generate_cache
 
     cache = generate_cache(tmp_path / "c", 6, 5, 10, 96, n_objects=2, val_fraction=0.5, size=(160, 120),
                            progress=False)

@@ -8,8 +8,9 @@ from app.core.types import CameraIntrinsics
 from app.geometry.raycast import MeshRaycaster
 from app.geometry.transforms import invert_T, look_at, random_rotation
 from app.sim import catalog
+from app.sim.scenes import build_clutter_scene, sample_camera_poses
 from app.sim.sensor import SensorModel
-from app.sim.world import SimWorld, build_clutter_scene, load_asset, sample_camera_poses
+from app.sim.world import SimWorld, load_asset
 
 
 def test_object_pose_is_the_mesh_frame_even_with_offset_com(tmp_path):

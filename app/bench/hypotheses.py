@@ -1,6 +1,6 @@
 """`bench hypotheses`: time per object and 640x480 image of PPF, SIFT, ICP, registration, OpenCV PPF.
 
-The scene is generated deterministically (`app.hypotheses.scenes.render_scene`): a procedural
+The scene is generated deterministically (`app.studies.hypothesis_scenes.render_scene`): a procedural
 textured box of ~1000 model points on a table with four distractors, ray-cast at 640x480 with
 1 mm depth noise. Every figure is the median over `--repeats` runs, in seconds; `ppf_profile`
 gives the stages of the median PPF run.
@@ -44,8 +44,8 @@ def run(args: argparse.Namespace) -> dict:
     from app.geometry.transforms import rotation_error_deg
     from app.hypotheses.icp import refine_pose
     from app.hypotheses.ppf import build_ppf_model, ppf_hypotheses
-    from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.hypotheses.sift import build_sift_model, sift_hypotheses
+    from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
     reps = max(1, int(args.repeats))
     seed = int(args.seed)
@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> dict:
         "repeats": reps,
     }
     if not getattr(args, "no_opencv", False):
-        from app.hypotheses.opencv_ppf import opencv_ppf_hypotheses, train_opencv_ppf
+        from app.studies.opencv_ppf import opencv_ppf_hypotheses, train_opencv_ppf
 
         det, train_s = train_opencv_ppf(model)
         opencv_s, h_ocv = _median_time(lambda: opencv_ppf_hypotheses(frame, det, model, top_k=100), reps, "opencv_ppf")

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from reconstruction.board import DEFAULT_BOARD, board_size_m, load_board
+    from app.geometry.board import DEFAULT_BOARD, board_size_m, load_board
     from reconstruction.detect import BoardDetector, Camera
     from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
     from reconstruction.poses import frame_pose

@@ -74,10 +74,10 @@ def run(args: argparse.Namespace) -> dict:
     from app.core.environment import environment
     from app.core.types import replace
     from app.estimation.estimator import EstimatorConfig
-    from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.scoring.features import point_differences, prepare_observation
     from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, exact_cascade, load_scorer, view_groupings
-    from app.scoring.training_data import perturbed_poses
+    from app.scoring.samples import perturbed_poses
+    from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
     torch.set_num_threads(max(1, args.threads))
     rng = np.random.default_rng(args.seed)

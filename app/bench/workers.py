@@ -6,7 +6,7 @@ process with one of `--serial-threads` torch thread counts, so its peak memory i
 threads on a loaded machine the in-process run also loses time where its threads wait for each
 other (parallel sections end when the slowest, possibly descheduled, thread does); the 1-thread
 run shows what the second process alone adds. The Ray run uses
-`app.evaluation.parallel.WorkerPool` (one torch / OpenMP thread per worker), whose start-up
+`app.studies.parallel.WorkerPool` (one torch / OpenMP thread per worker), whose start-up
 (`ray.init` until every worker has imported the project) is timed on its own. Reported: the
 seconds of each run, the speed-up without and with the start-up, each worker's peak resident
 memory, how many rows agree (pose and score), and the load average around the runs: the machine
@@ -41,7 +41,7 @@ def _serial(queue, dataset: str, method: str, out: str, seed: int, threads: int)
 
     import torch
 
-    from app.evaluation.runner import run_bop
+    from app.studies.bop_runner import run_bop
 
     torch.set_num_threads(threads)
     t = time.perf_counter()
@@ -66,8 +66,8 @@ def run(args: argparse.Namespace) -> dict:
     from app.bop import BopDataset
     from app.core.environment import environment
     from app.core.errors import AppError
-    from app.evaluation.parallel import WorkerPool
-    from app.evaluation.runner import prepare_library, run_bop
+    from app.studies.bop_runner import prepare_library, run_bop
+    from app.studies.parallel import WorkerPool
 
     if args.workers < 2:
         raise AppError("--workers must be at least 2 (1 is the in-process run it is compared with)")

@@ -11,7 +11,7 @@ HELP = "regenerate the benchmark datasets and the report with the paper's tables
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from app.evaluation import parallel
+    from app.studies import parallel
 
     parser.add_argument("--out", type=output_folder, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
     parser.add_argument("--quick", action="store_true", help="a few images per benchmark: a smoke test of the whole chain")
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from app.evaluation import benchmark as B
+    from app.studies import benchmark as B
 
     if args.report_only:
         import json
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
         kw["methods"] = ms
-    from app.evaluation.parallel import pool_from_args
+    from app.studies.parallel import pool_from_args
 
     try:
         with pool_from_args(args, progress=not args.quiet) as pool:

@@ -56,7 +56,7 @@ def _write(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from app.core.io import atomic_write_bytes
-    from reconstruction.board import DEFAULT_BOARD, board_image, board_size_m, load_board
+    from app.geometry.board import DEFAULT_BOARD, board_image, board_size_m, load_board
 
     spec = load_board(args.board or DEFAULT_BOARD)
     ppm = args.dpi / 0.0254
@@ -94,7 +94,7 @@ def _detect(args: argparse.Namespace) -> int:
     import cv2
 
     from app.bop.io import read_image
-    from reconstruction.board import load_board
+    from app.geometry.board import load_board
     from reconstruction.detect import BoardDetector, load_camera
 
     spec = load_board(args.board)

@@ -12,7 +12,7 @@ HELP = "run the estimator on a BOP dataset and write a BOP results CSV"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from app.estimation.estimator import METHODS
-    from app.evaluation import parallel
+    from app.studies import parallel
 
     parser.add_argument("--dataset", type=Path, required=True, help="BOP dataset folder (real LM-O / YCB-V or synth output)")
     parser.add_argument("--split", default="test", help="dataset split (default: test)")
@@ -52,8 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from app.evaluation.parallel import pool_from_args, requested
-    from app.evaluation.runner import run_bop
+    from app.studies.bop_runner import run_bop
+    from app.studies.parallel import pool_from_args, requested
 
     rec, on_estimate = None, None
     if args.record is not None and requested(args):

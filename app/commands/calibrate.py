@@ -41,7 +41,7 @@ def _probability(text: str) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from app.estimation.confidence import FEATURES
-    from app.evaluation import calibration as cal
+    from app.studies import calibration as cal
 
     p.add_argument("--data", type=Path, nargs="+", help="simulated BOP datasets to fit on (synth --absent N)")
     p.add_argument("--check", type=Path, nargs="+", help="datasets to measure the shipped (or --calibration) fit on")
@@ -72,7 +72,7 @@ def run(args) -> int:
     from app.core.io import atomic_write_json
     from app.estimation.confidence import CALIBRATION_PATH, load_calibration
     from app.estimation.estimator import parse_method
-    from app.evaluation import calibration as cal
+    from app.studies import calibration as cal
 
     if bool(args.data) == bool(args.check):
         raise AppError("give either --data (fit) or --check (measure)")

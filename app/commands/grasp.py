@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     from app.library.library import ObjectLibrary
 
     ObjectLibrary(args.library).load(args.object)  # name and files judged before the simulator starts
-    from grasping.trials import run_trials, summary_markdown
+    from app.studies.grasp_trials import run_trials, summary_markdown
 
     summary = run_trials(
         library_dir=args.library,

@@ -54,7 +54,7 @@ def _parse_symmetries(text: str | None) -> dict | None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.library import register_object
+    from app.registration import register_object
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s: %(message)s")
     report = register_object(

@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from reconstruction.board import load_board
+    from app.geometry.board import load_board
     from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
     if args.register is not None:  # judged now, not after minutes of reconstruction
@@ -83,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         summary["gt_camera_pose_error"] = result.report["gt_camera_pose_error"]
     if args.register:
         try:
-            from app.library.register import register_object
+            from app.registration import register_object
         except ModuleNotFoundError as e:
             raise AppError(f"registration is not available in this version ({e.name} missing); the "
                            f"mesh is in {out}; register it later with 'python -m app register'") from None

@@ -85,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "where the print agrees, which teaches the network to trust colour less")
     parser.add_argument("--no-augment", action="store_true")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    from app.evaluation import parallel
+    from app.studies import parallel
 
     parallel.add_arguments(parser)  # converting a BOP --data: registration and hypotheses, one part per worker
 
@@ -93,16 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from app.scoring.samples import add_axis_negatives, load_objects, load_samples
     from app.scoring.train import TrainConfig, prepare, train
-    from app.scoring.training_data import (
-        add_axis_negatives,
-        add_ppf_hypotheses,
-        align_samples,
-        generate_cache,
-        load_objects,
-        load_samples,
-        open_data,
-    )
+    from app.studies.training_data import add_ppf_hypotheses, align_samples, generate_cache, open_data
 
     if args.average is not None:
         if args.data is not None or args.generate is not None:
@@ -110,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         return _average(args)
     if (args.data is None) == (args.generate is None):
         raise AppError("give exactly one of --data DIR... or --generate N (or --average WEIGHTS...)")
-    from app.evaluation.parallel import requested
+    from app.studies.parallel import requested
 
     if args.generate is not None and requested(args):
         raise AppError("--workers / --ray-address split the conversion of a BOP --data; --generate draws its "
@@ -139,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         samples, models = load_samples(folder), load_objects(folder)
         metas.append({"cache": str(folder), **json.loads((folder / "cache.json").read_text())})
     else:
-        from app.evaluation.parallel import pool_from_args
+        from app.studies.parallel import pool_from_args
 
         with pool_from_args(args, progress=not args.quiet) as pool:
             for d in args.data:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.core.errors import AppError
 from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
 
 
@@ -18,7 +19,7 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
     errs = [s.pose_error for s in scenes]
     with_gt = [e for e in errs if e.get("mssd_recall") is not None]
     grasps = [s.grasp for s in scenes if s.grasp]
-    from grasping.trials import NOT_ATTEMPTED
+    from app.studies.grasp_trials import NOT_ATTEMPTED
 
     attempted = [g for g in grasps if g.get("outcome") not in (None, *NOT_ATTEMPTED)]
     found = sum(s.estimate is not None and s.estimate.found for s in scenes)
@@ -110,12 +111,13 @@ def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
     from app.viewers._common import confidence_text
     from app.viewers.pictures import hypotheses_overlay
     from app.viewers.run_folder import save_run_frame
+    from grasping.io import library_grasps
 
     run_dir = Path(run_dir)
     (run_dir / "pictures").mkdir(exist_ok=True)
     try:
-        grasps = list(obj.grasps)[:50]  # the best-rated candidates, for the viewer's glyphs
-    except Exception:  # noqa: BLE001 - an object registered without grasps still gets its pictures
+        grasps = library_grasps(obj)[:50]  # the best-rated candidates, for the viewer's glyphs
+    except AppError:  # an object registered without grasps still gets its pictures
         grasps = []
     rec = rerun_log.open_recording(run_dir / "run.rrd", "zephyr-demo")
     try:

@@ -66,7 +66,7 @@ def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: i
 
 def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
     """Reconstruct one scan folder, or several passes over one object (fused in the first's frame)."""
-    from reconstruction.board import load_board
+    from app.geometry.board import load_board
     from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
     t0 = time.perf_counter()
@@ -113,7 +113,7 @@ def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
 # ----------------------------------------------------------------------------- register
 def register(mesh_path: Path, name: str, library: Path):
     from app.library.library import ObjectLibrary
-    from app.library.register import register_object
+    from app.registration import register_object
 
     report = register_object(mesh_path, name, library, force=True, progress=True)
     return ObjectLibrary(library).load(name), report
@@ -179,7 +179,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     """
     from tqdm import tqdm
 
-    from grasping.trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
+    from app.studies.grasp_trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
 
     grasps = simulator_grasps(obj, seed)
     if not grasps:

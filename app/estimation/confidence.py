@@ -7,7 +7,7 @@ much of the model the observation explains there (visible support), how much of 
 observed free space, its score, how far it stands out from the best hypothesis elsewhere in the
 image and how many hypotheses agree on its place. A logistic model of a few such features, fitted
 on held-out simulated scenes where half of the queries are objects that are not in the image
-(`app.evaluation.calibration`, `python -m app calibrate`), turns them into P(MSSD < 0.1 d).
+(`app.studies.calibration`, `python -m app calibrate`), turns them into P(MSSD < 0.1 d).
 
 The fitted model lives beside the scorer's weights (CALIBRATION_PATH), one entry per rater, so a
 refit after the rater changes is one command; where there is no entry for a rater the estimate

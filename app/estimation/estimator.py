@@ -108,16 +108,18 @@ def parse_method(method: str) -> tuple[tuple[str, ...], str]:
 def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig, timings: dict) -> PoseHypotheses:
     parts = []
     if "ppf" in sources:
-        from app.hypotheses.ppf import ppf_hypotheses
+        from app.hypotheses.ppf import PPFModel, ppf_hypotheses
 
         t = time.perf_counter()
-        parts.append(ppf_hypotheses(frame, obj.ppf, obj.model, top_k=config.ppf_top_k, seed=config.seed, **config.ppf_settings))
+        table = obj.extra("ppf.npz", "PPF table", PPFModel.load)
+        parts.append(ppf_hypotheses(frame, table, obj.model, top_k=config.ppf_top_k, seed=config.seed, **config.ppf_settings))
         timings["ppf"] = time.perf_counter() - t
     if "sift" in sources:
-        from app.hypotheses.sift import sift_hypotheses
+        from app.hypotheses.sift import SiftModel, sift_hypotheses
 
         t = time.perf_counter()
-        parts.append(sift_hypotheses(frame, obj.sift, max_hypotheses=config.sift_max, seed=config.seed))
+        features = obj.extra("sift.npz", "SIFT features", SiftModel.load)
+        parts.append(sift_hypotheses(frame, features, max_hypotheses=config.sift_max, seed=config.seed))
         timings["sift"] = time.perf_counter() - t
     return PoseHypotheses.concatenate(parts)
 

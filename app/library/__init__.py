@@ -1,7 +1,7 @@
-"""Object library: register a mesh (points, normals, colours, diameter, PPF, SIFT, grasps) and
-read it back. Layout and contracts: docs/design.md, "Object library"."""
+"""Object library: read registered objects back (model points now, stage extras on demand).
+Layout and contracts: docs/design.md, "Object library"; writing one is `app.registration`."""
 
 from app.library.library import LibraryObject, ObjectLibrary
-from app.library.register import RegisterReport, register_object, symmetries_from_bop
+from app.library.symmetries import symmetries_from_bop
 
-__all__ = ["LibraryObject", "ObjectLibrary", "RegisterReport", "register_object", "symmetries_from_bop"]
+__all__ = ["LibraryObject", "ObjectLibrary", "symmetries_from_bop"]

@@ -8,66 +8,43 @@ from __future__ import annotations
 
 import functools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel
 from app.core.validate import check_object_name, mapping, number, require_keys
-from app.library.register import symmetries_from_json
+from app.library.symmetries import symmetries_from_json
 
-
-def _load_extra(module: str, class_name: str, path: Path, what: str, name: str):
-    import importlib
-
-    if not path.is_file():
-        raise AppError(
-            f"object '{name}' has no {what} ({path.name} is missing); register it again "
-            "(python -m app register ... --force) with a version that builds it"
-        )
-    mod = importlib.import_module(module)
-    cls = getattr(mod, class_name, None)
-    loader = getattr(cls, "load", None) if cls is not None else None
-    if loader is None:
-        loader = getattr(mod, "load", None)
-    if loader is None:
-        raise AppError(f"{module} has no loader for {path.name}")
-    return loader(path)
+T = TypeVar("T")
 
 
 @dataclass
 class LibraryObject:
-    """One registered object: its model now, the stage extras on first use."""
+    """One registered object: its model now, the stage extras (PPF table, SIFT features, grasps)
+    on first use."""
 
     name: str
     dir: Path
     model: ObjectModel
     manifest: dict
+    _extras: dict = field(default_factory=dict, repr=False, compare=False)
 
-    @functools.cached_property
-    def ppf(self):
-        """The PPF model table (`app.hypotheses.ppf.PPFModel`)."""
-        return _load_extra("app.hypotheses.ppf", "PPFModel", self.dir / "ppf.npz", "PPF table", self.name)
-
-    @functools.cached_property
-    def sift(self):
-        """SIFT features of rendered views (`app.hypotheses.sift.SiftModel`)."""
-        return _load_extra("app.hypotheses.sift", "SiftModel", self.dir / "sift.npz", "SIFT features", self.name)
-
-    @functools.cached_property
-    def grasps(self) -> list:
-        """Grasp annotations (list of `Grasp`, object frame)."""
-        path = self.dir / "grasps.json"
-        if not path.is_file():
-            raise AppError(
-                f"object '{self.name}' has no grasps (grasps.json is missing); register it again "
-                "with --grasps FILE or with a version that annotates grasps"
-            )
-        from grasping.io import load_grasps
-
-        return load_grasps(path)
+    def extra(self, file: str, what: str, loader: Callable[[Path], T]) -> T:
+        """A stage's extra (`file` in the object folder, read by that stage's `loader`), read
+        once. The stage passes its own reader, so the library never imports a stage."""
+        if file not in self._extras:
+            path = self.dir / file
+            if not path.is_file():
+                raise AppError(
+                    f"object '{self.name}' has no {what} ({file} is missing); register it again "
+                    "(python -m app register ... --force) with a version that builds it"
+                )
+            self._extras[file] = loader(path)
+        return self._extras[file]
 
     @functools.cached_property
     def mesh(self):

@@ -36,7 +36,7 @@ from app.scoring.network import (
     save_scorer,
     view_groupings,
 )
-from app.scoring.training_data import Sample
+from app.scoring.samples import Sample
 
 LOG_EPS = 1e-6
 

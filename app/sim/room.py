@@ -66,8 +66,8 @@ def _box_obj(folder: Path, name: str, ext, tex: np.ndarray) -> Path:
 
 def room_part(kind: str, variant: int, cache_dir: Path | None = None) -> Path:
     """The cached OBJ of one part variant (box-like parts are centred on their bounding box)."""
+    from app.sim.mesh_files import cached_mesh, write_quad_obj
     from app.sim.procedural import make_texture
-    from app.sim.scenes import cached_mesh, write_quad_obj
 
     def build(folder: Path) -> Path:
         rng = np.random.default_rng([778, PARTS.index(kind), variant])

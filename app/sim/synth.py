@@ -12,7 +12,7 @@ Presets (Python objects, not files):
   training sees lmo-like occlusion too; split 'train'.
 - `scan`: one object standing on a ChArUco board, the camera orbiting it (48 frames by
   default at 0.35-0.6 m, elevation 35-70 deg); world frame = the board-up frame of
-  `reconstruction.board`; camera poses and the board pose are ground truth. `scan_pose`
+  `app.geometry.board`; camera poses and the board pose are ground truth. `scan_pose`
   'flipped' (upside down) or 'side' drops the object turned over and lets it settle, for the
   second pass of a two-sided scan: its underside, which no camera of an upright scan sees, faces
   up. scene_gt.json holds the settled object pose of every pass.
@@ -43,6 +43,7 @@ from app.core.environment import environment
 from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import CameraIntrinsics
+from app.geometry import board as rb
 from app.geometry.transforms import invert_T
 from app.sim.catalog import ObjectSpec, list_objects, materialize
 from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_preset
@@ -131,36 +132,14 @@ def default_camera(width: int = 640, height: int = 480) -> CameraIntrinsics:
 
 # ----------------------------------------------------------------------------- board
 def _board_image(board) -> tuple[np.ndarray, tuple[float, float], dict, np.ndarray]:
-    """(RGB image, (W, H) metres, board JSON dict, T_world_board) of the scan board.
-
-    Uses `reconstruction.board` (the scanner's board definitions); falls back to a 5x7 ChArUco
-    board drawn here with cv2.aruco when that package is missing.
-    """
-    try:
-        from reconstruction import board as rb
-    except ImportError:  # pragma: no cover - reconstruction ships with the product
-        rb = None
-    if rb is not None:
-        spec = rb.load_board(board if board is not None else rb.DEFAULT_BOARD)
-        w, h = rb.board_size_m(spec)
-        ppm = max(2000.0, 8.0 * 10 / max(spec.marker_length, 1e-3))
-        img = rb.board_image(spec, ppm)
-        spec_json = spec.to_json() if hasattr(spec, "to_json") else dict(spec.__dict__)
-        T_world_board = rb.T_up_board(spec)
-    else:
-        import cv2
-
-        sq, mk, nx, ny = 0.055, 0.04, 5, 7
-        dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250)
-        cb = cv2.aruco.CharucoBoard((nx, ny), sq, mk, dictionary)
-        ppm = 2000.0
-        w, h = nx * sq, ny * sq
-        img = cb.generateImage((int(round(w * ppm)), int(round(h * ppm))), marginSize=0)
-        spec_json = {"type": "charuco", "squares_x": nx, "squares_y": ny, "square_length": sq,
-                     "marker_length": mk, "dictionary": "DICT_6X6_250"}
-        T_world_board = np.eye(4)
-        T_world_board[:3, :3] = np.diag([1.0, -1.0, -1.0])
-        T_world_board[:3, 3] = [-w / 2, h / 2, 0.0]
+    """(RGB image, (W, H) metres, board JSON dict, T_world_board) of the scan board
+    (`app.geometry.board`, the scanner's board definitions)."""
+    spec = rb.load_board(board if board is not None else rb.DEFAULT_BOARD)
+    w, h = rb.board_size_m(spec)
+    ppm = max(2000.0, 8.0 * 10 / max(spec.marker_length, 1e-3))
+    img = rb.board_image(spec, ppm)
+    spec_json = spec.to_json()
+    T_world_board = rb.T_up_board(spec)
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     return np.ascontiguousarray(img), (float(w), float(h)), spec_json, T_world_board
@@ -246,7 +225,8 @@ def synthesize(
 
     from app.bop import io as bop_io
     from app.sim.gt import instance_gt, lone_object_depth
-    from app.sim.scenes import add_table, build_clutter_scene, orbit_camera_poses, sample_camera_poses, write_quad_obj
+    from app.sim.mesh_files import write_quad_obj
+    from app.sim.scenes import add_table, build_clutter_scene, orbit_camera_poses, sample_camera_poses
     from app.sim.world import SimWorld, load_asset
 
     if preset not in PRESETS:

@@ -446,9 +446,3 @@ def _pos_quat(T: np.ndarray) -> tuple[list[float], list[float]]:
     from scipy.spatial.transform import Rotation
 
     return T[:3, 3].tolist(), Rotation.from_matrix(T[:3, :3]).as_quat().tolist()
-
-
-from app.sim.scenes import ClutterScene, build_clutter_scene, sample_camera_poses  # noqa: E402
-
-__all__ = ["Lighting", "MeshAsset", "Render", "SimWorld", "load_asset", "projection_matrix_gl",
-           "ClutterScene", "build_clutter_scene", "sample_camera_poses"]

@@ -3,27 +3,30 @@
 Steps (each timed): load the mesh -> model points (dense samples, 7 mm voxel, cap 2000) ->
 diameter -> copy of the mesh -> PPF table -> SIFT features of rendered views -> grasps. The
 object folder is written through `atomic_dir`, so an interrupted registration leaves nothing
-that looks complete. The PPF, SIFT and grasp builders belong to other stages and are imported
-lazily: while one is missing its step is skipped with a note in the report and the manifest.
+that looks complete. This is the one place that knows every stage's registration step, so it
+sits above the stages (hypotheses, grasping) and the library it writes.
 """
 
 from __future__ import annotations
 
-import importlib
-import json
 import logging
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh.exchange.obj as tobj
+from tqdm import tqdm
 
 from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import ObjectModel, Symmetries
 from app.core.validate import check_object_name
+from app.hypotheses import ppf, sift
 from app.library.mesh import MAX_POINTS, VOXEL_LEAF_M, load_mesh, mesh_diameter, sample_model_points
+from app.library.symmetries import symmetries_from_bop, symmetries_to_json
+from grasping import annotate
+from grasping.io import load_grasps, save_grasps
 
 log = logging.getLogger(__name__)
 
@@ -43,66 +46,8 @@ class RegisterReport:
     timings_s: dict[str, float] = field(default_factory=dict)
     """Step name -> seconds; 'total' is the wall time of the whole registration."""
     skipped: dict[str, str] = field(default_factory=dict)
-    """Step name -> why it was skipped (a stage not built yet)."""
+    """Step name -> why it was skipped (on request)."""
     warnings: list[str] = field(default_factory=list)
-
-
-def symmetries_from_bop(info: dict) -> Symmetries:
-    """`Symmetries` (metres) from one BOP models_info entry (millimetres).
-
-    Accepts `symmetries_discrete` (list of 16 row-major numbers, translation in mm) and
-    `symmetries_continuous` (list of {axis, offset (mm)}); other keys are ignored.
-    """
-    if not isinstance(info, dict):
-        raise AppError("symmetries must be a JSON object like a BOP models_info entry")
-    if info and all(str(k).isdigit() for k in info):
-        raise AppError(
-            "the symmetries JSON looks like a whole models_info.json; give one object's entry "
-            '(e.g. {"symmetries_continuous": [{"axis": [0,0,1], "offset": [0,0,0]}]})'
-        )
-    from app.bop.io import symmetries_from_bop as _from_bop
-
-    try:
-        sym = _from_bop(info)
-    except (ValueError, TypeError, KeyError) as e:
-        raise AppError(
-            f"cannot read the symmetries ({e}); symmetries_discrete must be lists of 16 numbers "
-            "and symmetries_continuous a list of {axis: [3], offset: [3]} (BOP models_info, mm)"
-        ) from None
-    if len(sym.continuous_axes):
-        nrm = np.linalg.norm(sym.continuous_axes, axis=1, keepdims=True)
-        if np.any(nrm < 1e-9):
-            raise AppError("a continuous symmetry axis is zero; give a non-zero axis")
-        sym = Symmetries(sym.discrete, sym.continuous_axes / nrm, sym.continuous_offsets)
-    return sym
-
-
-def symmetries_to_json(sym: Symmetries) -> dict:
-    """Manifest form (metres): the inverse of `symmetries_from_json`."""
-    return {
-        "discrete": np.asarray(sym.discrete).tolist(),
-        "continuous_axes": np.asarray(sym.continuous_axes).tolist(),
-        "continuous_offsets": np.asarray(sym.continuous_offsets).tolist(),
-    }
-
-
-def symmetries_from_json(d: dict) -> Symmetries:
-    return Symmetries(
-        discrete=np.asarray(d.get("discrete", []), dtype=np.float64).reshape(-1, 4, 4),
-        continuous_axes=np.asarray(d.get("continuous_axes", []), dtype=np.float64).reshape(-1, 3),
-        continuous_offsets=np.asarray(d.get("continuous_offsets", []), dtype=np.float64).reshape(-1, 3),
-    )
-
-
-def _optional_import(module: str, attr: str):
-    """The stage function `module.attr`, or None while that stage is not built yet."""
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name and (module == e.name or module.startswith(e.name + ".")):
-            return None
-        raise
-    return getattr(mod, attr, None)
 
 
 def _export_mesh(mesh, out_dir: Path, color_source: str) -> str:
@@ -112,8 +57,6 @@ def _export_mesh(mesh, out_dir: Path, color_source: str) -> str:
     PyBullet); vertex- or face-coloured and colourless ones as PLY, which keeps colours per
     vertex. Exporting (rather than copying bytes) also applies a millimetre conversion.
     """
-    import trimesh.exchange.obj as tobj
-
     if color_source in ("texture", "material"):
         text, files = tobj.export_obj(mesh, include_texture=True, return_texture=True, mtl_name="mesh.mtl")
         (out_dir / "mesh.obj").write_text(text)
@@ -144,8 +87,6 @@ def register_object(
     not to build now ('ppf', 'sift', 'grasps'), e.g. for a quick look; the library reports
     them missing until the object is registered again.
     """
-    from tqdm import tqdm
-
     t_start = time.perf_counter()
     check_object_name(name)
     library_dir = Path(library_dir)
@@ -211,42 +152,24 @@ def register_object(
             np.savez(tmp / "points.npz", points=model.points, normals=model.normals, colors=model.colors)
             done("save")
 
-            build_ppf = None if "ppf" in skip else _optional_import("app.hypotheses.ppf", "build_ppf_model")
             if "ppf" in skip:
                 report.skipped["ppf"] = "on request"
-            elif build_ppf is None:
-                report.skipped["ppf"] = "app.hypotheses.ppf.build_ppf_model is not built yet"
             else:
-                build_ppf(model, seed=seed).save(tmp / "ppf.npz")
+                ppf.build_ppf_model(model, seed=seed).save(tmp / "ppf.npz")
             done("ppf")
 
-            build_sift = None if "sift" in skip else _optional_import("app.hypotheses.sift", "build_sift_model")
             if "sift" in skip:
                 report.skipped["sift"] = "on request"
-            elif build_sift is None:
-                report.skipped["sift"] = "app.hypotheses.sift.build_sift_model is not built yet"
             else:  # an untextured mesh gives an empty SIFT model with a note (the stage's rule)
-                build_sift(mesh, model, seed=seed).save(tmp / "sift.npz")
+                sift.build_sift_model(mesh, model, seed=seed).save(tmp / "sift.npz")
             done("sift")
 
-            skip_grasps = "grasps" in skip and grasps_file is None
-            save_grasps = None if skip_grasps else _optional_import("grasping.io", "save_grasps")
-            if skip_grasps:
+            if grasps_file is not None:  # validated through the owner's reader
+                save_grasps(tmp / "grasps.json", load_grasps(Path(grasps_file)))
+            elif "grasps" in skip:
                 report.skipped["grasps"] = "on request"
-            elif grasps_file is not None:
-                load_grasps = _optional_import("grasping.io", "load_grasps")
-                if load_grasps is not None:  # validate through the owner's reader
-                    grasps = load_grasps(Path(grasps_file))
-                    save_grasps(tmp / "grasps.json", grasps)
-                else:
-                    json.loads(Path(grasps_file).read_text())
-                    shutil.copyfile(grasps_file, tmp / "grasps.json")
             else:
-                annotate = _optional_import("grasping.annotate", "annotate_grasps")
-                if annotate is None or save_grasps is None:
-                    report.skipped["grasps"] = "grasping.annotate.annotate_grasps is not built yet"
-                else:
-                    save_grasps(tmp / "grasps.json", annotate(mesh, seed=seed))
+                save_grasps(tmp / "grasps.json", annotate.annotate_grasps(mesh, seed=seed))
             done("grasps")
 
             report.n_points = len(model.points)

@@ -1,4 +1,4 @@
-"""Training data for the scorer: images of TRAINING objects, hypotheses, their pose errors.
+"""Training data for the scorer: samples (`app.scoring.samples`) made from images of TRAINING objects.
 
 What one sample is: one (image, object) pair with H hypotheses (always one ground-truth-like,
 then perturbed ground truth from near to far, plus PPF hypotheses when asked for), their ADD /
@@ -11,7 +11,7 @@ Where images come from:
   synth --preset train`); BOP images are turned into samples on first use. Only objects that
   the simulator's catalogue calls training objects are used when the catalogue is present.
 * `--generate N`: N scenes rendered here with the ray-casting test-scene renderer
-  (`app.hypotheses.scenes.render_scene`) around procedural objects of `app.sim.procedural`
+  (`app.studies.hypothesis_scenes.render_scene`) around procedural objects of `app.sim.procedural`
   (or meshes of `--objects DIR`), with seeds in a range reserved for training
   (`TRAIN_SEED_BASE`); the held-out objects for ablations use `TEST_SEED_BASE`.
 
@@ -26,10 +26,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, Symmetries
+from app.scoring.samples import (
+    Sample,
+    cache_folders,
+    load_objects,
+    load_samples,
+    perturbed_poses,
+    pose_errors,
+    save_object,
+    save_sample,
+)
 
 TRAIN_SEED_BASE = 100_000
 """Procedural objects with seeds from here are training objects (disjoint from TEST_SEED_BASE)."""
@@ -131,80 +140,6 @@ def mesh_objects(folder: Path) -> list[TrainObject]:
     return out
 
 
-# ----------------------------------------------------------------------------- hypotheses, errors
-def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(axis * ang[:, None]).as_matrix()
-
-
-def perturbed_poses(T_gt: np.ndarray, n: int, diameter: float, rng: np.random.Generator) -> np.ndarray:
-    """(n, 4, 4) poses around T_gt: index 0 ground-truth-like (0.5 deg, 1 mm), then a spread.
-
-    Rotation angles: a third small (|N(0, 5 deg)|), a third medium (|N(0, 30 deg)|), a third
-    uniform up to 180 deg, about random axes through the object origin; translations
-    N(0, s) per axis with s log-uniform in [2 mm, 0.3 x diameter + 1 cm].
-    """
-    ax = rng.normal(size=(n, 3))
-    ax /= np.linalg.norm(ax, axis=1, keepdims=True)
-    kind = rng.integers(0, 3, n)
-    ang = np.where(
-        kind == 0,
-        np.abs(rng.normal(0, np.deg2rad(5), n)),
-        np.where(kind == 1, np.abs(rng.normal(0, np.deg2rad(30), n)), rng.uniform(0, np.pi, n)),
-    )
-    s = np.exp(rng.uniform(np.log(0.002), np.log(0.3 * diameter + 0.01), n))
-    dt = rng.normal(size=(n, 3)) * s[:, None]
-    ang[0] = np.deg2rad(0.5)
-    dt[0] = rng.normal(size=3) * 0.001 / np.sqrt(3)
-    T = np.repeat(T_gt[None], n, axis=0).copy()
-    T[:, :3, :3] = T_gt[:3, :3] @ _axis_angle(ax, ang)
-    T[:, :3, 3] += dt
-    return T
-
-
-def axis_rotations(T_gt: np.ndarray, model: ObjectModel, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 4, 4) hard negatives: the ground truth turned about one of the model's principal axes
-    through its centroid (half by 90/180/270 deg, half by 15-345 deg), plus 2 deg / 2 mm of noise.
-
-    Why: on a can, box or bottle such a pose fits depth and normals as well as the truth, and
-    only the print tells them apart; random perturbations almost never produce one, so the
-    scorer learns little colour discrimination from them. On the benchmarks' labelled cans and
-    boxes the chosen poses were exactly these turns (high AR_VSD, low AR_MSSD; scorer.md).
-    Objects that are really symmetric get ~0 error from ADD-S, as they should.
-    """
-    pts = model.points.astype(np.float64)
-    c = pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(np.cov((pts - c).T))
-    axes = vecs.T[rng.integers(0, 3, n)]
-    discrete = rng.uniform(size=n) < 0.5
-    ang = np.where(discrete, np.deg2rad(90.0) * rng.integers(1, 4, n), rng.uniform(np.deg2rad(15), np.deg2rad(345), n))
-    R = _axis_angle(axes, ang)
-    noise_ax = rng.normal(size=(n, 3))
-    noise_ax /= np.linalg.norm(noise_ax, axis=1, keepdims=True)
-    R = R @ _axis_angle(noise_ax, np.abs(rng.normal(0, np.deg2rad(2), n)))
-    T_obj = np.repeat(np.eye(4)[None], n, axis=0)
-    T_obj[:, :3, :3] = R
-    T_obj[:, :3, 3] = c - R @ c + rng.normal(size=(n, 3)) * 0.002 / np.sqrt(3)
-    return np.asarray(T_gt)[None] @ T_obj
-
-
-def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n: int, seed: int) -> int:
-    """Append `n` `axis_rotations` (and their errors) to every *training* sample, in place;
-    validation samples keep the hypotheses the estimator would give. Returns the count added."""
-    rng = np.random.default_rng([seed, 4242])
-    added = 0
-    for s in samples:
-        if s.is_val or n <= 0:
-            continue
-        m = models[s.obj]
-        T = axis_rotations(s.T_gt, m, n, rng)
-        s.T_hyps = np.concatenate([s.T_hyps, T.astype(s.T_hyps.dtype)])
-        s.errors = np.concatenate([s.errors, pose_errors(m, T, s.T_gt).astype(s.errors.dtype)])
-        added += n
-    return added
-
-
 def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterations: int, progress: bool = False) -> int:
     """Move every sample's hypotheses onto its observed surface as the estimator does before
     rating (`EstimatorConfig.align_iterations`), in place, and recompute their errors, so the
@@ -223,120 +158,6 @@ def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterati
         s.errors = pose_errors(m, T, s.T_gt).astype(s.errors.dtype)
         n += len(T)
     return n
-
-
-def pose_errors(model: ObjectModel, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
-    """(M,) ADD (asymmetric objects) or ADD-S (symmetric), metres; vectorised over hypotheses."""
-    pts = model.points
-    if len(pts) > max_points:
-        pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
-    p = torch.as_tensor(pts, dtype=torch.float64)
-    T = torch.as_tensor(np.asarray(T_hyps), dtype=torch.float64)
-    Tg = torch.as_tensor(np.asarray(T_gt), dtype=torch.float64)
-    est = p @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    gt = p @ Tg[:3, :3].T + Tg[:3, 3]
-    if model.symmetries.is_symmetric:
-        d = torch.cdist(est, gt[None].expand(est.shape[0], -1, -1)).amin(-1)
-    else:
-        d = (est - gt).norm(dim=-1)
-    return d.mean(1).numpy()
-
-
-# ----------------------------------------------------------------------------- samples on disk
-@dataclass
-class Sample:
-    """One (image, object) training sample as cached on disk."""
-
-    rgb: np.ndarray
-    depth: np.ndarray
-    K: np.ndarray
-    T_hyps: np.ndarray
-    errors: np.ndarray
-    T_gt: np.ndarray
-    obj: str
-    point_idx: np.ndarray
-    image_key: str
-    is_val: bool
-
-
-def save_object(obj: TrainObject, folder: Path) -> None:
-    import io
-
-    from app.core.io import atomic_write_bytes
-
-    m = obj.model
-    buf = io.BytesIO()
-    np.savez(
-        buf,
-        points=m.points,
-        normals=m.normals,
-        colors=m.colors,
-        diameter=m.diameter,
-        sym_discrete=m.symmetries.discrete,
-        sym_axes=m.symmetries.continuous_axes,
-        sym_offsets=m.symmetries.continuous_offsets,
-        has_color=m.has_color,
-    )
-    atomic_write_bytes(folder / "objects" / f"{obj.name}.npz", buf.getvalue())
-
-
-def load_objects(folder: Path) -> dict[str, ObjectModel]:
-    out = {}
-    for p in sorted((folder / "objects").glob("*.npz")):
-        z = np.load(p)
-        out[p.stem] = ObjectModel(
-            p.stem,
-            z["points"],
-            z["normals"],
-            z["colors"],
-            float(z["diameter"]),
-            symmetries=Symmetries(z["sym_discrete"], z["sym_axes"], z["sym_offsets"]),
-            has_color=bool(z["has_color"]),
-        )
-    return out
-
-
-def save_sample(s: Sample, folder: Path, index: int) -> None:
-    import io
-
-    from app.core.io import atomic_write_bytes
-
-    buf = io.BytesIO()
-    np.savez_compressed(
-        buf,
-        rgb=s.rgb,
-        depth=s.depth,
-        K=s.K,
-        T_hyps=s.T_hyps,
-        errors=s.errors,
-        T_gt=s.T_gt,
-        obj=s.obj,
-        point_idx=s.point_idx,
-        image_key=s.image_key,
-        is_val=s.is_val,
-    )
-    atomic_write_bytes(folder / "samples" / f"{index:06d}.npz", buf.getvalue())
-
-
-def load_samples(folder: Path) -> list[Sample]:
-    out = []
-    for p in sorted((folder / "samples").glob("*.npz")):
-        z = np.load(p)
-        out.append(
-            Sample(
-                z["rgb"],
-                z["depth"],
-                z["K"],
-                z["T_hyps"],
-                z["errors"],
-                z["T_gt"],
-                str(z["obj"]),
-                z["point_idx"],
-                str(z["image_key"]),
-                bool(z["is_val"]),
-            )
-        )
-    return out
 
 
 def _point_subset(n_model: int, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -362,7 +183,7 @@ def generate_cache(
     from tqdm import tqdm
 
     from app.core.io import atomic_dir, atomic_write_json
-    from app.hypotheses.scenes import render_scene
+    from app.studies.hypothesis_scenes import render_scene
 
     if n_images < 2:
         raise AppError("--generate needs at least 2 images (one for validation)")
@@ -370,7 +191,7 @@ def generate_cache(
     rng = np.random.default_rng(seed)
     with atomic_dir(Path(out), overwrite=True) as tmp:
         for o in objs:
-            save_object(o, tmp)
+            save_object(o.name, o.model, tmp)
         per_obj: dict[str, int] = {}
         assign = [i % len(objs) for i in range(n_images)]
         n_per = {j: assign.count(j) for j in set(assign)}
@@ -565,14 +386,14 @@ def cache_from_bop(
                     symmetries=ds.symmetries(g.obj_id),
                     has_color=sp.has_color,
                 )
-                save_object(TrainObject(name, models[g.obj_id]), tmp)
+                save_object(name, models[g.obj_id], tmp)
             m = models[g.obj_id]
             if frame_key != (sid, im):
                 frame_key, frame = (sid, im), ds.load_frame(split, sid, im)
             T = perturbed_poses(g.T_cam_obj, hyps_per_image, m.diameter, rng)
             if lib is not None:
                 if g.obj_id not in lib_objs:
-                    from app.evaluation.runner import library_name
+                    from app.studies.bop_runner import library_name
 
                     lib_objs[g.obj_id] = lib.load(library_name(g.obj_id))
                 extra = real_hypotheses(frame, lib_objs[g.obj_id], real[0], real[1], rng, seed)
@@ -616,7 +437,7 @@ def cache_from_bop(
 def register_training_library(root: Path, library_dir: Path, pool=None, progress: bool = True) -> Path:
     """Register the dataset's training objects (PPF table and SIFT views, no grasps) so the
     estimator's generators can make hypotheses on the training images; with a `pool` (anything
-    with `workers` and `map(fn, items)`, e.g. `app.evaluation.parallel.WorkerPool`) one share
+    with `workers` and `map(fn, items)`, e.g. `app.studies.parallel.WorkerPool`) one share
     of the objects per worker."""
     from app.bop.dataset import BopDataset
 
@@ -639,7 +460,7 @@ def _register_ids(root: Path, library_dir: Path, obj_ids: list[int], progress: b
     import torch as _torch
 
     from app.bop.dataset import BopDataset
-    from app.evaluation.runner import prepare_library
+    from app.studies.bop_runner import prepare_library
 
     _torch.set_num_threads(1)
     prepare_library(BopDataset(root), obj_ids, Path(library_dir), progress=progress, skip=("grasps",))
@@ -675,17 +496,6 @@ def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, po
 
     atomic_write_json(target / "parts.json", {"parts": [p.name for p in parts]})
     return parts
-
-
-def cache_folders(path: Path) -> list[Path]:
-    """The folders holding a sample cache's samples: the cache itself, or the parts that
-    `build_bop_cache` wrote over several workers."""
-    path = Path(path)
-    if (path / "parts.json").is_file():
-        return [path / p for p in json.loads((path / "parts.json").read_text())["parts"]]
-    if (path / "cache.json").is_file():
-        return [path]
-    raise AppError(f"{path} is not a sample cache (no cache.json); give the cache folders `train` wrote")
 
 
 def open_data(
@@ -734,7 +544,7 @@ def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) 
     n_added = []
     with atomic_dir(out, overwrite=True) as tmp:
         for name, m in models.items():
-            save_object(TrainObject(name, m), tmp)
+            save_object(name, m, tmp)
         for i, s in enumerate(tqdm(samples, desc="PPF hypotheses", disable=not progress)):
             m = models[s.obj]
             if s.obj not in ppf_models:

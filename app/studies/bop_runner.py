@@ -56,7 +56,8 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
                     skip: tuple[str, ...] = ()):
     """An `ObjectLibrary` holding every object in `obj_ids`, registering the missing ones from
     the dataset's models (PLY in mm, symmetries from models_info)."""
-    from app.library import ObjectLibrary, register_object
+    from app.library import ObjectLibrary
+    from app.registration import register_object
 
     lib = ObjectLibrary(library_dir)
     missing = [o for o in obj_ids if library_name(o) not in lib]
@@ -146,7 +147,7 @@ sends one job per method and chunk of images, all on the same library)."""
 
 @dataclass
 class _ImageJob:
-    """One run's images as a job for `app.evaluation.parallel.WorkerPool`: sent once to each
+    """One run's images as a job for `app.studies.parallel.WorkerPool`: sent once to each
     worker, which opens the dataset and loads library objects on first use and keeps them."""
 
     dataset: str
@@ -181,7 +182,7 @@ def _run_on_pool(pool, job: _ImageJob, todo: list, by_image: dict, rows: list, s
     """The images of `todo` on the pool's workers. After each finished image the CSV and the
     stages file are rewritten with every image finished so far, in `todo` order (so a complete
     run writes what the in-process loop writes); a rerun skips them as it skips its own."""
-    from app.evaluation.parallel import WorkerLost
+    from app.studies.parallel import WorkerLost
 
     base_rows, base_images = list(rows), dict(stages["images"])
     done: dict[int, ImageResult] = {}
@@ -225,7 +226,7 @@ def run_bop(
     (default: the library at `library_dir`, default DATASET/library, filled from the dataset's
     models on first use). `limit`: only the first N target images. `on_estimate(frame, obj, est,
     gt_T_cam_obj, image_index)`, when given, sees every estimate (the `--record` recorder).
-    `pool` (an `app.evaluation.parallel.WorkerPool`): estimate the images on its workers, which
+    `pool` (an `app.studies.parallel.WorkerPool`): estimate the images on its workers, which
     load the objects from the library themselves (or call an injected `get_object`); the
     estimator, scorer and config are sent to them, so they must pickle.
     `instances`: for a target with inst_count n > 1, n poses, one per instance, found or not, as

@@ -1,12 +1,12 @@
 """Oracle recall of the hypothesis generators: does the set hold a pose with MSSD < 0.1 x diameter?
 
-    python -m app.hypotheses.evaluate_recall --preset ycbv-like --min-targets 100 --out ycbv.json
-    python -m app.hypotheses.evaluate_recall --dataset DATA/lmo_like --out lmo.json
+    python -m app.studies.recall --preset ycbv-like --min-targets 100 --out ycbv.json
+    python -m app.studies.recall --dataset DATA/lmo_like --out lmo.json
 
 For each target (a GT instance with >= 10 % visible surface) it reports, per generator (our PPF
 top-100, SIFT up to 1000, both, OpenCV's PPF top-100 at equal sampling): oracle recall, top-1
 recall by the generator's own score, and the per-image time. `--preset` renders clutter scenes of
-the simulator's test catalogue with Open3D ray casting (`app.hypotheses.scenes.render_clutter`:
+the simulator's test catalogue with Open3D ray casting (`app.studies.hypothesis_scenes.render_clutter`:
 textured objects for ycbv-like, plain / low-texture ones for lmo-like); `--dataset` reads a BOP
 folder (e.g. from `python -m app synth`).
 """
@@ -71,10 +71,10 @@ def _prepare_object(
     """Model points, PPF / SIFT / OpenCV models of one object (timed into `timings`)."""
     from app.core.types import replace
     from app.evaluation.metrics import symmetry_transforms
-    from app.hypotheses.opencv_ppf import train_opencv_ppf
     from app.hypotheses.ppf import build_ppf_model
-    from app.hypotheses.scenes import object_model_from_mesh
     from app.hypotheses.sift import build_sift_model
+    from app.studies.hypothesis_scenes import object_model_from_mesh
+    from app.studies.opencv_ppf import train_opencv_ppf
 
     model = replace(object_model_from_mesh(mesh, name=name, seed=seed), symmetries=symmetries)
     v = np.asarray(mesh.vertices, dtype=np.float64)
@@ -96,10 +96,10 @@ def _prepare_object(
 
 def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
     """Objects and an iterator of (frame, [(object, T_gt)]) for the built-in clutter scenes."""
-    from app.hypotheses.scenes import render_clutter
     from app.library.mesh import load_mesh
-    from app.library.register import symmetries_from_bop
+    from app.library.symmetries import symmetries_from_bop
     from app.sim.catalog import list_objects, materialize
+    from app.studies.hypothesis_scenes import render_clutter
 
     textured = preset == "ycbv-like"
     specs = [s for s in list_objects("test", textured=textured) if s.source == "procedural"]
@@ -170,9 +170,9 @@ def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf_set
     from tqdm import tqdm
 
     from app.hypotheses._scene import scene_cloud
-    from app.hypotheses.opencv_ppf import opencv_ppf_hypotheses
     from app.hypotheses.ppf import ppf_hypotheses
     from app.hypotheses.sift import sift_hypotheses
+    from app.studies.opencv_ppf import opencv_ppf_hypotheses
 
     rows = []
     bar = tqdm(desc="targets", unit="target", file=sys.stderr)
@@ -241,7 +241,7 @@ def summarise(rows: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m app.hypotheses.evaluate_recall", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m app.studies.recall", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--preset", choices=("ycbv-like", "lmo-like"))
     src.add_argument("--dataset", type=Path, help="a BOP dataset folder")

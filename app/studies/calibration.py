@@ -72,7 +72,7 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig, estimate_pose
     from app.evaluation.metrics import mssd, symmetry_transforms
-    from app.evaluation.runner import library_name, prepare_library
+    from app.studies.bop_runner import library_name, prepare_library
 
     config = config or EstimatorConfig(calibration="")  # the raw evidence; no confidence needed
     ds = BopDataset(dataset)

@@ -278,21 +278,4 @@ def T_up_board(spec: BoardSpec) -> np.ndarray:
     return T
 
 
-def board_plane_mesh(spec: BoardSpec, margin_m: float = 0.0):
-    """A textured quad of the board in the board-up frame, for simulators and viewers.
-
-    Returns (vertices (4, 3), faces (2, 3), uv (4, 2)) with OBJ/OpenGL texture coordinates
-    (v = 0 at the image bottom) for the image `board_image(...)`; the quad is the board extent,
-    grown by `margin_m` on each side (uv then run outside [0, 1]: use a white border or clamp).
-    """
-    w, h = board_size_m(spec)
-    m = margin_m
-    xs = np.array([-w / 2 - m, w / 2 + m, w / 2 + m, -w / 2 - m])
-    ys = np.array([-h / 2 - m, -h / 2 - m, h / 2 + m, h / 2 + m])
-    vertices = np.stack([xs, ys, np.zeros(4)], axis=1)
-    uv = np.stack([(xs + w / 2) / w, (ys + h / 2) / h], axis=1)
-    faces = np.array([[0, 1, 2], [0, 2, 3]])
-    return vertices, faces, uv
-
-
-DEFAULT_BOARD = Path(__file__).resolve().parents[1] / "assets" / "boards" / "charuco_5x7.json"
+DEFAULT_BOARD = Path(__file__).resolve().parents[2] / "assets" / "boards" / "charuco_5x7.json"

@@ -22,6 +22,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.geometry.transforms import invert_T, look_at, make_T, rotation_error_deg
 from grasping.execute import OUTCOMES, ExecConfig, PlanConfig, rehearse_grasp
+from grasping.io import library_grasps
 
 POSE_SOURCES = ("estimated", "ppf", "gt")
 SOURCE_METHOD = {"estimated": "both+zephyr", "ppf": "ppf"}
@@ -502,10 +503,10 @@ def simulator_grasps(obj, seed: int = 0, grasp_set: str = "both") -> list:
     if grasp_set not in ("library", "hull", "both"):
         raise AppError(f"grasp set must be library, hull or both, got {grasp_set!r}")
     if grasp_set == "library":
-        return list(obj.grasps)
+        return list(library_grasps(obj))
     grasps = hull_grasps(obj, seed)
     if grasp_set == "both":
-        grasps = grasps_on_hull(list(obj.grasps), obj.mesh) + grasps
+        grasps = grasps_on_hull(list(library_grasps(obj)), obj.mesh) + grasps
     return sorted(grasps, key=lambda g: -g.quality)
 
 

@@ -1,13 +1,13 @@
 """Scorer studies: the cost of the inference shortcuts, and the paper's ablations.
 
-    python -m app.scoring.ablations test-cache --out runs/scorer/test_cache --images 96
-    python -m app.scoring.ablations shortcuts --weights assets/scorer/zephyr_scorer.pt \
+    python -m app.studies.ablations test-cache --out runs/scorer/test_cache --images 96
+    python -m app.studies.ablations shortcuts --weights assets/scorer/zephyr_scorer.pt \
         --data runs/scorer/test_cache --json runs/scorer/shortcuts.json
-    python -m app.scoring.ablations ppf-cache --src runs/scorer/test_cache --out runs/scorer/test_cache_ppf48
-    python -m app.scoring.ablations ppf-test --data runs/scorer/test_cache_ppf48
-    python -m app.scoring.ablations bench-cache --bench BENCH_OUT [--weights W] --k 1 5 --stride 2
-    python -m app.scoring.ablations validate --data CACHE... --weights W1 W2 --json val.json
-    python -m app.scoring.ablations variants --train runs/scorer/cache/gen_... \
+    python -m app.studies.ablations ppf-cache --src runs/scorer/test_cache --out runs/scorer/test_cache_ppf48
+    python -m app.studies.ablations ppf-test --data runs/scorer/test_cache_ppf48
+    python -m app.studies.ablations bench-cache --bench BENCH_OUT [--weights W] --k 1 5 --stride 2
+    python -m app.studies.ablations validate --data CACHE... --weights W1 W2 --json val.json
+    python -m app.studies.ablations variants --train runs/scorer/cache/gen_... \
         --test runs/scorer/test_cache --epochs 8 --json runs/scorer/ablations.json
 
 `test-cache` renders scenes of HELD-OUT procedural objects (seeds from TEST_SEED_BASE, never
@@ -42,8 +42,8 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _load(folder: Path):
+    from app.scoring.samples import load_objects, load_samples
     from app.scoring.train import prepare
-    from app.scoring.training_data import load_objects, load_samples
 
     return prepare(load_samples(Path(folder)), load_objects(Path(folder)))
 
@@ -189,8 +189,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
     from app.estimation.pose_error import adds_or_add
-    from app.evaluation.benchmark import CachedEstimator, _library_getter
     from app.scoring.network import load_scorer
+    from app.studies.benchmark import CachedEstimator, _library_getter
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
     overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}
@@ -230,8 +230,9 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
     run; this compares runs and soups on one set."""
     from app.core.errors import AppError
     from app.scoring.network import load_scorer
+    from app.scoring.samples import cache_folders, load_objects, load_samples
     from app.scoring.train import TrainConfig, evaluate, prepare
-    from app.scoring.training_data import align_samples, cache_folders, load_objects, load_samples
+    from app.studies.training_data import align_samples
 
     samples, models = [], {}
     for c in caches:
@@ -259,7 +260,7 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
 def main(argv: list[str] | None = None) -> int:
     from app.core.io import atomic_write_json
 
-    p = argparse.ArgumentParser(prog="python -m app.scoring.ablations", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m app.studies.ablations", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("test-cache", help="render scenes of held-out (test) objects")
     a.add_argument("--out", type=Path, required=True)
@@ -316,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(getattr(args, "threads", 1))
     if args.cmd == "test-cache":
-        from app.scoring.training_data import TEST_SEED_BASE, generate_cache
+        from app.studies.training_data import TEST_SEED_BASE, generate_cache
 
         generate_cache(
             args.out,
@@ -330,7 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0
     if args.cmd == "ppf-cache":
-        from app.scoring.training_data import add_ppf_hypotheses
+        from app.studies.training_data import add_ppf_hypotheses
 
         add_ppf_hypotheses(args.src, args.out, args.k)
         return 0

@@ -196,8 +196,8 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
 
     With `limit`, only the first `limit` target images are run and evaluated.
     """
-    from app.evaluation.parallel import WorkerLost
-    from app.evaluation.runner import run_bop
+    from app.studies.bop_runner import run_bop
+    from app.studies.parallel import WorkerLost
 
     try:
         run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
@@ -270,7 +270,7 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
 
 def _library_getter(ds_dir: Path, obj_ids: list[int], progress: bool):
     from app.bop import BopDataset
-    from app.evaluation.runner import library_name, prepare_library
+    from app.studies.bop_runner import library_name, prepare_library
 
     lib = prepare_library(BopDataset(ds_dir), obj_ids, ds_dir / "library", progress=progress)
     cache: dict = {}
@@ -314,15 +314,15 @@ def run_benchmark(
     when time is up; the report then says on how many targets it was measured. Everything is
     resumable: a rerun continues where the last one stopped.
 
-    `pool` (an `app.evaluation.parallel.WorkerPool`): every run's images on its workers, which
+    `pool` (an `app.studies.parallel.WorkerPool`): every run's images on its workers, which
     load the objects from each dataset's library themselves (an injected `get_object` is sent
     to them instead); a chunk is then `chunk_images` images per worker, so that all are busy.
     The pictures are drawn in this process.
     """
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
-    from app.evaluation.parallel import WorkerLost
-    from app.evaluation.runner import run_bop
+    from app.studies.bop_runner import run_bop
+    from app.studies.parallel import WorkerLost
 
     out = Path(out)
     if pool is not None:
@@ -438,7 +438,7 @@ def _evaluate_run(ds, csv: Path, method: str) -> dict:
     counted from the file, so that a run resumed from its cache reports what a fresh one would."""
     from app.bop import load_results_csv
     from app.evaluation.ar import evaluate
-    from app.evaluation.runner import stages_path
+    from app.studies.bop_runner import stages_path
 
     rep = evaluate(ds, csv, progress=False)
     have = {(r.scene_id, r.im_id, r.obj_id) for r in load_results_csv(csv)}
