@@ -119,7 +119,7 @@ def run(args) -> Path:
         print(f"      registered in {reg.timings_s.get('total', timings['register']):.1f} s "
               f"({reg.n_points} points, diameter {reg.diameter * 1000:.0f} mm)")
 
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer() if "zephyr" in args.method else None
         t = time.perf_counter()

@@ -553,7 +553,7 @@ def run_trials(
     if method is not None and pose_source != "estimated":
         raise AppError("--method applies to --pose-source estimated only")
     if pose_source == "estimated" and (method or SOURCE_METHOD["estimated"]).endswith("+zephyr"):
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer(scorer_path)
     rec, record_note = None, ""

@@ -74,7 +74,8 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     import torch
 
     from app.estimation.estimator import EstimatorConfig
-    from app.scoring.network import ZephyrScorer, save_scorer
+    from app.scoring.network import ZephyrScorer
+    from app.scoring.weights import save_scorer
 
     stub = Stub()
     spec = B.BenchSpec("toy-like", "toy", 1, 2, 7, 5, {})

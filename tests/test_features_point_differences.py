@@ -276,7 +276,7 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
 def test_exact_cascade_ranks_the_exactly_rated_first():
     """The n best fast ratings are replaced by the exact network's; the rest keep their order
     below them, and pruned hypotheses stay pruned."""
-    from app.scoring.network import exact_cascade
+    from app.estimation.cascade import exact_cascade
 
     class Stub:
         def score(self, feats, exact=False):
@@ -297,7 +297,7 @@ def test_zephyr_rating_rerates_the_top_n_exactly(scene):
     from types import SimpleNamespace
 
     from app.estimation.estimator import EstimatorConfig, rate_hypotheses
-    from app.scoring.network import load_scorer
+    from app.scoring.weights import load_scorer
 
     frame, model, T = scene
     Ts = _jittered(T, 10, seed=3, t_sigma=0.01, deg=(0, 30))
@@ -317,7 +317,7 @@ def test_zephyr_rating_rerates_the_top_n_exactly(scene):
 
 
 def test_exact_cascade_averages_over_point_subsets_deterministically():
-    from app.scoring.network import exact_cascade
+    from app.estimation.cascade import exact_cascade
 
     seen = []
 

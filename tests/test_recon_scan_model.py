@@ -74,7 +74,7 @@ def test_scanned_box_registers_and_is_found_in_a_scene(scanned, box, tmp_path):
 
 
 def _scorer():
-    from app.scoring.network import load_scorer
+    from app.scoring.weights import load_scorer
 
     return load_scorer()
 

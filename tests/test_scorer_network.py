@@ -2,23 +2,32 @@
 
 from __future__ import annotations
 
+import argparse
+import json
+import threading
+
 import numpy as np
 import pytest
 import torch
 
-from app.scoring.network import (
-    DEFAULT_WEIGHTS,
-    ZephyrScorer,
+from app.cli import main
+from app.commands import bench
+from app.core.errors import AppError
+from app.geometry.transforms import random_rotation
+from app.scoring import fast_path
+from app.scoring.grouping import (
+    Grouping,
     ball_query,
     bucketed_grouping,
     compact_grouping,
+    exact_grouping,
     farthest_point_sample,
-    load_scorer,
     model_grouping,
-    n_parameters,
     reference_grouping,
-    save_scorer,
+    view_groupings,
 )
+from app.scoring.network import ZephyrScorer
+from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer, n_parameters, save_scorer
 
 
 def _randomise_bn(net: ZephyrScorer, seed: int = 0) -> ZephyrScorer:
@@ -99,8 +108,6 @@ def test_bucketed_grouping_keeps_each_group_and_drops_padding():
     """The fast path's grouping of two views: centroids reordered into runs of equal padded
     size common to both, each group's neighbour set unchanged, SA2 following the new order,
     fewer rows than one common padding; hypotheses of either view in one chunk."""
-    from app.scoring.network import Grouping
-
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
     x = _features(21, 700)  # normal (u, v): dense groups in the middle, sparse ones outside
@@ -135,25 +142,23 @@ def test_bucketed_grouping_keeps_each_group_and_drops_padding():
         ref = net(x, Grouping(grp.c1[bins], grp.n1[bins], grp.c2[bins], grp.n2[bins]))
     w = net._fast_weights(x)
     ws: dict = {}
-    small = net._fast(x[:5], bucketed_grouping(grp, step=16), bins[:5], chunk=4, w=w, ws=ws)  # buffers grow
-    fast = net._fast(x, b, bins, chunk=8, w=w, ws=ws)
+    small = fast_path.score_fast_part(x[:5], bucketed_grouping(grp, step=16), bins[:5], w, chunk=4, ws=ws)  # grows
+    fast = fast_path.score_fast_part(x, b, bins, w, chunk=8, ws=ws)
     assert torch.allclose(fast, ref, atol=1e-5, rtol=1e-4), (fast - ref).abs().max()
     assert torch.allclose(small, ref[:5], atol=1e-5, rtol=1e-4)
     with pytest.raises(ValueError, match="fast path"):
-        net._fast(x, grp, bins, w=w)
+        fast_path.score_fast_part(x, grp, bins, w)
 
 
 def test_scripted_fast_path_matches_its_plain_python_fallback(monkeypatch):
     """The fast path's loops run as TorchScript (no GIL) and, where TorchScript cannot compile,
     as the same functions in plain Python: identical scores either way, with two job threads,
     partial chunks and blocks, and hypotheses of several viewing directions."""
-    import app.scoring.network as network
-
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
     g = torch.Generator().manual_seed(3)
     pts = torch.randn(400, 3, generator=g) * torch.tensor([0.08, 0.05, 0.03])
-    views = network.view_groupings(pts.numpy())
+    views = view_groupings(pts.numpy())
     poses = np.tile(np.eye(4), (37, 1, 1))
     poses[:, :3, :3] = torch.linalg.qr(torch.randn(37, 3, 3, generator=g))[0].numpy()
     assert len(set(views.assign(poses).tolist())) > 5
@@ -162,23 +167,23 @@ def test_scripted_fast_path_matches_its_plain_python_fallback(monkeypatch):
     torch.set_num_threads(2)
     try:
         scripted = net.score(x, views=views, poses=poses, chunk=8)
-        assert isinstance(network._fast_sa1(), torch.jit.ScriptFunction)
-        monkeypatch.setattr(network, "USE_TORCHSCRIPT", False)
-        assert network._fast_sa1() is network._fast_sa1.__wrapped__
+        assert isinstance(fast_path._fast_sa1(), torch.jit.ScriptFunction)
+        monkeypatch.setattr(fast_path, "USE_TORCHSCRIPT", False)
+        assert fast_path._fast_sa1() is fast_path._fast_sa1.__wrapped__
         plain = net.score(x, views=views, poses=poses, chunk=8)
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(scripted, plain)
     # no source files to compile from (e.g. a zipped install): a warning, then plain Python
-    monkeypatch.setattr(network, "USE_TORCHSCRIPT", True)
-    monkeypatch.setattr(network, "_SCRIPTED", {})
+    monkeypatch.setattr(fast_path, "USE_TORCHSCRIPT", True)
+    monkeypatch.setattr(fast_path, "_SCRIPTED", {})
 
     def no_source(fn):
         raise OSError("could not get source code")
 
     monkeypatch.setattr(torch.jit, "script", no_source)
     with pytest.warns(RuntimeWarning, match="plain Python"):
-        assert network._fast_sa1() is network._fast_sa1.__wrapped__
+        assert fast_path._fast_sa1() is fast_path._fast_sa1.__wrapped__
     with torch.no_grad():
         ref = net(x, views.per_hypothesis(poses))  # the training forward on the same groupings
     assert torch.allclose(scripted, ref, atol=1e-5, rtol=1e-4), (scripted - ref).abs().max()
@@ -206,8 +211,6 @@ def test_averaged_scorer_is_the_mean_of_the_saved_ones(tmp_path, capsys):
     """`train --average A B --out C` (the shipped weights are two runs averaged): every
     parameter and BatchNorm statistic is the mean, the file loads and scores, and scorers of
     different variants are refused with a clear message."""
-    from app.cli import main
-
     torch.manual_seed(0)
     a, b = _randomise_bn(ZephyrScorer(), 0), _randomise_bn(ZephyrScorer(), 1)
     save_scorer(a, tmp_path / "a.pt")
@@ -229,8 +232,6 @@ def test_averaged_scorer_is_the_mean_of_the_saved_ones(tmp_path, capsys):
 
 
 def test_load_errors_are_user_errors(tmp_path):
-    from app.core.errors import AppError
-
     with pytest.raises(AppError, match="not found"):
         load_scorer(tmp_path / "missing.pt")
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
@@ -249,8 +250,6 @@ def test_shipped_weights_load_and_score_on_cpu():
 
 
 def test_view_groupings_match_the_training_forward_and_the_exact_statistics():
-    from app.geometry.transforms import random_rotation
-    from app.scoring.network import exact_grouping, view_groupings
 
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
@@ -279,11 +278,6 @@ def test_view_groupings_match_the_training_forward_and_the_exact_statistics():
 def test_bench_scoring_reports_the_issue_keys_and_the_estimators_rating_time(tmp_path):
     """`bench scoring` JSON: features / scoring / rating (fast + exact top-n) per hypothesis count,
     the matrix multiply of the same size, peak memory."""
-    import argparse
-    import json
-
-    from app.commands import bench
-
     p = argparse.ArgumentParser()
     bench.add_arguments(p)
     out = tmp_path / "s.json"
@@ -299,16 +293,12 @@ def test_bench_scoring_reports_the_issue_keys_and_the_estimators_rating_time(tmp
 def test_fast_path_parts_and_concurrent_callers_agree(monkeypatch):
     """Scores do not depend on how the batch is cut into parts (`_PART`), and two Python
     threads scoring at once (the work buffers are shared between calls) get their own answers."""
-    import threading
-
-    import app.scoring.network as network
-
     torch.manual_seed(0)
     net = _randomise_bn(ZephyrScorer())
     grp = model_grouping(np.random.default_rng(0).normal(size=(300, 3)))
     xa, xb = _features(23, 300, seed=1), _features(17, 300, seed=2)
     ref_a, ref_b = net.score(xa, grouping=grp), net.score(xb, grouping=grp)
-    monkeypatch.setattr(network, "_PART", 4)
+    monkeypatch.setattr(fast_path, "_PART", 4)
     assert torch.allclose(net.score(xa, grouping=grp), ref_a, atol=1e-6)
     got = {}
 

@@ -10,9 +10,11 @@ import pytest
 import torch
 
 from app.core.types import ObjectModel, Symmetries
-from app.scoring.network import ZephyrScorer, load_scorer, model_grouping
+from app.scoring.grouping import model_grouping
+from app.scoring.network import ZephyrScorer
 from app.scoring.train import dsac_loss
 from app.scoring.training_data import perturbed_poses, pose_errors
+from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer, save_scorer
 
 
 def test_dsac_loss_is_expected_log_error():
@@ -141,7 +143,6 @@ def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
 
 
 def _shipped():
-    from app.scoring.network import DEFAULT_WEIGHTS
 
     return DEFAULT_WEIGHTS
 
@@ -281,7 +282,6 @@ def test_validate_compares_weights_on_the_validation_samples_only(tmp_path, caps
     exact top-n; the ground-truth-like hypothesis is left out unless asked for; bad input is an
     error message, not a traceback."""
     from app.scoring.ablations import main, validate
-    from app.scoring.network import ZephyrScorer, save_scorer
     from app.scoring.training_data import generate_cache, load_samples
 
     cache = generate_cache(tmp_path / "c", 6, 5, 10, 96, n_objects=2, val_fraction=0.5, size=(160, 120),

@@ -33,7 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def network_macs_per_hypothesis(n_points: int = 1000) -> int:
     """Multiply-adds of the paper's network for one hypothesis (grouped rows x Cin x Cout)."""
-    from app.scoring.network import FC, SA1, SA2, SA3_MLP
+    from app.scoring.architecture import FC, SA1, SA2, SA3_MLP
 
     s1, _, k1, (a, b) = SA1
     s2, _, k2, (c, d) = SA2
@@ -73,11 +73,14 @@ def run(args: argparse.Namespace) -> dict:
 
     from app.core.environment import environment
     from app.core.types import replace
+    from app.estimation.cascade import exact_cascade
     from app.estimation.estimator import EstimatorConfig
     from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.scoring.features import point_differences, prepare_observation
-    from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, exact_cascade, load_scorer, view_groupings
+    from app.scoring.grouping import view_groupings
+    from app.scoring.network import ZephyrScorer
     from app.scoring.training_data import perturbed_poses
+    from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
 
     torch.set_num_threads(max(1, args.threads))
     rng = np.random.default_rng(args.seed)

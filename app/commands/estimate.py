@@ -141,7 +141,7 @@ def run(args) -> int:
     frame, gts = load_input(args)
     scorer = None
     if "zephyr" in args.method:
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer(args.scorer)
     gt_for_oracle = None

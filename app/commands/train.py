@@ -197,7 +197,7 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
 
 
 def _average(args: argparse.Namespace) -> int:
-    from app.scoring.network import average_scorers, save_scorer
+    from app.scoring.weights import average_scorers, save_scorer
 
     if args.out.suffix != ".pt":
         raise AppError(f"--out {args.out} must end in .pt")

@@ -154,7 +154,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         scores = np.asarray(scores_from_features(feats, valid, obj.model), dtype=np.float64)
     else:
         if scorer is None:
-            from app.scoring.network import load_scorer
+            from app.scoring.weights import load_scorer
 
             scorer = load_scorer()
         scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
@@ -178,7 +178,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
     scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
     if rater == "zephyr" and config.exact_top_n > 0:
         t = time.perf_counter()
-        from app.scoring.network import exact_cascade
+        from app.estimation.cascade import exact_cascade
 
         scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
                                seed=config.seed)
@@ -224,7 +224,7 @@ def _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj) ->
     t0 = time.perf_counter()
     generation_s = sum(timings.values())
     if rater == "zephyr" and scorer is None:  # loaded here: the confidence scores with it too
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer()
     if config.align_iterations > 0 and rater != "generator":

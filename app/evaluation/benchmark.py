@@ -140,7 +140,7 @@ def _scorer_and_tag(weights, methods) -> tuple[object, str | None]:
     """(the scorer to rate with or None, a short sha1 of its weights file for the CSV names)."""
     if not any(m.endswith("+zephyr") for m in methods):
         return None, None
-    from app.scoring.network import DEFAULT_WEIGHTS, load_scorer
+    from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
 
     path = Path(weights) if weights else DEFAULT_WEIGHTS
     if not path.is_file():
@@ -240,7 +240,7 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
     ds = BopDataset(ds_dir)
     method = "both+zephyr"
     if isinstance(estimator, CachedEstimator) and scorer is None:
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         try:
             scorer = load_scorer()

@@ -54,7 +54,7 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
 
 def _settings_key(method: str, config) -> str:
-    from app.scoring.network import DEFAULT_WEIGHTS
+    from app.scoring.weights import DEFAULT_WEIGHTS
 
     w = Path(DEFAULT_WEIGHTS)
     blob = json.dumps({"method": method, "config": asdict(config), "weights": w.stat().st_size if w.is_file() else 0},
@@ -95,7 +95,7 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
     syms: dict[int, np.ndarray] = {}
     scorer = None
     if method.endswith("+zephyr"):
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer()
     by_image: dict[tuple[int, int], list[tuple[int, int]]] = {}

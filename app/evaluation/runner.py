@@ -289,7 +289,7 @@ def run_bop(
                 cache[obj_id] = lib.load(library_name(obj_id))
             return cache[obj_id]
     if scorer is None and wants_scorer and method.endswith("+zephyr") and todo:
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer()
     if config is None:

@@ -1,7 +1,8 @@
 """Scoring: point-difference features, the ZePHyR network, its training, the hand-written score.
 
 Public names of the features and the hand-written score are re-exported here; the network
-lives in `app.scoring.network` (imported on its own, it is the heavier module).
+(`app.scoring.network`, `weights`, `grouping`, `fast_path`) is imported on its own, it is the
+heavier part.
 """
 
 from app.scoring.features import (

@@ -49,8 +49,9 @@ def _load(folder: Path):
 
 
 def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
-    from app.scoring.network import load_scorer, model_grouping, reference_grouping
+    from app.scoring.grouping import model_grouping, reference_grouping
     from app.scoring.train import TrainConfig, sample_features
+    from app.scoring.weights import load_scorer
 
     net = load_scorer(weights)
     cfg = TrainConfig()
@@ -101,7 +102,7 @@ def ppf_test(weights: Path | None, data: Path, first: int = 48) -> dict:
     """Scorer vs PPF's own ranking on a cache made by `add_ppf_hypotheses`: only the PPF
     hypotheses (indices `first`:) are rated, so no ground-truth-like pose is there to find."""
     from app.scoring.features import observation_from_arrays, point_differences
-    from app.scoring.network import load_scorer
+    from app.scoring.weights import load_scorer
 
     net = load_scorer(weights)
     r = {"scorer": [], "ppf_top1": [], "oracle": []}
@@ -190,7 +191,7 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.estimation.estimator import EstimatorConfig
     from app.estimation.pose_error import adds_or_add
     from app.evaluation.benchmark import CachedEstimator, _library_getter
-    from app.scoring.network import load_scorer
+    from app.scoring.weights import load_scorer
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
     overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}
@@ -229,9 +230,9 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
     `exact_top_n` (without the estimator's subset averaging). `train` logs the first for one
     run; this compares runs and soups on one set."""
     from app.core.errors import AppError
-    from app.scoring.network import load_scorer
     from app.scoring.train import TrainConfig, evaluate, prepare
     from app.scoring.training_data import align_samples, cache_folders, load_objects, load_samples
+    from app.scoring.weights import load_scorer
 
     samples, models = [], {}
     for c in caches:

@@ -7,10 +7,10 @@ BatchNorm sees one image's hypotheses, as in the reference).
 
 Adam 3e-4, learning rate x0.1 after 30 % and 80 % of the epochs (the method's 30 and 80 of 100),
 the epoch with the lowest validation error on SEEN objects (held-out images) is kept. The
-network is trained with the grouping fixed per object (`model_grouping`), the grouping the fast
-inference path uses. Augmentation per step, all seeded: colour jitter of the observation
-(0.2/0.2/0.2/0.05), joint colour jitter of observation and model colours (0.5), Gaussian depth
-noise; the observation is rebuilt once per step (one normals + HSV pass).
+network is trained with the per-view grouping (`view_groupings`, `TrainConfig.grouping`), the
+grouping the fast inference path uses. Augmentation per step, all seeded: colour jitter of the
+observation (0.2/0.2/0.2/0.05), joint colour jitter of observation and model colours (0.5),
+Gaussian depth noise; the observation is rebuilt once per step (one normals + HSV pass).
 """
 
 from __future__ import annotations
@@ -26,17 +26,11 @@ import torch
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel
-from app.scoring.network import (
-    Grouping,
-    ViewGroupings,
-    ZephyrScorer,
-    exact_cascade,
-    exact_grouping,
-    model_grouping,
-    save_scorer,
-    view_groupings,
-)
+from app.estimation.cascade import exact_cascade
+from app.scoring.grouping import Grouping, ViewGroupings, exact_grouping, model_grouping, view_groupings
+from app.scoring.network import ZephyrScorer
 from app.scoring.training_data import Sample
+from app.scoring.weights import load_scorer, save_scorer
 
 LOG_EPS = 1e-6
 
@@ -315,8 +309,6 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
     rng = np.random.default_rng(cfg.seed)
     net = ZephyrScorer(in_channels=CONCAT_CHANNELS if cfg.concat else in_channels, variant=cfg.variant)
     if cfg.init is not None:
-        from app.scoring.network import load_scorer
-
         start = load_scorer(cfg.init)
         if (start.in_channels, start.variant) != (net.in_channels, net.variant):
             raise AppError(f"--init {cfg.init}: a {start.variant} scorer with {start.in_channels} input channels, "

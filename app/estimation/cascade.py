@@ -1,0 +1,44 @@
+"""The exact cascade: the best fast ratings rated again by the exact network, ranked first.
+
+A rating policy of the estimator, not part of the network: the fast path's shared groupings
+rank the whole set cheaply, and only its top n pay for the paper's per-hypothesis grouping.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from app.scoring.visibility import move_below
+
+
+def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, subset_fraction: float = 0.75,
+                  seed: int = 0) -> np.ndarray:
+    """`scores` with its n best finite entries replaced by the exact network's scores and every
+    other finite entry moved below the lowest of those (order kept), so that the ranking (argmax,
+    top-k) follows the exact rating first. -inf (pruned) stays -inf.
+
+    `subsets` > 0: the exact score is the mean over the full point set and that many random
+    subsets (`subset_fraction` of the points, fixed `seed`). The exact grouping depends on which
+    points farthest point sampling picks; averaging over several samples takes out part of that
+    noise (docs/notes/scorer.md, fifth session).
+    """
+    finite = np.isfinite(scores)
+    top = np.argsort(-scores, kind="stable")[: min(int(n), int(finite.sum()))]
+    if len(top) == 0:
+        return scores
+    f = feats[torch.as_tensor(top)]
+    exact = scorer.score(f, exact=True).cpu().numpy().astype(np.float64)
+    if subsets > 0:
+        rng = np.random.default_rng(seed)
+        n_pts = f.shape[1]
+        k = max(1, int(round(subset_fraction * n_pts)))
+        for _ in range(int(subsets)):
+            idx = torch.as_tensor(np.sort(rng.choice(n_pts, k, replace=False)))
+            exact += scorer.score(f[:, idx], exact=True).cpu().numpy().astype(np.float64)
+        exact /= 1 + int(subsets)
+    out = scores.copy()
+    out[top] = exact
+    rest = finite.copy()
+    rest[top] = False
+    return move_below(out, rest)
