@@ -10,7 +10,7 @@ import open3d as o3d
 from _objects import box_on_plane
 
 from app.hypotheses.icp import refine_pose
-from app.hypotheses.ppf import find_plane
+from app.hypotheses.plane import find_plane
 
 
 def test_icp_gives_the_same_bits_every_call():

@@ -8,7 +8,9 @@ import pytest
 from app.core.errors import AppError
 from app.core.types import SOURCE_PPF, RGBDFrame
 from app.geometry.transforms import rotation_error_deg
-from app.hypotheses.ppf import PPFModel, build_ppf_model, ppf_hypotheses, rotations_to_x
+from app.hypotheses.ppf import ppf_hypotheses
+from app.hypotheses.ppf_features import rotations_to_x
+from app.hypotheses.ppf_model import PPFModel, build_ppf_model
 from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
 
 

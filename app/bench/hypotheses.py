@@ -43,7 +43,8 @@ def run(args: argparse.Namespace) -> dict:
 
     from app.geometry.transforms import rotation_error_deg
     from app.hypotheses.icp import refine_pose
-    from app.hypotheses.ppf import build_ppf_model, ppf_hypotheses
+    from app.hypotheses.ppf import ppf_hypotheses
+    from app.hypotheses.ppf_model import build_ppf_model
     from app.hypotheses.scenes import object_model_from_mesh, render_scene, textured_box
     from app.hypotheses.sift import build_sift_model, sift_hypotheses
 

@@ -8,7 +8,7 @@ the object while the best hypothesis was near it had more than 5 % of their poin
 inside the dominant plane, and none of the 587 ground-truth poses of both benchmarks had more
 than 2 % (docs/notes/scorer.md, ninth session).
 
-The plane is Open3D's RANSAC plane of the observed points (`app.hypotheses.ppf.find_plane`,
+The plane is Open3D's RANSAC plane of the observed points (`app.hypotheses.plane.find_plane`,
 the one PPF removes before voting), kept only when it holds >= 20 % of them.
 """
 
@@ -17,6 +17,8 @@ from __future__ import annotations
 import numpy as np
 
 from app.core.types import RGBDFrame
+from app.geometry.depth import depth_to_points
+from app.hypotheses.plane import find_plane
 
 PLANE_VOXEL_M = 0.01
 """Voxel size of the point cloud the plane is fitted to (RANSAC on ~10k points)."""
@@ -25,9 +27,6 @@ PLANE_VOXEL_M = 0.01
 def support_plane(frame: RGBDFrame, seed: int = 0) -> np.ndarray | None:
     """(a, b, c, d) with unit normal and the camera on the positive side (d > 0), or None when no
     plane holds a fifth of the observed points."""
-    from app.geometry.depth import depth_to_points
-    from app.hypotheses.ppf import find_plane
-
     pts, _ = depth_to_points(frame.depth, frame.K, stride=2)
     if len(pts) < 100:
         return None

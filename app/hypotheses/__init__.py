@@ -1,7 +1,7 @@
 """Pose hypotheses: our vectorised PPF (Drost 2010 + Vidal 2018), SIFT single-match poses, ICP.
 
 Public entry points (docs/design.md):
-`build_ppf_model`, `PPFModel`, `ppf_hypotheses` (app.hypotheses.ppf);
+`build_ppf_model`, `PPFModel` (app.hypotheses.ppf_model), `ppf_hypotheses` (app.hypotheses.ppf);
 `build_sift_model`, `SiftModel`, `sift_hypotheses` (app.hypotheses.sift);
 `refine_pose`, `refine_poses`, `IcpResult` (app.hypotheses.icp);
 `align_hypotheses`, `align_to_depth` (app.hypotheses.align: all hypotheses at once, before rating).

@@ -72,7 +72,7 @@ def _prepare_object(
     from app.core.types import replace
     from app.evaluation.metrics import symmetry_transforms
     from app.hypotheses.opencv_ppf import train_opencv_ppf
-    from app.hypotheses.ppf import build_ppf_model
+    from app.hypotheses.ppf_model import build_ppf_model
     from app.hypotheses.scenes import object_model_from_mesh
     from app.hypotheses.sift import build_sift_model
 

@@ -16,7 +16,8 @@ import numpy as np
 
 from app.core.types import SOURCE_OTHER, ObjectModel, PoseHypotheses, RGBDFrame
 from app.hypotheses._scene import SceneCloud, scene_cloud
-from app.hypotheses.ppf import _remove_plane, normal_aware_downsample
+from app.hypotheses.plane import without_plane
+from app.hypotheses.ppf_features import normal_aware_downsample
 
 
 def train_opencv_ppf(model: ObjectModel, sampling: float = 0.05, dist_step: float = 0.05):
@@ -50,7 +51,7 @@ def opencv_ppf_hypotheses(
     pts, nrm = scene.points, scene.normals
     vox = sampling * model.diameter
     if remove_plane and len(pts) > 100:
-        pts, nrm = _remove_plane(pts, nrm, vox, seed)
+        pts, nrm = without_plane(pts, nrm, vox, seed)
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)
     if len(sp) < 10:
         return PoseHypotheses.empty()

@@ -24,6 +24,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
+from app.hypotheses.ppf_features import fibonacci_sphere
 
 FORMAT_VERSION = 1
 
@@ -233,7 +234,6 @@ def build_sift_model(
 
     from app.geometry.raycast import TexturedRenderer
     from app.geometry.transforms import invert_T, look_at
-    from app.hypotheses.ppf import fibonacci_sphere
 
     t0 = time.perf_counter()
     renderer = TexturedRenderer(mesh)

@@ -48,8 +48,8 @@ class LibraryObject:
 
     @functools.cached_property
     def ppf(self):
-        """The PPF model table (`app.hypotheses.ppf.PPFModel`)."""
-        return _load_extra("app.hypotheses.ppf", "PPFModel", self.dir / "ppf.npz", "PPF table", self.name)
+        """The PPF model table (`app.hypotheses.ppf_model.PPFModel`)."""
+        return _load_extra("app.hypotheses.ppf_model", "PPFModel", self.dir / "ppf.npz", "PPF table", self.name)
 
     @functools.cached_property
     def sift(self):

@@ -211,11 +211,11 @@ def register_object(
             np.savez(tmp / "points.npz", points=model.points, normals=model.normals, colors=model.colors)
             done("save")
 
-            build_ppf = None if "ppf" in skip else _optional_import("app.hypotheses.ppf", "build_ppf_model")
+            build_ppf = None if "ppf" in skip else _optional_import("app.hypotheses.ppf_model", "build_ppf_model")
             if "ppf" in skip:
                 report.skipped["ppf"] = "on request"
             elif build_ppf is None:
-                report.skipped["ppf"] = "app.hypotheses.ppf.build_ppf_model is not built yet"
+                report.skipped["ppf"] = "app.hypotheses.ppf_model.build_ppf_model is not built yet"
             else:
                 build_ppf(model, seed=seed).save(tmp / "ppf.npz")
             done("ppf")

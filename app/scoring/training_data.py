@@ -724,7 +724,8 @@ def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) 
 
     from app.core.io import atomic_dir, atomic_write_json
     from app.core.types import CameraIntrinsics, RGBDFrame
-    from app.hypotheses.ppf import build_ppf_model, ppf_hypotheses
+    from app.hypotheses.ppf import ppf_hypotheses
+    from app.hypotheses.ppf_model import build_ppf_model
 
     src, out = Path(src), Path(out)
     models = load_objects(src)
