@@ -16,12 +16,11 @@ from scipy.spatial.transform import Rotation
 from app.core.types import PoseHypotheses
 from app.geometry.transforms import look_at
 from app.library.mesh import sample_model_points
+from app.scoring.augmentation import augment_observation, joint_color_jitter
 from app.scoring.features import (
     CHANNELS,
-    augment_observation,
     free_space_from_features,
     free_space_violation,
-    joint_color_jitter,
     point_differences,
     point_differences_full,
     prepare_observation,

@@ -5,13 +5,12 @@ Public names of the features and the hand-written score are re-exported here; th
 heavier part.
 """
 
+from app.scoring.augmentation import augment_observation, joint_color_jitter
 from app.scoring.features import (
     CHANNELS,
     Observation,
     PointDifferences,
-    augment_observation,
     free_space_violation,
-    joint_color_jitter,
     point_differences,
     point_differences_full,
     prepare_observation,

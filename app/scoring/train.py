@@ -130,7 +130,8 @@ def prepare(samples: list[Sample], models: dict[str, ObjectModel]) -> list[Prepa
 def sample_features(ps: PreparedSample, cfg: TrainConfig, rng: np.random.Generator | None,
                     hyp_idx: np.ndarray | None = None) -> torch.Tensor:
     """(H, P, 7) features of one sample; augmented when `rng` is given."""
-    from app.scoring.features import color_jitter, observation_from_arrays, point_differences
+    from app.scoring.augmentation import color_jitter
+    from app.scoring.features import observation_from_arrays, point_differences
 
     s = ps.sample
     rgb = s.rgb.astype(np.float32) / 255.0
