@@ -1,7 +1,7 @@
 """`python -m app COMMAND`: one module per command under `app.commands`, imported lazily.
 
-Lazy imports keep `--help` fast and let a command that is not built yet say so instead of
-failing on import.
+Lazy imports keep `--help` fast: a command's module, and what it pulls in (torch, Open3D,
+PyBullet), loads only when that command runs.
 """
 
 from __future__ import annotations
@@ -38,12 +38,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _load(name: str):
-    try:
-        return importlib.import_module(f"app.commands.{name.replace('-', '_')}")
-    except ModuleNotFoundError as e:
-        if e.name == f"app.commands.{name.replace('-', '_')}":
-            return None
-        raise
+    return importlib.import_module(f"app.commands.{name.replace('-', '_')}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -69,9 +64,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
     module = _load(name)
-    if module is None:
-        print(f"error: the '{name}' command is not built yet in this version", file=sys.stderr)
-        return 3
     cmd_parser = _Parser(prog=f"python -m app {name}", description=module.HELP)
     module.add_arguments(cmd_parser)
     try:

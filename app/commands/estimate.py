@@ -193,7 +193,7 @@ def run(args) -> int:
 
         rec = rerun_log.open_recording(args.record, "zephyr-estimate")
         rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=0, gt=gt_T)
-        rerun_log.close_recording(rec)
+        rerun_log.close(rec)
     conf = "n/a" if est.confidence is None else f"{est.confidence:.2f}"
     print(f"pose of {args.object}: {'found' if est.found else 'NOT FOUND'} (confidence {conf}), score {est.score:.3f}, "
           f"{len(ests)} instance(s), {len(est.hypotheses)} hypotheses, {est.timings_s.get('total', 0):.2f} s",

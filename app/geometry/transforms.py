@@ -71,11 +71,3 @@ def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarra
 
     R = Rotation.random(1 if n is None else n, random_state=rng).as_matrix()
     return R[0] if n is None else R
-
-
-def orthonormalize(R: np.ndarray) -> np.ndarray:
-    """Closest rotation matrix (SVD), batched."""
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    U[..., :, -1] *= d[..., None]
-    return U @ Vt

@@ -24,19 +24,16 @@ class SceneCloud:
     """(H, W, 3) float32 per-pixel normals (zeros where undefined)."""
 
 
-def scene_cloud(
-    frame: RGBDFrame, stride: int = 2, normal_image: np.ndarray | None = None, normal_step: int = 5
-) -> SceneCloud:
+def scene_cloud(frame: RGBDFrame, stride: int = 2, normal_step: int = 5) -> SceneCloud:
     """Points (every `stride`-th pixel) and normals of `frame`; raises AppError on empty depth.
 
     `normal_step`: pixel distance of the central differences of `normals_from_depth` (larger =
-    smoother normals under sensor noise). 5 by measurement: on 19 targets of a
-    `synth --preset ycbv-like` set (stereo-like depth noise) PPF oracle recall rose from 0.26 with
-    2 to 0.53 with 5.
+    smoother normals under sensor noise). 5 by measurement: it doubled PPF oracle recall on the
+    stereo-like depth noise of `synth --preset ycbv-like` (docs/notes/hypotheses.md).
     """
     frame.check_depth()
     K = frame.K
-    N = normals_from_depth(frame.depth, K, step=normal_step) if normal_image is None else normal_image
+    N = normals_from_depth(frame.depth, K, step=normal_step)
     pts, px = depth_to_points(frame.depth, K, stride=stride)
     n = N[px[:, 1], px[:, 0]]
     ok = np.abs(n).sum(1) > 0

@@ -291,15 +291,14 @@ def sift_hypotheses(
     distinct_dist: float = 0.05,
     min_cos: float = 0.2,
     max_keypoints: int = 3000,
-    normal_image: np.ndarray | None = None,
     profile: dict | None = None,
 ) -> PoseHypotheses:
     """Up to `max_hypotheses` poses from single SIFT matches, scored by match quality (1 - ratio).
 
     When more matches pass the ratio test than `max_hypotheses`, they are drawn without
     replacement with probability proportional to quality (seeded). Normals come from a local
-    plane fit around each keypoint (`local_plane_normals`); `normal_image` is accepted for
-    interface symmetry with PPF and ignored.
+    plane fit around each keypoint (`local_plane_normals`), not from the scene's normal image:
+    the plane fit is steadier under depth noise (docs/notes/hypotheses.md).
     """
     import cv2
 

@@ -31,7 +31,6 @@ only on (preset, seed, sizes), and scene s is the same whatever `scenes` is.
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -462,11 +461,3 @@ def _sensor_record(sensor: SensorModel | str, scene_sensors: dict[int, str]) -> 
                 "sensor_presets": {n: dataclasses.asdict(SENSOR_PRESETS[n]) for n in sorted(set(scene_sensors.values()))}}
     name = next((n for n, m in SENSOR_PRESETS.items() if m == sensor), None)
     return {"sensor": dataclasses.asdict(sensor), "sensor_name": name}
-
-
-def load_objects_json(root: Path | str) -> dict[int, dict]:
-    """OUT/objects.json -> obj_id -> {name, source, mesh_path, ...}."""
-    p = Path(root) / "objects.json"
-    if not p.is_file():
-        raise AppError(f"{p} is missing; it is written by `python -m app synth`")
-    return {int(k): v for k, v in json.loads(p.read_text()).items()}

@@ -106,10 +106,6 @@ def close(rec) -> None:
     rec.disconnect()
 
 
-close_recording = close
-"""Alias of `close` (the name `estimate --record` uses)."""
-
-
 @contextlib.contextmanager
 def recording(path: str | Path, app_id: str = "zephyr") -> Iterator[object]:
     rec = open_recording(path, app_id)
