@@ -16,12 +16,11 @@ from scipy.spatial.transform import Rotation
 from app.core.types import PoseHypotheses
 from app.geometry.transforms import look_at
 from app.library.mesh import sample_model_points
+from app.scoring.augmentation import augment_observation, joint_color_jitter
 from app.scoring.features import (
     CHANNELS,
-    augment_observation,
     free_space_from_features,
     free_space_violation,
-    joint_color_jitter,
     point_differences,
     point_differences_full,
     prepare_observation,
@@ -276,7 +275,7 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
 def test_exact_cascade_ranks_the_exactly_rated_first():
     """The n best fast ratings are replaced by the exact network's; the rest keep their order
     below them, and pruned hypotheses stay pruned."""
-    from app.scoring.network import exact_cascade
+    from app.estimation.cascade import exact_cascade
 
     class Stub:
         def score(self, feats, exact=False):
@@ -297,7 +296,7 @@ def test_zephyr_rating_rerates_the_top_n_exactly(scene):
     from types import SimpleNamespace
 
     from app.estimation.estimator import EstimatorConfig, rate_hypotheses
-    from app.scoring.network import load_scorer
+    from app.scoring.weights import load_scorer
 
     frame, model, T = scene
     Ts = _jittered(T, 10, seed=3, t_sigma=0.01, deg=(0, 30))
@@ -317,7 +316,7 @@ def test_zephyr_rating_rerates_the_top_n_exactly(scene):
 
 
 def test_exact_cascade_averages_over_point_subsets_deterministically():
-    from app.scoring.network import exact_cascade
+    from app.estimation.cascade import exact_cascade
 
     seen = []
 

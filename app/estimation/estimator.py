@@ -108,7 +108,8 @@ def parse_method(method: str) -> tuple[tuple[str, ...], str]:
 def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig, timings: dict) -> PoseHypotheses:
     parts = []
     if "ppf" in sources:
-        from app.hypotheses.ppf import PPFModel, ppf_hypotheses
+        from app.hypotheses.ppf import ppf_hypotheses
+        from app.hypotheses.ppf_model import PPFModel
 
         t = time.perf_counter()
         table = obj.extra("ppf.npz", "PPF table", PPFModel.load)
@@ -156,7 +157,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
         scores = np.asarray(scores_from_features(feats, valid, obj.model), dtype=np.float64)
     else:
         if scorer is None:
-            from app.scoring.network import load_scorer
+            from app.scoring.weights import load_scorer
 
             scorer = load_scorer()
         scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
@@ -180,7 +181,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
     scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
     if rater == "zephyr" and config.exact_top_n > 0:
         t = time.perf_counter()
-        from app.scoring.network import exact_cascade
+        from app.estimation.cascade import exact_cascade
 
         scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
                                seed=config.seed)
@@ -226,7 +227,7 @@ def _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj) ->
     t0 = time.perf_counter()
     generation_s = sum(timings.values())
     if rater == "zephyr" and scorer is None:  # loaded here: the confidence scores with it too
-        from app.scoring.network import load_scorer
+        from app.scoring.weights import load_scorer
 
         scorer = load_scorer()
     if config.align_iterations > 0 and rater != "generator":

@@ -24,6 +24,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
+from app.hypotheses.ppf_features import fibonacci_sphere
 
 FORMAT_VERSION = 1
 
@@ -233,7 +234,6 @@ def build_sift_model(
 
     from app.geometry.raycast import TexturedRenderer
     from app.geometry.transforms import invert_T, look_at
-    from app.hypotheses.ppf import fibonacci_sphere
 
     t0 = time.perf_counter()
     renderer = TexturedRenderer(mesh)
@@ -291,15 +291,14 @@ def sift_hypotheses(
     distinct_dist: float = 0.05,
     min_cos: float = 0.2,
     max_keypoints: int = 3000,
-    normal_image: np.ndarray | None = None,
     profile: dict | None = None,
 ) -> PoseHypotheses:
     """Up to `max_hypotheses` poses from single SIFT matches, scored by match quality (1 - ratio).
 
     When more matches pass the ratio test than `max_hypotheses`, they are drawn without
     replacement with probability proportional to quality (seeded). Normals come from a local
-    plane fit around each keypoint (`local_plane_normals`); `normal_image` is accepted for
-    interface symmetry with PPF and ignored.
+    plane fit around each keypoint (`local_plane_normals`), not from the scene's normal image:
+    the plane fit is steadier under depth noise (docs/notes/hypotheses.md).
     """
     import cv2
 

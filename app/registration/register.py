@@ -22,7 +22,7 @@ from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import ObjectModel, Symmetries
 from app.core.validate import check_object_name
-from app.hypotheses import ppf, sift
+from app.hypotheses import ppf_model, sift
 from app.library.mesh import MAX_POINTS, VOXEL_LEAF_M, load_mesh, mesh_diameter, sample_model_points
 from app.library.symmetries import symmetries_from_bop, symmetries_to_json
 from grasping import annotate
@@ -155,7 +155,7 @@ def register_object(
             if "ppf" in skip:
                 report.skipped["ppf"] = "on request"
             else:
-                ppf.build_ppf_model(model, seed=seed).save(tmp / "ppf.npz")
+                ppf_model.build_ppf_model(model, seed=seed).save(tmp / "ppf.npz")
             done("ppf")
 
             if "sift" in skip:

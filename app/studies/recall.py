@@ -71,7 +71,7 @@ def _prepare_object(
     """Model points, PPF / SIFT / OpenCV models of one object (timed into `timings`)."""
     from app.core.types import replace
     from app.evaluation.metrics import symmetry_transforms
-    from app.hypotheses.ppf import build_ppf_model
+    from app.hypotheses.ppf_model import build_ppf_model
     from app.hypotheses.sift import build_sift_model
     from app.studies.hypothesis_scenes import object_model_from_mesh
     from app.studies.opencv_ppf import train_opencv_ppf
