@@ -13,8 +13,8 @@ from app.core.types import ObjectModel, Symmetries
 from app.scoring.grouping import model_grouping
 from app.scoring.network import ZephyrScorer
 from app.scoring.samples import perturbed_poses, pose_errors
-from app.scoring.train import dsac_loss
 from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer, save_scorer
+from app.studies.train import dsac_loss
 
 
 def test_dsac_loss_is_expected_log_error():
@@ -149,7 +149,7 @@ def _shipped():
 
 
 def test_epoch_selection_prefers_recall_then_error():
-    from app.scoring.train import TrainConfig, selection_key
+    from app.studies.train import TrainConfig, selection_key
 
     log = [{"epoch": 1, "val_error_m": 0.010, "val_recall_0.1d": 0.80, "train_loss": 0.0},
            {"epoch": 2, "val_error_m": 0.020, "val_recall_0.1d": 0.85, "train_loss": 0.0},
@@ -181,7 +181,7 @@ def test_training_with_exact_grouping_groups_each_hypothesis_and_validates_like_
     """--grouping exact: every step's grouping is each hypothesis's own (u, v) FPS + ball query
     (mixed: some steps, from the step's seeded draw), and validation rates as the estimator does
     (fast for all, exact for the best few)."""
-    import app.scoring.train as T
+    import app.studies.train as T
     from app.commands import train as cmd
 
     grouped, cascaded = [], []

@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from app.scoring.samples import add_axis_negatives, load_objects, load_samples
-    from app.scoring.train import TrainConfig, prepare, train
+    from app.studies.train import TrainConfig, prepare, train
     from app.studies.training_data import add_ppf_hypotheses, align_samples, generate_cache, open_data
 
     if args.average is not None:
@@ -165,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.perf_counter()
     _, log = train(tr, va, cfg, out=args.out, ckpt_dir=Path(str(args.out) + ".ckpt"), progress=not args.quiet,
                    meta=meta)
-    from app.scoring.train import selection_key
+    from app.studies.train import selection_key
 
     best = min(log, key=lambda r: selection_key(r, cfg))
     print(f"done in {time.perf_counter() - t1:.0f} s; epoch {best['epoch']} selected: validation top-1 error "

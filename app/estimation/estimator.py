@@ -16,6 +16,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
 from app.estimation.confidence import DEFAULT_MIN_CONFIDENCE, NEIGHBOUR_RADIUS, centres
+from app.geometry.scene import Scene
 
 METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
 
@@ -310,9 +311,11 @@ def _best_turn(obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
 
 def align_generated(frame: RGBDFrame, obj, hyps: PoseHypotheses, iterations: int) -> PoseHypotheses:
     """The hypotheses moved onto the observed surface (`app.hypotheses.align`), same order."""
-    from app.hypotheses.align import align_to_depth
+    from app.hypotheses.align import NORMALS_STEP, align_hypotheses
 
-    T = align_to_depth(frame.depth, frame.K, obj.model.points, obj.model.normals, hyps.T_cam_obj, iterations)
+    scene = Scene.of(frame)
+    T = align_hypotheses(scene.depth, scene.K, scene.normals(NORMALS_STEP), obj.model.points, obj.model.normals,
+                         hyps.T_cam_obj, iterations)
     return PoseHypotheses(T, hyps.scores, hyps.source)
 
 
@@ -341,6 +344,7 @@ def estimate_pose(frame: RGBDFrame, obj, method: str = "both+zephyr", scorer=Non
     """
     config = config or EstimatorConfig()
     sources, rater = parse_method(method)
+    frame = Scene.of(frame)  # what the stages derive from the frame, made once
     frame.check_depth()
     timings: dict[str, float] = {}
     hyps = generate_hypotheses(frame, obj, active_sources(obj, sources), config, timings)
@@ -379,6 +383,7 @@ def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances
     """
     config = config or EstimatorConfig()
     sources, rater = parse_method(method)
+    frame = Scene.of(frame)  # what the stages derive from the frame, made once
     frame.check_depth()
     timings: dict[str, float] = {}
     hyps = generate_hypotheses(frame, obj, active_sources(obj, sources), config, timings)

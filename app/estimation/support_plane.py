@@ -17,17 +17,22 @@ from __future__ import annotations
 import numpy as np
 
 from app.core.types import RGBDFrame
-from app.geometry.depth import depth_to_points
+from app.geometry.scene import Scene
 from app.hypotheses.plane import find_plane
 
 PLANE_VOXEL_M = 0.01
 """Voxel size of the point cloud the plane is fitted to (RANSAC on ~10k points)."""
 
 
-def support_plane(frame: RGBDFrame, seed: int = 0) -> np.ndarray | None:
+def support_plane(frame: RGBDFrame | Scene, seed: int = 0) -> np.ndarray | None:
     """(a, b, c, d) with unit normal and the camera on the positive side (d > 0), or None when no
-    plane holds a fifth of the observed points."""
-    pts, _ = depth_to_points(frame.depth, frame.K, stride=2)
+    plane holds a fifth of the observed points. Found once per scene and seed."""
+    scene = Scene.of(frame)
+    return scene.memo(("support_plane", seed), lambda: _plane(scene, seed))
+
+
+def _plane(scene: Scene, seed: int) -> np.ndarray | None:
+    pts, _ = scene.points(2)
     if len(pts) < 100:
         return None
     plane = find_plane(pts, PLANE_VOXEL_M, seed)

@@ -1,7 +1,7 @@
 """The observation as the hypothesis generators see it: points with camera-facing normals.
 
-Computed once per frame and shared by PPF, SIFT and ICP (normals of the full-resolution depth
-image, points at a pixel stride).
+Computed once per scene (`app.geometry.scene`) and shared by every object's PPF (normals of the
+full-resolution depth image, points at a pixel stride).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.types import RGBDFrame
-from app.geometry.depth import depth_to_points, normals_from_depth
+from app.geometry.scene import Scene
 
 
 @dataclass(frozen=True)
@@ -24,17 +24,21 @@ class SceneCloud:
     """(H, W, 3) float32 per-pixel normals (zeros where undefined)."""
 
 
-def scene_cloud(frame: RGBDFrame, stride: int = 2, normal_step: int = 5) -> SceneCloud:
+def scene_cloud(frame: RGBDFrame | Scene, stride: int = 2, normal_step: int = 5) -> SceneCloud:
     """Points (every `stride`-th pixel) and normals of `frame`; raises AppError on empty depth.
+    Made once per scene and parameters: every object of a frame shares it.
 
     `normal_step`: pixel distance of the central differences of `normals_from_depth` (larger =
-    smoother normals under sensor noise). 5 by measurement: it doubled PPF oracle recall on the
-    stereo-like depth noise of `synth --preset ycbv-like` (docs/notes/hypotheses.md).
+    smoother normals under sensor noise; 5 by measurement, docs/notes/hypotheses.md).
     """
-    frame.check_depth()
-    K = frame.K
-    N = normals_from_depth(frame.depth, K, step=normal_step)
-    pts, px = depth_to_points(frame.depth, K, stride=stride)
+    scene = Scene.of(frame)
+    return scene.memo(("scene_cloud", stride, normal_step), lambda: _cloud(scene, stride, normal_step))
+
+
+def _cloud(scene: Scene, stride: int, normal_step: int) -> SceneCloud:
+    scene.check_depth()
+    N = scene.normals(normal_step)
+    pts, px = scene.points(stride)
     n = N[px[:, 1], px[:, 0]]
     ok = np.abs(n).sum(1) > 0
     return SceneCloud(pts[ok], n[ok].astype(np.float32), N)

@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from app.core.types import SOURCE_PPF, ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
@@ -214,13 +215,20 @@ def ppf_hypotheses(
     prof = profile if profile is not None else {}
     t0 = time.perf_counter()
     frame.check_depth()
+    scene_given = scene
     if scene is None:
         scene = scene_cloud(frame, stride=st.depth_stride)
     t1 = time.perf_counter()
     pts, nrm = scene.points, scene.normals
     plane = None
     if st.remove_plane and len(pts) > 100:
-        plane = find_plane(pts, ppf.diameter * (st.scene_sampling or ppf.sampling), st.seed)
+        voxel = ppf.diameter * (st.scene_sampling or ppf.sampling)
+
+        def fit():
+            return find_plane(pts, voxel, st.seed)
+
+        # objects of one size share the scene's plane; a caller's own cloud gets its own
+        plane = fit() if scene_given is not None else Scene.of(frame).memo(("ppf_plane", st.depth_stride, voxel, st.seed), fit)
         pts, nrm = without_plane(pts, nrm, 0.0, st.seed, plane)
     vox = (st.scene_sampling or ppf.sampling) * ppf.diameter
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)

@@ -24,6 +24,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.scene import Scene
 from app.hypotheses.ppf_features import fibonacci_sphere
 
 FORMAT_VERSION = 1
@@ -281,6 +282,20 @@ def build_sift_model(
     )
 
 
+def frame_keypoints(frame: RGBDFrame | Scene, max_keypoints: int = 3000, min_cos: float = 0.2):
+    """(descriptors, points, normals, tangents) of the frame's SIFT keypoints with depth, found
+    once per scene: they do not depend on the object."""
+    import cv2
+
+    scene = Scene.of(frame)
+
+    def build():
+        gray = cv2.cvtColor(scene.rgb, cv2.COLOR_RGB2GRAY)
+        return _keypoints_3d(gray, scene.depth > 0, scene.depth, None, scene.K, _sift(max_keypoints), min_cos)
+
+    return scene.memo(("sift_keypoints", max_keypoints, min_cos), build)
+
+
 def sift_hypotheses(
     frame: RGBDFrame,
     sift: SiftModel,
@@ -308,10 +323,8 @@ def sift_hypotheses(
     if len(sift) == 0:
         prof["note"] = sift.note or "empty SIFT model"
         return PoseHypotheses.empty()
-    K = frame.K
-    gray = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)
     t1 = time.perf_counter()
-    desc, p_o, n_o, t_o = _keypoints_3d(gray, frame.depth > 0, frame.depth, None, K, _sift(max_keypoints), min_cos)
+    desc, p_o, n_o, t_o = frame_keypoints(frame, max_keypoints, min_cos)
     t2 = time.perf_counter()
     prof.update(normals_s=t1 - t0, detect_s=t2 - t1, n_keypoints=len(desc))
     if len(desc) == 0:

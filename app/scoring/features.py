@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.scene import Scene
 
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
@@ -162,9 +163,12 @@ def observation_from_arrays(
     )
 
 
-def prepare_observation(frame: RGBDFrame, blur: bool = True) -> Observation:
-    """Depth, camera-facing normals, HSV of the 5x5-blurred image and K of one frame."""
-    return observation_from_arrays(frame.rgb, frame.depth, frame.K, blur=blur)
+def prepare_observation(frame: RGBDFrame | Scene, blur: bool = True) -> Observation:
+    """Depth, camera-facing normals, HSV of the 5x5-blurred image and K of one frame; made once
+    per scene (every object and every re-rating of a frame reads the same tables)."""
+    scene = Scene.of(frame)
+    return scene.memo(("observation", blur),
+                      lambda: observation_from_arrays(scene.rgb, scene.depth, scene.K, blur=blur))
 
 
 # ----------------------------------------------------------------------------- model

@@ -43,15 +43,15 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def _load(folder: Path):
     from app.scoring.samples import load_objects, load_samples
-    from app.scoring.train import prepare
+    from app.studies.train import prepare
 
     return prepare(load_samples(Path(folder)), load_objects(Path(folder)))
 
 
 def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
     from app.scoring.grouping import model_grouping, reference_grouping
-    from app.scoring.train import TrainConfig, sample_features
     from app.scoring.weights import load_scorer
+    from app.studies.train import TrainConfig, sample_features
 
     net = load_scorer(weights)
     cfg = TrainConfig()
@@ -144,7 +144,7 @@ def variants(
     threads: int,
     max_train: int | None = None,
 ) -> dict:
-    from app.scoring.train import TrainConfig, evaluate, train
+    from app.studies.train import TrainConfig, evaluate, train
 
     data = _load(train_dir)
     tr = [p for p in data if not p.sample.is_val][:max_train]
@@ -231,8 +231,8 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
     run; this compares runs and soups on one set."""
     from app.core.errors import AppError
     from app.scoring.samples import cache_folders, load_objects, load_samples
-    from app.scoring.train import TrainConfig, evaluate, prepare
     from app.scoring.weights import load_scorer
+    from app.studies.train import TrainConfig, evaluate, prepare
     from app.studies.training_data import align_samples
 
     samples, models = [], {}

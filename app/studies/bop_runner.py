@@ -22,6 +22,7 @@ import numpy as np
 from app.bop import BopDataset, ResultRow, load_results_csv, save_results_csv
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
+from app.geometry.scene import Scene
 
 
 def library_name(obj_id: int) -> str:
@@ -98,7 +99,7 @@ def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_co
     """Every target object of one image (`obj_counts`: object id -> inst_count): its rows and
     timings. The in-process loop and the Ray workers both run this, so the two paths cannot
     drift apart. `multi` (`estimate_poses`): used for objects with several instances."""
-    frame = ds.load_frame(split, scene_id, im_id)
+    frame = Scene(ds.load_frame(split, scene_id, im_id))  # shared by every object of the image
     gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
     objs = {o: get_object(o) for o in obj_counts}
     t0 = time.perf_counter()
