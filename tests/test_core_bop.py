@@ -120,3 +120,22 @@ def test_results_csv_round_trip_and_errors(tmp_path):
         p.write_text("\n".join([lines[0], lines[1], bad]) + "\n")
         with pytest.raises(AppError, match=rf"line 3: .*{msg}"):
             load_results_csv(p)
+
+
+def test_one_symmetry_parser_for_files_the_simulator_and_training_objects():
+    """`symmetries_from_bop` turns mm into metres, takes a missing offset as the origin, and is
+    what the procedural training objects carry (their old private parser is gone)."""
+    from app.sim.procedural import generate
+    from app.studies.training_data import KIND_STYLES, procedural_objects
+
+    T = [0, -1, 0, 5.0, 1, 0, 0, -10.0, 0, 0, 1, 20.0, 0, 0, 0, 1]
+    s = bio.symmetries_from_bop({"symmetries_discrete": [T], "symmetries_continuous": [{"axis": [0, 0, 1]}]})
+    assert np.allclose(s.discrete[0][:3, 3], [0.005, -0.01, 0.02]) and s.discrete.dtype == np.float64
+    assert s.continuous_offsets.tolist() == [[0.0, 0.0, 0.0]]
+    e = bio.symmetries_from_bop({})
+    assert e.discrete.shape == (0, 4, 4) and e.continuous_axes.shape == (0, 3) and not e.is_symmetric
+    for i, o in enumerate(procedural_objects(3, 100)):
+        kind, style = KIND_STYLES[i]
+        want = bio.symmetries_from_bop(generate(kind, 100 + i, style).visual_symmetry or {})
+        for a, b in zip(vars(o.model.symmetries).values(), vars(want).values(), strict=True):
+            assert a.dtype == b.dtype and np.array_equal(a, b)

@@ -182,6 +182,9 @@ def _check_symmetries(info: dict, where: str) -> None:
 
 
 def symmetries_from_bop(info: dict) -> Symmetries:
+    """`Symmetries` (metres) of one models_info entry (mm): the one parser of the BOP symmetry
+    keys (`app.library.symmetries.symmetries_from_bop` wraps it with the user's messages).
+    A missing continuous `offset` is the origin; other keys are ignored."""
     disc = [np.asarray(s, dtype=np.float64).reshape(4, 4) for s in info.get("symmetries_discrete", [])]
     for T in disc:
         T[:3, 3] /= 1000.0

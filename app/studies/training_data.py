@@ -27,8 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop.io import symmetries_from_bop
 from app.core.errors import AppError
-from app.core.types import ObjectModel, Symmetries
+from app.core.types import ObjectModel
 from app.scoring.samples import (
     Sample,
     cache_folders,
@@ -71,18 +72,6 @@ class TrainObject:
     mesh: object = field(repr=False, default=None)
 
 
-def _symmetries(bop_sym: dict | None) -> Symmetries:
-    if not bop_sym:
-        return Symmetries()
-    disc = np.array([np.asarray(m, dtype=np.float64).reshape(4, 4) for m in bop_sym.get("symmetries_discrete", [])])
-    for m in disc:
-        m[:3, 3] /= 1000.0
-    cont = bop_sym.get("symmetries_continuous", [])
-    axes = np.array([c["axis"] for c in cont], dtype=np.float64).reshape(-1, 3)
-    offs = np.array([c["offset"] for c in cont], dtype=np.float64).reshape(-1, 3) / 1000.0
-    return Symmetries(disc.reshape(-1, 4, 4), axes, offs)
-
-
 def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
     """n procedural objects (kinds and styles cycled) with seeds seed_base, seed_base + 1, ..."""
     from app.library.mesh import mesh_diameter, sample_model_points
@@ -100,7 +89,7 @@ def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
             sp.normals,
             sp.colors,
             mesh_diameter(po.mesh),
-            symmetries=_symmetries(po.visual_symmetry),
+            symmetries=symmetries_from_bop(po.visual_symmetry or {}),
             has_color=sp.has_color,
         )
         out.append(TrainObject(name, model, po.mesh))
