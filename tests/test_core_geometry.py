@@ -48,3 +48,27 @@ def test_textured_renderer_samples_vertex_colours():
     r = TexturedRenderer(box)
     rgb, depth, _, _ = r.render(CameraIntrinsics.from_fov(32, 24, 45).K, 32, 24, make_T(np.eye(3), [0, 0, 0.4]))
     assert r.has_color and (rgb[depth > 0][:, 0] == 255).all() and (rgb[depth == 0] == 0).all()
+
+
+def test_add_and_adds_equal_brute_force_and_pick_the_symmetric_form():
+    from app.core.types import ObjectModel, Symmetries
+    from app.evaluation import metrics
+    from app.geometry.pose_error import add_distance, adds_distance, adds_or_add, adds_or_add_torch
+
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(40, 3)) * 0.03
+    T_gt = make_T(random_rotation(rng), [0.0, 0.0, 0.6])
+    T = make_T(random_rotation(rng, 6), rng.normal(size=(6, 3)) * 0.01 + [0.0, 0.0, 0.6])
+    a, b = transform_points(T, pts), transform_points(T_gt, pts)
+    gap = np.linalg.norm(a[:, :, None] - b[None, None], axis=-1)  # (M, N, N) every pair
+    assert np.allclose(add_distance(a, b), np.linalg.norm(a - b, axis=-1).mean(1), rtol=0, atol=1e-15)
+    assert np.allclose(adds_distance(a, b), gap.min(2).mean(1), rtol=0, atol=1e-15)
+    # the toolkit's adi walks the ground truth's points, the oracle the hypothesis's
+    assert np.allclose([metrics.adds(t, T_gt, pts) for t in T], gap.min(1).mean(1), rtol=0, atol=1e-15)
+    assert [metrics.add(t, T_gt, pts) for t in T] == add_distance(a, b).tolist()
+    plain = ObjectModel("x", pts, pts, pts, 0.1)
+    turned = ObjectModel("x", pts, pts, pts, 0.1, Symmetries(np.eye(4)[None]))
+    assert np.array_equal(adds_or_add(plain, T, T_gt), add_distance(a, b))
+    assert np.array_equal(adds_or_add(turned, T, T_gt), adds_distance(a, b))
+    for m in (plain, turned):  # the training labels' torch form agrees to float64 rounding
+        assert np.allclose(adds_or_add_torch(m, T, T_gt), adds_or_add(m, T, T_gt), rtol=0, atol=1e-12)

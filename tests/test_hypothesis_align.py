@@ -50,7 +50,8 @@ def test_perturbed_hypotheses_move_onto_the_surface_and_wrong_ones_stay_away():
 
 def test_training_samples_are_aligned_and_their_errors_recomputed():
     from app.core.types import ObjectModel
-    from app.scoring.samples import Sample, pose_errors
+    from app.geometry.pose_error import adds_or_add_torch as pose_errors
+    from app.scoring.samples import Sample
     from app.studies.training_data import align_samples
 
     depth, K, _, pts, pn, T_gt = _scene()

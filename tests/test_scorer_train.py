@@ -10,8 +10,9 @@ import pytest
 import torch
 
 from app.core.types import ObjectModel, Symmetries
+from app.geometry.pose_error import adds_or_add_torch as pose_errors
 from app.scoring.network import ZephyrScorer, load_scorer, model_grouping
-from app.scoring.samples import perturbed_poses, pose_errors
+from app.scoring.samples import perturbed_poses
 from app.scoring.train import dsac_loss
 
 

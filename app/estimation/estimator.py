@@ -134,7 +134,7 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
     if rater == "oracle":
         if gt_T_cam_obj is None:
             raise AppError("the oracle needs ground truth; it is only available on datasets with scene_gt.json")
-        from app.estimation.pose_error import adds_or_add
+        from app.geometry.pose_error import adds_or_add
 
         return -adds_or_add(obj.model, hyps.T_cam_obj, gt_T_cam_obj)
     from app.scoring.features import free_space_from_features, point_differences_full, prepare_observation
@@ -300,7 +300,7 @@ def _best_turn(obj, T: np.ndarray, rater: str, obs, gt_T_cam_obj) -> np.ndarray:
     if len(turns) == 0:
         return T
     if rater == "oracle":
-        from app.estimation.pose_error import adds_or_add
+        from app.geometry.pose_error import adds_or_add
 
         cand = turn_candidates(T, turns)
         return cand[int(np.argmin(adds_or_add(obj.model, cand, gt_T_cam_obj)))]

@@ -13,9 +13,9 @@ that importing the metrics never pulls in a renderer.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from app.core.types import Symmetries
+from app.geometry.pose_error import add_distance, adds_distance
 
 VSD_DELTA = 0.015
 """Visibility tolerance of VSD in metres (the toolkit's 15 mm for LM-O and YCB-V)."""
@@ -114,14 +114,13 @@ def mspd(T_est: np.ndarray, T_gt: np.ndarray, K: np.ndarray, pts: np.ndarray, sy
 
 def add(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> float:
     """Average Distance of model points (ADD, Hinterstoisser 2012), metres."""
-    return float(np.linalg.norm(_transform(T_est, pts) - _transform(T_gt, pts), axis=1).mean())
+    return float(add_distance(_transform(T_est, pts), _transform(T_gt, pts)))
 
 
 def adds(T_est: np.ndarray, T_gt: np.ndarray, pts: np.ndarray) -> float:
     """ADD-S (the toolkit's `adi`): mean distance from each GT-posed point to the nearest
     estimate-posed point, metres."""
-    nn, _ = cKDTree(_transform(T_est, pts)).query(_transform(T_gt, pts), k=1)
-    return float(nn.mean())
+    return float(adds_distance(_transform(T_gt, pts), _transform(T_est, pts)))
 
 
 adi = adds

@@ -2,8 +2,9 @@
 
 One sample is one (image, object) pair with H hypotheses (one ground-truth-like, then perturbed
 ground truth from near to far, plus the estimator's own when asked for), their ADD / ADD-S
-errors in metres, and a fixed seeded subset of P model points. Samples are cached as small .npz
-files of the raw RGB-D arrays (not the features), so every epoch can redo the augmentations.
+errors in metres (`app.geometry.pose_error.adds_or_add_torch`), and a fixed seeded subset of P
+model points. Samples are cached as small .npz files of the raw RGB-D arrays (not the features),
+so every epoch can redo the augmentations.
 Where samples come from (rendered scenes, BOP datasets) is `app.studies.training_data`.
 """
 
@@ -14,10 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, Symmetries
+from app.geometry.pose_error import adds_or_add_torch
 
 
 def _axis_angle(axis: np.ndarray, ang: np.ndarray) -> np.ndarray:
@@ -88,26 +89,9 @@ def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n:
         m = models[s.obj]
         T = axis_rotations(s.T_gt, m, n, rng)
         s.T_hyps = np.concatenate([s.T_hyps, T.astype(s.T_hyps.dtype)])
-        s.errors = np.concatenate([s.errors, pose_errors(m, T, s.T_gt).astype(s.errors.dtype)])
+        s.errors = np.concatenate([s.errors, adds_or_add_torch(m, T, s.T_gt).astype(s.errors.dtype)])
         added += n
     return added
-
-
-def pose_errors(model: ObjectModel, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
-    """(M,) ADD (asymmetric objects) or ADD-S (symmetric), metres; vectorised over hypotheses."""
-    pts = model.points
-    if len(pts) > max_points:
-        pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(int)]
-    p = torch.as_tensor(pts, dtype=torch.float64)
-    T = torch.as_tensor(np.asarray(T_hyps), dtype=torch.float64)
-    Tg = torch.as_tensor(np.asarray(T_gt), dtype=torch.float64)
-    est = p @ T[:, :3, :3].transpose(1, 2) + T[:, None, :3, 3]
-    gt = p @ Tg[:3, :3].T + Tg[:3, 3]
-    if model.symmetries.is_symmetric:
-        d = torch.cdist(est, gt[None].expand(est.shape[0], -1, -1)).amin(-1)
-    else:
-        d = (est - gt).norm(dim=-1)
-    return d.mean(1).numpy()
 
 
 @dataclass

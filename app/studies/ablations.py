@@ -188,7 +188,7 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
 
     from app.bop import BopDataset
     from app.estimation.estimator import EstimatorConfig
-    from app.estimation.pose_error import adds_or_add
+    from app.geometry.pose_error import adds_or_add
     from app.scoring.network import load_scorer
     from app.studies.benchmark import CachedEstimator, _library_getter
 

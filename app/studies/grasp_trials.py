@@ -126,7 +126,7 @@ def _distractor_pool(target_name: str):
 def pose_errors(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> dict:
     if T_est is None:
         return {"add_m": None, "te_m": None, "re_deg": None}
-    from app.estimation.pose_error import adds_or_add
+    from app.geometry.pose_error import adds_or_add
 
     return {
         "add_m": float(adds_or_add(model, T_est[None], T_gt)[0]),

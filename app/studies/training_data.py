@@ -30,13 +30,13 @@ import numpy as np
 from app.bop.io import symmetries_from_bop
 from app.core.errors import AppError
 from app.core.types import ObjectModel
+from app.geometry.pose_error import adds_or_add_torch
 from app.scoring.samples import (
     Sample,
     cache_folders,
     load_objects,
     load_samples,
     perturbed_poses,
-    pose_errors,
     save_object,
     save_sample,
 )
@@ -144,7 +144,7 @@ def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterati
         m = models[s.obj]
         T = align_to_depth(s.depth, s.K, m.points, m.normals, s.T_hyps, iterations)
         s.T_hyps = T.astype(s.T_hyps.dtype)
-        s.errors = pose_errors(m, T, s.T_gt).astype(s.errors.dtype)
+        s.errors = adds_or_add_torch(m, T, s.T_gt).astype(s.errors.dtype)
         n += len(T)
     return n
 
@@ -207,7 +207,7 @@ def generate_cache(
                     o.mesh, seed=int(rng.integers(2**31)), width=size[0], height=size[1], n_distractors=1, distance=0.5
                 )
             T = perturbed_poses(sc.T_cam_obj, hyps_per_image, o.model.diameter, rng)
-            err = pose_errors(o.model, T, sc.T_cam_obj)
+            err = adds_or_add_torch(o.model, T, sc.T_cam_obj)
             s = Sample(
                 sc.frame.rgb,
                 sc.frame.depth,
@@ -387,7 +387,7 @@ def cache_from_bop(
                     lib_objs[g.obj_id] = lib.load(library_name(g.obj_id))
                 extra = real_hypotheses(frame, lib_objs[g.obj_id], real[0], real[1], rng, seed)
                 T = np.concatenate([T, extra])
-            err = pose_errors(m, T, g.T_cam_obj)
+            err = adds_or_add_torch(m, T, g.T_cam_obj)
             s = Sample(
                 frame.rgb,
                 frame.depth,
@@ -543,7 +543,7 @@ def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) 
             hyps = ppf_hypotheses(frame, ppf_models[s.obj], m, top_k=n_ppf)
             keep = len(s.T_hyps) - len(hyps)
             T = np.concatenate([s.T_hyps[:keep], hyps.T_cam_obj]) if len(hyps) else s.T_hyps
-            err = pose_errors(m, T, s.T_gt).astype(np.float32)
+            err = adds_or_add_torch(m, T, s.T_gt).astype(np.float32)
             n_added.append(len(hyps))
             save_sample(Sample(s.rgb, s.depth, s.K, T, err, s.T_gt, s.obj, s.point_idx, s.image_key, s.is_val), tmp, i)
         atomic_write_json(tmp / "cache.json", {**meta, "ppf_hypotheses_per_image": n_ppf, "derived_from": str(src),

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.geometry.depth import depth_to_points
+from app.geometry.pose_error import add_distance, adds_distance
 from app.geometry.transforms import rotation_error_deg, transform_points  # noqa: F401 - re-exported
 
 # Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
@@ -74,19 +75,16 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> dict
     """Errors of (M,4,4) or (4,4) estimates against one GT pose: rotation (deg), translation
     (mm), ADD (mean model-point distance, mm) and ADD-S (mean closest-point distance, mm).
 
-    ADD-S uses a KD-tree per estimate; callers pass a handful of poses (the selected one), not
-    thousands.
+    ADD / ADD-S of `app.geometry.pose_error` (ADD-S: each estimate-posed point to the closest
+    GT-posed point).
     """
-    from scipy.spatial import cKDTree
-
     T_est = np.asarray(T_est, dtype=np.float64)
     single = T_est.ndim == 2
     T_est = T_est[None] if single else T_est
     p_gt = transform_points(T_gt, points)
     p_est = transform_points(T_est, points)
-    add = np.linalg.norm(p_est - p_gt[None], axis=-1).mean(axis=-1) * 1000.0
-    tree = cKDTree(p_gt)
-    adds = np.array([tree.query(p, k=1)[0].mean() for p in p_est]) * 1000.0
+    add = add_distance(p_est, p_gt) * 1000.0
+    adds = adds_distance(p_est, p_gt) * 1000.0
     out = {
         "rot_deg": rotation_error_deg(T_est[:, :3, :3], T_gt[None, :3, :3]),
         "trans_mm": np.linalg.norm(T_est[:, :3, 3] - T_gt[None, :3, 3], axis=-1) * 1000.0,
