@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.errors import AppError
+from app.geometry.depth import backproject_pixels, valid_pixels
 
 
 @dataclass(frozen=True)
@@ -37,15 +38,10 @@ class FusionBox:
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3) camera frame, flat pixel indices (N,)) of valid depth pixels."""
-    H, W = depth.shape
-    v, u = np.mgrid[0:H:stride, 0:W:stride]
-    z = depth[v, u]
-    ok = z > 0
-    u, v, z = u[ok], v[ok], z[ok]
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], 1), v * W + u
+    """(points (N, 3) camera frame, flat pixel indices (N,)) of valid depth pixels, in the
+    depth's precision (float64 points; `app.geometry.depth.depth_to_points` rounds to float32)."""
+    v, u = valid_pixels(depth, stride)
+    return backproject_pixels(u, v, depth[v, u], K), v * depth.shape[1] + u
 
 
 def object_footprint(depths: list[np.ndarray], Ks: list[np.ndarray], T_up_cams: list[np.ndarray],

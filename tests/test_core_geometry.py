@@ -72,3 +72,26 @@ def test_add_and_adds_equal_brute_force_and_pick_the_symmetric_form():
     assert np.array_equal(adds_or_add(turned, T, T_gt), adds_distance(a, b))
     for m in (plain, turned):  # the training labels' torch form agrees to float64 rounding
         assert np.allclose(adds_or_add_torch(m, T, T_gt), adds_or_add(m, T, T_gt), rtol=0, atol=1e-12)
+
+
+def test_projection_and_back_projection_round_trip():
+    from app.geometry.depth import backproject_pixels, project_homogeneous, valid_pixels
+    from reconstruction.fusion import backproject as fusion_backproject
+
+    rng = np.random.default_rng(6)
+    K = CameraIntrinsics.from_fov(64, 48, 50).K
+    p = rng.normal(size=(2, 30, 3)) * [0.1, 0.1, 0.05] + [0.0, 0.0, 0.6]
+    uv = project(p, K)
+    assert np.allclose(backproject_pixels(uv[..., 0], uv[..., 1], p[..., 2], K), p, rtol=0, atol=1e-12)
+    assert np.allclose(project_homogeneous(p, K), uv, rtol=0, atol=1e-9)  # the toolkit's form, last bits apart
+    depth = (0.5 + rng.uniform(size=(48, 64))).astype(np.float32)
+    depth[rng.uniform(size=depth.shape) < 0.3] = 0
+    for stride in (1, 3):
+        pts, pix = depth_to_points(depth, K, stride=stride)
+        v, u = valid_pixels(depth, stride)
+        assert np.array_equal(pix, np.stack([u, v], 1)) and (depth[v, u] > 0).all()
+        assert ((u % stride == 0) & (v % stride == 0)).all() and len(u) == (depth[::stride, ::stride] > 0).sum()
+        assert np.allclose(project(pts, K), pix, rtol=0, atol=1e-3)
+        fp, flat = fusion_backproject(depth, K, stride)  # the scanner's: same pixels, float64 points
+        assert fp.dtype == np.float64 and np.array_equal(fp.astype(np.float32), pts)
+        assert np.array_equal(flat, v * depth.shape[1] + u)

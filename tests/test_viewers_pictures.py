@@ -4,7 +4,8 @@ the low-scored hypothesis projects."""
 import numpy as np
 import pytest
 
-from app.viewers._common import project, score_colors, transform_points
+from app.geometry.depth import project
+from app.viewers._common import score_colors, transform_points
 from app.viewers.pictures import hypotheses_overlay
 from app.viewers.synthetic import make_synthetic_frame
 
@@ -38,10 +39,10 @@ def test_overlay_colours_where_poses_project(synth, tmp_path):
         f.rgb, f.K, model.points, hyps, np.array([1.0, 0.0]), chosen_T=gt, top_k=2, out_path=out, colorbar=False
     )
     assert out.is_file() and img.shape == f.rgb.shape and img.dtype == np.uint8
-    uv_gt = project(transform_points(gt, model.points), f.K)[0]
-    uv_off = project(transform_points(off, model.points), f.K)[0]
+    uv_gt = project(transform_points(gt, model.points), f.K)
+    uv_off = project(transform_points(off, model.points), f.K)
     # Filled: the projected centre of the true pose is blended towards red.
-    cu, cv = np.round(project(gt[None, :3, 3], f.K)[0][0]).astype(int)
+    cu, cv = np.round(project(gt[None, :3, 3], f.K)[0]).astype(int)
     before, after = f.rgb[cv, cu].astype(int), img[cv, cu].astype(int)
     assert after[0] - before[0] > 40 and after[1] < before[1] and after[2] < before[2]
     # Red outline near the true pose's silhouette, blue outline near the low-scored one's.

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.core.types import Symmetries
+from app.geometry.depth import project_homogeneous
 from app.geometry.pose_error import add_distance, adds_distance
 
 VSD_DELTA = 0.015
@@ -71,12 +72,6 @@ def _transform(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,nj->...ni", T[..., :3, :3], pts) + T[..., None, :3, 3]
 
 
-def project(pts_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(..., N, 3) camera-frame points -> (..., N, 2) pixel coordinates (as `misc.project_pts`)."""
-    p = pts_cam @ np.asarray(K, dtype=np.float64).T
-    return p[..., :2] / p[..., 2:3]
-
-
 def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W) z-depth -> (H, W) float64 distance from the camera centre (0 stays 0).
 
@@ -107,8 +102,8 @@ def mspd(T_est: np.ndarray, T_gt: np.ndarray, K: np.ndarray, pts: np.ndarray, sy
 
     As `mssd` but on the projections with the 3x3 intrinsics K.
     """
-    q_est = project(_transform(T_est, pts), K)  # (N, 2)
-    q_gt = project(_transform(np.asarray(T_gt) @ syms, pts), K)  # (S, N, 2)
+    q_est = project_homogeneous(_transform(T_est, pts), K)  # (N, 2)
+    q_gt = project_homogeneous(_transform(np.asarray(T_gt) @ syms, pts), K)  # (S, N, 2)
     return float(np.sqrt(((q_est[None] - q_gt) ** 2).sum(-1).max(-1)).min())
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.geometry.depth import project_homogeneous
 from app.geometry.raycast import MeshRaycaster
 
 
@@ -32,7 +33,7 @@ class DepthRenderer:
         c = self._corners @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
         if (c[:, 2] <= 1e-6).any():  # straddles or is behind the camera: no tight projection
             return (0, 0, width, height) if (c[:, 2] > 0).any() else None
-        uv = (c @ K.T)[:, :2] / c[:, 2:3]
+        uv = project_homogeneous(c, K)
         u0 = max(int(np.floor(uv[:, 0].min())) - 1, 0)
         v0 = max(int(np.floor(uv[:, 1].min())) - 1, 0)
         u1 = min(int(np.ceil(uv[:, 0].max())) + 2, width)

@@ -1,4 +1,4 @@
-"""Depth images to points and normals, vectorised over pixels."""
+"""Depth images to points and normals, points to pixels: the camera model, vectorised over pixels."""
 
 from __future__ import annotations
 
@@ -15,8 +15,16 @@ def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([(u - cx) / fx * z, (v - cy) / fy * z, z], axis=-1)
 
 
-def depth_to_points(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None):
-    """Valid pixels as points. Returns (points (N,3) float32, pixels (N,2) int [u, v])."""
+def backproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (u, v) (centres at integers) at z-depth z -> (..., 3) camera-frame points
+    ((u - cx) / fx z, (v - cy) / fy z, z), in the inputs' precision (int pixels and float32 z
+    with a float64 K: float64)."""
+    return np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+
+
+def valid_pixels(depth: np.ndarray, stride: int = 1, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) int of the pixels with depth > 0 (and `mask`) on every `stride`-th row and
+    column, in row-major order."""
     valid = depth > 0
     if mask is not None:
         valid &= mask
@@ -24,11 +32,14 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.
         sub = np.zeros_like(valid)
         sub[::stride, ::stride] = True
         valid &= sub
-    v, u = np.nonzero(valid)
+    return np.nonzero(valid)
+
+
+def depth_to_points(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.ndarray | None = None):
+    """Valid pixels as points. Returns (points (N,3) float32, pixels (N,2) int [u, v])."""
+    v, u = valid_pixels(depth, stride, mask)
     z = depth[v, u].astype(np.float32)
-    x = (u - K[0, 2]) / K[0, 0] * z
-    y = (v - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=1).astype(np.float32), np.stack([u, v], axis=1)
+    return backproject_pixels(u, v, z, K).astype(np.float32), np.stack([u, v], axis=1)
 
 
 def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_jump: float = 0.03) -> np.ndarray:
@@ -67,8 +78,23 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_
 
 
 def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(..., 3) camera-frame points -> (..., 2) float pixel coordinates (u, v)."""
+    """(..., 3) camera-frame points -> (..., 2) float pixel coordinates (u, v): fx x / z + cx.
+
+    The one projection (`backproject_pixels` inverts it). |z| < 1e-9 is taken as 1e-9 so that
+    every pixel is finite; callers keep the points in front (z > their own threshold).
+    """
     z = np.where(np.abs(points[..., 2]) < 1e-9, 1e-9, points[..., 2])
     u = K[0, 0] * points[..., 0] / z + K[0, 2]
     v = K[1, 1] * points[..., 1] / z + K[1, 2]
     return np.stack([u, v], axis=-1)
+
+
+def project_homogeneous(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """`project` as the BOP toolkit writes it (`misc.project_pts`): p K^T, then divided by z.
+
+    A named variant: (fx x + cx z) / z differs from `project`'s fx x / z + cx in the last bits,
+    and MSPD (`app.evaluation.metrics.mspd`, the benchmark's AR_MSPD) and the VSD render box use
+    these pixels. No guard for z = 0.
+    """
+    p = points @ np.asarray(K, dtype=np.float64).T
+    return p[..., :2] / p[..., 2:3]

@@ -15,6 +15,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, RGBDFrame
+from app.geometry.depth import backproject_pixels, project
 from app.geometry.threads import one_open3d_thread
 
 
@@ -39,8 +40,7 @@ def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: flo
     front = z > 1e-3
     if front.sum() < 3:
         return np.zeros((0, 3))
-    u = K[0, 0] * x[front, 0] / z[front] + K[0, 2]
-    v = K[1, 1] * x[front, 1] / z[front] + K[1, 2]
+    u, v = project(x[front], K).T
     du, dv = (u.max() - u.min()) * margin + 3, (v.max() - v.min()) * margin + 3
     u0, u1 = int(max(0, np.floor(u.min() - du))), int(min(W, np.ceil(u.max() + du) + 1))
     v0, v1 = int(max(0, np.floor(v.min() - dv))), int(min(H, np.ceil(v.max() + dv) + 1))
@@ -51,7 +51,7 @@ def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: flo
     zz = d[vv, uu].astype(np.float64)
     uu = uu * stride + u0
     vv = vv * stride + v0
-    return np.stack([(uu - K[0, 2]) / K[0, 0] * zz, (vv - K[1, 2]) / K[1, 1] * zz, zz], axis=1)
+    return backproject_pixels(uu, vv, zz, K)
 
 
 def refine_pose(

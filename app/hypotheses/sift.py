@@ -24,6 +24,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.depth import backproject_pixels
 
 FORMAT_VERSION = 1
 
@@ -167,7 +168,7 @@ def local_plane_normals(depth: np.ndarray, K: np.ndarray, ui: np.ndarray, vi: np
     z = depth[vv, uu].astype(np.float64)
     zc = depth[vi, ui].astype(np.float64)[:, None]
     w = ((z > 0) & (np.abs(z - zc) < 0.03 * zc)).astype(np.float64)
-    P = np.stack([(uu - K[0, 2]) / K[0, 0] * z, (vv - K[1, 2]) / K[1, 1] * z, z], axis=2)
+    P = backproject_pixels(uu, vv, z, K)
     cnt = w.sum(1)
     mu = (P * w[..., None]).sum(1) / np.maximum(cnt, 1)[:, None]
     D = (P - mu[:, None]) * np.sqrt(w)[..., None]
@@ -201,7 +202,7 @@ def _keypoints_3d(gray, mask, depth, normal_img, K, sift, min_cos: float):
     vi = np.clip(np.rint(uv[:, 1]).astype(int), 0, H - 1)
     z = depth[vi, ui].astype(np.float64)
     n = normal_img[vi, ui].astype(np.float64) if normal_img is not None else local_plane_normals(depth, K, ui, vi)
-    p = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    p = backproject_pixels(uv[:, 0], uv[:, 1], z, K)
     ray = _unit(p)
     ok = (z > 0) & (np.abs(n).sum(1) > 0)
     ok &= -np.einsum("ij,ij->i", ray, n) >= min_cos

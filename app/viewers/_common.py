@@ -1,4 +1,4 @@
-"""Small shared helpers of the viewers: the score colour map, projection, pose errors, glyphs.
+"""Small shared helpers of the viewers: the score colour map, pose errors, glyphs.
 
 Kept here (not in app.geometry) because they are presentation details: a score -> colour scale
 that all three viewers share so a hypothesis looks the same in the browser, in rerun and in a PNG.
@@ -46,16 +46,6 @@ def score_colors(scores: np.ndarray, lo: float | None = None, hi: float | None =
     t = normalise_scores(scores, lo, hi)
     rgb = np.stack([np.interp(t, _STOPS, _STOP_RGB[:, c]) for c in range(3)], axis=-1)
     return np.round(rgb).astype(np.uint8).reshape(-1, 3)
-
-
-def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(..., N, 3) camera-frame points -> ((..., N, 2) float pixels, (..., N) bool in front)."""
-    z = points_cam[..., 2]
-    front = z > 1e-6
-    zs = np.where(front, z, 1.0)
-    u = K[0, 0] * points_cam[..., 0] / zs + K[0, 2]
-    v = K[1, 1] * points_cam[..., 1] / zs + K[1, 2]
-    return np.stack([u, v], axis=-1), front
 
 
 def backproject_colored(

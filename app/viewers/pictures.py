@@ -16,7 +16,8 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
-from app.viewers._common import project, score_colors, transform_points
+from app.geometry.depth import project
+from app.viewers._common import score_colors, transform_points
 
 
 def _point_spacing(points: np.ndarray) -> float:
@@ -146,7 +147,7 @@ def hypotheses_overlay(
     colors = score_colors(sel_s)
     if len(order):
         cam = transform_points(sel_T, pts)  # (k, N, 3)
-        uv, front = project(cam, K)
+        uv, front = project(cam, K), cam[..., 2] > 1e-6  # only the points in front are drawn
         z = np.where(front, cam[..., 2], np.inf)
         radius = 1.5 * spacing * K[0, 0] / np.maximum(np.median(np.where(front, z, np.nan), axis=1), 1e-3)
         radius = np.nan_to_num(radius, nan=2.0)
@@ -158,7 +159,7 @@ def hypotheses_overlay(
 
     if chosen_T is not None:
         cam = transform_points(np.asarray(chosen_T, dtype=np.float64).reshape(4, 4), pts)
-        uv, front = project(cam, K)
+        uv, front = project(cam, K), cam[..., 2] > 1e-6  # only the points in front are drawn
         zmed = float(np.median(cam[front, 2])) if front.any() else 1.0
         contours = _silhouette_contours(uv, front, 1.5 * spacing * K[0, 0] / max(zmed, 1e-3), (h, w), outline == "hull")
         if contours:
