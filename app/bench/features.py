@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 
 import numpy as np
+
+from app.core.timing import median_time, time_calls
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,21 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="threads inside the feature kernels (default: the module's, 1)",
     )
-
-
-def _median_time(fn, repeats: int, cpu: list | None = None) -> float:
-    """Median wall time; the median CPU time of this process is appended to `cpu` when given
-    (on a shared machine it shows the work apart from the waiting)."""
-    fn()  # warm-up: first call allocates the workspace and caches the model tensors
-    ts, cs = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    if cpu is not None:
-        cpu.append(float(np.median(cs)))
-    return float(np.median(ts))
 
 
 def make_inputs(n_points: int, n_hyps: int, width: int, height: int, seed: int):
@@ -87,7 +73,7 @@ def run(args: argparse.Namespace) -> dict:
     ft = args.feature_threads or F.DEFAULT_THREADS
     counts = [int(c) for c in str(args.counts).split(",") if c.strip()]
     frame, model, hyps_all = make_inputs(args.points, max(counts), args.width, args.height, args.seed)
-    prep = _median_time(lambda: F.prepare_observation(frame), args.repeats)
+    prep = median_time(lambda: F.prepare_observation(frame), args.repeats, warmup=True)
     obs = F.prepare_observation(frame)
     out: dict = {
         "features_s": {},
@@ -108,10 +94,11 @@ def run(args: argparse.Namespace) -> dict:
             "handcrafted_s": lambda h=h: handcrafted_scores(obs, model, h, threads=ft),
         }
         for key, fn in calls.items():
-            cpu: list = []
-            out[key][str(m)] = _median_time(fn, args.repeats, cpu)
+            # warm-up: the first call allocates the workspace and caches the model tensors
+            t = time_calls(fn, args.repeats, warmup=True)
+            out[key][str(m)] = t.wall_s
             if key == "features_s":
-                out["features_cpu_s"][str(m)] = cpu[0]
+                out["features_cpu_s"][str(m)] = t.cpu_s
     out["target_features_1100_s"] = 0.03
     out["setup"] = {
         "points": args.points,

@@ -9,33 +9,14 @@ gives the stages of the median PPF run.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
+
+from app.core.timing import time_calls
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-opencv", action="store_true", help="skip OpenCV's PPF (slow to train)")
-
-
-_CPU: dict[str, float] = {}
-
-
-def _median_time(fn, repeats: int, name: str = ""):
-    """Median wall time of `fn()`; the median process CPU time goes to `_CPU[name]`.
-
-    The CPU time is what the call costs without the waiting that a shared, loaded machine adds
-    (single-threaded code: CPU time ~ wall time on an idle core).
-    """
-    times, cpu, out = [], [], None
-    for _ in range(repeats):
-        t, c = time.perf_counter(), time.process_time()
-        out = fn()
-        times.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    if name:
-        _CPU[name] = float(np.median(cpu))
-    return float(np.median(times)), out
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -48,14 +29,23 @@ def run(args: argparse.Namespace) -> dict:
     from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
     reps = max(1, int(args.repeats))
+    cpu_s: dict[str, float] = {}
+
+    def timed(fn, repeats: int, name: str):
+        """(median wall time, last result) of `fn()`; the median process CPU time goes to
+        `cpu_s[name]` (what the call costs without the waiting a shared, loaded machine adds)."""
+        t = time_calls(fn, repeats)
+        cpu_s[name] = t.cpu_s
+        return t.wall_s, t.out
+
     seed = int(args.seed)
     mesh = textured_box((0.14, 0.10, 0.07), seed=seed)
     model = object_model_from_mesh(mesh, seed=seed)
     scene = render_scene(mesh, seed=seed, depth_noise=0.001)
     frame, T_gt = scene.frame, scene.T_cam_obj
 
-    ppf_build_s, ppf = _median_time(lambda: build_ppf_model(model), reps, "register_ppf")
-    sift_build_s, sift = _median_time(
+    ppf_build_s, ppf = timed(lambda: build_ppf_model(model), reps, "register_ppf")
+    sift_build_s, sift = timed(
         lambda: build_sift_model(mesh, model, n_views=60, seed=seed), max(1, reps // 2), "register_sift"
     )
 
@@ -67,8 +57,8 @@ def run(args: argparse.Namespace) -> dict:
         profiles.append(prof)
         return h
 
-    ppf_s, h_ppf = _median_time(run_ppf, reps, "ppf")
-    sift_s, h_sift = _median_time(lambda: sift_hypotheses(frame, sift, max_hypotheses=1000, seed=seed), reps, "sift")
+    ppf_s, h_ppf = timed(run_ppf, reps, "ppf")
+    sift_s, h_sift = timed(lambda: sift_hypotheses(frame, sift, max_hypotheses=1000, seed=seed), reps, "sift")
 
     rng = np.random.default_rng(seed)
     d = rng.normal(size=3)
@@ -76,7 +66,7 @@ def run(args: argparse.Namespace) -> dict:
     P = np.eye(4)
     P[:3, :3] = Rotation.from_rotvec(np.deg2rad(5.0) * d).as_matrix()
     P[:3, 3] = 0.01 * np.roll(d, 1)
-    icp_s, icp = _median_time(lambda: refine_pose(frame, model, T_gt @ P), reps, "icp")
+    icp_s, icp = timed(lambda: refine_pose(frame, model, T_gt @ P), reps, "icp")
 
     def close(T):
         te = np.linalg.norm(T[:, :3, 3] - T_gt[:3, 3], axis=1)
@@ -109,12 +99,12 @@ def run(args: argparse.Namespace) -> dict:
         from app.studies.opencv_ppf import opencv_ppf_hypotheses, train_opencv_ppf
 
         det, train_s = train_opencv_ppf(model)
-        opencv_s, h_ocv = _median_time(lambda: opencv_ppf_hypotheses(frame, det, model, top_k=100), reps, "opencv_ppf")
+        opencv_s, h_ocv = timed(lambda: opencv_ppf_hypotheses(frame, det, model, top_k=100), reps, "opencv_ppf")
         out.update(
             opencv_ppf_s=opencv_s,
             opencv_ppf_train_s=train_s,
             opencv_found_truth=close(h_ocv.T_cam_obj) if len(h_ocv) else False,
             speedup_vs_opencv=opencv_s / max(ppf_s, 1e-9),
         )
-    out["cpu_s"] = dict(_CPU)
+    out["cpu_s"] = cpu_s
     return out

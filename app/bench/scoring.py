@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 
+from app.core.timing import median_time, paired_median_times
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -43,29 +45,6 @@ def network_macs_per_hypothesis(n_points: int = 1000) -> int:
     macs += s2 * ((2 + d) * e + e * f)
     macs += f * FC[0] + FC[0] * FC[1] + FC[1]
     return int(macs)
-
-
-def _median_time(fn, repeats: int) -> float:
-    fn()  # warm-up (allocations, oneDNN kernels)
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
-
-
-def _paired_median_times(fa, fb, repeats: int) -> tuple[float, float, float]:
-    """Medians of fa's and fb's times, run in turn, and the median of their per-turn ratio:
-    on a machine whose speed drifts, both see the same conditions."""
-    fa(), fb()  # warm-up
-    ta, tb = [], []
-    for _ in range(repeats):
-        for fn, ts in ((fa, ta), (fb, tb)):
-            t = time.perf_counter()
-            fn()
-            ts.append(time.perf_counter() - t)
-    return float(np.median(ta)), float(np.median(tb)), float(np.median(np.array(ta) / np.array(tb)))
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -113,16 +92,16 @@ def run(args: argparse.Namespace) -> dict:
     b = torch.randn(k, k)
     for m in (100, 1100):
         T = perturbed_poses(scene.T_cam_obj, m, model.diameter, rng)
-        out["features_s"][str(m)] = _median_time(lambda T=T: point_differences(obs, model, T), args.repeats)
+        out["features_s"][str(m)] = median_time(lambda T=T: point_differences(obs, model, T), args.repeats, warmup=True)
         feats[m] = point_differences(obs, model, T)
         score = lambda m=m, T=T: net.score(feats[m], views=views, poses=T)  # noqa: E731
         if m == 1100:  # scoring and the gemm taken in turn, so that both see the same machine
-            out["scoring_s"][str(m)], gemm, paired = _paired_median_times(score, lambda: a @ b, args.repeats)
+            out["scoring_s"][str(m)], gemm, paired = paired_median_times(score, lambda: a @ b, args.repeats)
         else:
-            out["scoring_s"][str(m)] = _median_time(score, args.repeats)
-        out["rating_s"][str(m)] = _median_time(lambda m=m, T=T: rate(m, T), args.repeats)
+            out["scoring_s"][str(m)] = median_time(score, args.repeats, warmup=True)
+        out["rating_s"][str(m)] = median_time(lambda m=m, T=T: rate(m, T), args.repeats, warmup=True)
     if not args.no_exact:
-        out["exact_scoring_s"] = {"100": _median_time(lambda: net.score(feats[100], exact=True), 1)}
+        out["exact_scoring_s"] = {"100": median_time(lambda: net.score(feats[100], exact=True), 1, warmup=True)}
     out["network_gmac"] = {"1100": macs / 1e9}
     out["gemm_s"] = gemm * macs / k**3
     out["gemm_shape"] = [k, k, k]

@@ -9,19 +9,9 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
-
-
-def _median(fn, repeats: int) -> float:
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+from app.core.timing import median_time
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -49,10 +39,10 @@ def main(argv: list[str] | None = None) -> dict:
     }
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        out["save_run_frame_s"] = _median(lambda: save_run_frame(tmp / "run", **kw, name="f"), args.repeats)
-        out["load_run_s"] = _median(lambda: load_run(tmp / "run"), args.repeats)
+        out["save_run_frame_s"] = median_time(lambda: save_run_frame(tmp / "run", **kw, name="f"), args.repeats)
+        out["load_run_s"] = median_time(lambda: load_run(tmp / "run"), args.repeats)
         for k in (20, 100):
-            out[f"overlay_top{k}_s"] = _median(
+            out[f"overlay_top{k}_s"] = median_time(
                 lambda k=k: hypotheses_overlay(
                     f.rgb, f.K, m.points, e.hypotheses.T_cam_obj, e.hypothesis_scores, chosen_T=e.T_cam_obj, top_k=k
                 ),
@@ -63,14 +53,14 @@ def main(argv: list[str] | None = None) -> dict:
             with rerun_log.recording(tmp / "x.rrd", "zephyr-timing") as rec:
                 rerun_log.log_estimate(rec, f, m, e, 0, gt=kw["gt_T_cam_obj"], T_world_cam=kw["T_world_cam"])
 
-        out["rerun_log_estimate_s"] = _median(log_one, args.repeats)
+        out["rerun_log_estimate_s"] = median_time(log_one, args.repeats)
         out["rrd_bytes"] = (tmp / "x.rrd").stat().st_size
 
         def start_stop():
             page = serve(tmp / "run", port=0, block=False, verbose=False)
             page.stop()
 
-        out["viser_serve_s"] = _median(start_stop, max(1, args.repeats // 2))
+        out["viser_serve_s"] = median_time(start_stop, max(1, args.repeats // 2))
     print(json.dumps(out, indent=2))
     return out
 
