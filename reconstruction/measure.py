@@ -39,23 +39,20 @@ def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
 def true_pose_of_bop_scene(scene_dir: Path, obj_id: int = 1):
     """(T_up_obj, model PLY path, board spec): the GT object's pose in the board-up frame of a
     simulated scan scene."""
+    from app.bop import io as bop_io
+    from app.bop import layout
     from app.geometry.board import T_up_board, load_board
 
     scene_dir = Path(scene_dir)
-    gt = json.loads((scene_dir / "scene_gt.json").read_text())
-    cams = json.loads((scene_dir / "scene_camera.json").read_text())
-    key = sorted(gt, key=int)[0]
-    inst = next(g for g in gt[key] if int(g["obj_id"]) == obj_id)
-    T_cam_obj = np.eye(4)
-    T_cam_obj[:3, :3] = np.asarray(inst["cam_R_m2c"]).reshape(3, 3)
-    T_cam_obj[:3, 3] = np.asarray(inst["cam_t_m2c"]) / 1000.0
-    T_cam_world = np.eye(4)
-    T_cam_world[:3, :3] = np.asarray(cams[key]["cam_R_w2c"]).reshape(3, 3)
-    T_cam_world[:3, 3] = np.asarray(cams[key]["cam_t_w2c"]) / 1000.0
+    gt = bop_io.load_scene_gt(scene_dir / layout.SCENE_GT)
+    cams = bop_io.load_scene_camera(scene_dir / layout.SCENE_CAMERA)
+    key = min(gt)
+    T_cam_obj = next(g["T_cam_obj"] for g in gt[key] if g["obj_id"] == obj_id)
+    T_cam_world = cams[key]["T_cam_world"]
     T_world_board = np.asarray(json.loads((scene_dir / "gt" / "board_pose.json").read_text())["T_world_board"])
     spec = load_board(scene_dir / "board.json")
     T_up_obj = T_up_board(spec) @ np.linalg.inv(T_world_board) @ np.linalg.inv(T_cam_world) @ T_cam_obj
-    return T_up_obj, scene_dir.parent.parent / "models" / f"obj_{obj_id:06d}.ply", spec
+    return T_up_obj, layout.model_path(scene_dir.parent.parent, obj_id), spec
 
 
 def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):

@@ -19,7 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.bop.io import load_scene_camera, read_image
+from app.bop import io as bop_io
+from app.bop import layout
+from app.bop.dataset import rgb_path_in
 from app.core.errors import AppError
 from app.core.validate import check_intrinsics
 from app.geometry.board import BoardSpec, T_up_board, board_size_m
@@ -92,19 +94,19 @@ def read_scan_folder(root: Path) -> ScanFolder:
     root = Path(root)
     if not root.is_dir():
         raise AppError(f"scan folder {root} does not exist")
-    cam_path = root / "scene_camera.json"
+    cam_path = root / layout.SCENE_CAMERA
     if not cam_path.is_file():
         raise AppError(f"{root} has no scene_camera.json; a scan folder is one BOP scene folder "
                        "(rgb/, depth/, scene_camera.json with cam_K and depth_scale)")
-    cams = load_scene_camera(cam_path)
+    cams = bop_io.load_scene_camera(cam_path)
     ids, rgbs, depths, Ks, scales, gts = [], [], [], [], [], []
     for i in sorted(cams):
         entry = cams[i]
-        rgb = next((root / "rgb" / f"{i:06d}{ext}" for ext in (".png", ".jpg", ".jpeg")
-                    if (root / "rgb" / f"{i:06d}{ext}").is_file()), None)
-        dep = root / "depth" / f"{i:06d}.png"
-        if rgb is None:
-            raise AppError(f"{root}/rgb has no image {i:06d}.png/.jpg listed in scene_camera.json")
+        try:
+            rgb = rgb_path_in(root, i)
+        except AppError:
+            raise AppError(f"{root}/rgb has no image {i:06d}.png/.jpg listed in scene_camera.json") from None
+        dep = root / layout.DEPTH_FILE.format(im_id=i)
         if not dep.is_file():
             raise AppError(f"{root}/depth has no {i:06d}.png listed in scene_camera.json; a scan "
                            "needs depth for every frame")
@@ -121,21 +123,17 @@ def read_scan_folder(root: Path) -> ScanFolder:
 
 
 def load_frame(folder: ScanFolder, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb uint8 HxWx3, depth float32 metres) of the k-th frame; checks their sizes agree."""
-    import cv2
-
-    bgr = read_image(folder.rgb_paths[k], cv2.IMREAD_COLOR)
-    d = read_image(folder.depth_paths[k])
-    if d.ndim != 2:
-        raise AppError(f"{folder.depth_paths[k]} is not a single-channel depth PNG (uint16, BOP)")
-    if d.shape != bgr.shape[:2]:
+    """(rgb uint8 HxWx3, depth float32 metres) of the k-th frame, read as every BOP frame is
+    (`app.bop.io.load_rgb`, `load_depth`); checks their sizes agree."""
+    rgb = bop_io.load_rgb(folder.rgb_paths[k])
+    depth = bop_io.load_depth(folder.depth_paths[k], folder.depth_scales[k])
+    if depth.shape != rgb.shape[:2]:
         raise AppError(
-            f"frame {folder.im_ids[k]}: depth is {d.shape[1]}x{d.shape[0]} but rgb is "
-            f"{bgr.shape[1]}x{bgr.shape[0]}; depth must be registered to the colour image (same size)")
-    check_intrinsics(folder.Ks[k], bgr.shape[1], bgr.shape[0],
-                     f"{folder.root / 'scene_camera.json'}, image {folder.im_ids[k]} (cam_K)")
-    depth = d.astype(np.float32) * np.float32(folder.depth_scales[k] / 1000.0)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth
+            f"frame {folder.im_ids[k]}: depth is {depth.shape[1]}x{depth.shape[0]} but rgb is "
+            f"{rgb.shape[1]}x{rgb.shape[0]}; depth must be registered to the colour image (same size)")
+    check_intrinsics(folder.Ks[k], rgb.shape[1], rgb.shape[0],
+                     f"{folder.root / layout.SCENE_CAMERA}, image {folder.im_ids[k]} (cam_K)")
+    return rgb, depth
 
 
 def depth_scale_ratio(poses: list[FramePose], depths: list[np.ndarray]) -> float | None:

@@ -123,3 +123,26 @@ def test_bench_scan_reports_frames_per_s():
     bench.add_arguments(p)
     res = bench.run(p.parse_args(["--frames", "3"]))
     assert res["frames_per_s"] > 0 and res["voxel_mm"] == 2.0 and res["fused_vertices"] > 1000
+
+
+def test_scan_frames_are_read_by_the_bop_readers(scan_dir, tmp_path):
+    """A scan folder's frames come out of `read_scan_folder`/`load_frame` exactly as the BOP
+    reader gives them (a .jpg colour image too), and the simulated scan's true pose out of the
+    BOP scene files (object frame = board-up frame in `write_synthetic_scan`)."""
+    from app.bop.dataset import load_scene_frame
+    from app.bop.io import load_scene_camera
+    from reconstruction.measure import true_pose_of_bop_scene
+    from reconstruction.scan import load_frame, read_scan_folder
+
+    d = _copy(scan_dir, tmp_path)
+    cv2.imwrite(str(d / "rgb" / "000002.jpg"), cv2.imread(str(d / "rgb" / "000002.png")))
+    (d / "rgb" / "000002.png").unlink()
+    folder = read_scan_folder(d)
+    cams = load_scene_camera(d / "scene_camera.json")
+    assert folder.rgb_paths[2].name == "000002.jpg" and len(folder.T_cam_world_gt) == len(folder.im_ids)
+    for k in (0, 2):
+        rgb, depth = load_frame(folder, k)
+        f = load_scene_frame(d, folder.im_ids[k], cams)
+        assert np.array_equal(rgb, f.rgb) and np.array_equal(depth, f.depth) and depth.dtype == np.float32
+    T_up_obj, model, _ = true_pose_of_bop_scene(d)
+    assert np.allclose(T_up_obj, np.eye(4), atol=1e-6) and model.name == "obj_000001.ply"
