@@ -1,1 +1,2 @@
-"""Rigid transforms, depth back-projection and normals, mesh ray casting."""
+"""Rigid transforms, the camera model (projection, back-projection) and depth normals, ADD / ADD-S,
+mesh ray casting."""
