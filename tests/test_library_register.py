@@ -11,7 +11,7 @@ import trimesh
 from _objects import EXTENTS, SIDE_COLORS, textured_box  # noqa: E402
 
 from app.core.errors import AppError
-from app.hypotheses.ppf import PPFModel
+from app.hypotheses.ppf_model import PPFModel
 from app.library import ObjectLibrary
 from app.registration import register_object
 from grasping.io import library_grasps

@@ -10,9 +10,10 @@ import pytest
 import torch
 
 from app.core.types import ObjectModel, Symmetries
+from app.geometry.pose_error import adds_or_add_torch as pose_errors
 from app.scoring.grouping import model_grouping
 from app.scoring.network import ZephyrScorer
-from app.scoring.samples import perturbed_poses, pose_errors
+from app.scoring.samples import perturbed_poses
 from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer, save_scorer
 from app.studies.train import dsac_loss
 

@@ -1,4 +1,4 @@
-"""Small shared helpers of the viewers: the score colour map, projection, pose errors, glyphs.
+"""Small shared helpers of the viewers: the score colour map, pose errors, glyphs.
 
 Kept here (not in app.geometry) because they are presentation details: a score -> colour scale
 that all three viewers share so a hypothesis looks the same in the browser, in rerun and in a PNG.
@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from app.geometry.depth import depth_to_points
+from app.geometry.pose_error import add_distance, adds_distance
 from app.geometry.transforms import rotation_error_deg, transform_points  # noqa: F401 - re-exported
 
 # Score colour scale, low -> high: blue, cyan, green, yellow, red (the paper's Figure 1 reads
@@ -47,16 +48,6 @@ def score_colors(scores: np.ndarray, lo: float | None = None, hi: float | None =
     return np.round(rgb).astype(np.uint8).reshape(-1, 3)
 
 
-def project(points_cam: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(..., N, 3) camera-frame points -> ((..., N, 2) float pixels, (..., N) bool in front)."""
-    z = points_cam[..., 2]
-    front = z > 1e-6
-    zs = np.where(front, z, 1.0)
-    u = K[0, 0] * points_cam[..., 0] / zs + K[0, 2]
-    v = K[1, 1] * points_cam[..., 1] / zs + K[1, 2]
-    return np.stack([u, v], axis=-1), front
-
-
 def backproject_colored(
     rgb: np.ndarray, depth: np.ndarray, K: np.ndarray, stride: int = 1, max_points: int | None = None, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -74,19 +65,16 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> dict
     """Errors of (M,4,4) or (4,4) estimates against one GT pose: rotation (deg), translation
     (mm), ADD (mean model-point distance, mm) and ADD-S (mean closest-point distance, mm).
 
-    ADD-S uses a KD-tree per estimate; callers pass a handful of poses (the selected one), not
-    thousands.
+    ADD / ADD-S of `app.geometry.pose_error` (ADD-S: each estimate-posed point to the closest
+    GT-posed point).
     """
-    from scipy.spatial import cKDTree
-
     T_est = np.asarray(T_est, dtype=np.float64)
     single = T_est.ndim == 2
     T_est = T_est[None] if single else T_est
     p_gt = transform_points(T_gt, points)
     p_est = transform_points(T_est, points)
-    add = np.linalg.norm(p_est - p_gt[None], axis=-1).mean(axis=-1) * 1000.0
-    tree = cKDTree(p_gt)
-    adds = np.array([tree.query(p, k=1)[0].mean() for p in p_est]) * 1000.0
+    add = add_distance(p_est, p_gt) * 1000.0
+    adds = adds_distance(p_est, p_gt) * 1000.0
     out = {
         "rot_deg": rotation_error_deg(T_est[:, :3, :3], T_gt[None, :3, :3]),
         "trans_mm": np.linalg.norm(T_est[:, :3, 3] - T_gt[None, :3, 3], axis=-1) * 1000.0,
