@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.geometry.sphere import fibonacci_sphere
+
 TWO_PI = 2.0 * np.pi
 
 
@@ -34,15 +36,6 @@ def rotations_to_x(n: np.ndarray) -> np.ndarray:
     a = _unit(np.cross(n, helper))
     b = np.cross(n, a)
     return np.stack([n, a, b], axis=1)  # rows n, a, b: right-handed, R n = e_x
-
-
-def fibonacci_sphere(n: int) -> np.ndarray:
-    """(n, 3) nearly uniform unit directions (deterministic)."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
-    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 def normal_aware_downsample(

@@ -26,7 +26,7 @@ from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
 from app.geometry.depth import backproject_pixels
 from app.geometry.scene import Scene
-from app.hypotheses.ppf_features import fibonacci_sphere
+from app.geometry.sphere import fibonacci_sphere
 
 FORMAT_VERSION = 1
 

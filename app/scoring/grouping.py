@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from app.geometry.sphere import SCORER_TURN, fibonacci_sphere
 from app.scoring.architecture import N_COORDS, SA1, SA2
 from app.scoring.threads import single_threaded_ops
 
@@ -260,21 +261,13 @@ class ViewGroupings:
         return Grouping(g.c1[v], g.n1[v], g.c2[v], g.n2[v])
 
 
-def fibonacci_directions(n: int) -> np.ndarray:
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(1.0 - z * z)
-    phi = np.pi * (1.0 + 5**0.5) * i
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
-
-
 def view_groupings(points: np.ndarray | torch.Tensor, n_views: int = 42, n_angles: int = 1) -> ViewGroupings:
     """Precompute groupings of the model points for `n_views` directions x `n_angles` in-plane
     angles (see ViewGroupings). The shipped weights were trained with n_angles = 1."""
     p = torch.as_tensor(np.asarray(points, dtype=np.float32))
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 1:
         raise ValueError(f"model points must have shape (N, 3), got {tuple(p.shape)}")
-    d = torch.as_tensor(fibonacci_directions(n_views), dtype=torch.float32)
+    d = torch.as_tensor(fibonacci_sphere(n_views, SCORER_TURN), dtype=torch.float32)
     helper = torch.where(d[:, :1].abs() < 0.9, torch.tensor([[1.0, 0.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]]))
     a0 = torch.nn.functional.normalize(torch.cross(d, helper, dim=1), dim=1)
     b0 = torch.cross(d, a0, dim=1)
