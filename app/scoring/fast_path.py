@@ -20,14 +20,13 @@ from __future__ import annotations
 
 import threading
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 
 from app.scoring.architecture import N_COORDS
 from app.scoring.grouping import Grouping
-from app.scoring.threads import single_threaded_ops
+from app.scoring.threads import BufferStock, on_threads, single_threaded_ops
 
 USE_TORCHSCRIPT = True
 """False: run the fast path's loops as plain Python (the fallback; tests compare the two)."""
@@ -174,8 +173,8 @@ _BLOCK = 128
 """Hypotheses per block of the fast path's SA2, SA3 and head."""
 _PART = 1024
 """Hypotheses per `score_fast_part` call at most: its per-hypothesis buffers grow with the count."""
-_WORK: list[dict] = []
-_WORK_LOCK = threading.Lock()
+_STOCK = BufferStock(dict)
+"""The fast path's work buffers (name -> tensor, grown as needed), kept between calls."""
 
 
 def _slot_major(grp: Grouping) -> list[torch.Tensor]:
@@ -195,14 +194,6 @@ def _run_rows(buckets: tuple, flat: torch.Tensor) -> list[tuple[int, int, int, i
     if flat.ndim != 2 or off != flat.shape[1]:
         raise ValueError("grouping is not in the fast path's form (bucketed_grouping)")
     return runs
-
-
-def _work_buffers(n: int) -> list[dict]:
-    """n sets of fast-path work buffers, kept between calls: fresh multi-MB tensors page-fault
-    on every call (docs/notes/scorer.md). Use under `_WORK_LOCK`."""
-    while len(_WORK) < n:
-        _WORK.append({})
-    return _WORK[:n]
 
 
 def _buffer(ws: dict, name: str, shape: tuple, like: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -235,9 +226,8 @@ def score_fast(x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, w: dic
     ops single-threaded (torch releases the GIL inside ops). The fast path is hundreds of
     small ops; with intra-op parallelism each one ends in a barrier, and on a shared,
     oversubscribed CPU one descheduled thread stalls every barrier (docs/notes/scorer.md).
-    Job-level threads have no barriers. torch's thread count is set to 1 for the duration and restored. Work buffers
-    are kept between calls (`_work_buffers`), so calls from several Python threads take
-    turns (`_WORK_LOCK`).
+    Job-level threads have no barriers. torch's thread count is set to 1 for the duration and
+    restored. Work buffers are borrowed from a stock kept between calls (`_STOCK`).
     """
     x = x.contiguous()
     M = x.shape[0]
@@ -246,19 +236,19 @@ def score_fast(x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, w: dic
     q = n * -(-M // (n * _PART))  # equal parts, a multiple of n, of at most _PART hypotheses
     parts = [slice(i * M // q, (i + 1) * M // q) for i in range(q)]
     parts = [p for p in parts if p.stop > p.start]
-    with _WORK_LOCK:
-        bufs = _work_buffers(n)
-        if n <= 1 or len(parts) == 1:
+    if n <= 1 or len(parts) == 1:
+        with _STOCK.borrowed() as ws:
             return torch.cat([score_fast_part(x[p], grp, None if bins is None else bins[p], w, chunk=chunk,
-                                              ws=bufs[0], lead=lead) for p in parts] or [x.new_empty(0)])
+                                              ws=ws, lead=lead) for p in parts] or [x.new_empty(0)])
 
-        def run(i):  # thread i: parts i, i + n, ... with buffer set i (the parts are equal)
-            return [score_fast_part(x[p], grp, None if bins is None else bins[p], w, chunk=chunk, ws=bufs[i],
+    def run(i):  # thread i: parts i, i + n, ... (the parts are equal)
+        with _STOCK.borrowed() as ws:
+            return [score_fast_part(x[p], grp, None if bins is None else bins[p], w, chunk=chunk, ws=ws,
                                     lead=lead) for p in parts[i::n]]
 
-        with single_threaded_ops(), ThreadPoolExecutor(n) as ex:
-            done = list(ex.map(run, range(n)))
-        return torch.cat([done[j % n][j // n] for j in range(len(parts))])
+    with single_threaded_ops():
+        done = on_threads(run, n)
+    return torch.cat([done[j % n][j // n] for j in range(len(parts))])
 
 
 def score_fast_part(x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, w: dict, chunk: int = 32,

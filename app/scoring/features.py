@@ -29,7 +29,6 @@ drop points.
 from __future__ import annotations
 
 import contextlib
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,6 +36,7 @@ import torch
 
 from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
 from app.geometry.scene import Scene
+from app.scoring.threads import BufferStock, on_threads
 
 CHANNELS = ("u_norm", "v_norm", "H_diff", "S_diff", "V_diff", "D_diff", "norm_cos")
 N_CHANNELS = len(CHANNELS)
@@ -221,8 +221,8 @@ def _poses_tensor(hyps: PoseHypotheses | np.ndarray | torch.Tensor) -> torch.Ten
 class _Workspace:
     """Scratch buffers for one block of hypotheses, reused across blocks and calls.
 
-    Reuse avoids a fresh multi-megabyte allocation (and its first-touch page faults) per block.
-    Kept per thread so concurrent callers do not share buffers.
+    Reuse avoids a fresh multi-megabyte allocation (and its first-touch page faults) per block;
+    lent to one thread at a time (`app.scoring.threads.BufferStock`).
     """
 
     def __init__(self, b: int, n: int):
@@ -233,9 +233,6 @@ class _Workspace:
         self.geom = np.empty((b, n, 4), dtype=np.float32)
         self.color = np.empty((b, n, 4), dtype=np.float32)
         self.cf = torch.empty(N_CHANNELS, b, n)
-
-
-_local = threading.local()
 
 
 @contextlib.contextmanager
@@ -265,16 +262,11 @@ def limit_threads(n: int | None):
             cv2.setNumThreads(c_old)
 
 
-def _workspace(b: int, n: int) -> _Workspace:
-    ws = getattr(_local, "ws", None)
-    if ws is None or ws.shape[0] < b or ws.shape[1] != n:
-        ws = _Workspace(b, n)
-        _local.ws = ws
-    return ws
+_STOCK = BufferStock(_Workspace)
 
 
-_spare: list[_Workspace] = []
-_spare_lock = threading.Lock()
+def _fits(b: int, n: int):
+    return lambda ws: ws.shape[0] >= b and ws.shape[1] == n
 
 
 def _workers(threads: int | None, workers: int | None, m: int, chunk: int) -> int:
@@ -284,30 +276,14 @@ def _workers(threads: int | None, workers: int | None, m: int, chunk: int) -> in
 
 
 def _run_parts(fill, m: int, workers: int, b: int, n: int) -> None:
-    """fill(part, workspace) over `workers` contiguous parts of range(m), on as many threads.
-
-    Workspaces come from a small shared stock (`_spare`), so the pool's fresh threads reuse the
-    buffers of earlier calls instead of page-faulting new ones."""
-    if workers <= 1:
-        fill(slice(0, m), _workspace(b, n))
-        return
-    from concurrent.futures import ThreadPoolExecutor
+    """fill(part, workspace) over `workers` contiguous parts of range(m), on as many threads,
+    each with a workspace borrowed from the stock."""
 
     def run(i):
-        with _spare_lock:
-            ws = next((w for w in _spare if w.shape[0] >= b and w.shape[1] == n), None)
-            if ws is not None:
-                _spare.remove(ws)
-        ws = ws or _Workspace(b, n)
-        try:
+        with _STOCK.borrowed(_fits(b, n), b, n) as ws:
             fill(slice(i * m // workers, (i + 1) * m // workers), ws)
-        finally:
-            with _spare_lock:
-                _spare.append(ws)
-                del _spare[:-8]
 
-    with ThreadPoolExecutor(workers) as ex:
-        list(ex.map(run, range(workers)))
+    on_threads(run, max(1, workers))
 
 
 def _prepare_poses(obs: Observation, T: torch.Tensor):
@@ -500,15 +476,15 @@ def free_space_violation(
         return share
     with torch.no_grad(), limit_threads(threads):
         _, KR_all, Kt_all = _prepare_poses(obs, T)
-        ws = _workspace(min(chunk, m), n)
-        for s in range(0, m, chunk):
-            e = min(m, s + chunk)
-            b = e - s
-            z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
-            in_image = _in_image(obs, uv, z)
-            d_obs = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))[..., 0]
-            bad = in_image & (d_obs > 0) & (z < d_obs - margin)
-            share[s:e] = bad.sum(dim=1).float() / n
+        with _STOCK.borrowed(_fits(min(chunk, m), n), min(chunk, m), n) as ws:
+            for s in range(0, m, chunk):
+                e = min(m, s + chunk)
+                b = e - s
+                z, uv = _project_block(mt, KR_all[s:e], Kt_all[s:e], ws, b)
+                in_image = _in_image(obs, uv, z)
+                d_obs = torch.from_numpy(_lookup(obs.lut_geom, uv, ws.geom[:b]))[..., 0]
+                bad = in_image & (d_obs > 0) & (z < d_obs - margin)
+                share[s:e] = bad.sum(dim=1).float() / n
     return share
 
 
