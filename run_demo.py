@@ -13,7 +13,8 @@ into one closed model (`--single-pass`: standing only, the underside missing).
 
 Your own data: `--scan-dir DIR [DIR2 ...] --board board.json` (real scan frames, one folder per
 pass), `--mesh FILE` (skip
-scanning), `--scene-dir DIR` (your cluttered frames, one BOP scene folder).
+scanning), `--scene-dir DIR` (your cluttered frames, one BOP scene folder). The estimator's flags
+(`--method`, `--preset`, `--align`, ...) are those of `python -m app estimate`.
 """
 
 from __future__ import annotations
@@ -24,8 +25,11 @@ import time
 from pathlib import Path
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    from app.commands.estimator_flags import add_estimator_flags
+    from app.core.flags import OneLineParser
+
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-YYYYmmdd-HHMMSS)")
     p.add_argument("--quick", action="store_true", help="a one-minute version: fewer scan frames and scenes")
     p.add_argument("--view", action="store_true", help="serve the viser page when done (127.0.0.1)")
@@ -41,15 +45,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--scene-dir", type=Path, default=None, help="your cluttered frames (one BOP scene folder)")
     p.add_argument("--scenes", type=int, default=None, help="number of simulated cluttered scenes")
     p.add_argument("--frames", type=int, default=None, help="simulated scan frames per pass")
-    p.add_argument("--method", default="both+zephyr")
     p.add_argument("--min-fit", type=float, default=0.3, help="with --scene-dir: the least share of visible surface "
                    "on the observed depth for a pose to count as found")
-    from app.commands.calibrate import add_min_confidence
-
-    add_min_confidence(p)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="replace an existing --out folder")
-    return p.parse_args(argv)
+    add_estimator_flags(p)
+    return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    """The command line; `args.method` and `args.estimator` (its `EstimatorConfig`) resolved."""
+    from app.commands.estimator_flags import estimator_config, method_of
+
+    args = build_parser().parse_args(argv)
+    args.method, args.estimator = method_of(args), estimator_config(args)
+    return args
 
 
 def main(argv=None) -> int:
@@ -104,7 +113,8 @@ def run(args) -> Path:
         else:
             scan_dir = args.scan_dir
             if scan_dir is None:
-                scan_dir = [stages.simulate_scan(tmp / "work" / f"scan_data_{pose}", args.object, n_frames, args.seed,
+                scan_dir = [stages.simulate_scan(tmp / "work" / f"scan_data_{pose}", args.object, n_frames,
+                                                 args.estimator.seed,
                                                  640, 480, pose=pose) for pose in ("upright", "flipped")[:n_passes]]
                 timings["scan_render"] = time.perf_counter() - t
             t_rec = time.perf_counter()
@@ -119,13 +129,15 @@ def run(args) -> Path:
         print(f"      registered in {reg.timings_s.get('total', timings['register']):.1f} s "
               f"({reg.n_points} points, diameter {reg.diameter * 1000:.0f} mm)")
 
+        from app.commands.estimator_flags import scorer_of
         from app.scoring.network import load_scorer
 
-        scorer = load_scorer() if "zephyr" in args.method else None
+        scorer = load_scorer(scorer_of(args)) if "zephyr" in args.method else None
         t = time.perf_counter()
         if args.scene_dir is not None:
             print(f"[3/4] estimate in your frames ({args.scene_dir})")
-            scenes = stages.user_scenes(args.scene_dir, obj, scorer, args.method, args.min_fit)
+            scenes = stages.user_scenes(args.scene_dir, obj, scorer, args.method, args.min_fit,
+                                        config=args.estimator)
             print("[4/4] grasp: skipped (your frames have no simulated robot cell)")
         else:
             print(f"[3/4] estimate + [4/4] grasp in {n_scenes} cluttered scenes")
@@ -134,9 +146,8 @@ def run(args) -> Path:
                 from app.sim.catalog import get_object
 
                 sim_spec = get_object(args.object)
-            scenes = stages.simulated_scenes(obj, n_scenes, args.seed, scorer, args.method,
-                                             sim_spec=sim_spec, T_sim_obj=scan.T_true_scan,
-                                             min_confidence=args.min_confidence)
+            scenes = stages.simulated_scenes(obj, n_scenes, args.estimator.seed, scorer, args.method,
+                                             sim_spec=sim_spec, T_sim_obj=scan.T_true_scan, config=args.estimator)
         timings["scenes"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_all
         summary = write_outputs(tmp, args, obj, scan, reg, scenes, timings)

@@ -11,6 +11,7 @@ import importlib
 import sys
 
 from app.core.errors import AppError
+from app.core.flags import OneLineParser
 
 # name -> one-line help; the module app.commands.<name> (dashes -> underscores) implements it.
 COMMANDS: dict[str, str] = {
@@ -28,13 +29,6 @@ COMMANDS: dict[str, str] = {
     "bench": "microbenchmarks (synth, features, scoring, hypotheses, scan, workers), JSON out",
     "benchmark": "regenerate the benchmark datasets and the report with the paper's tables",
 }
-
-
-class _Parser(argparse.ArgumentParser):
-    """Argparse with its errors on one line, like every other user error of the CLI."""
-
-    def error(self, message: str):
-        self.exit(2, f"error: {message} (see '{self.prog} --help')\n")
 
 
 def _load(name: str):
@@ -72,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         print(f"error: the '{name}' command is not built yet in this version", file=sys.stderr)
         return 3
-    cmd_parser = _Parser(prog=f"python -m app {name}", description=module.HELP)
+    cmd_parser = OneLineParser(prog=f"python -m app {name}", description=module.HELP)
     module.add_arguments(cmd_parser)
     try:
         args = cmd_parser.parse_args(argv[1:])

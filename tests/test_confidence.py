@@ -87,7 +87,7 @@ def calibration(tmp_path):
 
 
 def _config(calibration, **kw):
-    return EstimatorConfig(calibration=calibration, turn_by_colour=False, **kw)
+    return EstimatorConfig().replace(confidence__calibration=calibration, refine__turn_by_colour=False, **kw)
 
 
 def _given(monkeypatch, T):

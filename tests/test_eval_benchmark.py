@@ -73,8 +73,8 @@ def test_benchmark_quick_writes_tables_plot_and_pictures(tmp_path):
 def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tmp_path):
     import torch
 
-    from app.estimation.estimator import EstimatorConfig
     from app.scoring.network import ZephyrScorer, save_scorer
+    from app.studies.run_names import run_name
 
     stub = Stub()
     spec = B.BenchSpec("toy-like", "toy", 1, 2, 7, 5, {})
@@ -88,17 +88,13 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     kw = dict(quick=True, benchmarks=(spec,), make_dataset=_toy_maker, estimator=stub, get_object=get_object,
               progress=False, methods=("ppf", "both+zephyr", "both+handcrafted"), sweep=(), n_pictures=0)
     rep = B.run_benchmark(tmp_path / "rep", **kw)
-    k = EstimatorConfig().refine_top_k
+    k = 5
     abl = rep["benchmarks"]["toy-like"]["refine_ablation"]
     assert abl["default_k"] == k and set(abl["methods"]) == {"both+zephyr", "both+handcrafted"}
     assert "Refinement" in (tmp_path / "rep" / "report.md").read_text()
     runs = tmp_path / "rep" / "runs" / "toy-like"
-    a = EstimatorConfig().align_iterations
-    tag = f".a{a}" if a else ""
-    sp = EstimatorConfig().support_plane_threshold
-    tag += f".s{round(100 * sp)}" if sp is not None else ""  # runs are kept per support-plane setting
-    tag += ".t" if EstimatorConfig().turn_by_colour else ""  # and per turn setting
-    assert (runs / f"both+handcrafted.k{k}{tag}.csv").is_file() and (runs / f"both+handcrafted.k1{tag}.csv").is_file()
+    assert run_name("both+handcrafted") == "both+handcrafted.k5.a3.s5.t"  # the defaults' names (test below)
+    assert (runs / "both+handcrafted.k5.a3.s5.t.csv").is_file() and (runs / "both+handcrafted.k1.a3.s5.t.csv").is_file()
     shipped = {p.name for p in runs.glob("both+zephyr.k*.w*.csv")}
     assert len(shipped) == 2  # k and k = 1, tagged with the shipped weights
     torch.manual_seed(0)

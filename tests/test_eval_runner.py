@@ -112,7 +112,7 @@ def test_bop_command_passes_the_estimator_settings(tmp_path, monkeypatch):
     import argparse
 
     from app.commands import bop as cmd
-    from app.estimation.estimator import EstimatorConfig
+    from app.estimation.config import EstimatorConfig
     from app.studies import bop_runner as runner
 
     seen = {}
@@ -127,11 +127,11 @@ def test_bop_command_passes_the_estimator_settings(tmp_path, monkeypatch):
     cmd.add_arguments(parser)
     base = ["--dataset", str(tmp_path), "--method", "both+zephyr", "--out", str(tmp_path / "r.csv"), "--quiet"]
     cmd.run(parser.parse_args(base))
-    assert seen["config"] is None  # the estimator's defaults
+    assert seen["config"] == EstimatorConfig()  # the estimator's defaults
     cmd.run(parser.parse_args(base + ["--no-support-plane", "--align", "1"]))
     c = seen["config"]
-    assert c.support_plane_threshold is None and c.align_iterations == 1 and c.turn_by_colour
+    assert c.rating.support_plane_threshold is None and c.rating.align_iterations == 1 and c.refine.turn_by_colour
     cmd.run(parser.parse_args(base + ["--no-turns"]))
     c = seen["config"]
-    assert not c.turn_by_colour and c.support_plane_threshold == EstimatorConfig().support_plane_threshold
-    assert c.refine_top_k == EstimatorConfig().refine_top_k
+    assert not c.refine.turn_by_colour and c.rating == EstimatorConfig().rating
+    assert c.refine.top_k == EstimatorConfig().refine.top_k

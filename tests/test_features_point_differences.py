@@ -219,11 +219,11 @@ def test_refine_top_k_rerates_the_refined_poses(scene):
     Ts = np.stack([_shift(T, rng.normal(0, 0.006, 3), rng.uniform(4, 12), rng.normal(size=3)) for _ in range(8)])
     hyps = PoseHypotheses(Ts, np.zeros(8), np.zeros(8, np.int8))
     obj = SimpleNamespace(name="box", model=model)
-    cfg1 = EstimatorConfig(refine_top_k=1, free_space_threshold=None, align_iterations=0)
+    cfg1 = EstimatorConfig().replace(refine__top_k=1, rating__free_space_threshold=None, rating__align_iterations=0)
     e1 = rate_and_refine(frame, obj, hyps, "handcrafted", cfg1, {})
     assert e1.chosen_index == int(np.argmax(e1.hypothesis_scores))
     e8 = rate_and_refine(frame, obj, hyps, "handcrafted",
-                         EstimatorConfig(refine_top_k=8, free_space_threshold=None, align_iterations=0), {})
+                         cfg1.replace(refine__top_k=8), {})
     refined = np.stack([refine_pose(frame, model, t).T_cam_obj for t in Ts])
     again = handcrafted_scores(prepare_observation(frame), model, PoseHypotheses(refined, np.zeros(8), np.zeros(8, np.int8)))
     best = int(np.argmax(again))
@@ -245,9 +245,10 @@ def test_hypotheses_are_aligned_before_rating_but_not_for_a_bare_generator(scene
     obj = SimpleNamespace(name="box", model=model)
     dist = lambda Tx: np.linalg.norm(Tx[:, :3, 3] - T[:3, 3], axis=1)  # noqa: E731
     timings: dict = {}
-    e = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(align_iterations=3), timings)
+    e = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig().replace(rating__align_iterations=3), timings)
     assert "align" in timings and np.median(dist(e.hypotheses.T_cam_obj)) < 0.5 * np.median(dist(Ts))
-    g = rate_and_refine(frame, obj, hyps, "generator", EstimatorConfig(align_iterations=3, icp=False), {})
+    g = rate_and_refine(frame, obj, hyps, "generator",
+                        EstimatorConfig().replace(rating__align_iterations=3, refine__icp=False), {})
     assert np.allclose(g.hypotheses.T_cam_obj, Ts) and g.chosen_index == 7
 
 
@@ -269,7 +270,7 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
     hyps = PoseHypotheses(T[None], np.zeros(1), np.zeros(1, np.int8))
     timings: dict = {}
     E.rate_and_refine(frame, SimpleNamespace(name="box", model=model), hyps, "handcrafted",
-                      E.EstimatorConfig(align_iterations=3, icp=False), timings)
+                      E.EstimatorConfig().replace(rating__align_iterations=3, refine__icp=False), timings)
     assert timings["align"] >= 0.3 and timings["observation"] < 0.3
 
 
@@ -304,10 +305,10 @@ def test_zephyr_rating_rerates_the_top_n_exactly(scene):
     hyps = PoseHypotheses(Ts, np.zeros(10), np.zeros(10, np.int8))
     obj = SimpleNamespace(name="box", model=model)
     scorer = load_scorer()
-    cfg = EstimatorConfig(free_space_threshold=None, exact_top_n=0, exact_subsets=0)
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__exact_top_n=0, rating__exact_subsets=0)
     fast = rate_hypotheses(frame, obj, hyps, "zephyr", cfg, {}, scorer)
     timings: dict = {}
-    cfg.exact_top_n = 4
+    cfg = cfg.replace(rating__exact_top_n=4)
     casc = rate_hypotheses(frame, obj, hyps, "zephyr", cfg, timings, scorer)
     top = np.argsort(-fast, kind="stable")[:4]
     feats = point_differences(prepare_observation(frame), model, hyps)
@@ -358,13 +359,13 @@ def test_a_pose_sunk_into_the_table_is_pruned(scene):
     hyps = PoseHypotheses(np.stack([T, sunk, _shift(T, (0.002, 0, 0))]), np.zeros(3), np.zeros(3, np.int8))
     obj = SimpleNamespace(name="box", model=model)
     timings: dict = {}
-    r = rate_hypotheses(frame, obj, hyps, "handcrafted", EstimatorConfig(free_space_threshold=None), timings)
+    r = rate_hypotheses(frame, obj, hyps, "handcrafted", EstimatorConfig().replace(rating__free_space_threshold=None), timings)
     assert np.isfinite(r[[0, 2]]).all() and r[1] == -np.inf and "support_plane" in timings
     off = rate_hypotheses(frame, obj, hyps, "handcrafted",
-                          EstimatorConfig(free_space_threshold=None, support_plane_threshold=None), {})
+                          EstimatorConfig().replace(rating__free_space_threshold=None, rating__support_plane_threshold=None), {})
     assert np.isfinite(off).all()
     only_sunk = PoseHypotheses(sunk[None], np.zeros(1), np.zeros(1, np.int8))
-    assert np.isfinite(rate_hypotheses(frame, obj, only_sunk, "handcrafted", EstimatorConfig(free_space_threshold=None), {})).all()
+    assert np.isfinite(rate_hypotheses(frame, obj, only_sunk, "handcrafted", EstimatorConfig().replace(rating__free_space_threshold=None), {})).all()
 
 
 def test_shape_turns_follow_the_shape():
@@ -404,8 +405,8 @@ def test_the_colour_test_undoes_a_turn_the_shape_cannot_see(scene):
     wrong = np.stack([T @ turns[0]] * 2)
     hyps = PoseHypotheses(wrong, np.zeros(2), np.zeros(2, np.int8))
     obj = SimpleNamespace(name="box", model=model)
-    cfg = dict(free_space_threshold=None, align_iterations=0, refine_top_k=1)
-    on = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(**cfg), {})
-    off = rate_and_refine(frame, obj, hyps, "handcrafted", EstimatorConfig(turn_by_colour=False, **cfg), {})
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=1)
+    on = rate_and_refine(frame, obj, hyps, "handcrafted", cfg, {})
+    off = rate_and_refine(frame, obj, hyps, "handcrafted", cfg.replace(refine__turn_by_colour=False), {})
     assert np.linalg.norm(on.T_cam_obj[:3, :3] - T[:3, :3]) < 0.05 and "turns" in on.timings_s
     assert np.linalg.norm(off.T_cam_obj[:3, :3] - T[:3, :3]) > 1.0

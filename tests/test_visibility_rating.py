@@ -56,7 +56,8 @@ def test_support_is_the_explained_share_of_all_points(holey_scene):
 def test_only_the_visible_pose_can_rank_first(holey_scene, rater):
     frame, obj, hyps = holey_scene
     # Free-space and support-plane pruning off, so that the support rule alone is tested.
-    cfg = EstimatorConfig(free_space_threshold=None, support_plane_threshold=None, exact_top_n=4)
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__support_plane_threshold=None,
+                                  rating__exact_top_n=4)
     ratings = rate_hypotheses(frame, obj, hyps, rater, cfg, {})
     assert int(np.argmax(ratings)) == 0
     assert np.all(ratings[1:] < ratings[0])
@@ -87,8 +88,8 @@ def test_demote_unsupported_below_the_least_support():
 
 def test_gate_off_leaves_the_scores_alone(holey_scene):
     frame, obj, hyps = holey_scene
-    cfg = EstimatorConfig(free_space_threshold=None, support_plane_threshold=None, min_support=None,
-                          exact_top_n=0)
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__support_plane_threshold=None,
+                                    rating__min_support=None, rating__exact_top_n=0)
     a = rate_hypotheses(frame, obj, hyps, "handcrafted", cfg, {})
     from app.scoring.handcrafted import handcrafted_scores
 

@@ -7,7 +7,7 @@ hypothesis uses its nearest direction's), `exact_scoring_s` for
 100 hypotheses (per-hypothesis FPS + ball query, the paper's network), `rating_s`: what the
 estimator spends per object, the fast scores plus the exact network on the best
 `exact_top_n` of them, each averaged over `exact_subsets` point subsets as well
-(`EstimatorConfig.exact_top_n`, `exact_subsets`), and `gemm_s`: a dense
+(`EstimatorConfig.rating.exact_top_n`, `exact_subsets`), and `gemm_s`: a dense
 square float32 matrix multiply with the same number of multiply-adds as the network
 (`network_gmac`), timed in the same run with the same threads, in turn with the 1100
 hypotheses' scoring (`scoring_over_gemm`: ratio of the medians; `scoring_over_gemm_paired`: median
@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> dict:
 
     from app.core.environment import environment
     from app.core.types import replace
-    from app.estimation.estimator import EstimatorConfig
+    from app.estimation.config import EstimatorConfig
     from app.scoring.features import point_differences, prepare_observation
     from app.scoring.network import DEFAULT_WEIGHTS, ZephyrScorer, exact_cascade, load_scorer, view_groupings
     from app.scoring.samples import perturbed_poses
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> dict:
     t = time.perf_counter()
     views = view_groupings(model.points)
     grouping_s = time.perf_counter() - t
-    cascade = EstimatorConfig()  # the estimator's exact re-rating settings
+    cascade = EstimatorConfig().rating  # the estimator's exact re-rating settings
     out: dict = {"threads": args.threads, "points": n, "repeats": args.repeats, "weights": weights,
                  "grouping_once_s": grouping_s, "features_s": {}, "scoring_s": {}, "rating_s": {},
                  "exact_top_n": cascade.exact_top_n, "exact_subsets": cascade.exact_subsets}

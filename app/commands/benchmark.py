@@ -1,4 +1,9 @@
-"""`benchmark`: regenerate lmo-like / ycbv-like and write the report with the paper's tables."""
+"""`benchmark`: regenerate lmo-like / ycbv-like and write the report with the paper's tables.
+
+The estimator's flags (`--preset`, `--align`, ..., `--scorer`/`--weights`) apply to every method;
+each run's CSV is named by its settings and weights (`app.studies.run_names`), so other settings
+or weights re-rate the cached hypotheses instead of reusing another run's CSV.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ HELP = "regenerate the benchmark datasets and the report with the paper's tables
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from app.commands.estimator_flags import add_estimator_flags
     from app.studies import parallel
 
     parser.add_argument("--out", type=output_folder, required=True, help="report folder (report.md, report.json, runs/, pictures/)")
@@ -26,10 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "report covers the same first images for all); a rerun resumes")
     parser.add_argument("--report-only", action="store_true",
                         help="only rewrite OUT/report.md (and the plot) from OUT/report.json")
-    parser.add_argument("--weights", type=Path, default=None,
-                        help="scorer weights to rate with (default: the shipped ones); +zephyr runs are kept per "
-                             "weights file, so new weights re-rate the cached hypotheses")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_estimator_flags(parser, method=False)
     parallel.add_arguments(parser)
 
 
@@ -61,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
         kw["methods"] = ms
+    from app.commands.estimator_flags import estimator_config, scorer_of
     from app.studies.parallel import pool_from_args
 
     try:
@@ -68,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
             report = B.run_benchmark(args.out, quick=args.quick, datasets_dir=args.datasets,
                                      regenerate=args.regenerate,
                                      time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
-                                     progress=not args.quiet, weights=args.weights, pool=pool, **kw)
+                                     progress=not args.quiet, weights=scorer_of(args), pool=pool,
+                                     config=estimator_config(args), **kw)
     except KeyboardInterrupt:
         print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",
               file=sys.stderr)

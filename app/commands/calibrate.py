@@ -15,28 +15,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from app.commands.estimator_flags import add_min_confidence
 from app.core.errors import AppError
 from app.core.validate import output_file
 
 HELP = "fit the pose confidence on simulated datasets (with absent queries), or check it on a dataset"
-
-
-def add_min_confidence(p: argparse.ArgumentParser) -> None:
-    """The one `--min-confidence` flag of every command that decides found / not found."""
-    from app.estimation.confidence import DEFAULT_MIN_CONFIDENCE
-
-    p.add_argument("--min-confidence", type=_probability, default=DEFAULT_MIN_CONFIDENCE, metavar="P",
-                   help=f"a pose is found when its calibrated confidence reaches P (default {DEFAULT_MIN_CONFIDENCE})")
-
-
-def _probability(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text}")
-    return v
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

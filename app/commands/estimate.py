@@ -11,23 +11,14 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
-from app.core.validate import (
-    non_negative_int,
-    output_file,
-    output_folder,
-    positive_float,
-    positive_int,
-    seed_value,
-    warn,
-)
+from app.core.validate import non_negative_int, output_file, output_folder, positive_float, warn
 
 HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from app.estimation.estimator import EstimatorConfig
+    from app.commands.estimator_flags import add_estimator_flags
 
-    d = EstimatorConfig()  # the estimator's defaults, not copies of its numbers
     p.add_argument("--library", type=Path, required=True, help="object library folder (python -m app register)")
     p.add_argument("--object", required=True, help="name of the object in the library")
     src = p.add_argument_group("input: a BOP dataset image, or image files")
@@ -39,23 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     src.add_argument("--depth", type=Path, help="16-bit depth PNG")
     src.add_argument("--camera", type=Path, help="BOP camera.json (fx, fy, cx, cy, width, height, depth_scale)")
     src.add_argument("--depth-scale", type=positive_float, default=None, help="depth x scale = mm (default: camera.json or 1.0)")
-    p.add_argument("--method", default="both+zephyr", help="ppf, sift, ppf+zephyr, sift+zephyr, both+zephyr, both+handcrafted, both+oracle")
-    p.add_argument("--scorer", type=Path, default=None, help="scorer weights (default: the shipped ones)")
-    p.add_argument("--no-icp", action="store_true", help="skip the ICP refinement of the chosen pose")
-    p.add_argument("--refine-top-k", type=positive_int, default=d.refine_top_k, metavar="K",
-                   help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)")
-    p.add_argument("--align", type=non_negative_int, default=d.align_iterations, metavar="ITERS",
-                   help="projective alignment iterations for every hypothesis before rating (0 = the paper)")
-    p.add_argument("--exact-top", type=non_negative_int, default=d.exact_top_n, metavar="N",
-                   help="rate the N best again with the exact (per-hypothesis grouping) network (0 = fast only)")
-    p.add_argument("--exact-subsets", type=non_negative_int, default=d.exact_subsets, metavar="R",
-                   help="average each exact score over all points and R random 3/4 subsets (0 = all points once, "
-                        "~4x faster exact stage)")
-    p.add_argument("--no-support-plane", action="store_true",
-                   help="keep poses that sink into the scene's dominant plane (for scenes where the object does "
-                        "not stand on it)")
-    p.add_argument("--no-turns", action="store_true",
-                   help="keep the refined pose instead of choosing among its shape turns by colour")
     p.add_argument("--json", type=output_file, default=None, help="write the result JSON here (default: stdout only)")
     p.add_argument("--picture", type=output_file, default=None, help="PNG overlay of the hypotheses coloured by score")
     p.add_argument("--out", type=output_folder, default=None, help="run folder for `python -m app view`")
@@ -63,12 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--instances", default="1", metavar="N|auto",
                    help="poses of up to N instances of the object (auto: as many as are found), one per instance, "
                         "best first; the first is the top-level pose of the JSON")
-    p.add_argument("--calibration", type=Path, default=None,
-                   help="confidence calibration JSON (default: assets/scorer/calibration.json)")
-    from app.commands.calibrate import add_min_confidence
-
-    add_min_confidence(p)
-    p.add_argument("--seed", type=seed_value, default=0)
+    add_estimator_flags(p)
 
 
 def load_input(args):
@@ -133,35 +102,30 @@ def closest_gt(est_T, gts):
 
 
 def run(args) -> int:
-    from app.estimation import EstimatorConfig, estimate_pose, estimate_poses
+    from app.commands.estimator_flags import estimator_config, method_of, scorer_of
+    from app.estimation import estimate_pose, estimate_poses
     from app.estimation.estimator import parse_instances
     from app.library.library import ObjectLibrary
 
+    config, method = estimator_config(args), method_of(args)
     obj = ObjectLibrary(args.library).load(args.object)
     frame, gts = load_input(args)
     scorer = None
-    if "zephyr" in args.method:
+    if "zephyr" in method:
         from app.scoring.network import load_scorer
 
-        scorer = load_scorer(args.scorer)
+        scorer = load_scorer(scorer_of(args))
     gt_for_oracle = None
-    if "oracle" in args.method:
+    if "oracle" in method:
         if not gts:
             raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
         gt_for_oracle = gts[0]
-    config = EstimatorConfig(icp=not args.no_icp, seed=args.seed, refine_top_k=args.refine_top_k,
-                             align_iterations=args.align, exact_top_n=args.exact_top, exact_subsets=args.exact_subsets,
-                             support_plane_threshold=None if args.no_support_plane
-                             else EstimatorConfig.support_plane_threshold,
-                             turn_by_colour=EstimatorConfig.turn_by_colour and not args.no_turns,
-                             min_confidence=args.min_confidence,
-                             calibration=None if args.calibration is None else str(args.calibration))
     instances = parse_instances(args.instances)
     if instances == 1:
-        est = estimate_pose(frame, obj, args.method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
+        est = estimate_pose(frame, obj, method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
         ests = [] if est is None else [est]
     else:
-        ests = estimate_poses(frame, obj, args.method, instances, scorer=scorer, config=config,
+        ests = estimate_poses(frame, obj, method, instances, scorer=scorer, config=config,
                               gt_T_cam_obj=gt_for_oracle)
     if not ests:
         result = not_found_json(args.object)

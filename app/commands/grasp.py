@@ -3,7 +3,8 @@
 Each trial drops the object and distractors on a table, renders the camera image, takes the
 object's pose (estimated with both+ZePHyR, PPF-only, or ground truth), plans a reachable,
 collision-free grasp from the library's annotations in the robot frame and executes it in
-PyBullet (DIRECT). Prints a markdown summary; `--json` writes the contract keys `trials`,
+PyBullet (DIRECT). The estimator's flags (`--method`, `--preset`, ...) apply to `--pose-source
+estimated`; `--seed` seeds the scenes too. Prints a markdown summary; `--json` writes the contract keys `trials`,
 `successes`, `success_rate`, `time_per_trial_s` and `per_trial` (pose error and outcome).
 """
 
@@ -21,7 +22,6 @@ from app.core.validate import (
     non_negative_int,
     output_file,
     positive_int,
-    seed_value,
 )
 
 HELP = "rehearse grasps of an object in simulated cluttered scenes"
@@ -36,19 +36,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("estimated", "gt", "ppf"),
         default="estimated",
         help="estimated: both+zephyr; ppf: PPF's own top pose; gt: ground truth",
-    )
-    parser.add_argument("--seed", type=seed_value, default=0)
-    parser.add_argument(
-        "--method",
-        default=None,
-        help="estimator method for --pose-source estimated (default both+zephyr; e.g. "
-        "both+oracle, the best generated hypothesis, for failure analysis)",
-    )
-    parser.add_argument(
-        "--scorer",
-        type=Path,
-        default=None,
-        help="scorer weights for --pose-source estimated (default: the shipped ones)",
     )
     parser.add_argument(
         "--distractors",
@@ -99,13 +86,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="add Gaussian pose noise (translation std mm, rotation std deg) before planning, "
         "to measure how much pose error the grasps tolerate",
     )
-    from app.commands.calibrate import add_min_confidence
-
-    add_min_confidence(parser)
     parser.add_argument("--json", type=output_file, default=None, help="write the summary JSON here")
     parser.add_argument("--markdown", type=output_file, default=None, help="write the markdown summary here")
     parser.add_argument("--record", type=output_file, default=None, help="write a rerun recording (.rrd) of the trials")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    from app.commands.estimator_flags import add_estimator_flags
+
+    add_estimator_flags(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -122,22 +109,24 @@ def run(args: argparse.Namespace) -> int:
     from app.library.library import ObjectLibrary
 
     ObjectLibrary(args.library).load(args.object)  # name and files judged before the simulator starts
+    from app.commands.estimator_flags import estimator_config, given_method, scorer_of
     from app.studies.grasp_trials import run_trials, summary_markdown
 
+    config = estimator_config(args)
     summary = run_trials(
         library_dir=args.library,
         object_name=args.object,
         n_scenes=args.scenes,
         pose_source=args.pose_source,
-        seed=args.seed,
+        seed=config.seed,
         distractors=tuple(args.distractors),
         camera_eye=args.camera_eye,
         camera_target=args.camera_target,
         min_visib_fract=args.min_visib,
         grasp_set=args.grasps,
-        scorer_path=args.scorer,
-        min_confidence=args.min_confidence,
-        method=args.method,
+        scorer_path=scorer_of(args),
+        config=config,
+        method=given_method(args),
         record=args.record,
         pose_noise=(args.pose_noise[0] / 1000.0, args.pose_noise[1]),
         progress=not args.quiet,

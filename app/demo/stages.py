@@ -165,14 +165,15 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
 # ----------------------------------------------------------------------------- scenes
 def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+zephyr", sim_spec=None,
                      T_sim_obj: np.ndarray | None = None, min_visible: float = 0.1,
-                     progress: bool = True, min_confidence: float | None = None) -> list[SceneOutcome]:
+                     progress: bool = True, config=None) -> list[SceneOutcome]:
     """Cluttered simulated scenes with the object: estimate its pose, then grasp from that pose.
 
     `sim_spec` / `T_sim_obj`: the body the simulator drops (the real object behind a scan) and
     the pose of the library object's frame in it; default: the library mesh itself. A scene where
     the camera sees less than `min_visible` of the object (BOP's visib_fract) is drawn again by
-    the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`. A pose that is
-    not found (confidence under `min_confidence`) is not grasped (`run_trial`).
+    the trial itself (`CellConfig.min_visib_fract`), as in `python -m app grasp`. `config`: the
+    estimator's `EstimatorConfig`; a pose that is not found (confidence under its
+    `confidence.min_confidence`) is not grasped (`run_trial`).
 
     Grasps: the library's annotations that hold on the convex hull (the simulator's collision
     shape) plus those annotated on the hull, as `python -m app grasp` does by default.
@@ -196,7 +197,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
 
         rec = run_trial(obj, grasps, i, seed, "estimated", cell=cell, scorer=scorer, hull_points=hull_pts,
                         method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True,
-                        min_confidence=min_confidence)
+                        config=config)
         est = seen.get("estimate")
         T_est = est.T_cam_obj if est is not None else None
         err = pose_error_dict(obj.model, T_est, seen.get("gt"))
@@ -209,8 +210,10 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     return outcomes
 
 
-def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progress: bool = True) -> list[SceneOutcome]:
-    """The user's own cluttered frames (one BOP scene folder): estimate in each."""
+def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progress: bool = True,
+                config=None) -> list[SceneOutcome]:
+    """The user's own cluttered frames (one BOP scene folder): estimate in each (`config`: the
+    estimator's `EstimatorConfig`)."""
     from tqdm import tqdm
 
     from app.bop import io as bio
@@ -224,7 +227,7 @@ def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progr
     outcomes = []
     for im_id in tqdm(sorted(cams), desc="scene frames: estimate", disable=not progress):
         frame = load_scene_frame(scene_dir, im_id, cams)
-        est = estimate_pose(frame, obj, method, scorer=scorer)
+        est = estimate_pose(frame, obj, method, scorer=scorer, config=config)
         if est is not None and fit_share(frame, obj.model, est.T_cam_obj) < min_fit:
             est = None
         outcomes.append(SceneOutcome(im_id, est, frame, None, pose_error_dict(obj.model, None, None)))

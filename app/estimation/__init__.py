@@ -1,5 +1,6 @@
 """The estimator: hypotheses -> point differences -> scores -> ICP, for one object in one frame."""
 
-from app.estimation.estimator import METHODS, EstimatorConfig, estimate_pose, estimate_poses
+from app.estimation.config import EstimatorConfig
+from app.estimation.estimator import METHODS, estimate_pose, estimate_poses
 
 __all__ = ["METHODS", "EstimatorConfig", "estimate_pose", "estimate_poses"]

@@ -8,93 +8,23 @@ truth, an upper bound). A bare `ppf` / `sift` keeps the generator's own ranking.
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
-from app.estimation.confidence import DEFAULT_MIN_CONFIDENCE, NEIGHBOUR_RADIUS, centres
+from app.estimation.confidence import centres
+from app.estimation.config import EstimatorConfig
 
 METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
-
-
-@dataclass
-class EstimatorConfig:
-    ppf_top_k: int = 100
-    """PPF poses per object and image (method.md: the top 100)."""
-    sift_max: int = 1000
-    """SIFT single-match poses per object and image (method.md: up to 1000)."""
-    free_space_threshold: float | None = 0.1
-    """Drop a hypothesis when more than this share of its points lies > 2 cm in front of the
-    observed surface (reference: 10 % on textured scenes); None disables pruning."""
-    support_plane_threshold: float | None = 0.05
-    """Drop a hypothesis when more than this share of its points lies > 1 cm inside the scene's
-    dominant plane (the table it stands on; `app.estimation.support_plane`); None disables.
-    Rated methods only (zephyr, handcrafted), as the free-space rule. A box sunk into the table
-    with its top face on the table top fits depth and normals; no object can be there. Benchmark
-    AR of both+zephyr with it: lmo-like 0.554 -> 0.562, ycbv-like 0.650 -> 0.664
-    (docs/notes/scorer.md, ninth session)."""
-    turn_by_colour: bool = True
-    """After refinement, compare the chosen pose with its shape turns (rotations that map the
-    model's points onto themselves: a can about its axis, a box half way about its axes;
-    `app.estimation.turns`) by colour alone and keep the best; depth and normals cannot tell
-    them apart. Rated methods on objects with colour; the oracle takes the turn closest to the
-    ground truth, so it stays the upper bound. On the ycbv-like benchmark it raised both+zephyr
-    from 0.664 to 0.735 AR (docs/notes/scorer.md, ninth session)."""
-    icp: bool = True
-    refine_top_k: int = 5
-    """ICP-refine the k best-rated hypotheses, rate the refined poses again with the same rater
-    and keep the best (1 = the paper: refine only the best one). Several near-correct
-    hypotheses often sit just below a wrong top-1; after ICP the right one fits better. On the
-    benchmarks' cached hypotheses k = 5 raised the share of final poses within 0.05 d by
-    0.03-0.10 over k = 1 at 4 more ICP runs per object (docs/notes/scorer.md)."""
-    align_iterations: int = 3
-    """Projective point-to-plane iterations applied to every generated hypothesis before it is
-    rated (`app.hypotheses.align`; 0 = rate the generators' poses as they are, the paper). Not
-    for a bare generator's own ranking (`ppf`, `sift`). On the benchmarks' cached hypotheses
-    (shipped weights, every 2nd target) it raised the final poses within 0.1 d from 0.602 to
-    0.637 (lmo-like) and 0.458 to 0.464 (ycbv-like) at refine_top_k 5, and within 0.05 d on
-    lmo-like from 0.558 to 0.611 (docs/notes/scorer.md, third session)."""
-    exact_top_n: int = 16
-    """Rate the n best of the fast (per-view grouping) ratings again with the network's exact
-    per-hypothesis grouping (FPS + ball query on each hypothesis's own (u, v), the paper's
-    network) and rank those n first, by that score (0 = fast ratings only). The shortcut's
-    grouping only approximates each hypothesis's own projection, which among near-equal poses at
-    the top costs the right one its place. ~0.1 s per object with 2,000 points. Benchmark AR of
-    both+zephyr with it: lmo-like 0.612 (0.618 without), ycbv-like 0.618 (0.577); 16 to 64 gave
-    the same (docs/notes/scorer.md, fifth session)."""
-    exact_subsets: int = 4
-    """The exact score of each of those n is the mean over all model points and this many random
-    3/4 subsets (`exact_cascade(subsets=...)`; 0 = one grouping of all points). It averages out
-    part of the grouping's dependence on which points farthest point sampling picks: pre-ICP
-    top-1 within 0.1 d on validation 0.802 -> 0.816, lmo-like 0.664 -> 0.699, ycbv-like
-    0.560 -> 0.577 (every 2nd target), at 4x the exact stage's time."""
-    min_support: float | None = 0.025
-    """Rank a rated hypothesis below all others when its visible support (the share of its
-    model points on observed depth within 2 cm, `app.scoring.visibility`) is under this share;
-    None disables. Points off the image, over depth holes or behind the observed surface then
-    never make a pose look good. 0.025 from the targets' own definition, not from data: a BOP
-    target is at least 10 % visible, about half of a model faces the camera, and half of that
-    may fall on depth holes (docs/notes/scorer.md, eleventh session)."""
-    min_support_ratio: float | None = None
-    """The same, relative: under this ratio of the best support in the set (None: off). 0.25
-    and more cost partly hidden objects their place on simulated rooms (scorer.md)."""
-    min_confidence: float = DEFAULT_MIN_CONFIDENCE
-    """A pose counts as found when its calibrated confidence reaches this (`--min-confidence`;
-    `app.estimation.confidence`)."""
-    calibration: str | None = None
-    """Calibration JSON (None: the shipped assets/scorer/calibration.json)."""
-    instance_radius: float = NEIGHBOUR_RADIUS
-    """Several instances: hypotheses whose centre lies within this share of the diameter of a
-    kept instance's are suppressed (pose-space non-maximum suppression)."""
-    seed: int = 0
-    ppf_settings: dict = field(default_factory=dict)
+DEFAULT_METHOD = "both+zephyr"
 
 
 RERATABLE = ("zephyr", "handcrafted")
-"""Raters that see the observation, so refined poses can be rated again (refine_top_k)."""
+"""Raters that see the observation, so refined poses can be rated again (`refine.top_k`)."""
 
 
 def parse_method(method: str) -> tuple[tuple[str, ...], str]:
@@ -112,14 +42,15 @@ def generate_hypotheses(frame: RGBDFrame, obj, sources, config: EstimatorConfig,
 
         t = time.perf_counter()
         table = obj.extra("ppf.npz", "PPF table", PPFModel.load)
-        parts.append(ppf_hypotheses(frame, table, obj.model, top_k=config.ppf_top_k, seed=config.seed, **config.ppf_settings))
+        parts.append(ppf_hypotheses(frame, table, obj.model, top_k=config.ppf.top_k, seed=config.seed,
+                                    **config.ppf.settings()))
         timings["ppf"] = time.perf_counter() - t
     if "sift" in sources:
         from app.hypotheses.sift import SiftModel, sift_hypotheses
 
         t = time.perf_counter()
         features = obj.extra("sift.npz", "SIFT features", SiftModel.load)
-        parts.append(sift_hypotheses(frame, features, max_hypotheses=config.sift_max, seed=config.seed))
+        parts.append(sift_hypotheses(frame, features, seed=config.seed, **dataclasses.asdict(config.sift)))
         timings["sift"] = time.perf_counter() - t
     return PoseHypotheses.concatenate(parts)
 
@@ -161,31 +92,31 @@ def rate_hypotheses(frame, obj, hyps: PoseHypotheses, rater: str, config: Estima
             scorer = load_scorer()
         scores = scorer.score(feats, model_points=obj.model.points, poses=hyps.T_cam_obj).cpu().numpy().astype(np.float64)
     timings["scoring"] = time.perf_counter() - t
-    if config.free_space_threshold is not None:
-        pruned = viol > config.free_space_threshold
+    if config.rating.free_space_threshold is not None:
+        pruned = viol > config.rating.free_space_threshold
         if pruned.all():  # never prune everything: keep the least-violating ones rated
             pruned = viol > viol.min()
         scores = np.where(pruned, -np.inf, scores)
-    if config.support_plane_threshold is not None:
+    if config.rating.support_plane_threshold is not None:
         t = time.perf_counter()
         from app.estimation.support_plane import plane_penetration, support_plane
 
         plane = support_plane(frame, config.seed) if plane is False else plane
         if plane is not None:
             pen = plane_penetration(obj.model.points, hyps.T_cam_obj, plane)
-            sunk = pen > config.support_plane_threshold
+            sunk = pen > config.rating.support_plane_threshold
             if not (sunk | ~np.isfinite(scores)).all():  # never prune everything
                 scores = np.where(sunk, -np.inf, scores)
         timings["support_plane"] = timings.get("support_plane", 0.0) + time.perf_counter() - t
-    scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
-    if rater == "zephyr" and config.exact_top_n > 0:
+    scores = demote_unsupported(scores, support, config.rating.min_support, config.rating.min_support_ratio)
+    if rater == "zephyr" and config.rating.exact_top_n > 0:
         t = time.perf_counter()
         from app.scoring.network import exact_cascade
 
-        scores = exact_cascade(scorer, feats, scores, config.exact_top_n, subsets=config.exact_subsets,
+        scores = exact_cascade(scorer, feats, scores, config.rating.exact_top_n, subsets=config.rating.exact_subsets,
                                seed=config.seed)
         # The exact scores must not lift the unsupported back.
-        scores = demote_unsupported(scores, support, config.min_support, config.min_support_ratio)
+        scores = demote_unsupported(scores, support, config.rating.min_support, config.rating.min_support_ratio)
         timings["scoring_exact"] = time.perf_counter() - t
     return scores
 
@@ -229,8 +160,8 @@ def _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj) ->
         from app.scoring.network import load_scorer
 
         scorer = load_scorer()
-    if config.align_iterations > 0 and rater != "generator":
-        hyps = align_generated(frame, obj, hyps, config.align_iterations)
+    if config.rating.align_iterations > 0 and rater != "generator":
+        hyps = align_generated(frame, obj, hyps, config.rating.align_iterations)
         timings["align"] = time.perf_counter() - t0
     obs = None
     if rater in RERATABLE:  # prepared once: the top-k re-rating looks at the same frame
@@ -240,7 +171,7 @@ def _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj) ->
         obs = prepare_observation(frame)
         timings["observation"] = time.perf_counter() - t
     plane = False
-    if rater in RERATABLE and config.support_plane_threshold is not None:
+    if rater in RERATABLE and config.rating.support_plane_threshold is not None:
         from app.estimation.support_plane import support_plane
 
         t = time.perf_counter()
@@ -258,11 +189,11 @@ def _refine_best(frame, obj, rated: _Rated, ratings: np.ndarray, rater: str, con
     t_start = time.perf_counter()
     chosen = int(np.argmax(ratings))
     T = hyps.T_cam_obj[chosen]
-    if config.icp:
+    if config.refine.icp:
         from app.hypotheses.icp import refine_pose
 
         t = time.perf_counter()
-        k = min(int(config.refine_top_k), int(np.isfinite(ratings).sum()))
+        k = min(int(config.refine.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and rater in RERATABLE:
             chosen, T = _refine_and_rerate(frame, obj, hyps, ratings, k, rater, config, scorer, obs, plane)
         else:
@@ -270,7 +201,7 @@ def _refine_best(frame, obj, rated: _Rated, ratings: np.ndarray, rater: str, con
             if res.converged:
                 T = res.T_cam_obj
         timings["icp"] = time.perf_counter() - t
-    if config.turn_by_colour and (rater == "oracle" or (rater in RERATABLE and getattr(obj.model, "has_color", True))):
+    if config.refine.turn_by_colour and (rater == "oracle" or (rater in RERATABLE and getattr(obj.model, "has_color", True))):
         t = time.perf_counter()
         T = _best_turn(obj, T, rater, obs, gt_T_cam_obj)  # obs: prepared above for the rated methods
         timings["turns"] = time.perf_counter() - t
@@ -280,14 +211,14 @@ def _refine_best(frame, obj, rated: _Rated, ratings: np.ndarray, rater: str, con
 
         t = time.perf_counter()
         evidence = pose_evidence(obs, obj, T, hyps, ratings, chosen, rater, scorer)
-        confidence = confidence_of(evidence, rater, config.calibration)
+        confidence = confidence_of(evidence, rater, config.confidence.calibration)
         timings["confidence"] = time.perf_counter() - t
     if first:
         timings["total"] = rated.generation_s + time.perf_counter() - rated.t0
     else:  # a further instance of the same set: its own refinement's time
         timings["total"] = time.perf_counter() - t_start
     score = float(ratings[chosen]) if np.isfinite(ratings[chosen]) else float(hyps.scores[chosen])
-    found = confidence is None or confidence >= config.min_confidence
+    found = confidence is None or confidence >= config.confidence.min_confidence
     return PoseEstimate(obj.name, T, score, hyps, rated.ratings, chosen, timings, confidence, found, evidence)
 
 
@@ -369,7 +300,7 @@ def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances
 
     The hypotheses are generated and rated once; each instance is the best remaining one
     refined as `estimate_pose` refines its single pose (so the first equals it), after which the
-    hypotheses within `instance_radius` x diameter of it are suppressed. Beyond the first, only
+    hypotheses within `confidence.instance_radius` x diameter of it are suppressed. Beyond the first, only
     found poses are kept; the first is always returned (found or not) so a caller can say "not
     found". A refined pose that lands on a kept instance is dropped, not counted.
     `require_found=False` keeps `instances` poses whatever their confidence: for a caller that
@@ -385,7 +316,7 @@ def estimate_poses(frame: RGBDFrame, obj, method: str = "both+zephyr", instances
         return []
     rated = _rate_all(frame, obj, hyps, rater, config, timings, scorer, gt_T_cam_obj)
     limit = MAX_AUTO_INSTANCES if instances is None else int(instances)
-    radius = config.instance_radius * obj.model.diameter
+    radius = config.confidence.instance_radius * obj.model.diameter
     c = centres(obj.model.points, rated.hyps.T_cam_obj)
     r = rated.ratings.copy()
     out: list[PoseEstimate] = []

@@ -184,20 +184,18 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
-    from dataclasses import replace
-
     from app.bop import BopDataset
-    from app.estimation.estimator import EstimatorConfig
+    from app.estimation.config import EstimatorConfig
     from app.estimation.pose_error import adds_or_add
     from app.scoring.network import load_scorer
     from app.studies.benchmark import CachedEstimator, _library_getter
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
     overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}
-    base = EstimatorConfig(**{k: v for k, v in overrides.items() if v is not None})
+    base = EstimatorConfig().replace(**{f"rating__{k}": v for k, v in overrides.items() if v is not None})
     out: dict = {"weights": str(weights) if weights else "shipped", "rater": rater, "stride": stride,
-                 "align_iterations": base.align_iterations, "exact_top_n": base.exact_top_n,
-                 "exact_subsets": base.exact_subsets}
+                 "align_iterations": base.rating.align_iterations, "exact_top_n": base.rating.exact_top_n,
+                 "exact_subsets": base.rating.exact_subsets}
     for name in names:
         ds_dir = Path(bench_dir) / "datasets" / name
         ds = BopDataset(ds_dir)
@@ -213,7 +211,7 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
             for k in ks:  # the cached hypotheses, rated and refined as the benchmark's both+RATER runs
                 e = est(frame, obj, f"both+{rater}", scorer=scorer,
                         gt_T_cam_obj=gts[0] if rater == "oracle" else None,
-                        config=replace(base, refine_top_k=k))
+                        config=base.replace(refine__top_k=k))
                 err = np.inf if e is None else min(float(adds_or_add(obj.model, e.T_cam_obj[None], g)[0]) for g in gts)
                 errs[k].append(err / obj.model.diameter)
         out[name] = {"targets": len(targets), "seconds": time.perf_counter() - t0,
@@ -292,9 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--align", type=int, default=None, metavar="ITERS",
                    help="projective alignment iterations before rating (default: the estimator's)")
     f.add_argument("--exact", type=int, default=None, metavar="N",
-                   help="EstimatorConfig.exact_top_n (default: the estimator's)")
+                   help="EstimatorConfig.rating.exact_top_n (default: the estimator's)")
     f.add_argument("--exact-subsets", type=int, default=None, metavar="R",
-                   help="EstimatorConfig.exact_subsets (default: the estimator's)")
+                   help="EstimatorConfig.rating.exact_subsets (default: the estimator's)")
     f.add_argument("--json", type=Path, default=None)
     v = sub.add_parser("validate", help="several weights on the validation samples of training caches")
     v.add_argument("--data", type=Path, nargs="+", required=True, help="sample caches written by `train`")

@@ -79,8 +79,9 @@ class CachedEstimator:
         return {**self.__dict__, "_mem": {}}
 
     def _key(self, frame, obj, source: str, config) -> tuple:
-        settings = json.dumps({"s": config.ppf_settings, "k": config.ppf_top_k} if source == "ppf" else
-                              {"m": config.sift_max}, sort_keys=True)
+        """The hypotheses' key (PPF: overrides + top_k, SIFT: count + overrides; as before sections)."""
+        settings = json.dumps({"s": config.ppf.overrides(), "k": config.ppf.top_k} if source == "ppf" else
+                              {"m": config.sift.max_hypotheses, **config.sift.overrides()}, sort_keys=True)
         h = hashlib.sha1(f"{settings}|{config.seed}".encode()).hexdigest()[:10]
         return (frame.scene_id, frame.im_id, obj.name, source, h)
 
@@ -114,7 +115,8 @@ class CachedEstimator:
         return hyps, sec, False
 
     def __call__(self, frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
-        from app.estimation.estimator import EstimatorConfig, active_sources, parse_method, rate_and_refine
+        from app.estimation.config import EstimatorConfig
+        from app.estimation.estimator import active_sources, parse_method, rate_and_refine
 
         config = config or EstimatorConfig()
         sources, rater = parse_method(method)
@@ -228,7 +230,7 @@ def _subset_dataset(ds_dir: Path, limit: int | None):
     return _Subset(base.root, models_dir=base.models_dir)
 
 
-def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer=None) -> list[str]:
+def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer=None, config=None) -> list[str]:
     """PNG overlays of the top-10 hypotheses coloured by score (both+ZePHyR) for the first `n`
     targets; the filled outline is the final pose."""
     try:
@@ -251,10 +253,10 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
         frame = ds.load_frame("test", t.scene_id, t.im_id)
         obj = get_object(t.obj_id)
         try:
-            est = estimator(frame, obj, method, scorer=scorer)
+            est = estimator(frame, obj, method, scorer=scorer, config=config)
         except ImportError:
             method = "ppf"
-            est = estimator(frame, obj, method, scorer=scorer)
+            est = estimator(frame, obj, method, scorer=scorer, config=config)
         if est is None:
             continue
         ok = np.isfinite(est.hypothesis_scores)
@@ -301,13 +303,14 @@ def run_benchmark(
     progress: bool = True,
     weights: Path | str | None = None,
     pool=None,
+    config=None,
 ) -> dict:
     """Everything above; returns the report dict (also written as report.json / report.md).
 
-    `weights`: the scorer to rate with (default: the shipped one). Runs of rated methods are
-    kept per refinement and alignment setting and +zephyr ones per exact re-rating and weights
-    file (`METHOD.k<refine_top_k>.a<align_iterations>.x<exact_top_n>r<exact_subsets>.w<sha1>.csv`),
-    so new weights or settings re-rate the cached hypotheses instead of reusing another run's CSV.
+    `weights`: the scorer to rate with (default: the shipped one); `config`: the estimator's
+    `EstimatorConfig` (default: its defaults). Each run's CSV is named by its method, settings and
+    weights (`app.studies.run_names`), so new weights or settings re-rate the cached hypotheses
+    instead of reusing another run's CSV.
 
     Methods advance together, `chunk_images` images at a time, so that with `time_budget_s`
     (shared fairly between the benchmarks) every method has been run on the same first images
@@ -320,9 +323,10 @@ def run_benchmark(
     The pictures are drawn in this process.
     """
     from app.bop import BopDataset
-    from app.estimation.estimator import EstimatorConfig
+    from app.estimation.config import EstimatorConfig, PPFConfig
     from app.studies.bop_runner import run_bop
     from app.studies.parallel import WorkerLost
+    from app.studies.run_names import run_name
 
     out = Path(out)
     if pool is not None:
@@ -338,27 +342,12 @@ def run_benchmark(
                     + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag},
                     "environment": environment()}
-    defaults = EstimatorConfig()
-    refine_k, align = defaults.refine_top_k, defaults.align_iterations
-    exact_n, exact_r = defaults.exact_top_n, defaults.exact_subsets
-    plane_pct = None if defaults.support_plane_threshold is None else round(100 * defaults.support_plane_threshold)
-    turns = defaults.turn_by_colour
+    config = config or EstimatorConfig()
+    refine_k = config.refine.top_k
+    paper_k = config.replace(refine__top_k=1)
 
-    def csv(run_dir: Path, m: str, refine: int | None = None) -> Path:
-        """Run file of method m: rated methods carry their refine_top_k and alignment, +zephyr ones
-        the weights."""
-        name = m
-        if "+zephyr" in m or "+handcrafted" in m:
-            name += f".k{refine if refine is not None else refine_k}"
-        if "+" in m and align:
-            name += f".a{align}"
-        if ("+zephyr" in m or "+handcrafted" in m) and plane_pct is not None:
-            name += f".s{plane_pct}"  # the support-plane rule (EstimatorConfig.support_plane_threshold)
-        if "+" in m and turns:
-            name += ".t"  # the chosen pose's shape turns compared (EstimatorConfig.turn_by_colour)
-        if "+zephyr" in m and exact_n:
-            name += f".x{exact_n}" + (f"r{exact_r}" if exact_r else "")
-        return run_dir / (f"{name}.w{tag}.csv" if tag and "+zephyr" in m else f"{name}.csv")
+    def csv(run_dir: Path, m: str, cfg=config, sweep: bool = False) -> Path:
+        return run_dir / f"{run_name(m, cfg, tag, sweep)}.csv"
     for i_spec, spec in enumerate(benchmarks):
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
         targets = BopDataset(ds_dir).targets("test")
@@ -382,7 +371,7 @@ def run_benchmark(
                 try:
                     run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
                             get_object=run_get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None,
-                            pool=pool)
+                            pool=pool, config=config)
                 except WorkerLost:
                     raise
                 except (ImportError, NotImplementedError, AppError) as e:
@@ -401,28 +390,27 @@ def run_benchmark(
             else:
                 res["methods"][m] = _evaluate_run(sub, csv(run_dir, m), m)
         # The paper refines only the top-rated pose; our default refines the best k and rates them
-        # again (EstimatorConfig.refine_top_k). Both are reported, on the same hypotheses.
+        # again (EstimatorConfig.refine.top_k). Both are reported, on the same hypotheses.
         res["refine_ablation"] = {"default_k": refine_k, "methods": {}}
         if refine_k != 1:
             for m in REFINE_ABLATION_METHODS:
                 if m in methods and m not in errors:
-                    r = run_method(ds_dir, m, csv(run_dir, m, refine=1), est, lib, config=EstimatorConfig(refine_top_k=1),
-                                   limit=limit, get_object=run_get, progress=progress, scorer=scorer, pool=pool)
+                    r = run_method(ds_dir, m, csv(run_dir, m, paper_k), est, lib, config=paper_k, limit=limit,
+                                   get_object=run_get, progress=progress, scorer=scorer, pool=pool)
                     res["refine_ablation"]["methods"][m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
         # Time-accuracy over PPF settings (Figure 4), on the first images.
         res["ppf_sweep"] = []
         for st in sweep:
-            stag = "_".join(f"{k_}{v}" for k_, v in st.items()) or "default"
-            cfg = EstimatorConfig(ppf_settings=dict(st))
+            cfg = config.replace(ppf=PPFConfig(top_k=config.ppf.top_k, **st))
             row = {"settings": st or {"ref_step": "5 (default)"}}
             for m in ("ppf", "ppf+zephyr"):
-                r = run_method(ds_dir, m, csv(run_dir / "sweep", f"{m}_{stag}"), est, lib, config=cfg,
+                r = run_method(ds_dir, m, csv(run_dir / "sweep", m, cfg, sweep=True), est, lib, config=cfg,
                                limit=sweep_images, get_object=run_get, progress=progress,
                                scorer=scorer if m.endswith("+zephyr") else None, pool=pool)
                 row[m] = {k_: r.get(k_) for k_ in ("AR", "time_per_image", "error")}
             res["ppf_sweep"].append(row)
         try:
-            res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures, scorer)
+            res["pictures"] = _pictures(ds_dir, est, get, out / "pictures", n_pictures, scorer, config)
         except (ImportError, AppError) as e:
             res["pictures"] = []
             res["pictures_error"] = str(e)
@@ -563,7 +551,7 @@ def report_markdown(report: dict) -> str:
         L += ["## Refinement: the paper's single ICP vs the best k refined and rated again", "",
               "Same hypotheses and ratings; `k = 1` refines only the top-rated pose (the paper), the default "
               "refines the k best-rated, rates the refined poses again with the same rater and keeps the best "
-              "(`EstimatorConfig.refine_top_k`).", "",
+              "(`EstimatorConfig.refine.top_k`).", "",
               "| benchmark | method | AR, k = 1 (paper) | s/img | AR, default k | s/img |", "|---|---|---|---|---|---|"]
         for n, a in abl:
             for m, r in (a.get("methods") or {}).items():
@@ -581,13 +569,13 @@ def report_markdown(report: dict) -> str:
                 L.append(f"| {n} | {m} | " + " | ".join(_fmt(st.get(s), 3) for s in STAGES)
                          + f" | {_fmt(st.get('total'), 3)} | {_fmt(st.get('hypotheses_per_image'), 0)} |")
                 break
-    L += ["", "Stages: `ppf`/`sift` hypothesis generation, `align` the projective alignment of every hypothesis "
-          "(`EstimatorConfig.align_iterations`), `projection` point differences (ZePHyR), `scoring` the rating "
-          "(network or hand-written score), `support_plane` the rule that drops poses sunk into the table "
-          "(`EstimatorConfig.support_plane_threshold`), `scoring_exact` the exact network on the best "
-          "`EstimatorConfig.exact_top_n` (ZePHyR), `icp` refinement, `turns` the choice among the refined pose's "
-          "shape turns by colour (`EstimatorConfig.turn_by_colour`); total is the image's wall time (it also holds "
-          "the observation's preprocessing)."]
+    L += ["", "Stages (`EstimatorConfig` fields in brackets): `ppf`/`sift` hypothesis generation, `align` the "
+          "projective alignment of every hypothesis (`rating.align_iterations`), `projection` point differences "
+          "(ZePHyR), `scoring` the rating (network or hand-written score), `support_plane` the rule that drops poses "
+          "sunk into the table (`rating.support_plane_threshold`), `scoring_exact` the exact network on the best "
+          "`rating.exact_top_n` (ZePHyR), `icp` refinement, `turns` the choice among the refined pose's shape turns "
+          "by colour (`refine.turn_by_colour`); total is the image's wall time (it also holds the observation's "
+          "preprocessing)."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
           "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",
           "## Time vs accuracy over PPF settings", ""]

@@ -294,7 +294,7 @@ def run_bop(
 
         scorer = load_scorer()
     if config is None:
-        from app.estimation.estimator import EstimatorConfig
+        from app.estimation.config import EstimatorConfig
 
         config = EstimatorConfig(seed=seed)
 

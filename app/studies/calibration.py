@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -54,10 +53,11 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
 
 def _settings_key(method: str, config) -> str:
+    from app.estimation.config import legacy_dict
     from app.scoring.network import DEFAULT_WEIGHTS
 
     w = Path(DEFAULT_WEIGHTS)
-    blob = json.dumps({"method": method, "config": asdict(config), "weights": w.stat().st_size if w.is_file() else 0},
+    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": w.stat().st_size if w.is_file() else 0},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
@@ -70,11 +70,12 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
     from tqdm import tqdm
 
     from app.bop import BopDataset
-    from app.estimation.estimator import EstimatorConfig, estimate_pose
+    from app.estimation.config import ConfidenceConfig, EstimatorConfig
+    from app.estimation.estimator import estimate_pose
     from app.evaluation.metrics import mssd, symmetry_transforms
     from app.studies.bop_runner import library_name, prepare_library
 
-    config = config or EstimatorConfig(calibration="")  # the raw evidence; no confidence needed
+    config = config or EstimatorConfig(confidence=ConfidenceConfig(calibration=""))  # the raw evidence only
     ds = BopDataset(dataset)
     qs = queries(ds, split, absent)
     images = sorted({(s, i) for s, i, _, _ in qs})[: limit if limit is not None else None]

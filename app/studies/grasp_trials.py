@@ -152,13 +152,13 @@ def run_trial(
     observe=None,
     sim_spec=None,
     T_sim_obj: np.ndarray | None = None,
-    min_confidence: float | None = None,
+    config=None,
 ) -> TrialRecord:
     """One scene, one pose, one grasp attempt.
 
-    An estimate that is not found (its calibrated confidence under `min_confidence`, default
-    the estimator's) is not grasped: the trial ends as "not_found", as a robot must not reach
-    for a pose it does not trust.
+    `config`: the estimator's `EstimatorConfig` (default: its defaults), seeded per scene. An
+    estimate that is not found (confidence under `config.confidence.min_confidence`) is not
+    grasped: the trial ends as "not_found", as a robot must not reach for a pose it does not trust.
 
     `observe`, when given, is called once the pose is known as
     `observe(frame, estimate_or_None, T_cam_obj_gt, T_world_cam)`, so a caller (the demo) can
@@ -189,15 +189,15 @@ def run_trial(
         if pose_source == "gt":
             T_cam_obj = T_cam_obj_gt
         else:
-            from app.estimation.estimator import EstimatorConfig, estimate_pose
+            from app.estimation.config import EstimatorConfig
+            from app.estimation.estimator import estimate_pose
 
-            conf_kw = {} if min_confidence is None else {"min_confidence": float(min_confidence)}
             est = estimate_pose(
                 frame,
                 obj,
                 method if (method and pose_source == "estimated") else SOURCE_METHOD[pose_source],
                 scorer=scorer,
-                config=EstimatorConfig(seed=seed + scene_index, **conf_kw),
+                config=(config or EstimatorConfig()).replace(seed=seed + scene_index),
                 gt_T_cam_obj=T_cam_obj_gt,  # used by the oracle methods only
             )
             T_cam_obj = None if est is None else est.T_cam_obj
@@ -528,9 +528,9 @@ def run_trials(
     pose_noise: tuple[float, float] = (0.0, 0.0),
     scorer_path: Path | None = None,
     method: str | None = None,
-    min_confidence: float | None = None,
+    config=None,
 ) -> dict:
-    """`n_scenes` trials of one library object; the summary dict (see `summarize`)."""
+    """`n_scenes` trials of one library object (`config`: see `run_trial`); the summary (`summarize`)."""
     from app.library.library import ObjectLibrary
 
     if pose_source not in POSE_SOURCES:
@@ -585,7 +585,7 @@ def run_trials(
                 pose_noise=pose_noise,
                 hull_points=hull_pts,
                 method=method,
-                min_confidence=min_confidence,
+                config=config,
             )
             records.append(r)
             if rec is not None and r.trace.get("T_world_grasp") is not None:

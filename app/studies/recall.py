@@ -165,15 +165,18 @@ def _dataset_frames(
     return cache, frames()
 
 
-def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf_settings: dict | None = None) -> dict:
-    """Run the generators on every target of `frames`; summary + per-target rows."""
+def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf=None) -> dict:
+    """Run the generators on every target of `frames` (`ppf`: a `PPFConfig`, default its defaults);
+    summary + per-target rows."""
     from tqdm import tqdm
 
+    from app.estimation.config import PPFConfig
     from app.hypotheses._scene import scene_cloud
     from app.hypotheses.ppf import ppf_hypotheses
     from app.hypotheses.sift import sift_hypotheses
     from app.studies.opencv_ppf import opencv_ppf_hypotheses
 
+    ppf = ppf or PPFConfig()
     rows = []
     bar = tqdm(desc="targets", unit="target", file=sys.stderr)
     for frame, targets in frames:
@@ -185,7 +188,7 @@ def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf_set
             row = {"object": ob.key, "scene_s": scene_s}
             d = ob.model.diameter
             t = time.perf_counter()
-            h_ppf = ppf_hypotheses(frame, ob.ppf, ob.model, top_k=100, scene=scene, **(ppf_settings or {}))
+            h_ppf = ppf_hypotheses(frame, ob.ppf, ob.model, top_k=ppf.top_k, scene=scene, **ppf.settings())
             row["ppf_s"] = time.perf_counter() - t
             e_ppf = mssd_batch(h_ppf.T_cam_obj, T_gt, ob.vertices, ob.syms, d, thr)
             row["ppf_oracle"] = bool((e_ppf < thr * d).any())
@@ -240,6 +243,16 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
+def ppf_config(text: str):
+    """`--ppf` JSON -> `PPFConfig`; an unknown or mistyped field is a one-line error."""
+    from app.estimation.config import PPFConfig
+
+    try:
+        return PPFConfig(**json.loads(text))
+    except (ValueError, TypeError) as e:  # not JSON, not an object, or a field PPFConfig lacks
+        raise SystemExit(f"error: --ppf {text!r}: {e}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m app.studies.recall", description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
@@ -255,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         default=3,
         help="train OpenCV's PPF for the first N objects only (its training takes minutes per object)",
     )
-    p.add_argument("--ppf", default="{}", help="PPFSettings overrides as JSON, e.g. '{\"normal_cos\": 0.0}'")
+    p.add_argument("--ppf", default="{}", help="PPFConfig fields as JSON, e.g. '{\"normal_cos\": 0.0}'")
     p.add_argument("--out", type=Path, default=None)
     a = p.parse_args(argv)
     timings: dict = {}
@@ -264,8 +277,9 @@ def main(argv: list[str] | None = None) -> int:
         _, frames = _preset_frames(a.preset, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
     else:
         _, frames = _dataset_frames(a.dataset, a.split, a.min_targets, a.seed, use_sift, a.opencv_objects, timings)
-    res = evaluate(frames, use_sift, a.opencv_objects > 0, ppf_settings=json.loads(a.ppf))
-    res["ppf_settings"] = json.loads(a.ppf)
+    ppf = ppf_config(a.ppf)
+    res = evaluate(frames, use_sift, a.opencv_objects > 0, ppf=ppf)
+    res["ppf_settings"] = ppf.overrides()
     res["source"] = a.preset or str(a.dataset)
     res["model_build_median_s"] = {k: float(np.median(v)) for k, v in timings.items()}
     rows = res.pop("rows")

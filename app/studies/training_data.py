@@ -29,6 +29,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, Symmetries
+from app.estimation.config import EstimatorConfig, PPFConfig
 from app.scoring.samples import (
     Sample,
     cache_folders,
@@ -58,7 +59,7 @@ KIND_STYLES = [
     ("mug", "label"),
 ]
 CACHE_VERSION = 1
-TRAIN_PPF_SETTINGS = {"ref_step": 10}
+TRAIN_PPF = PPFConfig(ref_step=10)
 """PPF for training hypotheses: every 10th scene point as a reference instead of every 5th,
 3x faster (0.3 vs 0.7-1.2 s per object at 640x480) with the same kind of wrong poses."""
 
@@ -142,7 +143,7 @@ def mesh_objects(folder: Path) -> list[TrainObject]:
 
 def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterations: int, progress: bool = False) -> int:
     """Move every sample's hypotheses onto its observed surface as the estimator does before
-    rating (`EstimatorConfig.align_iterations`), in place, and recompute their errors, so the
+    rating (`EstimatorConfig.rating.align_iterations`), in place, and recompute their errors, so the
     scorer learns on what it will see. Returns the number of hypotheses aligned."""
     from tqdm import tqdm
 
@@ -311,9 +312,9 @@ def real_hypotheses(frame, obj, n_ppf: int, n_sift: int, rng: np.random.Generato
     top `n_ppf` PPF poses and `n_sift` random SIFT poses (the set the scorer ranks at test time:
     flips, poses slid along a face, poses on the wrong object)."""
     from app.core.types import SOURCE_PPF, SOURCE_SIFT
-    from app.estimation.estimator import EstimatorConfig, active_sources, generate_hypotheses
+    from app.estimation.estimator import active_sources, generate_hypotheses
 
-    cfg = EstimatorConfig(seed=seed, ppf_settings=dict(TRAIN_PPF_SETTINGS))
+    cfg = EstimatorConfig(seed=seed, ppf=TRAIN_PPF)
     sources = active_sources(obj, ("ppf", "sift") if n_sift > 0 else ("ppf",))
     hyps = generate_hypotheses(frame, obj, sources, cfg, {})
     out = []
