@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     from app.commands.estimator_flags import add_estimator_flags
     from app.core.flags import OneLineParser
 
-    p = OneLineParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="run_demo.py", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-YYYYmmdd-HHMMSS)")
     p.add_argument("--quick", action="store_true", help="a one-minute version: fewer scan frames and scenes")
     p.add_argument("--view", action="store_true", help="serve the viser page when done (127.0.0.1)")
