@@ -56,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "principal axis of the model (depth-perfect on cans and boxes, wrong print)")
     parser.add_argument("--align", type=non_negative_int, default=0, metavar="ITERS",
                         help="align every hypothesis onto the observed surface first, as the estimator "
-                        "does before rating (EstimatorConfig.align_iterations; the shipped weights: 3)")
+                        "does before rating (EstimatorConfig.rating.align_iterations; the shipped weights: 3)")
     parser.add_argument("--select-by", choices=("recall", "error"), default="recall",
                         help="epoch selection on the validation images: recall of the top-1 at 0.1 d "
                              "(ties: mean error), or mean top-1 error")
