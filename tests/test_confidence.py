@@ -91,7 +91,9 @@ def _config(calibration, **kw):
 
 
 def _given(monkeypatch, T):
-    monkeypatch.setattr(est_mod, "generate_hypotheses", lambda *a, **k: _hyps(T))
+    """The generators propose T (PPF's share; SIFT nothing)."""
+    monkeypatch.setattr(est_mod, "generate_source",
+                        lambda scene, obj, source, config: (_hyps(T) if source == "ppf" else _hyps(T[:0]), 0.0, False))
 
 
 @pytest.mark.parametrize("rater", ["handcrafted", "zephyr"])

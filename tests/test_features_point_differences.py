@@ -257,15 +257,16 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
     from types import SimpleNamespace
 
     import app.estimation.estimator as E
+    import app.estimation.stages as S
 
     frame, model, T = scene
-    real = E.align_generated
+    real = S.align_hypotheses
 
     def slow_align(*a, **k):
         _time.sleep(0.3)
         return real(*a, **k)
 
-    monkeypatch.setattr(E, "align_generated", slow_align)
+    monkeypatch.setattr(S, "align_hypotheses", slow_align)
     hyps = PoseHypotheses(T[None], np.zeros(1), np.zeros(1, np.int8))
     timings: dict = {}
     E.rate_and_refine(frame, SimpleNamespace(name="box", model=model), hyps, "handcrafted",

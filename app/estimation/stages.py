@@ -1,0 +1,261 @@
+"""The estimator's stages, each a small object configured once and applied to `Candidates`.
+
+`app.estimation.estimator.Estimator` lists them in order: generate -> align -> rate -> prune
+-> cascade, then, per pose, refine -> turns -> confidence. A stage reads the scene's shared
+parts (`app.geometry.scene.Scene`: observation, support plane, normals), so the re-rating
+after ICP and every further object of a frame reuse them. Each stage times itself under the
+key the benchmark's stage table reads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from app.core.errors import AppError
+from app.core.types import PoseHypotheses
+from app.estimation.cascade import exact_cascade
+from app.estimation.confidence import confidence_of, pose_evidence
+from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
+from app.estimation.support_plane import plane_penetration, support_plane
+from app.estimation.turns import choose_turn, shape_turns, turn_candidates
+from app.geometry.pose_error import adds_or_add
+from app.geometry.scene import Scene
+from app.hypotheses.align import NORMALS_STEP, align_hypotheses
+from app.hypotheses.icp import refine_pose
+from app.hypotheses.ppf import ppf_hypotheses
+from app.hypotheses.ppf_model import PPFModel
+from app.hypotheses.sift import SiftModel, sift_hypotheses
+from app.scoring.features import free_space_from_features, point_differences_full, prepare_observation
+from app.scoring.handcrafted import scores_from_features
+from app.scoring.visibility import demote_unsupported, visible_support
+
+RERATABLE = ("zephyr", "handcrafted")
+"""Raters that see the observation, so refined poses can be rated again (`refine.top_k`)."""
+
+
+@dataclass
+class Candidates:
+    """One object's hypothesis set in one scene, as it passes through the stages."""
+
+    scene: Scene
+    obj: object
+    hyps: PoseHypotheses
+    timings: dict
+    gt_T_cam_obj: np.ndarray | None = None
+    ratings: np.ndarray | None = None
+    """(M,) higher is better, -inf where pruned."""
+    features: object = None
+    """The rated set's point differences (`PointDifferences`), for the cascade."""
+    support: np.ndarray | None = None
+    """(M,) visible support of each hypothesis (`app.scoring.visibility`)."""
+    free_space: np.ndarray | None = None
+    """(M,) share of points in front of the observed surface."""
+    replayed: float = 0.0
+    """Seconds of generation served from a cache (reported apart: a cold run's time)."""
+    generation_s: float = 0.0
+    rated_at: float = field(default_factory=time.perf_counter)
+
+
+Generator = Callable[[Scene, object, str, EstimatorConfig], tuple[PoseHypotheses, float, bool]]
+"""(scene, object, source, config) -> (hypotheses, seconds they took, whether they were replayed)."""
+
+
+def generate_source(scene: Scene, obj, source: str, config: EstimatorConfig) -> tuple[PoseHypotheses, float, bool]:
+    """One generator's hypotheses of `obj` in `scene` (the default `Generator`)."""
+    t = time.perf_counter()
+    if source == "ppf":
+        table = obj.extra("ppf.npz", "PPF table", PPFModel.load)
+        hyps = ppf_hypotheses(scene, table, obj.model, top_k=config.ppf.top_k, seed=config.seed,
+                              **config.ppf.settings())
+    elif source == "sift":
+        features = obj.extra("sift.npz", "SIFT features", SiftModel.load)
+        hyps = sift_hypotheses(scene, features, seed=config.seed, **dataclasses.asdict(config.sift))
+    else:
+        raise AppError(f"unknown hypothesis source {source!r}")
+    return hyps, time.perf_counter() - t, False
+
+
+def active_sources(obj, sources: tuple[str, ...]) -> tuple[str, ...]:
+    """Drop SIFT for an untextured object: it has nothing to match."""
+    if "sift" in sources and not getattr(obj.model, "has_color", True):
+        return tuple(s for s in sources if s != "sift")
+    return sources
+
+
+class Align:
+    """Every generated hypothesis moved onto the observed surface (`app.hypotheses.align`)."""
+
+    def __init__(self, iterations: int):
+        self.iterations = iterations
+
+    def __call__(self, c: Candidates) -> Candidates:
+        if self.iterations <= 0:
+            return c
+        t = time.perf_counter()
+        s = c.scene
+        T = align_hypotheses(s.depth, s.K, s.normals(NORMALS_STEP), c.obj.model.points, c.obj.model.normals,
+                             c.hyps.T_cam_obj, self.iterations)
+        c.hyps = PoseHypotheses(T, c.hyps.scores, c.hyps.source)
+        c.timings["align"] = time.perf_counter() - t
+        return c
+
+
+class Rate:
+    """Every hypothesis rated: by the generator's own score, the distance to ground truth
+    (oracle), or from the point differences to the observation (handcrafted, zephyr)."""
+
+    def __init__(self, rater: str, scorer=None):
+        self.rater, self.scorer = rater, scorer
+
+    def __call__(self, c: Candidates) -> Candidates:
+        if self.rater == "generator":
+            c.ratings = c.hyps.scores.astype(np.float64)
+            return c
+        if self.rater == "oracle":
+            if c.gt_T_cam_obj is None:
+                raise AppError("the oracle needs ground truth; it is only available on datasets with scene_gt.json")
+            c.ratings = -adds_or_add(c.obj.model, c.hyps.T_cam_obj, c.gt_T_cam_obj)
+            return c
+        t = time.perf_counter()
+        obs = prepare_observation(c.scene)
+        c.timings["observation"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pd = point_differences_full(obs, c.obj.model, c.hyps, need_mask=True)
+        c.features = pd
+        c.free_space = free_space_from_features(pd.features, pd.valid).numpy()  # one projection, every check
+        c.support = visible_support(pd.features, pd.valid)
+        c.timings["projection"] = time.perf_counter() - t
+        t = time.perf_counter()
+        if self.rater == "handcrafted":
+            c.ratings = np.asarray(scores_from_features(pd.features, pd.valid, c.obj.model), dtype=np.float64)
+        else:
+            c.ratings = self.scorer.score(pd.features, model_points=c.obj.model.points,
+                                          poses=c.hyps.T_cam_obj).cpu().numpy().astype(np.float64)
+        c.timings["scoring"] = time.perf_counter() - t
+        return c
+
+
+class Prune:
+    """Impossible poses rated -inf: points in front of the observed surface (free space),
+    inside the supporting plane; poses with too little visible support ranked last. Never
+    everything: the least bad stay rated."""
+
+    def __init__(self, rating: RatingConfig, seed: int, on: bool):
+        self.cfg, self.seed, self.on = rating, seed, on
+
+    def __call__(self, c: Candidates) -> Candidates:
+        if not self.on:
+            return c
+        scores = c.ratings
+        if self.cfg.free_space_threshold is not None:
+            pruned = c.free_space > self.cfg.free_space_threshold
+            if pruned.all():
+                pruned = c.free_space > c.free_space.min()
+            scores = np.where(pruned, -np.inf, scores)
+        if self.cfg.support_plane_threshold is not None:
+            t = time.perf_counter()
+            plane = support_plane(c.scene, self.seed)
+            if plane is not None:
+                sunk = plane_penetration(c.obj.model.points, c.hyps.T_cam_obj, plane) > self.cfg.support_plane_threshold
+                if not (sunk | ~np.isfinite(scores)).all():
+                    scores = np.where(sunk, -np.inf, scores)
+            c.timings["support_plane"] = c.timings.get("support_plane", 0.0) + time.perf_counter() - t
+        c.ratings = demote_unsupported(scores, c.support, self.cfg.min_support, self.cfg.min_support_ratio)
+        return c
+
+
+class Cascade:
+    """The best n of the fast ratings rated again with each hypothesis's own grouping (the
+    paper's network), ranked first; the unsupported stay last."""
+
+    def __init__(self, scorer, rating: RatingConfig, seed: int, on: bool):
+        self.scorer, self.cfg, self.seed = scorer, rating, seed
+        self.on = on and rating.exact_top_n > 0
+
+    def __call__(self, c: Candidates) -> Candidates:
+        if not self.on:
+            return c
+        t = time.perf_counter()
+        scores = exact_cascade(self.scorer, c.features.features, c.ratings, self.cfg.exact_top_n,
+                               subsets=self.cfg.exact_subsets, seed=self.seed)
+        c.ratings = demote_unsupported(scores, c.support, self.cfg.min_support, self.cfg.min_support_ratio)
+        c.timings["scoring_exact"] = time.perf_counter() - t
+        return c
+
+
+class Refine:
+    """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
+    best refined one. Returns (index of the kept hypothesis, its pose)."""
+
+    def __init__(self, refine: RefineConfig, rerate: Callable[[Candidates], np.ndarray] | None):
+        self.cfg, self.rerate = refine, rerate
+
+    def __call__(self, c: Candidates, ratings: np.ndarray) -> tuple[int, np.ndarray]:
+        chosen = int(np.argmax(ratings))
+        T = c.hyps.T_cam_obj[chosen]
+        if not self.cfg.icp:
+            return chosen, T
+        t = time.perf_counter()
+        k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
+        if k > 1 and self.rerate is not None:
+            top = np.argsort(-ratings, kind="stable")[:k]
+            refined = []
+            for i in top:  # k Open3D ICP calls (k is small); the re-rating is one batch
+                res = refine_pose(c.scene, c.obj.model, c.hyps.T_cam_obj[i])
+                refined.append(res.T_cam_obj if res.converged else c.hyps.T_cam_obj[i])
+            again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
+                               {}, c.gt_T_cam_obj)
+            j = int(np.argmax(self.rerate(again)))
+            chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
+        else:
+            res = refine_pose(c.scene, c.obj.model, T)
+            if res.converged:
+                T = res.T_cam_obj
+        c.timings["icp"] = time.perf_counter() - t
+        return chosen, T
+
+
+class Turns:
+    """The refined pose or one of its shape turns (rotations that map the model's points onto
+    themselves), by colour for a rater, by the ground truth for the oracle: depth and normals
+    cannot tell them apart."""
+
+    def __init__(self, refine: RefineConfig, rater: str):
+        self.rater = rater
+        self.on = refine.turn_by_colour and rater in (*RERATABLE, "oracle")
+
+    def __call__(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        if not self.on or (self.rater != "oracle" and not getattr(c.obj.model, "has_color", True)):
+            return T
+        t = time.perf_counter()
+        turns = shape_turns(c.obj.model.points, c.obj.model.normals)
+        if len(turns) and self.rater == "oracle":
+            cand = turn_candidates(T, turns)
+            T = cand[int(np.argmin(adds_or_add(c.obj.model, cand, c.gt_T_cam_obj)))]
+        elif len(turns):
+            T = choose_turn(prepare_observation(c.scene), c.obj.model, T, turns)[1]
+        c.timings["turns"] = time.perf_counter() - t
+        return T
+
+
+class Confidence:
+    """The chosen pose's evidence and its calibrated probability of being right (rated
+    methods; `app.estimation.confidence`)."""
+
+    def __init__(self, conf: ConfidenceConfig, rater: str, scorer=None):
+        self.cfg, self.rater, self.scorer = conf, rater, scorer
+
+    def __call__(self, c: Candidates, T: np.ndarray, ratings: np.ndarray, chosen: int) -> tuple[dict, float | None]:
+        if self.rater not in RERATABLE:
+            return {}, None
+        t = time.perf_counter()
+        evidence = pose_evidence(prepare_observation(c.scene), c.obj, T, c.hyps, ratings, chosen, self.rater,
+                                 self.scorer)
+        confidence = confidence_of(evidence, self.rater, self.cfg.calibration)
+        c.timings["confidence"] = time.perf_counter() - t
+        return evidence, confidence
