@@ -198,7 +198,7 @@ OLD_FLAT_DEFAULTS = {"ppf_top_k": 100, "sift_max": 1000, "free_space_threshold":
 
 
 def test_cache_keys_of_the_default_configuration_are_unchanged():
-    from app.studies.benchmark import CachedEstimator
+    from app.studies.hypothesis_cache import CachingGenerator
 
     assert legacy_dict(EstimatorConfig()) == OLD_FLAT_DEFAULTS  # the calibration's evidence cache key
     frame = argparse.Namespace(scene_id=1, im_id=2)
@@ -208,11 +208,11 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
         h = hashlib.sha1(f"{json.dumps(settings, sort_keys=True)}|{seed}".encode()).hexdigest()[:10]
         return (1, 2, "obj_000001", h)
 
-    est = CachedEstimator()
-    assert est._key(frame, obj, "ppf", EstimatorConfig())[4] == old_key({"s": {}, "k": 100})[3]
-    assert est._key(frame, obj, "sift", EstimatorConfig())[4] == old_key({"m": 1000})[3]
+    est = CachingGenerator()
+    assert est.key(frame, obj, "ppf", EstimatorConfig())[4] == old_key({"s": {}, "k": 100})[3]
+    assert est.key(frame, obj, "sift", EstimatorConfig())[4] == old_key({"m": 1000})[3]
     sweep = EstimatorConfig(ppf=PPFConfig(ref_step=20))
-    assert est._key(frame, obj, "ppf", sweep)[4] == old_key({"s": {"ref_step": 20}, "k": 100})[3]
+    assert est.key(frame, obj, "ppf", sweep)[4] == old_key({"s": {"ref_step": 20}, "k": 100})[3]
 
 
 def test_default_run_names_are_unchanged():

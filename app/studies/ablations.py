@@ -189,7 +189,8 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     from app.estimation.config import EstimatorConfig
     from app.geometry.pose_error import adds_or_add
     from app.scoring.weights import load_scorer
-    from app.studies.benchmark import CachedEstimator, _library_getter
+    from app.studies.benchmark import _library_getter
+    from app.studies.hypothesis_cache import CachedEstimator
 
     scorer = load_scorer(weights) if rater == "zephyr" else None
     overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}

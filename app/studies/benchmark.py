@@ -3,7 +3,7 @@
 1. Generate (or reuse) `lmo-like` and `ycbv-like` with `app.sim.synth` (fixed seeds, test
    objects only).
 2. Run every method over every target with the `bop` runner, sharing the hypotheses between
-   methods: `CachedEstimator` generates the PPF and SIFT hypotheses of a (frame, object) once
+   methods: `app.studies.hypothesis_cache` generates the PPF and SIFT hypotheses of a (frame, object) once
    (cached on disk, so an interrupted benchmark resumes) and replays their measured time, so
    each method's CSV still shows what a cold run of that method costs.
 3. Evaluate each CSV with the BOP 2019 protocol (`app.evaluation.ar`).
@@ -26,7 +26,7 @@ import numpy as np
 from app.core.environment import describe, environment
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
-from app.core.types import PoseHypotheses
+from app.studies.hypothesis_cache import CachedEstimator
 
 
 @dataclass(frozen=True)
@@ -57,82 +57,6 @@ PPF_SWEEP = ({"ref_step": 20}, {"ref_step": 10}, {})
 """PPF settings of the time-accuracy plot; {} = the defaults (ref_step 5), whose hypotheses the
 main runs already cached."""
 PPF_SWEEP_QUICK = ({"ref_step": 20}, {})
-
-
-# ------------------------------------------------------------------------- hypothesis cache
-class CachedEstimator:
-    """`estimate_pose` with the hypotheses of each (image, object, source, settings) computed
-    once. Same stages as `app.estimation.estimator.estimate_pose` (generate -> rate -> ICP),
-    built from its public pieces; a stage served from the cache reports its original time in
-    `timings_s` and again under "replayed" (which the runner adds to the image's time)."""
-
-    needs_scorer = True
-    """Tells the runner to load the learned scorer for +zephyr methods."""
-
-    def __init__(self, cache_dir: Path | None = None):
-        self.cache_dir = Path(cache_dir) if cache_dir else None
-        self._mem: dict[tuple, tuple[PoseHypotheses, float]] = {}
-
-    def __getstate__(self) -> dict:
-        """Sent to Ray workers without the in-memory copies: they share hypotheses through the
-        disk cache, and the driver's copies would only fatten every job."""
-        return {**self.__dict__, "_mem": {}}
-
-    def _key(self, frame, obj, source: str, config) -> tuple:
-        """The hypotheses' key (PPF: overrides + top_k, SIFT: count + overrides; as before sections)."""
-        settings = json.dumps({"s": config.ppf.overrides(), "k": config.ppf.top_k} if source == "ppf" else
-                              {"m": config.sift.max_hypotheses, **config.sift.overrides()}, sort_keys=True)
-        h = hashlib.sha1(f"{settings}|{config.seed}".encode()).hexdigest()[:10]
-        return (frame.scene_id, frame.im_id, obj.name, source, h)
-
-    def hypotheses(self, frame, obj, source: str, config) -> tuple[PoseHypotheses, float, bool]:
-        """(hypotheses, seconds it took to generate them, whether they came from the cache)."""
-        from app.estimation.estimator import generate_hypotheses
-
-        key = self._key(frame, obj, source, config)
-        if key in self._mem:
-            return (*self._mem[key], True)
-        path = self.cache_dir / ("_".join(map(str, key)) + ".npz") if self.cache_dir else None
-        if path is not None and path.is_file():
-            with np.load(path) as z:
-                hyps = PoseHypotheses(z["T"], z["scores"], z["source"].astype(np.int8))
-                sec = float(z["seconds"])
-            self._mem[key] = (hyps, sec)
-            return hyps, sec, True
-        timings: dict[str, float] = {}
-        hyps = generate_hypotheses(frame, obj, (source,), config, timings)
-        sec = float(timings.get(source, 0.0))
-        self._mem[key] = (hyps, sec)
-        if path is not None:
-            import io
-
-            path.parent.mkdir(parents=True, exist_ok=True)
-            buf = io.BytesIO()
-            np.savez(buf, T=hyps.T_cam_obj, scores=hyps.scores, source=hyps.source, seconds=sec)
-            from app.core.io import atomic_write_bytes
-
-            atomic_write_bytes(path, buf.getvalue())
-        return hyps, sec, False
-
-    def __call__(self, frame, obj, method, scorer=None, config=None, gt_T_cam_obj=None):
-        from app.estimation.config import EstimatorConfig
-        from app.estimation.estimator import active_sources, parse_method, rate_and_refine
-
-        config = config or EstimatorConfig()
-        sources, rater = parse_method(method)
-        frame.check_depth()
-        timings: dict[str, float] = {}
-        replayed = 0.0
-        parts = []
-        for s in active_sources(obj, sources):
-            h, sec, cached = self.hypotheses(frame, obj, s, config)
-            timings[s] = sec
-            replayed += sec if cached else 0.0
-            parts.append(h)
-        est = rate_and_refine(frame, obj, PoseHypotheses.concatenate(parts), rater, config, timings, scorer, gt_T_cam_obj)
-        if est is not None and replayed:
-            est.timings_s["replayed"] = replayed
-        return est
 
 
 REFINE_ABLATION_METHODS = ("both+zephyr", "both+handcrafted")
