@@ -121,7 +121,7 @@ def test_grasp_command_bad_input(can_library, tmp_path, capsys):
 
 
 def test_summary_counts_unreachable_apart():
-    from app.studies.grasp_trials import TrialRecord, summarize, summary_markdown
+    from app.studies.grasp_summary import TrialRecord, summarize, summary_markdown
 
     err = {"add_m": 0.004, "te_m": 0.003, "re_deg": 1.0}
     recs = [

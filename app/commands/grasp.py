@@ -110,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
 
     ObjectLibrary(args.library).load(args.object)  # name and files judged before the simulator starts
     from app.commands.estimator_flags import estimator_config, given_method, scorer_of
-    from app.studies.grasp_trials import run_trials, summary_markdown
+    from app.studies.grasp_summary import summary_markdown
+    from app.studies.grasp_trials import run_trials
 
     config = estimator_config(args)
     summary = run_trials(

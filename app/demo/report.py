@@ -19,7 +19,7 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
     errs = [s.pose_error for s in scenes]
     with_gt = [e for e in errs if e.get("mssd_recall") is not None]
     grasps = [s.grasp for s in scenes if s.grasp]
-    from app.studies.grasp_trials import NOT_ATTEMPTED
+    from app.studies.grasp_summary import NOT_ATTEMPTED
 
     attempted = [g for g in grasps if g.get("outcome") not in (None, *NOT_ATTEMPTED)]
     found = sum(s.estimate is not None and s.estimate.found for s in scenes)
