@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from reconstruction.synthetic import surface_colours
+
 
 def _scene(vertices, faces):
     import open3d as o3d
@@ -38,8 +40,6 @@ def reconstruction_errors(rec_v, rec_f, rec_c, true_mesh, n: int = 20000, bottom
     rec_v/rec_f/rec_c: the reconstruction in the board-up frame (colours 0-1 per vertex);
     true_mesh: a trimesh in the same frame (texture or vertex colours).
     """
-    from reconstruction.synthetic import surface_colours
-
     tv = np.asarray(true_mesh.vertices, np.float64)
     tf = np.asarray(true_mesh.faces, np.int64)
     p_rec, fid, bary = sample_surface(rec_v, rec_f, n, seed)

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.errors import AppError
+from app.geometry.board import board_image
 from app.geometry.depth import backproject_pixels, valid_pixels
 
 
@@ -201,8 +202,6 @@ def board_reference_points(spec, step: float = 0.002, inset: float = 0.002):
     `inset` keeps the samples off print edges, which blur in the image.
     """
     import cv2
-
-    from app.geometry.board import board_image
 
     ppm = 1.0 / step
     img = board_image(spec, 4 * ppm)  # drawn finer than sampled, so thin white rims survive

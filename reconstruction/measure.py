@@ -18,11 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop import io as bop_io
+from app.bop import layout
+from app.geometry.board import DEFAULT_BOARD, T_up_board, load_board
+from reconstruction.evaluate import reconstruction_errors
+from reconstruction.scan import ScanOptions, reconstruct
+from reconstruction.synthetic import procedural_object, standing, write_synthetic_scan
+
 
 def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
-    from reconstruction.evaluate import reconstruction_errors
-    from reconstruction.scan import ScanOptions, reconstruct
-
     r = reconstruct(scan_dir, spec, ScanOptions(), progress=False)
     m = r.mesh
     v_up = m.vertices + m.T_up_obj[:3, 3]
@@ -39,10 +43,6 @@ def _measure_one(scan_dir: Path, true_mesh_up, spec) -> dict:
 def true_pose_of_bop_scene(scene_dir: Path, obj_id: int = 1):
     """(T_up_obj, model PLY path, board spec): the GT object's pose in the board-up frame of a
     simulated scan scene."""
-    from app.bop import io as bop_io
-    from app.bop import layout
-    from app.geometry.board import T_up_board, load_board
-
     scene_dir = Path(scene_dir)
     gt = bop_io.load_scene_gt(scene_dir / layout.SCENE_GT)
     cams = bop_io.load_scene_camera(scene_dir / layout.SCENE_CAMERA)
@@ -68,9 +68,6 @@ def true_mesh_of_bop_scene(scene_dir: Path, obj_id: int = 1):
 
 def main(argv=None) -> int:
     import trimesh
-
-    from app.geometry.board import DEFAULT_BOARD, load_board
-    from reconstruction.synthetic import procedural_object, standing, write_synthetic_scan
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)

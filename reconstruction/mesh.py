@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.io import atomic_write_bytes, atomic_write_text
 
 
 @dataclass
@@ -300,8 +301,6 @@ def write_obj(path: Path, mesh: ObjectMesh, texture_name: str = "mesh_texture.pn
     """Write OBJ + MTL + PNG (the texture) next to each other, atomically each."""
     import cv2
 
-    from app.core.io import atomic_write_bytes, atomic_write_text
-
     path = Path(path)
     mtl_name = path.with_suffix(".mtl").name
     lines = [f"# ZePHyR scan: metres, object frame (origin bottom centre, z up)\nmtllib {mtl_name}\n"]
@@ -330,8 +329,6 @@ def write_obj(path: Path, mesh: ObjectMesh, texture_name: str = "mesh_texture.pn
 def write_ply(path: Path, mesh: ObjectMesh) -> None:
     """Binary PLY with vertex colours and normals (what `register` reads best)."""
     import trimesh
-
-    from app.core.io import atomic_write_bytes
 
     colours = np.concatenate([np.clip(np.round(mesh.vertex_colors * 255), 0, 255),
                               np.full((len(mesh.vertices), 1), 255)], 1).astype(np.uint8)

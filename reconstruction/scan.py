@@ -23,8 +23,11 @@ from app.bop import io as bop_io
 from app.bop import layout
 from app.bop.dataset import rgb_path_in
 from app.core.errors import AppError
+from app.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, to_jsonable
 from app.core.validate import check_intrinsics
 from app.geometry.board import BoardSpec, T_up_board, board_size_m
+from app.geometry.transforms import look_at
+from reconstruction.align import PartialScanAligner, distinct, seen_through, window_min_depth
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import (
     FusionBox,
@@ -35,7 +38,15 @@ from reconstruction.fusion import (
     object_footprint,
     vertex_colours_from_frames,
 )
-from reconstruction.mesh import ObjectMesh, bake_texture, clean_mesh, outward_normals, to_object_frame
+from reconstruction.mesh import (
+    ObjectMesh,
+    bake_texture,
+    clean_mesh,
+    outward_normals,
+    to_object_frame,
+    write_obj,
+    write_ply,
+)
 from reconstruction.poses import FramePose, frame_pose, pose_errors, rejection_counts
 
 
@@ -285,8 +296,6 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
     Candidates come from RANSAC (several seeds) and from ICP started at rotations spread over
     the sphere; each is judged by its fitness and by how much of either pass it puts where the
     other pass's cameras saw empty space (`align.seen_through`), the least contradicted wins."""
-    from reconstruction.align import PartialScanAligner, distinct, seen_through, window_min_depth
-
     def views(q: _Pass):
         return [(window_min_depth(d), K, np.linalg.inv(T)) for d, K, T in zip(q.depths, q.Ks, q.T_up_cams, strict=True)]
 
@@ -452,8 +461,6 @@ def render_preview(mesh: ObjectMesh, size: int = 320) -> np.ndarray:
     """(size, 4*size, 3) uint8: the coloured mesh from four sides (ray cast, headlight shading)."""
     import open3d as o3d
 
-    from app.geometry.transforms import look_at
-
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(mesh.vertices.astype(np.float32), mesh.faces.astype(np.uint32))
     ext = np.linalg.norm(mesh.vertices.max(0) - mesh.vertices.min(0))
@@ -485,9 +492,6 @@ def render_preview(mesh: ObjectMesh, size: int = 320) -> np.ndarray:
 def write_outputs(result: ScanResult, out_dir: Path, overwrite: bool = False) -> Path:
     """OUT_DIR/{mesh.obj, mesh.mtl, mesh_texture.png, mesh.ply, report.json, preview.png}."""
     import cv2
-
-    from app.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, to_jsonable
-    from reconstruction.mesh import write_obj, write_ply
 
     with atomic_dir(Path(out_dir), overwrite=overwrite) as tmp:
         write_obj(tmp / "mesh.obj", result.mesh)

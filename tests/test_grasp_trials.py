@@ -165,6 +165,7 @@ def test_scene_is_drawn_again_while_the_target_is_out_of_view(can_library):
 def test_target_rolling_off_the_table_is_drawn_again_not_an_abort(can_library, monkeypatch):
     """Bug: one target rolling off the table ended a whole `grasp --scenes N` run with an error."""
     import app.sim.scenes as scenes
+    import app.studies.grasp_trials as trials
     from app.library.library import ObjectLibrary
     from app.studies.grasp_trials import CellConfig, _observed_scene
 
@@ -177,13 +178,13 @@ def test_target_rolling_off_the_table_is_drawn_again_not_an_abort(can_library, m
             sc.objects = [o for o in sc.objects if not o.is_target]
         return sc
 
-    monkeypatch.setattr(scenes, "build_clutter_scene", first_draw_loses_the_target)
+    monkeypatch.setattr(trials, "build_clutter_scene", first_draw_loses_the_target)
     obj = ObjectLibrary(can_library).load("small_can")
     cell = CellConfig(n_distractors=(1, 1), width=160, height=120, sensor_noise=False)
     world, scene, _, _, redraws, visib = _observed_scene(obj, 0, 0, cell, None)
     world.close()
     assert redraws == 1 and scene.targets and visib > 0.1
-    monkeypatch.setattr(scenes, "build_clutter_scene", lambda world, *a, **k: scenes.ClutterScene([], -1, np.zeros(3)))
+    monkeypatch.setattr(trials, "build_clutter_scene", lambda world, *a, **k: scenes.ClutterScene([], -1, np.zeros(3)))
     with pytest.raises(Exception, match="rolled off the table in all 3 draws"):
         _observed_scene(obj, 0, 0, CellConfig(**{**cell.__dict__, "max_redraws": 2}), None)
 

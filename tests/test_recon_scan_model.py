@@ -47,7 +47,7 @@ def test_scanned_box_registers_and_is_found_in_a_scene(scanned, box, tmp_path):
     """Scan -> register -> estimate in a new view of the box turned and moved on the table."""
     from app.core.types import CameraIntrinsics, RGBDFrame
     from app.demo.stages import mssd_recall
-    from app.estimation import estimate_pose
+    from app.estimation.estimator import estimate_pose
     from app.geometry.transforms import look_at
     from app.library.library import ObjectLibrary
     from app.registration import register_object

@@ -17,6 +17,9 @@ import os
 import numpy as np
 
 from app.core.timing import median_time, time_calls
+from app.core.types import CameraIntrinsics, ObjectModel, PoseHypotheses, RGBDFrame
+from app.scoring import features as F
+from app.scoring.handcrafted import handcrafted_scores
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,8 +40,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def make_inputs(n_points: int, n_hyps: int, width: int, height: int, seed: int):
     """(frame, model, hypotheses) of the benchmark, reproducible from `seed`."""
     from scipy.spatial.transform import Rotation
-
-    from app.core.types import CameraIntrinsics, ObjectModel, PoseHypotheses, RGBDFrame
 
     rng = np.random.default_rng(seed)
     cam = CameraIntrinsics.from_fov(width, height, 45.0)
@@ -63,9 +64,6 @@ def make_inputs(n_points: int, n_hyps: int, width: int, height: int, seed: int):
 
 def run(args: argparse.Namespace) -> dict:
     import torch
-
-    from app.scoring import features as F
-    from app.scoring.handcrafted import handcrafted_scores
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -13,6 +13,12 @@ import argparse
 import numpy as np
 
 from app.core.timing import time_calls
+from app.geometry.transforms import rotation_error_deg
+from app.hypotheses.icp import refine_pose
+from app.hypotheses.ppf import ppf_hypotheses
+from app.hypotheses.ppf_model import build_ppf_model
+from app.hypotheses.sift import build_sift_model, sift_hypotheses
+from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -21,13 +27,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> dict:
     from scipy.spatial.transform import Rotation
-
-    from app.geometry.transforms import rotation_error_deg
-    from app.hypotheses.icp import refine_pose
-    from app.hypotheses.ppf import ppf_hypotheses
-    from app.hypotheses.ppf_model import build_ppf_model
-    from app.hypotheses.sift import build_sift_model, sift_hypotheses
-    from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
     reps = max(1, int(args.repeats))
     cpu_s: dict[str, float] = {}

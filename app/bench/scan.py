@@ -13,6 +13,12 @@ import time
 
 import numpy as np
 
+from app.geometry.board import DEFAULT_BOARD, board_size_m, load_board
+from reconstruction.detect import BoardDetector, Camera
+from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
+from reconstruction.poses import frame_pose
+from reconstruction.synthetic import ScanCamera, ScanRenderer, orbit_poses, procedural_object
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=12, help="frames per repeat")
@@ -21,12 +27,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from app.geometry.board import DEFAULT_BOARD, board_size_m, load_board
-    from reconstruction.detect import BoardDetector, Camera
-    from reconstruction.fusion import TsdfFusion, mask_depth, object_footprint
-    from reconstruction.poses import frame_pose
-    from reconstruction.synthetic import ScanCamera, ScanRenderer, orbit_poses, procedural_object
-
     spec = load_board(DEFAULT_BOARD)
     mesh = procedural_object(args.object, seed=args.seed)
     cam = ScanCamera()

@@ -23,7 +23,18 @@ import time
 
 import numpy as np
 
+from app.core.environment import environment
 from app.core.timing import median_time, paired_median_times
+from app.core.types import replace
+from app.estimation.cascade import exact_cascade
+from app.estimation.config import EstimatorConfig
+from app.scoring.architecture import FC, SA1, SA2, SA3_MLP
+from app.scoring.features import point_differences, prepare_observation
+from app.scoring.grouping import view_groupings
+from app.scoring.network import ZephyrScorer
+from app.scoring.samples import perturbed_poses
+from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
+from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def network_macs_per_hypothesis(n_points: int = 1000) -> int:
     """Multiply-adds of the paper's network for one hypothesis (grouped rows x Cin x Cout)."""
-    from app.scoring.architecture import FC, SA1, SA2, SA3_MLP
-
     s1, _, k1, (a, b) = SA1
     s2, _, k2, (c, d) = SA2
     e, f = SA3_MLP
@@ -49,17 +58,6 @@ def network_macs_per_hypothesis(n_points: int = 1000) -> int:
 
 def run(args: argparse.Namespace) -> dict:
     import torch
-
-    from app.core.environment import environment
-    from app.core.types import replace
-    from app.estimation.cascade import exact_cascade
-    from app.estimation.config import EstimatorConfig
-    from app.scoring.features import point_differences, prepare_observation
-    from app.scoring.grouping import view_groupings
-    from app.scoring.network import ZephyrScorer
-    from app.scoring.samples import perturbed_poses
-    from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
-    from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
     torch.set_num_threads(max(1, args.threads))
     rng = np.random.default_rng(args.seed)

@@ -16,6 +16,8 @@ import statistics
 import tempfile
 from pathlib import Path
 
+from app.sim.synth import PARTS, synthesize
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="ycbv-like")
@@ -26,8 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from app.sim.synth import PARTS, synthesize
-
     repeats = max(1, int(args.repeats))
     with tempfile.TemporaryDirectory(prefix="bench_synth_") as tmp:
         # Warm-up: materialises the catalogue meshes and imports everything.

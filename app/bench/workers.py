@@ -17,8 +17,16 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
+import statistics
 import time
 from pathlib import Path
+
+from app.bop import BopDataset, load_results_csv
+from app.core.environment import environment
+from app.core.errors import AppError
+from app.studies.bop_runner import prepare_library, run_bop
+from app.studies.parallel import WorkerPool
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,11 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _serial(queue, dataset: str, method: str, out: str, seed: int, threads: int) -> None:
-    import resource
-
     import torch
-
-    from app.studies.bop_runner import run_bop
 
     torch.set_num_threads(threads)
     t = time.perf_counter()
@@ -53,21 +57,12 @@ def _serial(queue, dataset: str, method: str, out: str, seed: int, threads: int)
 def _rows(csv: Path) -> dict:
     import numpy as np
 
-    from app.bop import load_results_csv
-
     return {(r.scene_id, r.im_id, r.obj_id): (round(r.score, 6), np.round(r.T_cam_obj, 7).tolist())
             for r in load_results_csv(csv)}
 
 
 def run(args: argparse.Namespace) -> dict:
     import multiprocessing
-    import statistics
-
-    from app.bop import BopDataset
-    from app.core.environment import environment
-    from app.core.errors import AppError
-    from app.studies.bop_runner import prepare_library, run_bop
-    from app.studies.parallel import WorkerPool
 
     if args.workers < 2:
         raise AppError("--workers must be at least 2 (1 is the in-process run it is compared with)")

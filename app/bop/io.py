@@ -10,6 +10,7 @@ import io as _io
 import json
 import os
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -238,8 +239,6 @@ class _NativeStderr:
     text = ""
 
     def __enter__(self):
-        import tempfile
-
         self._saved = None
         try:
             sys.stderr.flush()

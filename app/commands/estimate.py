@@ -103,8 +103,7 @@ def closest_gt(est_T, gts):
 
 def run(args) -> int:
     from app.commands.estimator_flags import estimator_config, method_of, scorer_of
-    from app.estimation import estimate_pose, estimate_poses
-    from app.estimation.estimator import parse_instances
+    from app.estimation.estimator import estimate_pose, estimate_poses, parse_instances
     from app.library.library import ObjectLibrary
 
     config, method = estimator_config(args), method_of(args)

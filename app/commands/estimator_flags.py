@@ -19,8 +19,7 @@ def add_estimator_flags(parser: argparse.ArgumentParser, method: bool = True):
     """The estimator's flags on `parser`, in their own group; `method=False` leaves out `--method`
     (a command that runs several methods names them its own way). Returns the group."""
     from app.core.flags import add_flags
-    from app.estimation.config import PRESETS, EstimatorConfig
-    from app.estimation.estimator import DEFAULT_METHOD, METHODS
+    from app.estimation.config import DEFAULT_METHOD, METHODS, PRESETS, EstimatorConfig
 
     g = parser.add_argument_group(GROUP_TITLE)
     g.add_argument("--preset", choices=tuple(PRESETS), default=argparse.SUPPRESS, metavar="NAME",
@@ -52,7 +51,7 @@ def given_method(args: argparse.Namespace) -> str | None:
 
 def method_of(args: argparse.Namespace) -> str:
     """`--method`, or the default method where it was not given."""
-    from app.estimation.estimator import DEFAULT_METHOD
+    from app.estimation.config import DEFAULT_METHOD
 
     return getattr(args, "method", DEFAULT_METHOD)
 

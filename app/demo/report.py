@@ -8,6 +8,14 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
+from app.core.types import Grasp
+from app.geometry.transforms import invert_T
+from app.studies.grasp_summary import NOT_ATTEMPTED
+from app.viewers import rerun_log
+from app.viewers._common import confidence_text
+from app.viewers.pictures import hypotheses_overlay
+from app.viewers.run_folder import save_run_frame
+from grasping.io import library_grasps
 
 
 def _median(values):
@@ -19,7 +27,6 @@ def build_summary(args, obj, scan, reg, scenes, timings) -> dict:
     errs = [s.pose_error for s in scenes]
     with_gt = [e for e in errs if e.get("mssd_recall") is not None]
     grasps = [s.grasp for s in scenes if s.grasp]
-    from app.studies.grasp_summary import NOT_ATTEMPTED
 
     attempted = [g for g in grasps if g.get("outcome") not in (None, *NOT_ATTEMPTED)]
     found = sum(s.estimate is not None and s.estimate.found for s in scenes)
@@ -105,14 +112,6 @@ def summary_markdown(s: dict) -> str:
 
 def write_outputs(run_dir: Path, args, obj, scan, reg, scenes, timings) -> dict:
     """Pictures, run frames for the viewer, the rerun recording, then the summary."""
-    from app.core.types import Grasp
-    from app.geometry.transforms import invert_T
-    from app.viewers import rerun_log
-    from app.viewers._common import confidence_text
-    from app.viewers.pictures import hypotheses_overlay
-    from app.viewers.run_folder import save_run_frame
-    from grasping.io import library_grasps
-
     run_dir = Path(run_dir)
     (run_dir / "pictures").mkdir(exist_ok=True)
     try:

@@ -12,7 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop import io as bio
+from app.bop.dataset import load_scene_frame
 from app.core.errors import AppError
+from app.estimation.estimator import estimate_pose
+from app.evaluation.metrics import mssd, symmetry_transforms
+from app.geometry.board import load_board
+from app.geometry.depth import project
+from app.geometry.transforms import rotate_vectors, rotation_error_deg, transform_points
+from app.library.library import ObjectLibrary
+from app.registration import register_object
+from app.sim.synth import synthesize
+from app.studies.grasp_trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
+from reconstruction.evaluate import reconstruction_errors
+from reconstruction.measure import true_mesh_of_bop_scene
+from reconstruction.scan import ScanOptions, reconstruct, write_outputs
 
 MESH_FORMATS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 BOP_THRESHOLDS = np.arange(0.05, 0.51, 0.05)
@@ -57,8 +71,6 @@ def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: i
     """Render a scan of `object_name` on the default ChArUco board; returns the scene folder.
 
     `pose` 'flipped' turns the object over first (the second pass of a two-sided scan)."""
-    from app.sim.synth import synthesize
-
     synthesize("scan", work, scenes=1, images_per_scene=frames, seed=seed, width=width, height=height,
                scan_object=object_name, scan_pose=pose, split_name="test", progress=True)
     return work / "test" / "000000"
@@ -66,9 +78,6 @@ def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: i
 
 def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
     """Reconstruct one scan folder, or several passes over one object (fused in the first's frame)."""
-    from app.geometry.board import load_board
-    from reconstruction.scan import ScanOptions, reconstruct, write_outputs
-
     t0 = time.perf_counter()
     dirs = [Path(d) for d in scan_dirs] if isinstance(scan_dirs, list | tuple) else [Path(scan_dirs)]
     for d in dirs:
@@ -97,9 +106,6 @@ def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
 
     Uses `reconstruction.evaluate` (board-up frame, the unseen bottom left out of completeness).
     """
-    from reconstruction.evaluate import reconstruction_errors
-    from reconstruction.measure import true_mesh_of_bop_scene
-
     try:
         true_mesh, _ = true_mesh_of_bop_scene(scan_dir)
     except (OSError, KeyError, StopIteration, ValueError):
@@ -112,9 +118,6 @@ def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
 
 # ----------------------------------------------------------------------------- register
 def register(mesh_path: Path, name: str, library: Path):
-    from app.library.library import ObjectLibrary
-    from app.registration import register_object
-
     report = register_object(mesh_path, name, library, force=True, progress=True)
     return ObjectLibrary(library).load(name), report
 
@@ -124,15 +127,12 @@ def mssd_recall(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> tuple[floa
     """(MSSD in metres, recall over the BOP thresholds 0.05..0.5 x diameter) of one estimate."""
     if T_est is None:
         return None, 0.0
-    from app.evaluation.metrics import mssd, symmetry_transforms
 
     e = mssd(T_est, T_gt, model.points.astype(np.float64), symmetry_transforms(model.symmetries))
     return e, float(np.mean(e < BOP_THRESHOLDS * model.diameter))
 
 
 def pose_error_dict(model, T_est, T_gt) -> dict:
-    from app.geometry.transforms import rotation_error_deg
-
     if T_est is None or T_gt is None:
         return {"mssd_mm": None, "mssd_recall": 0.0 if T_gt is not None else None, "te_mm": None, "re_deg": None}
     e, rec = mssd_recall(model, T_est, T_gt)
@@ -147,9 +147,6 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
     Off-image points count as not fitting, so this is also how much of the object is in view
     (the BOP targets rule keeps instances with at least 10 % visible).
     """
-    from app.geometry.depth import project
-    from app.geometry.transforms import rotate_vectors, transform_points
-
     p = transform_points(T_cam_obj, model.points)
     n = rotate_vectors(T_cam_obj, model.normals)
     facing = (p[:, 2] > 0) & (np.sum(n * p, axis=1) < 0)
@@ -179,8 +176,6 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     shape) plus those annotated on the hull, as `python -m app grasp` does by default.
     """
     from tqdm import tqdm
-
-    from app.studies.grasp_trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
 
     grasps = simulator_grasps(obj, seed)
     if not grasps:
@@ -215,10 +210,6 @@ def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progr
     """The user's own cluttered frames (one BOP scene folder): estimate in each (`config`: the
     estimator's `EstimatorConfig`)."""
     from tqdm import tqdm
-
-    from app.bop import io as bio
-    from app.bop.dataset import load_scene_frame
-    from app.estimation import estimate_pose
 
     scene_dir = Path(scene_dir)
     if not (scene_dir / "scene_camera.json").is_file():

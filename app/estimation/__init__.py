@@ -1,6 +1,2 @@
-"""The estimator: hypotheses -> point differences -> scores -> ICP, for one object in one frame."""
-
-from app.estimation.config import EstimatorConfig
-from app.estimation.estimator import METHODS, estimate_pose, estimate_poses
-
-__all__ = ["METHODS", "EstimatorConfig", "estimate_pose", "estimate_poses"]
+"""The estimator: hypotheses -> alignment -> rating -> pruning -> exact re-rating -> ICP -> turns
+-> confidence, for one object in one frame (`estimator`, `stages`), configured by `config`."""

@@ -24,16 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.types import PoseHypotheses
+from app.estimation.config import NEIGHBOUR_RADIUS
+from app.scoring.features import free_space_from_features, point_differences_full
+from app.scoring.visibility import visible_support
 
 CALIBRATION_PATH = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "calibration.json"
 
-DEFAULT_MIN_CONFIDENCE = 0.5
-"""A pose is `found` when its confidence reaches this; the commands' `--min-confidence`. A
-calibrated probability: 0.5 accepts a pose that is more likely right than wrong."""
-
-NEIGHBOUR_RADIUS = 0.2
-"""Hypotheses whose object centre lies within this share of the diameter of the chosen pose's
-centre count as the same place: for the agreement feature and for instance suppression."""
 
 FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreement", "log_hypotheses")
 """Evidence of one chosen pose; `pose_evidence` computes them, the calibration weighs them."""
@@ -50,10 +47,6 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
                   scorer=None) -> dict[str, float]:
     """The FEATURES of the final pose `T` of `obj`, chosen as hypothesis `chosen` of `hyps`
     rated `ratings` (-inf: pruned). `obs`: the frame's `prepare_observation`."""
-    from app.core.types import PoseHypotheses
-    from app.scoring.features import free_space_from_features, point_differences_full
-    from app.scoring.visibility import visible_support
-
     one = PoseHypotheses(np.asarray(T, dtype=np.float64)[None], np.zeros(1), np.zeros(1, dtype=np.int8))
     pd = point_differences_full(obs, obj.model, one, need_mask=True)
     support = float(visible_support(pd.features, pd.valid)[0])

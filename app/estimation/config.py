@@ -15,7 +15,18 @@ from dataclasses import dataclass, field
 
 from app.core.flags import differences, flag, replace_nested
 from app.core.validate import fraction, non_negative_int, positive_int, seed_value
-from app.estimation.confidence import DEFAULT_MIN_CONFIDENCE, NEIGHBOUR_RADIUS
+
+METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
+"""Hypothesis sources + rater (`app.estimation.estimator.parse_method`)."""
+DEFAULT_METHOD = "both+zephyr"
+
+DEFAULT_MIN_CONFIDENCE = 0.5
+"""A pose is `found` when its confidence reaches this; the commands' `--min-confidence`. A
+calibrated probability: 0.5 accepts a pose that is more likely right than wrong."""
+
+NEIGHBOUR_RADIUS = 0.2
+"""Hypotheses whose object centre lies within this share of the diameter of the chosen pose's
+centre count as the same place: for the agreement feature and for instance suppression."""
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.types import PoseEstimate, PoseHypotheses, RGBDFrame
 from app.estimation.confidence import centres
-from app.estimation.config import EstimatorConfig
+from app.estimation.config import DEFAULT_METHOD, METHODS, EstimatorConfig
 from app.estimation.stages import (
     RERATABLE,
     Align,
@@ -32,9 +32,6 @@ from app.estimation.stages import (
 )
 from app.geometry.scene import Scene
 from app.scoring.weights import load_scorer
-
-METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
-DEFAULT_METHOD = "both+zephyr"
 
 
 def parse_method(method: str) -> tuple[tuple[str, ...], str]:

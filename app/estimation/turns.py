@@ -24,6 +24,9 @@ import hashlib
 
 import numpy as np
 
+from app.core.types import PoseHypotheses
+from app.scoring.features import CHANNELS, point_differences
+
 STEP_DEG = 15
 MAX_GAP = 0.55
 """Mean nearest-neighbour distance of the turned points, in units of the points' own spacing
@@ -69,9 +72,6 @@ def colour_disagreement(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.
     """(M,) mean |H_diff| + |S_diff| over each pose's points that project into the image with a
     depth within `depth_tol` of the observed one (inf where none does). V is left out: shading
     moves it by 0.2-0.4 even at the true pose."""
-    from app.core.types import PoseHypotheses
-    from app.scoring.features import CHANNELS, point_differences
-
     H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
     M = len(T_cam_obj)
     f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),

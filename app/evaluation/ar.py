@@ -32,6 +32,7 @@ import numpy as np
 
 from app.bop import BopDataset, ResultRow, layout
 from app.bop import io as bop_io
+from app.bop.io import load_image
 from app.bop.results_csv import load_results_with_lines
 from app.core.errors import AppError
 from app.core.validate import check_intrinsics
@@ -266,8 +267,6 @@ def compute_errors(
 
 
 def _image_size(ds: BopDataset, split: str, scene_id: int, im_id: int) -> tuple[int, int]:
-    from app.bop.io import load_image
-
     return load_image(ds.rgb_path(split, scene_id, im_id)).shape[:2]
 
 

@@ -25,8 +25,10 @@ from app.core.errors import AppError
 from app.core.io import atomic_write_bytes
 from app.core.types import SOURCE_SIFT, ObjectModel, PoseHypotheses, RGBDFrame
 from app.geometry.depth import backproject_pixels
+from app.geometry.raycast import TexturedRenderer
 from app.geometry.scene import Scene
 from app.geometry.sphere import fibonacci_sphere
+from app.geometry.transforms import invert_T, look_at
 
 FORMAT_VERSION = 1
 
@@ -233,9 +235,6 @@ def build_sift_model(
     empty model with a note instead of an error.
     """
     import cv2
-
-    from app.geometry.raycast import TexturedRenderer
-    from app.geometry.transforms import invert_T, look_at
 
     t0 = time.perf_counter()
     renderer = TexturedRenderer(mesh)

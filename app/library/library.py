@@ -17,6 +17,7 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.types import ObjectModel
 from app.core.validate import check_object_name, mapping, number, require_keys
+from app.library.mesh import load_mesh
 from app.library.symmetries import symmetries_from_json
 
 T = TypeVar("T")
@@ -49,8 +50,6 @@ class LibraryObject:
     @functools.cached_property
     def mesh(self):
         """The library's copy of the mesh as a `trimesh.Trimesh` (metres, object frame)."""
-        from app.library.mesh import load_mesh
-
         return load_mesh(self.dir / self.manifest["mesh_file"], units="m")
 
     @property

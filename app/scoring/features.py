@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from app.core.types import ObjectModel, PoseHypotheses, RGBDFrame
+from app.geometry.depth import normals_from_depth
 from app.geometry.scene import Scene
 from app.scoring.threads import BufferStock, on_threads
 
@@ -135,8 +136,6 @@ def observation_from_arrays(
 
     `rgb`: uint8 or float [0, 1]; `normals`: reuse normals already computed for this depth.
     """
-    from app.geometry.depth import normals_from_depth
-
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     K = np.asarray(K, dtype=np.float64)
     rgb01 = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else np.clip(np.asarray(rgb, np.float32), 0, 1)

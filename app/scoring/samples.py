@@ -10,6 +10,7 @@ Where samples come from (rendered scenes, BOP datasets) is `app.studies.training
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.core.io import atomic_write_bytes
 from app.core.types import ObjectModel, Symmetries
 from app.geometry.pose_error import adds_or_add_torch
 
@@ -111,10 +113,6 @@ class Sample:
 
 
 def save_object(name: str, m: ObjectModel, folder: Path) -> None:
-    import io
-
-    from app.core.io import atomic_write_bytes
-
     buf = io.BytesIO()
     np.savez(
         buf,
@@ -147,10 +145,6 @@ def load_objects(folder: Path) -> dict[str, ObjectModel]:
 
 
 def save_sample(s: Sample, folder: Path, index: int) -> None:
-    import io
-
-    from app.core.io import atomic_write_bytes
-
     buf = io.BytesIO()
     np.savez_compressed(
         buf,

@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
+from app.sim import procedural
+from app.sim import procedural as pr
 
 SOURCES = ("procedural", "pybullet_data", "folder")
 _CACHE_VERSION = "1"
@@ -100,8 +102,6 @@ def _procedural_symmetry(kind: str, style: str) -> dict | None:
     """The same rule as app.sim.procedural.generate, without generating the mesh. Exact for
     cans and bottles; for a box it is the set of distinct extents (180 deg about x, y, z):
     one whose drawn extents nearly agree has more (`object_symmetries`)."""
-    from app.sim import procedural as pr
-
     plain = style in _PLAIN_STYLES
     if kind == "box":
         return pr._sym_box(np.ones(3)) if plain else None
@@ -389,8 +389,6 @@ def export_procedural_objects(out_dir: Path | str, kinds: tuple[str, ...] = ("ca
     apart, so run 15 trained with 24 more (`x{style}_{kind}_{i}`, seeds `seed` upward, one per
     object). A (kind, seed, style) of a catalogue test object is refused.
     """
-    from app.sim import procedural
-
     bad = [k for k in kinds if k not in procedural.KINDS]
     if bad or style not in procedural.STYLES:
         raise AppError(f"kinds must be among {procedural.KINDS} and style among {procedural.STYLES}; "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from app.core.errors import AppError
@@ -10,8 +11,6 @@ from app.sim.catalog import export_procedural_objects
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m app.sim.export_objects OUT [--kinds ...] [--style S] [--per-kind N] [--seed S]`."""
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m app.sim.export_objects",
                                 description="write extra procedural training objects (OUT/NAME/NAME.obj) for "
                                             "`python -m app synth --preset train --objects OUT`")

@@ -3,11 +3,15 @@ the on-disk cache that builds each such mesh once per machine."""
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from app.sim.catalog import default_cache_dir
+from app.sim.procedural import export_obj
 
 
 def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], texture: np.ndarray,
@@ -15,8 +19,6 @@ def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], textu
     """A textured rectangle in the z = 0 plane, centred, normal +z, image row 0 at +y, column 0 at -x."""
     import trimesh
     from PIL import Image
-
-    from app.sim.procedural import export_obj
 
     sx, sy = size_xy[0] / 2, size_xy[1] / 2
     v = np.array([[-sx, -sy, 0], [sx, -sy, 0], [sx, sy, 0], [-sx, sy, 0]], dtype=np.float64)
@@ -29,10 +31,6 @@ def write_quad_obj(out_dir: Path, name: str, size_xy: tuple[float, float], textu
 
 def cached_mesh(key: str, build, cache_dir: Path | None = None) -> Path:
     """CACHE/key/<obj> made once by `build(folder) -> obj path`, safe against concurrent builders."""
-    import os
-    import shutil
-    import tempfile
-
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     target = cache / key
     found = sorted(target.glob("*.obj")) if target.is_dir() else []

@@ -16,6 +16,7 @@ Texture atlas layouts (image rows from the top; OBJ `vt` has v up, converted on 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -319,8 +320,6 @@ every MSSD threshold, so the turned pose cannot be told apart and must not count
 
 def _box_rotations() -> np.ndarray:
     """The 24 proper rotations that map the axes onto the axes (signed permutation matrices)."""
-    import itertools
-
     out = []
     for perm in itertools.permutations(range(3)):
         for signs in itertools.product((1, -1), repeat=3):

@@ -13,6 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from app.geometry.transforms import make_T
+from app.sim.mesh_files import cached_mesh, write_quad_obj
+from app.sim.procedural import _box, _Builder, _palette, _value_noise, export_obj, make_texture
+from app.sim.world import load_asset
 
 TABLE_HEIGHT = 0.75
 ROOM_TABLE_SIZES = ((1.2, 0.8), (1.6, 0.9), (1.4, 1.0), (2.0, 1.0))
@@ -30,8 +33,6 @@ def _rot_z(yaw: float) -> np.ndarray:
 def _surface_texture(rng: np.random.Generator, kind: str, size: int = 256) -> np.ndarray:
     """Painted plaster with a poster or window (walls), planks or carpet (floor)."""
     import cv2
-
-    from app.sim.procedural import _palette, _value_noise, make_texture
 
     hue = _palette(rng, 1)[0].astype(np.float32)
     n = _value_noise(rng, size, 4)
@@ -57,8 +58,6 @@ def _surface_texture(rng: np.random.Generator, kind: str, size: int = 256) -> np
 
 
 def _box_obj(folder: Path, name: str, ext, tex: np.ndarray) -> Path:
-    from app.sim.procedural import _box, _Builder, export_obj
-
     b = _Builder()
     _box(b, np.asarray(ext, dtype=np.float64), n_sub=1)
     return export_obj(b.mesh(tex), tex, folder, name)
@@ -66,9 +65,6 @@ def _box_obj(folder: Path, name: str, ext, tex: np.ndarray) -> Path:
 
 def room_part(kind: str, variant: int, cache_dir: Path | None = None) -> Path:
     """The cached OBJ of one part variant (box-like parts are centred on their bounding box)."""
-    from app.sim.mesh_files import cached_mesh, write_quad_obj
-    from app.sim.procedural import make_texture
-
     def build(folder: Path) -> Path:
         rng = np.random.default_rng([778, PARTS.index(kind), variant])
         if kind == "wall":
@@ -99,8 +95,6 @@ def add_room(world, rng: np.random.Generator, table_size: tuple[float, float], k
     Boxes and screens stand on the table within 0.12 m of its edge and at least `keep_clear`
     from the centre (clear of the objects); shelves stand against a wall. Returns the bodies.
     """
-    from app.sim.world import load_asset
-
     def add(kind: str, R: np.ndarray, t) -> int:
         mesh = room_part(kind, int(rng.integers(N_VARIANTS)), cache_dir)
         return world.add_object(mesh, make_T(R, np.asarray(t, dtype=np.float64)), static=True, name=f"room_{kind}")

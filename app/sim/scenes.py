@@ -17,6 +17,8 @@ import numpy as np
 from app.geometry.transforms import look_at, make_T, random_rotation
 from app.sim.catalog import ObjectSpec, materialize
 from app.sim.mesh_files import cached_mesh, write_quad_obj
+from app.sim.procedural import _palette, _value_noise
+from app.sim.world import load_asset
 
 N_TABLE_VARIANTS = 8
 
@@ -48,8 +50,6 @@ class ClutterScene:
 
 def table_mesh(variant: int, cache_dir: Path | None = None, size: tuple[float, float] = (3.0, 3.0)) -> Path:
     """One of N_TABLE_VARIANTS seeded table-top textures on a `size` rectangle (cached)."""
-    from app.sim.procedural import _palette, _value_noise
-
     def build(folder: Path) -> Path:
         rng = np.random.default_rng([777, variant])
         n_px = 512
@@ -116,7 +116,6 @@ def build_clutter_scene(
     order = rng.permutation(len(items))
     objs: list[SceneObject] = []
     placed: list[tuple[np.ndarray, float, float]] = []  # (xy, radius, z of centre)
-    from app.sim.world import load_asset
 
     for k in order:
         spec, is_target = items[k]

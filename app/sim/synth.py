@@ -32,20 +32,26 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from app.bop import io as bop_io
 from app.core.environment import environment
 from app.core.errors import AppError
 from app.core.io import atomic_dir, atomic_write_json
 from app.core.types import CameraIntrinsics
 from app.geometry import board as rb
 from app.geometry.transforms import invert_T
-from app.sim.catalog import ObjectSpec, list_objects, materialize
+from app.sim.catalog import ObjectSpec, check_mesh_file, list_objects, materialize, object_symmetries
+from app.sim.gt import instance_gt, lone_object_depth
+from app.sim.mesh_files import write_quad_obj
+from app.sim.scenes import add_table, build_clutter_scene, orbit_camera_poses, sample_camera_poses
 from app.sim.sensor import RANDOM_SENSORS, SENSOR_PRESETS, SensorModel, sensor_preset
+from app.sim.world import SimWorld, load_asset
 
 DEPTH_SCALE = 0.1
 """BOP depth_scale of our depth PNGs: depth x 0.1 = mm (16 bit -> up to 6.5 m)."""
@@ -149,10 +155,6 @@ def _write_models(root: Path, used: dict[int, ObjectSpec], cache_dir: Path | Non
     import trimesh
     from scipy.spatial.distance import pdist
 
-    from app.bop import io as bop_io
-    from app.sim.catalog import object_symmetries
-    from app.sim.world import load_asset
-
     info, objects = {}, {}
     for obj_id, spec in sorted(used.items()):
         mesh_path = materialize(spec, cache_dir)
@@ -171,8 +173,6 @@ def _write_models(root: Path, used: dict[int, ObjectSpec], cache_dir: Path | Non
 
 
 def _write_image(scene_dir: Path, im_id: int, rgb, depth, masks: list, visibs: list) -> None:
-    from app.bop import io as bop_io
-
     bop_io.save_image(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
     bop_io.save_depth(scene_dir / "depth" / f"{im_id:06d}.png", depth, DEPTH_SCALE)
     for gt_id, (m, v) in enumerate(zip(masks, visibs, strict=True)):
@@ -222,12 +222,6 @@ def synthesize(
     """
     from tqdm import tqdm
 
-    from app.bop import io as bop_io
-    from app.sim.gt import instance_gt, lone_object_depth
-    from app.sim.mesh_files import write_quad_obj
-    from app.sim.scenes import add_table, build_clutter_scene, orbit_camera_poses, sample_camera_poses
-    from app.sim.world import SimWorld, load_asset
-
     if preset not in PRESETS:
         raise AppError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     if scenes < 1:
@@ -266,7 +260,6 @@ def synthesize(
     obj_id_of = {s.name: i + 1 for i, s in enumerate(pool)}
     # Validate every object before anything is written: a bad mesh in a folder fails fast,
     # even if this run's scenes would not have drawn it.
-    from app.sim.catalog import check_mesh_file
 
     for s in pool + distractor_pool:
         if s.source == "folder":
@@ -278,8 +271,6 @@ def synthesize(
     used: dict[int, ObjectSpec] = {}
     n_images = 0
     board_data = _board_image(board) if preset == "scan" else None
-
-    from concurrent.futures import ThreadPoolExecutor
 
     # One writer thread: PNG encoding releases the GIL, so it overlaps the next render.
     with atomic_dir(Path(out_dir), overwrite=overwrite) as root, ThreadPoolExecutor(max_workers=1) as writer:

@@ -26,6 +26,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import CameraIntrinsics
+from app.geometry.raycast import pinhole_rays
 from app.geometry.transforms import invert_T, make_T
 
 _GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -360,8 +361,6 @@ class SimWorld:
 
     def _render_raycast(self, camera: CameraIntrinsics, T_world_cam: np.ndarray, lighting: Lighting) -> Render:
         import open3d as o3d
-
-        from app.geometry.raycast import pinhole_rays
 
         H, W = camera.height, camera.width
         scene, entries = self._raycast_scene()

@@ -32,6 +32,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from app.bop import BopDataset
+from app.core.errors import AppError
+from app.core.io import atomic_write_json
+from app.estimation.config import EstimatorConfig
+from app.geometry.pose_error import adds_or_add
+from app.scoring.features import observation_from_arrays, point_differences
+from app.scoring.grouping import model_grouping, reference_grouping
+from app.scoring.samples import cache_folders, load_objects, load_samples
+from app.scoring.weights import load_scorer
+from app.studies.benchmark import _library_getter
+from app.studies.hypothesis_cache import CachedEstimator
+from app.studies.train import TrainConfig, evaluate, prepare, sample_features, train
+from app.studies.training_data import align_samples
+
 
 def _spearman(a: np.ndarray, b: np.ndarray) -> float:
     ra = np.argsort(np.argsort(a))
@@ -42,17 +56,10 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def _load(folder: Path):
-    from app.scoring.samples import load_objects, load_samples
-    from app.studies.train import prepare
-
     return prepare(load_samples(Path(folder)), load_objects(Path(folder)))
 
 
 def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
-    from app.scoring.grouping import model_grouping, reference_grouping
-    from app.scoring.weights import load_scorer
-    from app.studies.train import TrainConfig, sample_features
-
     net = load_scorer(weights)
     cfg = TrainConfig()
     data_ = _load(data)[:max_samples]
@@ -101,9 +108,6 @@ def shortcuts(weights: Path | None, data: Path, max_samples: int = 40) -> dict:
 def ppf_test(weights: Path | None, data: Path, first: int = 48) -> dict:
     """Scorer vs PPF's own ranking on a cache made by `add_ppf_hypotheses`: only the PPF
     hypotheses (indices `first`:) are rated, so no ground-truth-like pose is there to find."""
-    from app.scoring.features import observation_from_arrays, point_differences
-    from app.scoring.weights import load_scorer
-
     net = load_scorer(weights)
     r = {"scorer": [], "ppf_top1": [], "oracle": []}
     diam = []
@@ -144,8 +148,6 @@ def variants(
     threads: int,
     max_train: int | None = None,
 ) -> dict:
-    from app.studies.train import TrainConfig, evaluate, train
-
     data = _load(train_dir)
     tr = [p for p in data if not p.sample.is_val][:max_train]
     va = [p for p in data if p.sample.is_val]
@@ -185,13 +187,6 @@ def bench_cache(bench_dir: Path, weights: Path | None, names: list[str], ks: lis
     """Share of final poses within 0.1 d and 0.05 d (ADD(-S) to the nearest GT instance of the
     object) on the hypotheses a benchmark run cached (REPORT/cache), for each refine_top_k in
     `ks`: a check of new weights or settings in minutes, without a full AR run."""
-    from app.bop import BopDataset
-    from app.estimation.config import EstimatorConfig
-    from app.geometry.pose_error import adds_or_add
-    from app.scoring.weights import load_scorer
-    from app.studies.benchmark import _library_getter
-    from app.studies.hypothesis_cache import CachedEstimator
-
     scorer = load_scorer(weights) if rater == "zephyr" else None
     overrides = {"align_iterations": align, "exact_top_n": exact_top_n, "exact_subsets": exact_subsets}
     base = EstimatorConfig().replace(**{f"rating__{k}": v for k, v in overrides.items() if v is not None})
@@ -228,12 +223,6 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
     estimator rates before ICP: the fast path alone, and with the exact network on its best
     `exact_top_n` (without the estimator's subset averaging). `train` logs the first for one
     run; this compares runs and soups on one set."""
-    from app.core.errors import AppError
-    from app.scoring.samples import cache_folders, load_objects, load_samples
-    from app.scoring.weights import load_scorer
-    from app.studies.train import TrainConfig, evaluate, prepare
-    from app.studies.training_data import align_samples
-
     samples, models = [], {}
     for c in caches:
         for f in cache_folders(c):
@@ -258,8 +247,6 @@ def validate(caches: list[Path], weights: list[Path | None], align: int = 3, wit
 
 
 def main(argv: list[str] | None = None) -> int:
-    from app.core.io import atomic_write_json
-
     p = argparse.ArgumentParser(prog="python -m app.studies.ablations", description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("test-cache", help="render scenes of held-out (test) objects")

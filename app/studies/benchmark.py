@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import hashlib
+import io as _io
 import json
 import time
 from dataclasses import dataclass, field
@@ -23,10 +24,17 @@ from typing import Callable
 
 import numpy as np
 
+from app.bop import BopDataset, load_results_csv
 from app.core.environment import describe, environment
 from app.core.errors import AppError
-from app.core.io import atomic_write_json, atomic_write_text, to_jsonable
+from app.core.io import atomic_write_bytes, atomic_write_json, atomic_write_text, to_jsonable
+from app.estimation.config import EstimatorConfig, PPFConfig
+from app.evaluation.ar import eval_dataset, evaluate
+from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
+from app.studies.bop_runner import library_name, prepare_library, run_bop, stages_path
 from app.studies.hypothesis_cache import CachedEstimator
+from app.studies.parallel import WorkerLost
+from app.studies.run_names import run_name
 
 
 @dataclass(frozen=True)
@@ -66,7 +74,6 @@ def _scorer_and_tag(weights, methods) -> tuple[object, str | None]:
     """(the scorer to rate with or None, a short sha1 of its weights file for the CSV names)."""
     if not any(m.endswith("+zephyr") for m in methods):
         return None, None
-    from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
 
     path = Path(weights) if weights else DEFAULT_WEIGHTS
     if not path.is_file():
@@ -122,9 +129,6 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
 
     With `limit`, only the first `limit` target images are run and evaluated.
     """
-    from app.studies.bop_runner import run_bop
-    from app.studies.parallel import WorkerLost
-
     try:
         run_bop(ds_dir, method, out_csv, library_dir=library_dir, estimator=estimator, config=config,
                 limit=limit, get_object=get_object, progress=progress, scorer=scorer, pool=pool)
@@ -138,9 +142,6 @@ def run_method(ds_dir: Path, method: str, out_csv: Path, estimator, library_dir:
 
 def _subset_dataset(ds_dir: Path, limit: int | None):
     """The evaluation view of the dataset, restricted to the first `limit` target images."""
-    from app.bop import BopDataset
-    from app.evaluation.ar import eval_dataset
-
     base = eval_dataset(ds_dir)
     if limit is None:
         return base
@@ -161,7 +162,6 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
         from app.viewers.pictures import hypotheses_overlay
     except ModuleNotFoundError:
         return []
-    from app.bop import BopDataset
 
     ds = BopDataset(ds_dir)
     method = "both+zephyr"
@@ -195,9 +195,6 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
 
 
 def _library_getter(ds_dir: Path, obj_ids: list[int], progress: bool):
-    from app.bop import BopDataset
-    from app.studies.bop_runner import library_name, prepare_library
-
     lib = prepare_library(BopDataset(ds_dir), obj_ids, ds_dir / "library", progress=progress)
     cache: dict = {}
 
@@ -246,12 +243,6 @@ def run_benchmark(
     to them instead); a chunk is then `chunk_images` images per worker, so that all are busy.
     The pictures are drawn in this process.
     """
-    from app.bop import BopDataset
-    from app.estimation.config import EstimatorConfig, PPFConfig
-    from app.studies.bop_runner import run_bop
-    from app.studies.parallel import WorkerLost
-    from app.studies.run_names import run_name
-
     out = Path(out)
     if pool is not None:
         chunk_images *= pool.workers
@@ -348,10 +339,6 @@ def run_benchmark(
 def _evaluate_run(ds, csv: Path, method: str) -> dict:
     """AR and stage times of one run's CSV. `n_failed`: targets with no estimate in the CSV,
     counted from the file, so that a run resumed from its cache reports what a fresh one would."""
-    from app.bop import load_results_csv
-    from app.evaluation.ar import evaluate
-    from app.studies.bop_runner import stages_path
-
     rep = evaluate(ds, csv, progress=False)
     have = {(r.scene_id, r.im_id, r.obj_id) for r in load_results_csv(csv)}
     n_failed = len({(t.scene_id, t.im_id, t.obj_id) for t in ds.targets("test")} - have)
@@ -398,12 +385,10 @@ def _plot_sweep(report: dict, path: Path) -> str | None:
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    import io as _io
 
     buf = _io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
-    from app.core.io import atomic_write_bytes
 
     atomic_write_bytes(path, buf.getvalue())
     return path.name

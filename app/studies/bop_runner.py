@@ -22,7 +22,11 @@ import numpy as np
 from app.bop import BopDataset, ResultRow, load_results_csv, save_results_csv
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
+from app.estimation.estimator import estimate_pose
 from app.geometry.scene import Scene
+from app.library import ObjectLibrary
+from app.registration import register_object
+from app.studies.parallel import WorkerLost
 
 
 def library_name(obj_id: int) -> str:
@@ -57,9 +61,6 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
                     skip: tuple[str, ...] = ()):
     """An `ObjectLibrary` holding every object in `obj_ids`, registering the missing ones from
     the dataset's models (PLY in mm, symmetries from models_info)."""
-    from app.library import ObjectLibrary
-    from app.registration import register_object
-
     lib = ObjectLibrary(library_dir)
     missing = [o for o in obj_ids if library_name(o) not in lib]
     targets_file = ds.root / "test_targets_bop19.json"
@@ -80,8 +81,6 @@ def prepare_library(ds: BopDataset, obj_ids: list[int], library_dir: Path, seed:
 
 
 def _default_estimator():
-    from app.estimation.estimator import estimate_pose
-
     return estimate_pose
 
 
@@ -183,8 +182,6 @@ def _run_on_pool(pool, job: _ImageJob, todo: list, by_image: dict, rows: list, s
     """The images of `todo` on the pool's workers. After each finished image the CSV and the
     stages file are rewritten with every image finished so far, in `todo` order (so a complete
     run writes what the in-process loop writes); a rerun skips them as it skips its own."""
-    from app.studies.parallel import WorkerLost
-
     base_rows, base_images = list(rows), dict(stages["images"])
     done: dict[int, ImageResult] = {}
     items = [(s, i, dict(by_image[(s, i)])) for s, i in todo]

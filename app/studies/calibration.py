@@ -17,8 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop import BopDataset
 from app.core.errors import AppError
 from app.estimation.confidence import FEATURES, LogisticCalibration
+from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
+from app.estimation.estimator import estimate_pose
+from app.evaluation.metrics import mssd, symmetry_transforms
+from app.scoring.weights import DEFAULT_WEIGHTS
+from app.sim.synth import ABSENT_TARGETS_FILE
+from app.studies.bop_runner import library_name, prepare_library
 
 FIT_FEATURES = ("support", "free_space", "refined_score", "margin")
 """The evidence the shipped fit weighs: of six sets named before looking, the one with the lowest
@@ -34,8 +41,6 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
     `absent`: 'side' (the simulator's side file), 'all' (every model of the dataset not in the
     image's ground truth), 'none', or 'auto' (side when the file is there, else all)."""
-    from app.sim.synth import ABSENT_TARGETS_FILE
-
     out = [(t.scene_id, t.im_id, t.obj_id, t.inst_count) for t in ds.targets(split)]
     side = ds.root / ABSENT_TARGETS_FILE
     mode = ("side" if side.is_file() else "all") if absent == "auto" else absent
@@ -53,9 +58,6 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
 
 def _settings_key(method: str, config) -> str:
-    from app.estimation.config import legacy_dict
-    from app.scoring.weights import DEFAULT_WEIGHTS
-
     w = Path(DEFAULT_WEIGHTS)
     blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": w.stat().st_size if w.is_file() else 0},
                       sort_keys=True, default=str)
@@ -68,12 +70,6 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
     """The evidence and correctness of every query of `dataset`, cached in `cache` (.npz,
     saved after each image, resumed; rebuilt when the estimator's settings changed)."""
     from tqdm import tqdm
-
-    from app.bop import BopDataset
-    from app.estimation.config import ConfidenceConfig, EstimatorConfig
-    from app.estimation.estimator import estimate_pose
-    from app.evaluation.metrics import mssd, symmetry_transforms
-    from app.studies.bop_runner import library_name, prepare_library
 
     config = config or EstimatorConfig(confidence=ConfidenceConfig(calibration=""))  # the raw evidence only
     ds = BopDataset(dataset)

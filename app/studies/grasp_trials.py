@@ -20,10 +20,21 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import AppError
-from app.geometry.transforms import invert_T, look_at, make_T, rotation_error_deg
+from app.core.types import CameraIntrinsics, RGBDFrame
+from app.geometry.depth import depth_to_points
+from app.geometry.pose_error import adds_or_add
+from app.geometry.transforms import invert_T, look_at, make_T, rotation_error_deg, transform_points
+from app.library.library import ObjectLibrary
+from app.sim.catalog import ObjectSpec, get_object, list_objects
+from app.sim.gt import instance_gt, lone_object_depth
+from app.sim.scenes import build_clutter_scene
+from app.sim.sensor import SensorModel
+from app.sim.world import SimWorld, load_asset
 from app.studies.grasp_summary import TrialRecord, summarize
+from grasping.annotate import annotate_grasps, grasps_to_arrays
 from grasping.execute import ExecConfig, PlanConfig, rehearse_grasp
 from grasping.io import library_grasps
+from grasping.panda import Panda, pq_to_pose
 
 POSE_SOURCES = ("estimated", "ppf", "gt")
 SOURCE_METHOD = {"estimated": "both+zephyr", "ppf": "ppf"}
@@ -63,8 +74,6 @@ class CellConfig:
 
 def _scene_spec(obj):
     """Catalogue-style spec that makes the simulator load exactly the library's mesh."""
-    from app.sim.catalog import ObjectSpec, get_object
-
     mass = 0.2
     try:
         mass = get_object(obj.name).mass
@@ -90,15 +99,12 @@ def _scene_spec(obj):
 
 
 def _distractor_pool(target_name: str):
-    from app.sim.catalog import list_objects
-
     return [s for s in list_objects("all") if s.name != target_name and not s.name.startswith("duck")]
 
 
 def pose_errors(model, T_est: np.ndarray | None, T_gt: np.ndarray) -> dict:
     if T_est is None:
         return {"add_m": None, "te_m": None, "re_deg": None}
-    from app.geometry.pose_error import adds_or_add
 
     return {
         "add_m": float(adds_or_add(model, T_est[None], T_gt)[0]),
@@ -145,8 +151,6 @@ def run_trial(
     translation std, rotation angle std about a random axis through the model's centre), for
     measuring how much pose error the grasps tolerate.
     """
-    from grasping.panda import Panda
-
     if pose_source not in POSE_SOURCES:
         raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
     t0 = time.perf_counter()
@@ -247,12 +251,6 @@ def _observed_scene(obj, scene_index: int, seed: int, cell: CellConfig, sim_spec
     """(open world, scene, frame, rng, redraws, visib_fract): the first draw of scene
     `scene_index` whose target is visible enough (`CellConfig.min_visib_fract`). Draw 0 uses
     the sub-seed [seed, scene_index], so every scene that passes is the scene it always was."""
-    from app.core.types import CameraIntrinsics, RGBDFrame
-    from app.sim.gt import instance_gt, lone_object_depth
-    from app.sim.scenes import build_clutter_scene
-    from app.sim.sensor import SensorModel
-    from app.sim.world import SimWorld, load_asset
-
     camera = CameraIntrinsics.from_fov(cell.width, cell.height, cell.fov_y_deg)
     T_world_cam = cell.T_world_base @ cell.T_base_cam
     sensor = SensorModel() if cell.sensor_noise else SensorModel.noise_free()
@@ -310,9 +308,6 @@ def planning_points(
     """
     from scipy.spatial import cKDTree
 
-    from app.geometry.depth import depth_to_points
-    from app.geometry.transforms import transform_points
-
     pts_obj = obj.model.points if hull_points is None else hull_points
     target = transform_points(T_world_obj_est, np.asarray(pts_obj, dtype=np.float64))
     cloud_cam, _ = depth_to_points(frame.depth, frame.K, stride=3)
@@ -345,8 +340,6 @@ def perturb_pose(T: np.ndarray, centre: np.ndarray, noise: tuple[float, float], 
 def _link_pose(world, body: int) -> np.ndarray:
     import pybullet as p
 
-    from grasping.panda import pq_to_pose
-
     return pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=world.client))
 
 
@@ -364,8 +357,6 @@ def hull_grasps(obj, seed: int = 0) -> list:
     Why: app.sim gives every body its convex hull for collision, so grasps on concave parts (a
     mug's rim, a duck's neck) cannot hold there, while a real gripper on the real object could.
     """
-    from grasping.annotate import annotate_grasps
-
     return annotate_grasps(obj.mesh.convex_hull, seed=seed)
 
 
@@ -378,8 +369,6 @@ def grasps_on_hull(grasps: list, mesh, tol: float = 0.002) -> list:
     trials once the annotation kept every closing direction).
     """
     import trimesh
-
-    from grasping.annotate import grasps_to_arrays
 
     if not grasps:
         return []
@@ -425,8 +414,6 @@ def run_trials(
     config=None,
 ) -> dict:
     """`n_scenes` trials of one library object (`config`: see `run_trial`); the summary (`summarize`)."""
-    from app.library.library import ObjectLibrary
-
     if pose_source not in POSE_SOURCES:
         raise AppError(f"unknown pose source {pose_source!r}; choose one of {', '.join(POSE_SOURCES)}")
     lib = ObjectLibrary(library_dir)

@@ -13,6 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.core.types import CameraIntrinsics, ObjectModel, RGBDFrame
+from app.geometry.raycast import MeshRaycaster, TexturedRenderer
+from app.geometry.transforms import invert_T, look_at
+from app.library.mesh import mesh_diameter, sample_model_points
 
 
 def procedural_texture(seed: int, size: int = 512) -> np.ndarray:
@@ -72,8 +75,6 @@ def textured_box(extents=(0.12, 0.08, 0.05), seed: int = 0, textured: bool = Tru
 
 def object_model_from_mesh(mesh, name: str = "box", seed: int = 0) -> ObjectModel:
     """ObjectModel the way registration builds it (library sampling, 7 mm voxels)."""
-    from app.library.mesh import mesh_diameter, sample_model_points
-
     sp = sample_model_points(mesh, seed=seed)
     return ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(mesh), has_color=sp.has_color)
 
@@ -101,9 +102,6 @@ def render_scene(
     The camera looks down at the object from `distance` at 35-65 degrees elevation.
     """
     import trimesh
-
-    from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-    from app.geometry.transforms import invert_T, look_at
 
     rng = np.random.default_rng(seed)
     cam = CameraIntrinsics.from_fov(width, height, 45.0)
@@ -181,9 +179,6 @@ def render_clutter(
     every placed object with its visible fraction (ray-cast with and without the others).
     """
     import trimesh
-
-    from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-    from app.geometry.transforms import invert_T, look_at
 
     rng = np.random.default_rng(seed)
     cam = CameraIntrinsics.from_fov(width, height, 45.0)

@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import resource
+import socket
 import sys
 import time
 import uuid
@@ -227,15 +229,11 @@ class _Worker:
         self._jobs.pop(token, None)
 
     def peak_rss_mb(self) -> float:
-        import resource
-
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _probe(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast on an address nobody listens at: `ray.init` would retry it for minutes."""
-    import socket
-
     if address == "auto":
         return  # Ray finds the local cluster's address itself, and says at once if there is none
     rest = address.split("://", 1)[-1].rstrip("/")

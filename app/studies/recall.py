@@ -22,8 +22,20 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop.dataset import BopDataset
 from app.core.io import atomic_write_json
-from app.core.types import ObjectModel, RGBDFrame, Symmetries
+from app.core.types import ObjectModel, RGBDFrame, Symmetries, replace
+from app.estimation.config import PPFConfig
+from app.evaluation.metrics import symmetry_transforms
+from app.hypotheses._scene import scene_cloud
+from app.hypotheses.ppf import ppf_hypotheses
+from app.hypotheses.ppf_model import build_ppf_model
+from app.hypotheses.sift import build_sift_model, sift_hypotheses
+from app.library.mesh import load_mesh
+from app.library.symmetries import symmetries_from_bop
+from app.sim.catalog import list_objects, materialize
+from app.studies.hypothesis_scenes import object_model_from_mesh, render_clutter
+from app.studies.opencv_ppf import opencv_ppf_hypotheses, train_opencv_ppf
 
 
 def mssd_batch(
@@ -69,13 +81,6 @@ def _prepare_object(
     key, mesh, name: str, symmetries: Symmetries, use_sift: bool, use_opencv: bool, seed: int, timings: dict
 ):
     """Model points, PPF / SIFT / OpenCV models of one object (timed into `timings`)."""
-    from app.core.types import replace
-    from app.evaluation.metrics import symmetry_transforms
-    from app.hypotheses.ppf_model import build_ppf_model
-    from app.hypotheses.sift import build_sift_model
-    from app.studies.hypothesis_scenes import object_model_from_mesh
-    from app.studies.opencv_ppf import train_opencv_ppf
-
     model = replace(object_model_from_mesh(mesh, name=name, seed=seed), symmetries=symmetries)
     v = np.asarray(mesh.vertices, dtype=np.float64)
     if len(v) > 500:
@@ -96,11 +101,6 @@ def _prepare_object(
 
 def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict):
     """Objects and an iterator of (frame, [(object, T_gt)]) for the built-in clutter scenes."""
-    from app.library.mesh import load_mesh
-    from app.library.symmetries import symmetries_from_bop
-    from app.sim.catalog import list_objects, materialize
-    from app.studies.hypothesis_scenes import render_clutter
-
     textured = preset == "ycbv-like"
     specs = [s for s in list_objects("test", textured=textured) if s.source == "procedural"]
     objs = []
@@ -131,8 +131,6 @@ def _preset_frames(preset: str, min_targets: int, seed: int, use_sift: bool, ope
 def _dataset_frames(
     root: Path, split: str, min_targets: int, seed: int, use_sift: bool, opencv_objects: int, timings: dict
 ):
-    from app.bop.dataset import BopDataset
-
     ds = BopDataset(root)
     cache: dict = {}
 
@@ -169,12 +167,6 @@ def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf=Non
     """Run the generators on every target of `frames` (`ppf`: a `PPFConfig`, default its defaults);
     summary + per-target rows."""
     from tqdm import tqdm
-
-    from app.estimation.config import PPFConfig
-    from app.hypotheses._scene import scene_cloud
-    from app.hypotheses.ppf import ppf_hypotheses
-    from app.hypotheses.sift import sift_hypotheses
-    from app.studies.opencv_ppf import opencv_ppf_hypotheses
 
     ppf = ppf or PPFConfig()
     rows = []
@@ -245,8 +237,6 @@ def summarise(rows: list[dict]) -> dict:
 
 def ppf_config(text: str):
     """`--ppf` JSON -> `PPFConfig`; an unknown or mistyped field is a one-line error."""
-    from app.estimation.config import PPFConfig
-
     try:
         return PPFConfig(**json.loads(text))
     except (ValueError, TypeError) as e:  # not JSON, not an object, or a field PPFConfig lacks

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,8 +26,11 @@ import numpy as np
 import torch
 
 from app.core.errors import AppError
-from app.core.types import ObjectModel
+from app.core.io import atomic_write_json
+from app.core.types import ObjectModel, replace
 from app.estimation.cascade import exact_cascade
+from app.scoring.augmentation import color_jitter
+from app.scoring.features import observation_from_arrays, point_differences, rgb_to_hsv
 from app.scoring.grouping import Grouping, ViewGroupings, exact_grouping, model_grouping, view_groupings
 from app.scoring.network import ZephyrScorer
 from app.scoring.samples import Sample
@@ -110,8 +114,6 @@ def prepare(samples: list[Sample], models: dict[str, ObjectModel]) -> list[Prepa
     One point subset per object (that of its first sample), so the groupings, the costly part
     (FPS over 42 viewing directions), are computed once per object, as at registration.
     """
-    from app.core.types import replace
-
     out = []
     sub_cache: dict[str, tuple[ObjectModel, Grouping, ViewGroupings]] = {}
     for s in samples:
@@ -130,9 +132,6 @@ def prepare(samples: list[Sample], models: dict[str, ObjectModel]) -> list[Prepa
 def sample_features(ps: PreparedSample, cfg: TrainConfig, rng: np.random.Generator | None,
                     hyp_idx: np.ndarray | None = None) -> torch.Tensor:
     """(H, P, 7) features of one sample; augmented when `rng` is given."""
-    from app.scoring.augmentation import color_jitter
-    from app.scoring.features import observation_from_arrays, point_differences
-
     s = ps.sample
     rgb = s.rgb.astype(np.float32) / 255.0
     depth = s.depth
@@ -165,8 +164,6 @@ CONCAT_CHANNELS = 16
 def concat_features(obs, model: ObjectModel, T: np.ndarray, diff: torch.Tensor, colors=None) -> torch.Tensor:
     """The concatenation ablation's input (see TrainConfig.concat): the same integer-pixel
     lookup as the features (clamped to the border), values side by side instead of differenced."""
-    from app.scoring.features import rgb_to_hsv
-
     Tt = torch.as_tensor(np.asarray(T), dtype=torch.float32)
     p = torch.as_tensor(model.points, dtype=torch.float32)
     nm = torch.as_tensor(model.normals, dtype=torch.float32)
@@ -256,7 +253,6 @@ def _prefetched(steps: "_Steps", background: bool, depth: int = 4):
             yield steps[k]
         return
     import queue
-    import threading
 
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
@@ -300,8 +296,6 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
           in_channels: int = 7, meta: dict | None = None) -> tuple[ZephyrScorer, list[dict]]:
     """Train; returns the best-validation network (eval mode) and the per-epoch log."""
     from tqdm import tqdm
-
-    from app.core.io import atomic_write_json
 
     if not train_data:
         raise AppError("no training samples; generate some (--generate N) or pass --data")

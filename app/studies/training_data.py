@@ -27,11 +27,18 @@ from pathlib import Path
 
 import numpy as np
 
+from app.bop.dataset import BopDataset
 from app.bop.io import symmetries_from_bop
 from app.core.errors import AppError
-from app.core.types import ObjectModel
+from app.core.io import atomic_dir, atomic_write_json
+from app.core.types import SOURCE_PPF, SOURCE_SIFT, CameraIntrinsics, ObjectModel, RGBDFrame
 from app.estimation.config import EstimatorConfig, PPFConfig
+from app.estimation.estimator import active_sources, generate_hypotheses
 from app.geometry.pose_error import adds_or_add_torch
+from app.hypotheses.align import align_to_depth
+from app.hypotheses.ppf import ppf_hypotheses
+from app.hypotheses.ppf_model import build_ppf_model
+from app.library.mesh import load_mesh, mesh_diameter, sample_model_points
 from app.scoring.samples import (
     Sample,
     cache_folders,
@@ -41,6 +48,9 @@ from app.scoring.samples import (
     save_object,
     save_sample,
 )
+from app.sim.procedural import generate
+from app.studies.bop_runner import prepare_library
+from app.studies.hypothesis_scenes import render_scene
 
 TRAIN_SEED_BASE = 100_000
 """Procedural objects with seeds from here are training objects (disjoint from TEST_SEED_BASE)."""
@@ -75,9 +85,6 @@ class TrainObject:
 
 def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
     """n procedural objects (kinds and styles cycled) with seeds seed_base, seed_base + 1, ..."""
-    from app.library.mesh import mesh_diameter, sample_model_points
-    from app.sim.procedural import generate
-
     out = []
     for i in range(n):
         kind, style = KIND_STYLES[i % len(KIND_STYLES)]
@@ -99,8 +106,6 @@ def procedural_objects(n: int, seed_base: int) -> list[TrainObject]:
 
 def mesh_objects(folder: Path) -> list[TrainObject]:
     """Objects from a folder of meshes (OBJ/PLY/GLB/OFF) or an object library (NAME/manifest.json)."""
-    from app.library.mesh import load_mesh, mesh_diameter, sample_model_points
-
     folder = Path(folder)
     if not folder.is_dir():
         raise AppError(f"--objects {folder} is not a folder; give a folder of meshes or an object library")
@@ -136,8 +141,6 @@ def align_samples(samples: list[Sample], models: dict[str, ObjectModel], iterati
     scorer learns on what it will see. Returns the number of hypotheses aligned."""
     from tqdm import tqdm
 
-    from app.hypotheses.align import align_to_depth
-
     if iterations <= 0:
         return 0
     n = 0
@@ -171,9 +174,6 @@ def generate_cache(
 ) -> Path:
     """Render n_images scenes (one target object each) and write a sample cache to `out`."""
     from tqdm import tqdm
-
-    from app.core.io import atomic_dir, atomic_write_json
-    from app.studies.hypothesis_scenes import render_scene
 
     if n_images < 2:
         raise AppError("--generate needs at least 2 images (one for validation)")
@@ -300,9 +300,6 @@ def real_hypotheses(frame, obj, n_ppf: int, n_sift: int, rng: np.random.Generato
     """(K, 4, 4) hypotheses of the estimator's own generators for one training sample: the
     top `n_ppf` PPF poses and `n_sift` random SIFT poses (the set the scorer ranks at test time:
     flips, poses slid along a face, poses on the wrong object)."""
-    from app.core.types import SOURCE_PPF, SOURCE_SIFT
-    from app.estimation.estimator import active_sources, generate_hypotheses
-
     cfg = EstimatorConfig(seed=seed, ppf=TRAIN_PPF)
     sources = active_sources(obj, ("ppf", "sift") if n_sift > 0 else ("ppf",))
     hyps = generate_hypotheses(frame, obj, sources, cfg, {})
@@ -337,10 +334,6 @@ def cache_from_bop(
     `part = (i, n)`: only every n-th scene from the i-th, so n processes can share the work.
     """
     from tqdm import tqdm
-
-    from app.bop.dataset import BopDataset
-    from app.core.io import atomic_dir, atomic_write_json
-    from app.library.mesh import sample_model_points
 
     ds = BopDataset(root)
     split = _bop_split(root)
@@ -429,8 +422,6 @@ def register_training_library(root: Path, library_dir: Path, pool=None, progress
     estimator's generators can make hypotheses on the training images; with a `pool` (anything
     with `workers` and `map(fn, items)`, e.g. `app.studies.parallel.WorkerPool`) one share
     of the objects per worker."""
-    from app.bop.dataset import BopDataset
-
     ds = BopDataset(root)
     obj_ids = sorted({g.obj_id for _, _, g in _training_items(ds, _bop_split(root), None)})
     if pool is None:
@@ -448,9 +439,6 @@ def _register_part(args: tuple) -> None:
 
 def _register_ids(root: Path, library_dir: Path, obj_ids: list[int], progress: bool) -> None:
     import torch as _torch
-
-    from app.bop.dataset import BopDataset
-    from app.studies.bop_runner import prepare_library
 
     _torch.set_num_threads(1)
     prepare_library(BopDataset(root), obj_ids, Path(library_dir), progress=progress, skip=("grasps",))
@@ -482,7 +470,6 @@ def build_bop_cache(root: Path, target: Path, seed: int, hyps_per_image: int, po
     jobs = [(root, target / f"part_{i}", seed, hyps_per_image, points, real, library_dir, (i, n), False)
             for i in range(n)]
     parts = pool.map(_cache_part, jobs, desc=f"samples from {Path(root).name}" if progress else None)
-    from app.core.io import atomic_write_json
 
     atomic_write_json(target / "parts.json", {"parts": [p.name for p in parts]})
     return parts
@@ -521,11 +508,6 @@ def add_ppf_hypotheses(src: Path, out: Path, n_ppf: int, progress: bool = True) 
     (app.hypotheses.ppf, the estimator's generator) instead of the rest: plausible wrong poses
     (flipped, slid along a face) that random perturbations rarely make."""
     from tqdm import tqdm
-
-    from app.core.io import atomic_dir, atomic_write_json
-    from app.core.types import CameraIntrinsics, RGBDFrame
-    from app.hypotheses.ppf import ppf_hypotheses
-    from app.hypotheses.ppf_model import build_ppf_model
 
     src, out = Path(src), Path(out)
     models = load_objects(src)

@@ -31,6 +31,7 @@ Entities (all poses metres; the camera entity carries T_world_cam, identity when
 from __future__ import annotations
 
 import contextlib
+import uuid
 from pathlib import Path
 from typing import Iterator
 
@@ -87,8 +88,6 @@ def default_blueprint():
 
 def open_recording(path: str | Path, app_id: str = "zephyr", *, blueprint: bool = True):
     """A RecordingStream streaming to `path` (.rrd), with the default layout attached."""
-    import uuid
-
     rr = _rr()
     path = Path(path)
     if path.suffix != ".rrd":

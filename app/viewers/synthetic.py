@@ -23,6 +23,7 @@ from app.core.types import (
     RGBDFrame,
 )
 from app.geometry.transforms import look_at
+from app.viewers.run_folder import save_run_frame
 
 BOX_SIZE = np.array([0.08, 0.05, 0.12])
 FACE_RGB = np.array(
@@ -172,8 +173,6 @@ def make_synthetic_run(
     run_dir: str | Path, n_frames: int = 2, width: int = 160, height: int = 120, n_hyps: int = 30, seed: int = 0
 ) -> Path:
     """Write `n_frames` synthetic frames into `run_dir` (see `app.viewers.run_folder`)."""
-    from app.viewers.run_folder import save_run_frame
-
     for i in range(n_frames):
         kw = make_synthetic_frame(width, height, n_hyps, seed + i, scene_id=1, im_id=i)
         save_run_frame(run_dir, **kw)

@@ -12,6 +12,11 @@ import tempfile
 from pathlib import Path
 
 from app.core.timing import median_time
+from app.viewers import rerun_log
+from app.viewers.pictures import hypotheses_overlay
+from app.viewers.run_folder import load_run, save_run_frame
+from app.viewers.synthetic import make_synthetic_frame
+from app.viewers.viser_page import serve
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -22,12 +27,6 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-
-    from app.viewers import rerun_log
-    from app.viewers.pictures import hypotheses_overlay
-    from app.viewers.run_folder import load_run, save_run_frame
-    from app.viewers.synthetic import make_synthetic_frame
-    from app.viewers.viser_page import serve
 
     kw = make_synthetic_frame(args.width, args.height, args.hypotheses, args.seed)
     f, m, e = kw["frame"], kw["model"], kw["estimate"]

@@ -23,6 +23,7 @@ Without a known T_world_cam the camera sits at the origin, turned so that image 
 
 from __future__ import annotations
 
+import logging
 import socket
 import threading
 import time
@@ -200,7 +201,6 @@ class _Page:
         if not path.is_file():
             self.notes.append(f"Panda hidden: {path} is missing (pybullet_data incomplete).")
             return
-        import logging
 
         logging.getLogger("yourdfpy").setLevel(logging.ERROR)
         urdf = yourdfpy.URDF.load(
