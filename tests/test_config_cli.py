@@ -170,7 +170,8 @@ def test_a_preset_changes_what_its_help_says_and_flags_change_the_preset(name, t
 
 
 def test_the_sections_carry_the_generators_defaults():
-    from app.hypotheses.ppf import PPFSettings, ppf_hypotheses
+    from app.hypotheses.ppf import ppf_hypotheses
+    from app.hypotheses.ppf_settings import PPFSettings
     from app.hypotheses.sift import sift_hypotheses
 
     ppf = {f.name: f.default for f in dataclasses.fields(PPFSettings) if f.name != "seed"}

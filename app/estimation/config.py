@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 from app.core.flags import differences, flag, replace_nested
 from app.core.validate import fraction, non_negative_int, positive_int, seed_value
+from app.hypotheses.ppf_settings import PPFSettings
 
 METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
 """Hypothesis sources + rater (`app.estimation.estimator.parse_method`)."""
@@ -30,47 +31,13 @@ centre count as the same place: for the agreement feature and for instance suppr
 
 
 @dataclass(frozen=True)
-class PPFConfig:
-    """PPF hypotheses (`app.hypotheses.ppf.ppf_hypotheses`): `top_k` and its settings, with its
-    defaults (relative sizes are fractions of the object diameter)."""
+class PPFConfig(PPFSettings):
+    """PPF hypotheses (`app.hypotheses.ppf.ppf_hypotheses`): how many to keep, and the
+    generator's own settings (`PPFSettings`, with their defaults and the `--ppf-ref-step` flag)."""
 
     top_k: int = field(default=100, metadata=flag("--ppf-top-k", type=positive_int, metavar="N",
                                                   help="PPF poses kept per object and image"))
     """PPF poses per object and image (method.md: the top 100)."""
-    ref_step: int = field(default=5, metadata=flag(
-        "--ppf-ref-step", type=positive_int, metavar="K",
-        help="every K-th downsampled scene point is a PPF reference point (higher: faster, fewer votes)"))
-    """Every k-th downsampled scene point is a reference point (Drost: 1/5)."""
-    scene_sampling: float | None = None
-    """Scene voxel, x diameter (None: the model's sampling step)."""
-    neighbour_margin: float = 0.0
-    """Also vote in the neighbouring bin within this fraction of a bin edge (Vidal 2018); off:
-    it cost time for no oracle recall (docs/notes/hypotheses.md)."""
-    remove_plane: bool = True
-    """Remove the dominant plane (table) before voting: its pairs only add wrong votes."""
-    peaks_per_ref: int = 3
-    """Accumulator peaks kept per reference point."""
-    max_poses: int = 4000
-    """Cap on the peak poses entering clustering (highest votes kept), which bounds its time."""
-    cluster_dist: float = 0.1
-    """Translation threshold of pose clustering (model-centre distance, x diameter)."""
-    cluster_angle_deg: float = 12.0
-    """Rotation threshold of pose clustering."""
-    max_clusters: int = 400
-    """Clusters re-scored by the surface fit; the best `top_k` are returned."""
-    fit_tol: float = 0.04
-    """Depth agreement for a model point to count as explained (x diameter, at least 5 mm)."""
-    front_tol: float = 0.02
-    """A model point more than this (metres) in front of the observed depth violates free space."""
-    normal_cos: float = 0.0
-    """Least cosine between model and observed normal for a point to be explained; noisy depth
-    normals fail a tighter check (docs/notes/hypotheses.md)."""
-    front_weight: float = 1.0
-    """Weight of the free-space violations in the surface-fit re-score."""
-    chunk_refs: int = 48
-    """Reference points voted per batch (memory, not results)."""
-    depth_stride: int = 2
-    """Every n-th depth pixel becomes a scene point."""
 
     def settings(self) -> dict:
         """The keyword settings of `ppf_hypotheses` (everything but `top_k`)."""

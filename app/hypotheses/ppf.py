@@ -21,7 +21,6 @@ top poses are often distractors. Here every stage is whole-array numpy:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -33,44 +32,8 @@ from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
 from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
+from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses
-
-
-@dataclass(frozen=True)
-class PPFSettings:
-    """Matching options (all relative sizes are fractions of the object diameter)."""
-
-    ref_step: int = 5
-    """Every k-th downsampled scene point is a reference point (Drost: 1/5)."""
-    scene_sampling: float | None = None
-    """Scene voxel, x diameter (default: the model's sampling step)."""
-    neighbour_margin: float = 0.0
-    """Also look up the neighbouring bin of a feature value within this fraction of a bin edge
-    (Vidal 2018). Off by default: measured, it cost time and gained no recall
-    (docs/notes/hypotheses.md)."""
-    remove_plane: bool = True
-    """Remove the dominant plane (table) before voting, when it holds >= 20 % of the points."""
-    peaks_per_ref: int = 3
-    """Accumulator peaks kept per reference point."""
-    max_poses: int = 4000
-    """Cap on peak poses entering clustering (highest votes kept)."""
-    cluster_dist: float = 0.1
-    """Translation threshold of pose clustering (model-centre distance, x diameter)."""
-    cluster_angle_deg: float = 12.0
-    max_clusters: int = 400
-    """Clusters re-scored; the best `top_k` are returned."""
-    fit_tol: float = 0.04
-    """Depth agreement for a model point to count as explained (x diameter, at least 5 mm)."""
-    front_tol: float = 0.02
-    """A model point more than this (metres) in front of the observed depth violates free space."""
-    normal_cos: float = 0.0
-    """Minimum cosine between model and observed normal for a point to be explained. 0.0 because
-    noisy depth normals fail a tighter check: 0.5 lost oracle recall on both synth presets
-    (docs/notes/hypotheses.md)."""
-    front_weight: float = 1.0
-    chunk_refs: int = 48
-    depth_stride: int = 2
-    seed: int = 0
 
 
 def _expand_neighbour_bins(f: np.ndarray, q: FeatureQuantiser, margin: float):
@@ -203,11 +166,12 @@ def ppf_hypotheses(
     top_k: int = 100,
     profile: dict | None = None,
     scene: SceneCloud | None = None,
+    seed: int = 0,
     **settings,
 ) -> PoseHypotheses:
     """The `top_k` PPF poses of `model` in `frame`, best first, scored by the surface-fit re-score.
 
-    `settings` are the fields of `PPFSettings`. `profile`, when given, receives the time of each
+    `settings` are the fields of `PPFSettings`; `seed` drives the plane fit and the reference order. `profile`, when given, receives the time of each
     stage and the pair / vote counts. A prepared `scene` (from `app.hypotheses._scene.scene_cloud`)
     may be passed to share the depth processing between objects.
     """
@@ -225,15 +189,15 @@ def ppf_hypotheses(
         voxel = ppf.diameter * (st.scene_sampling or ppf.sampling)
 
         def fit():
-            return find_plane(pts, voxel, st.seed)
+            return find_plane(pts, voxel, seed)
 
         # objects of one size share the scene's plane; a caller's own cloud gets its own
-        plane = fit() if scene_given is not None else Scene.of(frame).memo(("ppf_plane", st.depth_stride, voxel, st.seed), fit)
-        pts, nrm = without_plane(pts, nrm, 0.0, st.seed, plane)
+        plane = fit() if scene_given is not None else Scene.of(frame).memo(("ppf_plane", st.depth_stride, voxel, seed), fit)
+        pts, nrm = without_plane(pts, nrm, 0.0, seed, plane)
     vox = (st.scene_sampling or ppf.sampling) * ppf.diameter
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)
     # deterministic shuffle so that every k-th reference point covers the image evenly
-    perm = np.random.default_rng(st.seed).permutation(len(sp))
+    perm = np.random.default_rng(seed).permutation(len(sp))
     sub = SceneCloud(sp[perm], sn[perm], scene.normal_image)
     t2 = time.perf_counter()
     prof.update(scene_s=t1 - t0, downsample_s=t2 - t1, n_scene=len(sp))

@@ -1,0 +1,52 @@
+"""PPF matching settings: the one definition of the generator's options and their defaults
+(`app.estimation.config.PPFConfig` is this plus how many poses to keep). Its own module, free of
+numpy work, so the command line can read the defaults without loading the generator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from app.core.flags import flag
+from app.core.validate import positive_int
+
+
+@dataclass(frozen=True)
+class PPFSettings:
+    """Matching options (all relative sizes are fractions of the object diameter)."""
+
+    ref_step: int = field(default=5, metadata=flag(
+        "--ppf-ref-step", type=positive_int, metavar="K",
+        help="every K-th downsampled scene point is a PPF reference point (higher: faster, fewer votes)"))
+    """Every k-th downsampled scene point is a reference point (Drost: 1/5)."""
+    scene_sampling: float | None = None
+    """Scene voxel, x diameter (default: the model's sampling step)."""
+    neighbour_margin: float = 0.0
+    """Also look up the neighbouring bin of a feature value within this fraction of a bin edge
+    (Vidal 2018). Off by default: measured, it cost time and gained no recall
+    (docs/notes/hypotheses.md)."""
+    remove_plane: bool = True
+    """Remove the dominant plane (table) before voting, when it holds >= 20 % of the points."""
+    peaks_per_ref: int = 3
+    """Accumulator peaks kept per reference point."""
+    max_poses: int = 4000
+    """Cap on peak poses entering clustering (highest votes kept)."""
+    cluster_dist: float = 0.1
+    """Translation threshold of pose clustering (model-centre distance, x diameter)."""
+    cluster_angle_deg: float = 12.0
+    """Rotation threshold of pose clustering."""
+    max_clusters: int = 400
+    """Clusters re-scored; the best `top_k` are returned."""
+    fit_tol: float = 0.04
+    """Depth agreement for a model point to count as explained (x diameter, at least 5 mm)."""
+    front_tol: float = 0.02
+    """A model point more than this (metres) in front of the observed depth violates free space."""
+    normal_cos: float = 0.0
+    """Minimum cosine between model and observed normal for a point to be explained. 0.0 because
+    noisy depth normals fail a tighter check: 0.5 lost oracle recall on both synth presets
+    (docs/notes/hypotheses.md)."""
+    front_weight: float = 1.0
+    """Weight of the free-space violations in the surface-fit re-score."""
+    chunk_refs: int = 48
+    """Reference points voted per batch (memory, not results)."""
+    depth_stride: int = 2
+    """Every n-th depth pixel becomes a scene point."""
