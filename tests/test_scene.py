@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import trimesh
 from _objects import box_on_plane
 
 import app.geometry.scene as scene_mod
@@ -17,6 +18,8 @@ from app.estimation.estimator import EstimatorConfig, estimate_pose
 from app.geometry.scene import Scene
 from app.hypotheses.ppf import ppf_hypotheses
 from app.hypotheses.ppf_model import PPFModel, build_ppf_model
+from app.hypotheses.sift import SiftModel
+from app.studies.hypothesis_scenes import object_model_from_mesh
 
 
 class _Obj(SimpleNamespace):
@@ -24,11 +27,15 @@ class _Obj(SimpleNamespace):
         return self.extras[file]
 
 
+def _extras(m):
+    return {"ppf.npz": build_ppf_model(m), "sift.npz": SiftModel.empty(m.diameter, "no texture in this test")}
+
+
 @pytest.fixture(scope="module")
 def world():
     frame, model, T = box_on_plane()
     small = replace(model, name="small", points=model.points * 0.8, diameter=model.diameter * 0.8)
-    objs = [_Obj(name=m.name, model=m, extras={"ppf.npz": build_ppf_model(m)}) for m in (model, small)]
+    objs = [_Obj(name=m.name, model=m, extras=_extras(m)) for m in (model, small)]
     return SimpleNamespace(frame=frame, objs=objs, T=T)
 
 
@@ -71,3 +78,17 @@ def test_ppf_on_a_used_scene_equals_ppf_on_the_frame(world):
     b = ppf_hypotheses(scene, table, model, seed=0)
     np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
     np.testing.assert_array_equal(a.scores, b.scores)
+
+
+def test_estimate_scene_gives_each_object_its_own_pose_and_says_not_here(world):
+    from app.estimation.estimator import estimate_scene
+
+    cfg = EstimatorConfig(seed=0)
+    ball = replace(object_model_from_mesh(trimesh.creation.icosphere(3, 0.05), name="ball"), name="ball")
+    far = _Obj(name="ball", model=ball, extras=_extras(ball))  # not in the image
+    got = estimate_scene(world.frame, [*world.objs, far], "both+zephyr", config=cfg)
+    assert list(got) == ["box", "small", "ball"]
+    for o in world.objs:
+        alone = estimate_pose(world.frame, o, "both+zephyr", config=cfg)
+        np.testing.assert_array_equal(got[o.name].T_cam_obj, alone.T_cam_obj)
+    assert got["ball"] is None or not got["ball"].found or got["ball"].confidence < got["box"].confidence
