@@ -65,13 +65,8 @@ class Estimator:
     def generate(self, scene: Scene, obj, gt_T_cam_obj=None) -> Candidates:
         """The method's generators' hypotheses, concatenated (PPF first), each generator timed."""
         c = Candidates(scene, obj, PoseHypotheses.empty(), {}, gt_T_cam_obj)
-        parts = []
-        for source in active_sources(obj, self.sources):
-            hyps, seconds, replayed = self.generator(scene, obj, source, self.config)
-            parts.append(hyps)
-            c.timings[source] = seconds
-            c.replayed += seconds if replayed else 0.0
-        c.hyps = PoseHypotheses.concatenate(parts)
+        c.hyps, c.replayed = _generated(scene, obj, active_sources(obj, self.sources), self.config, self.generator,
+                                        c.timings)
         return c
 
     def rated(self, c: Candidates) -> Candidates:
@@ -145,11 +140,19 @@ def rate_and_refine(frame: RGBDFrame | Scene, obj, hyps: PoseHypotheses, rater: 
 def generate_hypotheses(frame: RGBDFrame | Scene, obj, sources: tuple[str, ...], config: EstimatorConfig,
                         timings: dict) -> PoseHypotheses:
     """The hypotheses of `sources` (each timed into `timings`), for studies that rate them apart."""
-    parts = []
+    return _generated(Scene.of(frame), obj, sources, config, generate_source, timings)[0]
+
+
+def _generated(scene: Scene, obj, sources: tuple[str, ...], config: EstimatorConfig, generator: Generator,
+               timings: dict) -> tuple[PoseHypotheses, float]:
+    """(the sources' hypotheses concatenated in order, seconds of them replayed from a cache);
+    each source's seconds go into `timings`."""
+    parts, replayed = [], 0.0
     for source in sources:
-        hyps, timings[source], _ = generate_source(Scene.of(frame), obj, source, config)
+        hyps, timings[source], was_replayed = generator(scene, obj, source, config)
         parts.append(hyps)
-    return PoseHypotheses.concatenate(parts)
+        replayed += timings[source] if was_replayed else 0.0
+    return PoseHypotheses.concatenate(parts), replayed
 
 
 MAX_AUTO_INSTANCES = 10
