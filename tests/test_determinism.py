@@ -2,12 +2,16 @@
 
 Open3D's threaded ICP and RANSAC plane gave last-bit differences from call to call (17 distinct
 ICP poses in 20 calls) and a different plane per thread count; `app.geometry.threads` runs them
-on one thread.
+on one thread. The objects of a frame run on threads (`estimate_scene`): no result may depend
+on which thread ran first, nor on torch's thread count.
 """
+
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
 from _objects import box_on_plane
+from scipy.spatial.transform import Rotation
 
 from app.hypotheses.icp import refine_pose
 from app.hypotheses.plane import find_plane
@@ -35,3 +39,40 @@ def test_the_plane_is_the_same_whatever_the_thread_limit_outside():
     finally:
         o3d.utility.set_max_threads(before)
     assert len(set(planes)) == 1
+
+
+def test_planes_fitted_on_several_threads_at_once_are_the_ones_fitted_alone():
+    # the objects of a frame run on threads (estimate_scene); Open3D's random stream is global,
+    # so a seed set by one thread was consumed by another's RANSAC (a different plane)
+    rng = np.random.default_rng(1)
+    table = np.c_[rng.uniform(-1, 1, (6000, 2)), rng.normal(0, 0.003, 6000)]
+    pts = np.r_[table, rng.uniform(-1, 1, (3000, 3))]
+    seeds = list(range(8)) * 3
+    alone = {s: find_plane(pts, 0.01, s).tobytes() for s in set(seeds)}
+    with ThreadPoolExecutor(8) as ex:
+        together = list(ex.map(lambda s: find_plane(pts, 0.01, s).tobytes(), seeds))
+    assert [alone[s] for s in seeds] == together
+
+
+def test_fast_scores_do_not_depend_on_the_torch_thread_count():
+    # estimate_scene runs torch on one thread per object; the fast path split its hypotheses
+    # into as many parts as threads, and a part's shape changed the scores' last bits
+    import torch
+
+    from app.scoring.weights import load_scorer
+
+    net = load_scorer()
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3)).astype(np.float32)
+    x = torch.as_tensor(rng.normal(size=(300, 500, net.in_channels)).astype(np.float32))
+    poses = np.tile(np.eye(4), (300, 1, 1))
+    poses[:, :3, :3] = Rotation.random(300, random_state=0).as_matrix()
+    before = torch.get_num_threads()
+    try:
+        scores = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            scores.append(net.score(x, model_points=pts, poses=poses).numpy().tobytes())
+    finally:
+        torch.set_num_threads(before)
+    assert len(set(scores)) == 1

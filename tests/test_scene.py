@@ -2,9 +2,12 @@
 
 Two objects (here: the box and a scaled copy, so their PPF tables differ) estimated on one
 `Scene` must give exactly the poses each gets on its own frame, while the scene's normals, the
-SIFT keypoints, the observation and the support plane are computed once.
+SIFT keypoints, the observation and the support plane are computed once, also when the objects
+run on several threads (`estimate_scene`).
 """
 
+import threading
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,6 +18,7 @@ from _objects import box_on_plane
 import app.geometry.scene as scene_mod
 from app.core.types import replace
 from app.estimation.estimator import EstimatorConfig, estimate_pose
+from app.estimation.scene_estimate import estimate_scene, for_each_object
 from app.geometry.scene import Scene
 from app.hypotheses.ppf import ppf_hypotheses
 from app.hypotheses.ppf_model import PPFModel, build_ppf_model
@@ -80,15 +84,34 @@ def test_ppf_on_a_used_scene_equals_ppf_on_the_frame(world):
     np.testing.assert_array_equal(a.scores, b.scores)
 
 
-def test_estimate_scene_gives_each_object_its_own_pose_and_says_not_here(world):
-    from app.estimation.estimator import estimate_scene
-
+@pytest.mark.parametrize("threads", [1, 3])
+def test_estimate_scene_gives_each_object_its_own_pose_and_says_not_here(world, threads):
     cfg = EstimatorConfig(seed=0)
     ball = replace(object_model_from_mesh(trimesh.creation.icosphere(3, 0.05), name="ball"), name="ball")
     far = _Obj(name="ball", model=ball, extras=_extras(ball))  # not in the image
-    got = estimate_scene(world.frame, [*world.objs, far], "both+zephyr", config=cfg)
+    got = estimate_scene(world.frame, [*world.objs, far], "both+zephyr", config=cfg, threads=threads)
     assert list(got) == ["box", "small", "ball"]
     for o in world.objs:
         alone = estimate_pose(world.frame, o, "both+zephyr", config=cfg)
         np.testing.assert_array_equal(got[o.name].T_cam_obj, alone.T_cam_obj)
+        np.testing.assert_array_equal(got[o.name].hypothesis_scores, alone.hypothesis_scores)
+        assert got[o.name].confidence == alone.confidence
     assert got["ball"] is None or not got["ball"].found or got["ball"].confidence < got["box"].confidence
+
+
+def test_a_part_asked_for_by_many_threads_at_once_is_built_once():
+    frame, _, _ = box_on_plane()
+    s = Scene(frame)
+    calls, gate = [], threading.Barrier(6)
+
+    def build():
+        calls.append(1)
+        time.sleep(0.05)  # long enough for every other thread to arrive meanwhile
+        return object()
+
+    def ask(_):
+        gate.wait()
+        return s.memo("slow", build), s.normals(5)
+
+    got = for_each_object(range(6), ask, threads=6)
+    assert len(calls) == 1 and len({id(a) for a, _ in got}) == 1 and len({id(n) for _, n in got}) == 1

@@ -1,10 +1,16 @@
-"""`estimate`: the pose of one library object in one RGB-D image, as JSON (+ pictures, run folder)."""
+"""`estimate`: the poses of library objects in one RGB-D image, as JSON (+ pictures, run folder).
+
+One `--object` prints that object's JSON; several (or `--all`) print {"objects": [...]}, one
+entry per object in the order asked, every object estimated on the one shared scene
+(`app.estimation.scene_estimate`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -13,14 +19,16 @@ from app.core.errors import AppError
 from app.core.io import atomic_write_json
 from app.core.validate import non_negative_int, output_file, output_folder, positive_float, warn
 
-HELP = "estimate an object's pose in one RGB-D image; JSON out, optional pictures"
+HELP = "estimate the poses of library objects in one RGB-D image; JSON out, optional pictures"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from app.commands.estimator_flags import add_estimator_flags
 
     p.add_argument("--library", type=Path, required=True, help="object library folder (python -m app register)")
-    p.add_argument("--object", required=True, help="name of the object in the library")
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--object", nargs="+", metavar="NAME", help="name(s) of objects in the library")
+    which.add_argument("--all", action="store_true", help="every object of the library")
     src = p.add_argument_group("input: a BOP dataset image, or image files")
     src.add_argument("--dataset", type=Path, help="BOP dataset folder")
     src.add_argument("--split", default="test")
@@ -101,13 +109,25 @@ def closest_gt(est_T, gts):
     return gts[int(np.argmin(d))]
 
 
-def run(args) -> int:
-    from app.commands.estimator_flags import estimator_config, method_of, scorer_of
-    from app.estimation.estimator import estimate_pose, estimate_poses, parse_instances
+def _objects(args):
     from app.library.library import ObjectLibrary
 
+    lib = ObjectLibrary(args.library)
+    names = lib.names() if args.all else list(dict.fromkeys(args.object))
+    if not names:
+        raise AppError(f"the library {args.library} holds no object; register one (python -m app register)")
+    return [lib.load(n) for n in names]
+
+
+def run(args) -> int:
+    from app.commands.estimator_flags import estimator_config, method_of, scorer_of
+    from app.estimation.estimator import estimate_poses, parse_instances
+    from app.estimation.scene_estimate import estimate_scene, for_each_object
+    from app.geometry.scene import Scene
+
     config, method = estimator_config(args), method_of(args)
-    obj = ObjectLibrary(args.library).load(args.object)
+    objs = _objects(args)
+    instances = parse_instances(args.instances)
     frame, gts = load_input(args)
     scorer = None
     if "zephyr" in method:
@@ -118,47 +138,77 @@ def run(args) -> int:
     if "oracle" in method:
         if not gts:
             raise AppError("the oracle needs ground truth (a --dataset image with scene_gt.json)")
+        if len(objs) > 1:
+            raise AppError("the oracle is told one object's ground truth; give one --object")
         gt_for_oracle = gts[0]
-    instances = parse_instances(args.instances)
+    scene = Scene(frame)
+    started = time.perf_counter()
     if instances == 1:
-        est = estimate_pose(frame, obj, method, scorer=scorer, config=config, gt_T_cam_obj=gt_for_oracle)
-        ests = [] if est is None else [est]
+        got = estimate_scene(scene, objs, method, scorer=scorer, config=config,
+                             gt_T_cam_obj=None if gt_for_oracle is None else {objs[0].name: gt_for_oracle})
+        per_object = [[] if got[o.name] is None else [got[o.name]] for o in objs]
     else:
-        ests = estimate_poses(frame, obj, method, instances, scorer=scorer, config=config,
-                              gt_T_cam_obj=gt_for_oracle)
-    if not ests:
-        result = not_found_json(args.object)
-        print(json.dumps(result, indent=2))
-        if args.json:
-            atomic_write_json(args.json, result)
-        print(f"{args.object}: not found (no pose hypotheses in this image)", file=sys.stderr)
-        return 0
-    est = ests[0]
-    gt_T = closest_gt(est.T_cam_obj, gts)
-    result = estimate_to_json(est, gt_T)
-    if instances != 1:
-        result["instances"] = [estimate_to_json(e, closest_gt(e.T_cam_obj, gts)) for e in ests]
+        per_object = for_each_object(objs, lambda o: estimate_poses(scene, o, method, instances, scorer=scorer,
+                                                                    config=config, gt_T_cam_obj=gt_for_oracle),
+                                     config.threads)
+    seconds = time.perf_counter() - started
+    results = [_object_json(o, ests, gts, instances) for o, ests in zip(objs, per_object, strict=True)]
+    result = results[0] if len(objs) == 1 and not args.all else {
+        "objects": results, "found": [r["object"] for r in results if r["found"]], "seconds": seconds}
     print(json.dumps(result, indent=2))
     if args.json:
         atomic_write_json(args.json, result)
+    drawn = [(o, ests[0]) for o, ests in zip(objs, per_object, strict=True) if ests]
     if args.picture:
-        from app.viewers._common import confidence_text
-        from app.viewers.pictures import hypotheses_overlay
-
-        hypotheses_overlay(frame.rgb, frame.K, obj.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
-                           chosen_T=est.T_cam_obj, out_path=args.picture, label=confidence_text(est))
+        _picture(args.picture, frame, drawn)
     if args.out:
         from app.viewers.run_folder import save_run_frame
 
-        save_run_frame(args.out, frame, obj.model, est, gt_T_cam_obj=gt_T)
+        for o, est in drawn:
+            save_run_frame(args.out, frame, o.model, est, gt_T_cam_obj=closest_gt(est.T_cam_obj, gts))
     if args.record:
         from app.viewers import rerun_log
 
         rec = rerun_log.open_recording(args.record, "zephyr-estimate")
-        rerun_log.log_estimate(rec, frame, obj.model, est, frame_index=0, gt=gt_T)
+        for i, (o, est) in enumerate(drawn):
+            rerun_log.log_estimate(rec, frame, o.model, est, frame_index=i, gt=closest_gt(est.T_cam_obj, gts))
         rerun_log.close(rec)
-    conf = "n/a" if est.confidence is None else f"{est.confidence:.2f}"
-    print(f"pose of {args.object}: {'found' if est.found else 'NOT FOUND'} (confidence {conf}), score {est.score:.3f}, "
-          f"{len(ests)} instance(s), {len(est.hypotheses)} hypotheses, {est.timings_s.get('total', 0):.2f} s",
-          file=sys.stderr)
+    for o, ests in zip(objs, per_object, strict=True):
+        print(_summary(o.name, ests), file=sys.stderr)
+    if len(objs) > 1:
+        print(f"{len(objs)} objects in {seconds:.2f} s ({seconds / len(objs):.2f} s per object)", file=sys.stderr)
     return 0
+
+
+def _object_json(obj, ests: list, gts: list, instances) -> dict:
+    if not ests:
+        return not_found_json(obj.name)
+    out = estimate_to_json(ests[0], closest_gt(ests[0].T_cam_obj, gts))
+    if instances != 1:
+        out["instances"] = [estimate_to_json(e, closest_gt(e.T_cam_obj, gts)) for e in ests]
+    return out
+
+
+def _summary(name: str, ests: list) -> str:
+    if not ests:
+        return f"{name}: not found (no pose hypotheses in this image)"
+    est = ests[0]
+    conf = "n/a" if est.confidence is None else f"{est.confidence:.2f}"
+    return (f"pose of {name}: {'found' if est.found else 'NOT FOUND'} (confidence {conf}), score {est.score:.3f}, "
+            f"{len(ests)} instance(s), {len(est.hypotheses)} hypotheses, {est.timings_s.get('total', 0):.2f} s")
+
+
+def _picture(path, frame, drawn: list) -> None:
+    """One overlay of every estimated object: its best hypotheses outlined, its pose filled."""
+    from app.viewers._common import confidence_text
+    from app.viewers.pictures import hypotheses_overlay, save_png
+
+    img = np.asarray(frame.rgb)
+    for i, (o, est) in enumerate(drawn):
+        last = i == len(drawn) - 1
+        label = confidence_text(est) if len(drawn) == 1 else (
+            f"{sum(e.found for _, e in drawn)} of {len(drawn)} objects found" if last else None)
+        img = hypotheses_overlay(img, frame.K, o.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
+                                 chosen_T=est.T_cam_obj, top_k=10 if len(drawn) == 1 else 3, colorbar=last,
+                                 label=label)
+    save_png(path, img)

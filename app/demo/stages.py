@@ -15,7 +15,7 @@ import numpy as np
 from app.bop import io as bio
 from app.bop.dataset import load_scene_frame
 from app.core.errors import AppError
-from app.estimation.estimator import estimate_pose
+from app.estimation.scene_estimate import estimate_scene
 from app.evaluation.metrics import mssd, symmetry_transforms
 from app.geometry.board import load_board
 from app.geometry.depth import project
@@ -218,7 +218,7 @@ def user_scenes(scene_dir: Path, obj, scorer, method: str, min_fit: float, progr
     outcomes = []
     for im_id in tqdm(sorted(cams), desc="scene frames: estimate", disable=not progress):
         frame = load_scene_frame(scene_dir, im_id, cams)
-        est = estimate_pose(frame, obj, method, scorer=scorer, config=config)
+        est = estimate_scene(frame, [obj], method, scorer=scorer, config=config)[obj.name]
         if est is not None and fit_share(frame, obj.model, est.T_cam_obj) < min_fit:
             est = None
         outcomes.append(SceneOutcome(im_id, est, frame, None, pose_error_dict(obj.model, None, None)))

@@ -164,6 +164,11 @@ class EstimatorConfig:
         help="seed of every random choice: the estimator's, and the command's scenes or scan where it draws them"))
     """Every random choice of the estimator (PPF's and SIFT's sampling, the exact subsets, the
     support plane's RANSAC) follows it."""
+    threads: int = field(default=2, metadata=flag(
+        "--object-threads", type=positive_int, metavar="N",
+        help="objects of one image estimated at once, on N threads (the poses do not depend on it)"))
+    """Objects of one frame estimated at once (`app.estimation.scene_estimate`); how the work is
+    spread, never what it gives."""
 
     def replace(self, **changes) -> EstimatorConfig:
         """This configuration with fields replaced; `section__field=value` reaches into a section

@@ -216,13 +216,3 @@ def estimate_poses(frame: RGBDFrame | Scene, obj, method: str = DEFAULT_METHOD, 
         if require_found and not pose.found:
             break
     return out
-
-
-def estimate_scene(frame: RGBDFrame | Scene, objects: list, method: str = DEFAULT_METHOD, scorer=None,
-                   config: EstimatorConfig | None = None, generator: Generator | None = None) -> dict[str, PoseEstimate | None]:
-    """Every object of `objects` in one frame: name -> its estimate (None: no hypothesis at all;
-    an estimate that is not `found`: not here). The frame's shared work (the `Scene`) and the
-    stages (the scorer) are made once; each object's pose equals its own `estimate_pose`."""
-    est = Estimator(method, config, scorer, generator)
-    scene = Scene.of(frame)
-    return {obj.name: est(scene, obj) for obj in objects}

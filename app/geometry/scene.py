@@ -7,10 +7,15 @@ stage that asks for the same thing again (another stage, another object, the top
 gets the very same array, and a stage that asks with other parameters gets its own: sharing
 never changes a number. It reads like the frame (`rgb`, `depth`, `K`, `camera`, ids,
 `check_depth`), so any stage that takes a frame takes a scene.
+
+The objects of a frame may be estimated on several threads at once
+(`app.estimation.scene_estimate`): each derived part is built under its own lock, so it is
+built once, by the first thread that asks, while the others wait for it.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Callable, Hashable, TypeVar
 
 import numpy as np
@@ -29,6 +34,8 @@ class Scene:
             raise TypeError("Scene.of(scene) returns the scene itself; Scene(scene) is a mistake")
         self.frame = frame
         self._memo: dict[Hashable, object] = {}
+        self._locks: dict[Hashable, threading.Lock] = {}
+        self._guard = threading.Lock()
 
     @classmethod
     def of(cls, frame: RGBDFrame | Scene) -> Scene:
@@ -61,16 +68,20 @@ class Scene:
         return self.frame.im_id
 
     def check_depth(self) -> None:
-        if "checked" not in self._memo:
-            self.frame.check_depth()
-            self._memo["checked"] = True
+        self.memo("checked", lambda: self.frame.check_depth() or True)
 
     # derived data
     def memo(self, key: Hashable, build: Callable[[], T]) -> T:
         """`build()` the first time `key` is asked for, the same object after. A stage keys its
-        own tables by its name and every parameter they depend on."""
-        if key not in self._memo:
-            self._memo[key] = build()
+        own tables by its name and every parameter they depend on. Thread-safe: one build per key
+        (a build may ask for other keys, never for its own)."""
+        if key in self._memo:
+            return self._memo[key]  # type: ignore[return-value]
+        with self._guard:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:
+            if key not in self._memo:
+                self._memo[key] = build()
         return self._memo[key]  # type: ignore[return-value]
 
     def normals(self, step: int) -> np.ndarray:

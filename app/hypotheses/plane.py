@@ -19,12 +19,15 @@ def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2)
     """
     import open3d as o3d  # deferred: ~1 s to import, and only scenes with a table need it
 
-    o3d.utility.random.seed(seed)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts.astype(np.float64)))
     small = pc.voxel_down_sample(max(voxel, 0.005))
     if len(small.points) < 50:
         return None
-    with one_open3d_thread():  # threaded RANSAC draws depend on the thread count
+    # one thread: threaded RANSAC draws depend on the thread count; seeded inside the block:
+    # Open3D's random stream is global, and another object's thread must not draw from it
+    # between the seed and this RANSAC
+    with one_open3d_thread():
+        o3d.utility.random.seed(seed)
         plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
     if len(inl) < min_share * len(small.points):
         return None

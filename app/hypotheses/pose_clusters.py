@@ -5,7 +5,35 @@ steadier than any one peak, and one cluster per pose keeps the hypothesis list d
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+TRACE_MARGIN = 1e-6
+"""Added to the trace threshold: pose pairs exactly at the angle threshold count as apart (`_neighbours`)."""
+
+
+def _neighbours(c: np.ndarray, Rf: np.ndarray, max_dist: float, cos_thr: float) -> csr_matrix:
+    """(P, P) boolean CSR: pose j is within (max_dist, trace threshold) of pose i, i included.
+
+    Why a KD-tree: peaks pile up at few places, so the close pairs are a small share of P^2;
+    testing every pair was most of PPF's time (docs/notes/speed.md). The tree only proposes
+    candidates (within a slightly larger radius); each is accepted by the same float test
+    as the dense one, so the neighbourhoods are exactly the dense ones.
+
+    Peaks of one reference point a single alpha bin apart (12 degrees at 30 bins) sit exactly on
+    the default angle threshold, where the float rounding of the trace decided (and differed
+    between a matrix product and a dot product, between CPUs). `cos_thr` is therefore raised
+    by a margin far below any real difference: the threshold is strict, "less than
+    max_angle", whatever the rounding.
+    """
+    n = len(c)
+    pairs = cKDTree(c).query_pairs(max_dist * 1.001 + 1e-12, output_type="ndarray")
+    i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+    j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+    d = c[i] - c[j]
+    ok = ((d**2).sum(-1) < max_dist**2) & (np.einsum("pk,pk->p", Rf[i], Rf[j]) > cos_thr)
+    return csr_matrix((np.ones(int(ok.sum()), dtype=bool), (i[ok], j[ok])), shape=(n, n))
 
 
 def cluster_poses(
@@ -21,31 +49,30 @@ def cluster_poses(
         return np.zeros((0, 4, 4)), np.zeros(0)
     c = np.einsum("pij,j->pi", T[:, :3, :3], center) + T[:, :3, 3]
     Rf = T[:, :3, :3].reshape(len(T), 9)
-    cos_thr = 1.0 + 2.0 * np.cos(np.deg2rad(max_angle_deg))  # trace threshold
+    cos_thr = 1.0 + 2.0 * np.cos(np.deg2rad(max_angle_deg)) + TRACE_MARGIN  # trace threshold
     w = votes.astype(np.float64)
-    support = np.zeros(len(T))
-    for s in range(0, len(T), 1024):  # chunks of rows keep the (rows, P) masks small
-        near = (((c[s : s + 1024, None, :] - c[None]) ** 2).sum(-1) < max_dist**2) & (Rf[s : s + 1024] @ Rf.T > cos_thr)
-        support[s : s + 1024] = near @ w
+    near_all = _neighbours(c, Rf, max_dist, cos_thr)
+    support = near_all @ w
+    ptr, idx = near_all.indptr, near_all.indices
     quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
     alive = np.ones(len(T), dtype=bool)
     out_T, out_s = [], []
-    for _ in range(max_clusters):  # one iteration per output cluster, vectorised over poses
+    for _ in range(max_clusters):  # one iteration per output cluster
         cand = np.where(alive, support, -1.0)
         i = int(np.argmax(cand))
         if cand[i] < 0:
             break
-        near = alive & (((c - c[i]) ** 2).sum(-1) < max_dist**2) & (Rf @ Rf[i] > cos_thr)
-        near[i] = True
-        qs = quat[near]
+        members = idx[ptr[i] : ptr[i + 1]]
+        members = members[alive[members]]  # sorted: the same order as a boolean mask's
+        qs = quat[members]
         qs = qs * np.sign(qs @ quat[i] + 1e-12)[:, None]
-        ww = w[near]
+        ww = w[members]
         qm = (qs * ww[:, None]).sum(0)
         Tm = np.eye(4)
         Tm[:3, :3] = Rotation.from_quat(qm / np.linalg.norm(qm)).as_matrix()
-        cm = (c[near] * ww[:, None]).sum(0) / ww.sum()
+        cm = (c[members] * ww[:, None]).sum(0) / ww.sum()
         Tm[:3, 3] = cm - Tm[:3, :3] @ center
         out_T.append(Tm)
         out_s.append(ww.sum())
-        alive &= ~near
+        alive[members] = False
     return np.stack(out_T), np.array(out_s)

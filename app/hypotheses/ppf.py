@@ -30,7 +30,7 @@ from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
-from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha, rotations_to_x
+from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses
@@ -60,6 +60,15 @@ def _expand_neighbour_bins(f: np.ndarray, q: FeatureQuantiser, margin: float):
     return idx, q.key(b)
 
 
+def _sorted_unique(x: np.ndarray) -> np.ndarray:
+    """`np.unique(x)` by sorting: numpy 2's hashing `unique` was 17x slower on these codes."""
+    x = np.sort(x)
+    keep = np.empty(len(x), dtype=bool)
+    keep[:1] = True
+    np.not_equal(x[1:], x[:-1], out=keep[1:])
+    return x[keep]
+
+
 def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
     """Accumulator peaks: (scene ref index (P,), model ref index (P,), alpha (P,), votes (P,))."""
     q = ppf.quantiser
@@ -75,11 +84,13 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
     pi, pj = pairs["i"], pairs["j"]
     keep = refs[pi] != pj
     pi, pj = pi[keep], pj[keep]
-    order = np.argsort(pi, kind="stable")
+    # stable: pairs keep the tree's order within a reference; a 16-bit key sorts by radix (~10x)
+    order = np.argsort(pi.astype(np.uint16) if len(refs) <= 65535 else pi, kind="stable")
     pi, pj = pi[order], pj[order]
     prof["pairs_s"] = time.perf_counter() - t0
     prof["n_pairs"] = int(len(pi))
     R_ref = rotations_to_x(nrm[refs])
+    R_y, R_z = np.ascontiguousarray(R_ref[:, 1]), np.ascontiguousarray(R_ref[:, 2])
     out_r, out_m, out_a, out_v = [], [], [], []
     t_feat = t_vote = 0.0
     n_votes = 0
@@ -92,12 +103,16 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         ci, cj = pi[a:b], pj[a:b]
         r0 = c * st.chunk_refs
         ri = refs[ci]
-        f = q.raw(pts[ri], nrm[ri], pts[cj], nrm[cj])
-        a_s = q.alpha_bin(pair_alpha(R_ref[ci], pts[ri], pts[cj]))
+        # np.take: row gathers ~6x faster than fancy indexing, same values
+        p1, p2 = np.take(pts, ri, axis=0), np.take(pts, cj, axis=0)
+        f = q.raw(p1, np.take(nrm, ri, axis=0), p2, np.take(nrm, cj, axis=0))
+        d = p2 - p1  # pair_alpha's two rows that matter, without gathering whole rotations
+        a_s = q.alpha_bin(np.arctan2(np.einsum("ij,ij->i", np.take(R_y, ci, axis=0), d),
+                                     np.einsum("ij,ij->i", np.take(R_z, ci, axis=0), d)))
         pidx, keys = _expand_neighbour_bins(f, q, st.neighbour_margin)
         local = (ci[pidx] - r0).astype(np.int64)
         # one vote per (reference, feature, alpha_s) (Vidal 2018)
-        code = np.unique((local * q.n_keys + keys) * na + a_s[pidx])
+        code = _sorted_unique((local * q.n_keys + keys) * na + a_s[pidx])
         as_u = code % na
         rest = code // na
         keys_u = rest % q.n_keys

@@ -173,6 +173,9 @@ _BLOCK = 128
 """Hypotheses per block of the fast path's SA2, SA3 and head."""
 _PART = 1024
 """Hypotheses per `score_fast_part` call at most: its per-hypothesis buffers grow with the count."""
+_PARTS_OF = 2
+"""The parts' count is a multiple of this (the cores of the machine we measure on), so two
+threads share the work evenly; one thread or more run the very same parts."""
 _STOCK = BufferStock(dict)
 """The fast path's work buffers (name -> tensor, grown as needed), kept between calls."""
 
@@ -233,7 +236,10 @@ def score_fast(x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, w: dic
     M = x.shape[0]
     lead = _slot_major(grp)
     n = max(1, min(_workers(x), M))
-    q = n * -(-M // (n * _PART))  # equal parts, a multiple of n, of at most _PART hypotheses
+    # equal parts of at most _PART hypotheses, their number a multiple of _PARTS_OF: the same
+    # parts whatever the thread count, so a score does not depend on it (a part's shape picks
+    # the kernels' blocking, and so the last bits)
+    q = _PARTS_OF * -(-M // (_PARTS_OF * _PART))
     parts = [slice(i * M // q, (i + 1) * M // q) for i in range(q)]
     parts = [p for p in parts if p.stop > p.start]
     if n <= 1 or len(parts) == 1:

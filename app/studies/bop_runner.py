@@ -22,7 +22,9 @@ import numpy as np
 from app.bop import BopDataset, ResultRow, load_results_csv, save_results_csv
 from app.core.errors import AppError
 from app.core.io import atomic_write_json
+from app.estimation.config import EstimatorConfig
 from app.estimation.estimator import estimate_pose
+from app.estimation.scene_estimate import for_each_object
 from app.geometry.scene import Scene
 from app.library import ObjectLibrary
 from app.registration import register_object
@@ -102,30 +104,35 @@ def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_co
     gts = ds.gt(split, scene_id, im_id) if ("oracle" in method or on_estimate is not None) else []
     objs = {o: get_object(o) for o in obj_counts}
     t0 = time.perf_counter()
+    frame.check_depth()
+
+    def gt_of(obj_id: int):
+        cand = [g for g in gts if g.obj_id == obj_id]
+        return max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj if cand else None
+
+    def one(obj_id: int) -> list:
+        gt_T = gt_of(obj_id) if "oracle" in method else None
+        n_inst = obj_counts[obj_id]
+        if multi is not None and n_inst > 1:
+            return multi(frame, objs[obj_id], method, n_inst, scorer=scorer, config=config, gt_T_cam_obj=gt_T,
+                         require_found=False)
+        est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config, gt_T_cam_obj=gt_T)
+        return [] if est is None else [est]
+
+    order = sorted(objs)
+    threads = getattr(config, "threads", 1) if config is not None else 1
+    per_object = for_each_object(order, one, threads)  # the image's objects on `threads` threads
     ests = []
     stage_sum: dict[str, float] = defaultdict(float)
     n_hyps = 0
     n_failed = 0
-    for obj_id in sorted(objs):
-        gt_T = None
-        if gts:
-            cand = [g for g in gts if g.obj_id == obj_id]
-            if cand:
-                gt_T = max(cand, key=lambda g: -1.0 if g.visib_fract is None else g.visib_fract).T_cam_obj
-        n_inst = obj_counts[obj_id]
-        if multi is not None and n_inst > 1:
-            found = multi(frame, objs[obj_id], method, n_inst, scorer=scorer, config=config,
-                          gt_T_cam_obj=gt_T if "oracle" in method else None, require_found=False)
-        else:
-            est = estimator(frame, objs[obj_id], method, scorer=scorer, config=config,
-                            gt_T_cam_obj=gt_T if "oracle" in method else None)
-            found = [] if est is None else [est]
+    for obj_id, found in zip(order, per_object, strict=True):
         if not found:
             n_failed += 1
             continue
         for est in found:
-            if on_estimate is not None:
-                on_estimate(frame, objs[obj_id], est, gt_T, index)
+            if on_estimate is not None:  # in this thread and in order: the recorder is not thread-safe
+                on_estimate(frame, objs[obj_id], est, gt_of(obj_id), index)
             ests.append((obj_id, est))
             for k, v in est.timings_s.items():
                 if k != "replayed":
@@ -227,7 +234,8 @@ def run_bop(
     `pool` (an `app.studies.parallel.WorkerPool`): estimate the images on its workers, which
     load the objects from the library themselves (or call an injected `get_object`); the
     estimator, scorer and config are sent to them, so they must pickle.
-    `instances`: for a target with inst_count n > 1, n poses, one per instance, found or not, as
+    The objects of an image run on `config.threads` threads (`for_each_object`); on a pool,
+    one per worker. `instances`: for a target with inst_count n > 1, n poses, one per instance, found or not, as
     the count is given (`estimate_poses(require_found=False)`; the default estimator only). The CSV's score is the calibrated
     confidence where the rater has one (else the rater's score), so BOP's ranking of a
     target's estimates and any threshold on it mean the same thing in every image.
@@ -292,8 +300,6 @@ def run_bop(
 
         scorer = load_scorer()
     if config is None:
-        from app.estimation.config import EstimatorConfig
-
         config = EstimatorConfig(seed=seed)
 
     n_failed = 0
@@ -309,7 +315,9 @@ def run_bop(
             atomic_write_json(sp, stages)
             bar.set_postfix_str(f"{res.record['time']:.2f}s/img")
     elif todo:
-        job = _ImageJob(str(ds.root), split, method, estimator, scorer, config,
+        # the pool spreads images over the cores; each worker estimates one object at a time
+        one_thread = config.replace(threads=1) if isinstance(config, EstimatorConfig) else config
+        job = _ImageJob(str(ds.root), split, method, estimator, scorer, one_thread,
                         str(Path(library_dir) if library_dir else ds.root / "library"), injected_get, multi)
         rows, n_failed = _run_on_pool(pool, job, todo, by_image, rows, stages, out, progress)
     if not todo:  # nothing new: make sure the output exists even for an empty run

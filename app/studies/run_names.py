@@ -35,6 +35,8 @@ def ppf_label(config: EstimatorConfig) -> str:
 def _uses(path: str, gen: str, rater: str) -> bool:
     """Whether method `gen+rater` depends on the setting at `path` (tags aside)."""
     section = path.partition(".")[0]
+    if path == "threads":
+        return False  # where the work runs, not what it gives
     if section == "ppf":
         return gen in ("ppf", "both")
     if section == "sift":
