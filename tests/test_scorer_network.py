@@ -65,6 +65,26 @@ def test_fps_spreads_points_and_ball_query_respects_radius():
     assert (nb[..., 0] == idx).all()  # the nearest (padding) is the centroid itself
 
 
+def _fps_reference(xyz, n):
+    """Farthest point sampling as first written: the whole (B, N, D) difference per step."""
+    B, N, _ = xyz.shape
+    idx = torch.empty(B, n, dtype=torch.long)
+    far = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(1)
+    dist = torch.full((B, N), float("inf"))
+    for i in range(n):
+        idx[:, i] = far
+        dist = torch.minimum(dist, ((xyz - xyz[torch.arange(B), far][:, None, :]) ** 2).sum(-1))
+        far = dist.argmax(1)
+    return idx
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_fps_picks_the_points_of_the_reference_formulation(dims):
+    g = torch.Generator().manual_seed(dims)
+    xyz = torch.randn(6, 700, dims, generator=g)
+    assert torch.equal(farthest_point_sample(xyz, 64), _fps_reference(xyz, 64))
+
+
 @pytest.mark.parametrize("variant", ["pointnet2", "pointnet"])
 def test_output_invariant_to_point_order(variant):
     torch.manual_seed(0)

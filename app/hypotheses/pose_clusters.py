@@ -55,24 +55,24 @@ def cluster_poses(
     support = near_all @ w
     ptr, idx = near_all.indptr, near_all.indices
     quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
-    alive = np.ones(len(T), dtype=bool)
-    out_T, out_s = [], []
+    cand = support.copy()  # support of the poses not yet in a cluster, -1 once they are
+    q_out, c_out, out_s = [], [], []
     for _ in range(max_clusters):  # one iteration per output cluster
-        cand = np.where(alive, support, -1.0)
         i = int(np.argmax(cand))
         if cand[i] < 0:
             break
         members = idx[ptr[i] : ptr[i + 1]]
-        members = members[alive[members]]  # sorted: the same order as a boolean mask's
+        members = members[cand[members] >= 0]  # sorted: the same order as a boolean mask's
         qs = quat[members]
         qs = qs * np.sign(qs @ quat[i] + 1e-12)[:, None]
         ww = w[members]
         qm = (qs * ww[:, None]).sum(0)
-        Tm = np.eye(4)
-        Tm[:3, :3] = Rotation.from_quat(qm / np.linalg.norm(qm)).as_matrix()
-        cm = (c[members] * ww[:, None]).sum(0) / ww.sum()
-        Tm[:3, 3] = cm - Tm[:3, :3] @ center
-        out_T.append(Tm)
+        q_out.append(qm / np.linalg.norm(qm))
+        c_out.append((c[members] * ww[:, None]).sum(0) / ww.sum())
         out_s.append(ww.sum())
-        alive[members] = False
-    return np.stack(out_T), np.array(out_s)
+        cand[members] = -1.0
+    out_T = np.tile(np.eye(4), (len(q_out), 1, 1))
+    out_T[:, :3, :3] = Rotation.from_quat(np.array(q_out)).as_matrix()  # one call: scipy's overhead per call
+    for k in range(len(q_out)):
+        out_T[k, :3, 3] = c_out[k] - out_T[k, :3, :3] @ center
+    return out_T, np.array(out_s)

@@ -125,10 +125,12 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         if total == 0:
             t_feat += t2 - t1
             continue
-        rep = np.repeat(np.arange(len(cnt)), cnt)
-        entry = start[rep] + (np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        alpha = (ppf.alpha_bin[entry].astype(np.int64) - as_u[rep]) % na
-        flat = (local_u[rep] * nm + ppf.ref_index[entry]) * na + alpha
+        # every (unique code, table entry of its key): per-code terms repeated once each, and
+        # alpha_m - alpha_s wrapped by one add where negative (both lie in [0, na)) rather than %
+        entry = np.repeat(start - (np.cumsum(cnt) - cnt), cnt) + np.arange(total)
+        alpha = ppf.alpha_bin[entry].astype(np.int64) - np.repeat(as_u, cnt)
+        alpha += na * (alpha < 0)
+        flat = (np.repeat(local_u * nm, cnt) + ppf.ref_index[entry]) * na + alpha
         n_loc = int(min(st.chunk_refs, len(refs) - r0))
         acc = np.bincount(flat, minlength=n_loc * nm * na).reshape(n_loc, nm * na)
         k = min(st.peaks_per_ref, acc.shape[1])

@@ -30,18 +30,28 @@ def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
 
     Starts from the point farthest from the set's mean, so the result does not depend on the
     order of the points (up to exact ties). With n >= N every point is returned once, then the
-    first ones repeat.
+    first ones repeat. The distances are summed coordinate by coordinate into reused buffers:
+    the same sums as `((xyz - c) ** 2).sum(-1)`, bit for bit, 4x faster (a reduction over a
+    last dimension of 2 was most of each step; docs/notes/speed.md).
     """
-    B, N, _ = xyz.shape
+    B, N, D = xyz.shape
     idx = torch.empty(B, n, dtype=torch.long, device=xyz.device)
     d_mean = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1)
     far = d_mean.argmax(1)
     dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
     ar = torch.arange(B, device=xyz.device)
+    cols = [xyz[..., k].contiguous() for k in range(D)]
+    d, t = torch.empty_like(dist), torch.empty_like(dist)
     for i in range(min(n, N)):
         idx[:, i] = far
-        d = ((xyz - xyz[ar, far][:, None, :]) ** 2).sum(-1)
-        dist = torch.minimum(dist, d)
+        c = xyz[ar, far]
+        torch.sub(cols[0], c[:, :1], out=d)
+        d.mul_(d)
+        for k in range(1, D):
+            torch.sub(cols[k], c[:, k : k + 1], out=t)
+            t.mul_(t)
+            d.add_(t)
+        torch.minimum(dist, d, out=dist)
         far = dist.argmax(1)
     if n > N:
         idx[:, N:] = idx[:, : n - N] if n - N <= N else idx[:, :1]
