@@ -8,6 +8,7 @@ run on several threads (`estimate_scene`).
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 
 import numpy as np
@@ -18,7 +19,7 @@ from _objects import box_on_plane
 import app.geometry.scene as scene_mod
 from app.core.types import replace
 from app.estimation.estimator import EstimatorConfig, estimate_pose
-from app.estimation.scene_estimate import estimate_scene, for_each_object
+from app.estimation.scene_estimate import estimate_scene
 from app.geometry.scene import Scene
 from app.hypotheses.ppf import ppf_hypotheses
 from app.hypotheses.ppf_model import PPFModel, build_ppf_model
@@ -113,5 +114,6 @@ def test_a_part_asked_for_by_many_threads_at_once_is_built_once():
         gate.wait()
         return s.memo("slow", build), s.normals(5)
 
-    got = for_each_object(range(6), ask, threads=6)
+    with ThreadPoolExecutor(6) as ex:
+        got = list(ex.map(ask, range(6)))
     assert len(calls) == 1 and len({id(a) for a, _ in got}) == 1 and len({id(n) for _, n in got}) == 1

@@ -14,7 +14,7 @@ from app.cli import main
 from app.commands import bench
 from app.core.errors import AppError
 from app.geometry.transforms import random_rotation
-from app.scoring import fast_path
+from app.scoring import fast_path, script
 from app.scoring.grouping import (
     Grouping,
     ball_query,
@@ -188,15 +188,15 @@ def test_scripted_fast_path_matches_its_plain_python_fallback(monkeypatch):
     try:
         scripted = net.score(x, views=views, poses=poses, chunk=8)
         assert isinstance(fast_path._fast_sa1(), torch.jit.ScriptFunction)
-        monkeypatch.setattr(fast_path, "USE_TORCHSCRIPT", False)
+        monkeypatch.setattr(script, "USE_TORCHSCRIPT", False)
         assert fast_path._fast_sa1() is fast_path._fast_sa1.__wrapped__
         plain = net.score(x, views=views, poses=poses, chunk=8)
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(scripted, plain)
     # no source files to compile from (e.g. a zipped install): a warning, then plain Python
-    monkeypatch.setattr(fast_path, "USE_TORCHSCRIPT", True)
-    monkeypatch.setattr(fast_path, "_SCRIPTED", {})
+    monkeypatch.setattr(script, "USE_TORCHSCRIPT", True)
+    monkeypatch.setattr(script, "_SCRIPTED", {})
 
     def no_source(fn):
         raise OSError("could not get source code")

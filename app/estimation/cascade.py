@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from app.core.cores import map_spare
+from app.scoring.threads import single_threaded_ops
 from app.scoring.visibility import move_below
 
 
@@ -28,14 +30,20 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
     if len(top) == 0:
         return scores
     f = feats[torch.as_tensor(top)]
-    exact = scorer.score(f, exact=True).cpu().numpy().astype(np.float64)
+    rng = np.random.default_rng(seed)
+    n_pts = f.shape[1]
+    k = max(1, int(round(subset_fraction * n_pts)))
+    point_sets = [None] + [torch.as_tensor(np.sort(rng.choice(n_pts, k, replace=False))) for _ in range(int(subsets))]
+
+    def rated(idx):
+        return scorer.score(f if idx is None else f[:, idx], exact=True).cpu().numpy().astype(np.float64)
+
+    with single_threaded_ops():  # the sets on idle cores (`app.core.cores`), each on one torch thread
+        parts = map_spare(rated, point_sets)
+    exact = parts[0]
+    for p in parts[1:]:  # summed in the sets' order: the same bits however they ran
+        exact += p
     if subsets > 0:
-        rng = np.random.default_rng(seed)
-        n_pts = f.shape[1]
-        k = max(1, int(round(subset_fraction * n_pts)))
-        for _ in range(int(subsets)):
-            idx = torch.as_tensor(np.sort(rng.choice(n_pts, k, replace=False)))
-            exact += scorer.score(f[:, idx], exact=True).cpu().numpy().astype(np.float64)
         exact /= 1 + int(subsets)
     out = scores.copy()
     out[top] = exact

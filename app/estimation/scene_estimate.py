@@ -5,16 +5,17 @@ A robot asks for every known object in a frame. The `Scene` holds what all objec
 support plane), each built once by the first object that needs it; the per-object stages
 (voting, clustering, rating, ICP) then run on `threads` Python threads. numpy, scipy, torch and
 Open3D release the GIL inside their kernels, so two threads use both cores; torch runs one
-intra-op thread meanwhile, so the two threads do not fight over the cores. Every object's pose
+intra-op thread meanwhile, so the two threads do not fight over the cores; an object's own
+stages split only onto a core left idle (`app.core.cores`). Every object's pose
 is the one its own `estimate_pose` gives (tests/test_scene_estimate.py): the threads only
 change when the work is done.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
+from app.core.cores import spread
 from app.core.types import PoseEstimate, RGBDFrame
 from app.estimation.config import DEFAULT_METHOD, EstimatorConfig
 from app.estimation.estimator import Estimator
@@ -26,14 +27,22 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
-def for_each_object(items: Sequence[T], work: Callable[[T], R], threads: int) -> list[R]:
+def for_each_object(items: Sequence[T], work: Callable[[T], R], threads: int, cost: Callable[[T], float] | None = None
+                    ) -> list[R]:
     """[work(x) for x in items] in order, on up to `threads` threads (torch single-threaded
-    meanwhile). An exception in one item is raised here, after the others finished."""
-    n = min(int(threads), len(items))
-    if n <= 1:
-        return [work(x) for x in items]
-    with single_threaded_ops(), ThreadPoolExecutor(n, thread_name_prefix="object") as ex:
-        return list(ex.map(work, items))
+    meanwhile; `app.core.cores.spread`), the items of highest `cost` first (a long one last
+    would run alone). An exception in one item is raised here, after the running ones finish."""
+    order = None if cost is None else sorted(range(len(items)), key=lambda i: -cost(items[i]))
+    if min(int(threads), len(items)) <= 1:
+        return spread(items, work, 1, order)
+    with single_threaded_ops():
+        return spread(items, work, threads, order)
+
+
+def object_cost(obj) -> float:
+    """A library object's expected share of a frame's time: PPF's pairs, most of it, grow as
+    1 / diameter^2 (the scene is sampled at a step relative to the diameter)."""
+    return 1.0 / max(float(obj.model.diameter), 1e-3) ** 2
 
 
 def estimate_scene(frame: RGBDFrame | Scene, objects: Sequence, method: str = DEFAULT_METHOD, scorer=None,
@@ -48,4 +57,5 @@ def estimate_scene(frame: RGBDFrame | Scene, objects: Sequence, method: str = DE
     n = est.config.threads if threads is None else threads
     gt = gt_T_cam_obj or {}
     return dict(zip((o.name for o in objects),
-                    for_each_object(list(objects), lambda o: est(scene, o, gt.get(o.name)), n), strict=True))
+                    for_each_object(list(objects), lambda o: est(scene, o, gt.get(o.name)), n, object_cost),
+                    strict=True))

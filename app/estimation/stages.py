@@ -16,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from app.core.cores import map_spare
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.cascade import exact_cascade
@@ -204,10 +205,12 @@ class Refine:
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
             top = np.argsort(-ratings, kind="stable")[:k]
-            refined = []
-            for i in top:  # k Open3D ICP calls (k is small); the re-rating is one batch
+
+            def refined_one(i):
                 res = refine_pose(c.scene, c.obj.model, c.hyps.T_cam_obj[i])
-                refined.append(res.T_cam_obj if res.converged else c.hyps.T_cam_obj[i])
+                return res.T_cam_obj if res.converged else c.hyps.T_cam_obj[i]
+
+            refined = map_spare(refined_one, top)  # k Open3D ICPs, on idle cores too; the re-rating is one batch
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
             j = int(np.argmax(self.rerate(again)))

@@ -14,17 +14,29 @@ import contextlib
 import threading
 
 _lock = threading.Lock()
+_inside = 0
+"""Threads inside a one-thread block now; the first sets the limit, the last restores it."""
+_before = 0
 
 
 @contextlib.contextmanager
 def one_open3d_thread():
-    """Open3D limited to one thread inside the block; the previous limit restored after."""
+    """Open3D limited to one thread inside the block; the previous limit restored after the
+    last concurrent block ends. Blocks on several Python threads run at once (Open3D releases
+    the GIL), each call on one Open3D thread. Open3D code outside any block meanwhile runs on
+    one thread too: slower, never different."""
     import open3d as o3d  # deferred: open3d takes ~1 s to import and most callers of geometry never need it
 
+    global _inside, _before
     with _lock:
-        before = o3d.utility.get_max_threads()
-        o3d.utility.set_max_threads(1)
-        try:
-            yield
-        finally:
-            o3d.utility.set_max_threads(before)
+        if _inside == 0:
+            _before = o3d.utility.get_max_threads()
+            o3d.utility.set_max_threads(1)
+        _inside += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _inside -= 1
+            if _inside == 0:
+                o3d.utility.set_max_threads(_before)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from app.core.cores import map_spare
 from app.geometry.depth import backproject, normals_from_depth
 
 TOLERANCES = (0.015, 0.010, 0.006)
@@ -56,9 +57,12 @@ def align_hypotheses(
     nobs = np.asarray(normals, np.float64)
     p = np.asarray(points, np.float64)
     pn = np.asarray(point_normals, np.float64)
-    for s in range(0, len(T), chunk):
-        T[s:s + chunk] = _align_chunk(obs, nobs, np.asarray(K, np.float64), p, pn, T[s:s + chunk], iterations,
-                                      tolerances)
+    K = np.asarray(K, np.float64)
+    starts = range(0, len(T), chunk)
+    # independent chunks: on idle cores too (`app.core.cores`)
+    done = map_spare(lambda s: _align_chunk(obs, nobs, K, p, pn, T[s:s + chunk], iterations, tolerances), starts)
+    for s, Tc in zip(starts, done, strict=True):
+        T[s:s + chunk] = Tc
     return T
 
 

@@ -5,11 +5,15 @@ with one face flush to it would otherwise fit perfectly.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from app.core.types import RGBDFrame
 from app.geometry.depth import backproject
 from app.geometry.threads import one_open3d_thread
+
+_random_stream = threading.Lock()
 
 
 def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2) -> np.ndarray | None:
@@ -23,10 +27,10 @@ def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2)
     small = pc.voxel_down_sample(max(voxel, 0.005))
     if len(small.points) < 50:
         return None
-    # one thread: threaded RANSAC draws depend on the thread count; seeded inside the block:
-    # Open3D's random stream is global, and another object's thread must not draw from it
-    # between the seed and this RANSAC
-    with one_open3d_thread():
+    # one thread: threaded RANSAC draws depend on the thread count; seed and RANSAC under one
+    # lock: Open3D's random stream is global, and another object's thread must not draw from
+    # it between the seed and this RANSAC
+    with one_open3d_thread(), _random_stream:
         o3d.utility.random.seed(seed)
         plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
     if len(inl) < min_share * len(small.points):

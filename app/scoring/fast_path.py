@@ -9,55 +9,23 @@ neighbour count with one run structure for all viewing directions, so that hypot
 direction share a chunk; work buffers are reused across calls, so memory stays flat and no
 large allocation page-faults per call.
 
-The loops run as TorchScript: a scripted function runs its whole loop without the GIL, so the
-job threads of `score_fast` do not wait on each other between their hundreds of small ops
-(timings in docs/notes/scorer.md). Where TorchScript is missing or cannot compile (no source
-files, e.g. a zipped install), the same functions run as plain Python: the same scores, only
-slower with several threads. Compiled once per process, on first use.
+The loops run as TorchScript (`app.scoring.script`): a scripted function runs its whole loop
+without the GIL, so the job threads of `score_fast` do not wait on each other between their
+hundreds of small ops (timings in docs/notes/scorer.md).
 """
 
 from __future__ import annotations
-
-import threading
-import warnings
 
 import numpy as np
 import torch
 
 from app.scoring.architecture import N_COORDS
 from app.scoring.grouping import Grouping
+from app.scoring.script import scripted
 from app.scoring.threads import BufferStock, on_threads, single_threaded_ops
 
-USE_TORCHSCRIPT = True
-"""False: run the fast path's loops as plain Python (the fallback; tests compare the two)."""
-_SCRIPTED: dict = {}
-_SCRIPT_LOCK = threading.Lock()
 
-
-def _scripted(fn):
-    """`fn` compiled by TorchScript on first call of the returned getter (or `fn` itself)."""
-
-    def get():
-        if not USE_TORCHSCRIPT:
-            return fn
-        with _SCRIPT_LOCK:
-            if fn.__name__ not in _SCRIPTED:
-                try:
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", DeprecationWarning)
-                        _SCRIPTED[fn.__name__] = torch.jit.script(fn)
-                except (OSError, RuntimeError, AttributeError) as e:
-                    warnings.warn(f"TorchScript unavailable ({type(e).__name__}); the scorer's fast path runs as "
-                                  "plain Python (same scores, slower with several threads)", RuntimeWarning,
-                                  stacklevel=2)
-                    _SCRIPTED[fn.__name__] = fn
-            return _SCRIPTED[fn.__name__]
-
-    get.__wrapped__ = fn
-    return get
-
-
-@_scripted
+@scripted
 def _fast_sa1(xf: torch.Tensor, N: int, B: int, bins: torch.Tensor, c1: torch.Tensor, n1: torch.Tensor,
               runs: list[list[int]], lead: list[torch.Tensor], W1t: torch.Tensor, W1uv: torch.Tensor,
               nb1: torch.Tensor, W2l: torch.Tensor, W2f: torch.Tensor, nb2: torch.Tensor,
@@ -120,7 +88,7 @@ def _fast_sa1(xf: torch.Tensor, N: int, B: int, bins: torch.Tensor, c1: torch.Te
         torch.maximum(F.addmm_(cen.view(b * S1, c1_), W2f, beta=1, alpha=-1), nb2, out=F)
 
 
-@_scripted
+@scripted
 def _fast_sa2_head(f1f: torch.Tensor, p1f: torch.Tensor, P: int, bins: torch.Tensor, c2: torch.Tensor,
                    n2: torch.Tensor, runs2: list[list[int]], W3f: torch.Tensor, W3uv: torch.Tensor, nb3: torch.Tensor,
                    W4t: torch.Tensor, nb4: torch.Tensor, W5f: torch.Tensor, W5uv: torch.Tensor, b5: torch.Tensor,

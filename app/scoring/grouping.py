@@ -22,7 +22,29 @@ import torch
 
 from app.geometry.sphere import SCORER_TURN, fibonacci_sphere
 from app.scoring.architecture import N_COORDS, SA1, SA2
+from app.scoring.script import scripted
 from app.scoring.threads import single_threaded_ops
+
+
+@scripted
+def _fps_steps(xyz: torch.Tensor, cols: list[torch.Tensor], far: torch.Tensor, dist: torch.Tensor, idx: torch.Tensor,
+               steps: int) -> None:
+    """`steps` picks of farthest point sampling into `idx` (one call: no Python, no GIL between
+    the ~6 small ops of each pick; `app.scoring.script`)."""
+    ar = torch.arange(xyz.shape[0], device=xyz.device)
+    d = torch.empty_like(dist)
+    t = torch.empty_like(dist)
+    for i in range(steps):
+        idx[:, i] = far
+        c = xyz[ar, far]
+        torch.sub(cols[0], c[:, :1], out=d)
+        d.mul_(d)
+        for k in range(1, len(cols)):
+            torch.sub(cols[k], c[:, k : k + 1], out=t)
+            t.mul_(t)
+            d.add_(t)
+        torch.minimum(dist, d, out=dist)
+        far = dist.argmax(1)
 
 
 def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
@@ -37,22 +59,8 @@ def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
     B, N, D = xyz.shape
     idx = torch.empty(B, n, dtype=torch.long, device=xyz.device)
     d_mean = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1)
-    far = d_mean.argmax(1)
     dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
-    ar = torch.arange(B, device=xyz.device)
-    cols = [xyz[..., k].contiguous() for k in range(D)]
-    d, t = torch.empty_like(dist), torch.empty_like(dist)
-    for i in range(min(n, N)):
-        idx[:, i] = far
-        c = xyz[ar, far]
-        torch.sub(cols[0], c[:, :1], out=d)
-        d.mul_(d)
-        for k in range(1, D):
-            torch.sub(cols[k], c[:, k : k + 1], out=t)
-            t.mul_(t)
-            d.add_(t)
-        torch.minimum(dist, d, out=dist)
-        far = dist.argmax(1)
+    _fps_steps()(xyz, [xyz[..., k].contiguous() for k in range(D)], d_mean.argmax(1), dist, idx, min(n, N))
     if n > N:
         idx[:, N:] = idx[:, : n - N] if n - N <= N else idx[:, :1]
     return idx

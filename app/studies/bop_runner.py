@@ -24,7 +24,7 @@ from app.core.errors import AppError
 from app.core.io import atomic_write_json
 from app.estimation.config import EstimatorConfig
 from app.estimation.estimator import estimate_pose
-from app.estimation.scene_estimate import for_each_object
+from app.estimation.scene_estimate import for_each_object, object_cost
 from app.geometry.scene import Scene
 from app.library import ObjectLibrary
 from app.registration import register_object
@@ -121,7 +121,7 @@ def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_co
 
     order = sorted(objs)
     threads = getattr(config, "threads", 1) if config is not None else 1
-    per_object = for_each_object(order, one, threads)  # the image's objects on `threads` threads
+    per_object = for_each_object(order, one, threads, lambda o: object_cost(objs[o]))  # on `threads` threads
     ests = []
     stage_sum: dict[str, float] = defaultdict(float)
     n_hyps = 0

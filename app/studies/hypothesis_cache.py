@@ -22,6 +22,10 @@ from app.estimation.config import EstimatorConfig
 from app.estimation.estimator import estimate_pose
 from app.estimation.stages import generate_source
 
+GENERATORS_VERSION = 2
+"""Part of every key: raised when the generators' output changes for the same settings (2: PPF's
+clustering with a strict angle threshold, docs/notes/speed.md), so that an old cache is not replayed."""
+
 
 class CachingGenerator:
     """`generate_source`, each result kept under `cache_dir` (None: in memory only)."""
@@ -40,7 +44,7 @@ class CachingGenerator:
         depends on (PPF: its overrides and top_k; SIFT: its count and overrides) and the seed."""
         settings = json.dumps({"s": config.ppf.overrides(), "k": config.ppf.top_k} if source == "ppf" else
                               {"m": config.sift.max_hypotheses, **config.sift.overrides()}, sort_keys=True)
-        h = hashlib.sha1(f"{settings}|{config.seed}".encode()).hexdigest()[:10]
+        h = hashlib.sha1(f"{settings}|{config.seed}|{GENERATORS_VERSION}".encode()).hexdigest()[:10]
         return (frame.scene_id, frame.im_id, obj.name, source, h)
 
     def __call__(self, scene, obj, source: str, config: EstimatorConfig) -> tuple[PoseHypotheses, float, bool]:
