@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         default=[b.name for b in BENCHMARKS])
     parser.add_argument("--images", type=int, default=10, help="first N target images of each benchmark")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-object path")
+    parser.add_argument("--no-hypotheses-scene", action="store_true",
+                        help="skip the one-object run on the `bench hypotheses` scene")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -70,10 +72,11 @@ def run(args: argparse.Namespace) -> dict:
     for spec in (b for b in BENCHMARKS if b.name in args.benchmarks):
         ds_dir = ensure_dataset(spec, Path(args.datasets), False, False, make_synth_dataset)
         _one_benchmark(spec.name, BopDataset(ds_dir), args, method, scorer, config, out)
-    out["hypotheses_scene_s"], out["hypotheses_scene_stages_s"] = _hypotheses_scene(method, scorer, config,
-                                                                                    args.repeats, config.seed)
-    out["met"] = {**{b: out["s_per_image"][b] <= TARGETS_S_PER_IMAGE[b] for b in out["s_per_image"]},
-                  "hypotheses_scene": out["hypotheses_scene_s"] <= TARGET_ONE_OBJECT_S}
+    out["met"] = {b: out["s_per_image"][b] <= TARGETS_S_PER_IMAGE[b] for b in out["s_per_image"]}
+    if not args.no_hypotheses_scene:
+        out["hypotheses_scene_s"], out["hypotheses_scene_stages_s"] = _hypotheses_scene(method, scorer, config,
+                                                                                        args.repeats, config.seed)
+        out["met"]["hypotheses_scene"] = out["hypotheses_scene_s"] <= TARGET_ONE_OBJECT_S
     out["load_after"] = os.getloadavg()
     out["environment"] = environment()
     return out

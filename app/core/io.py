@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Iterator
 
@@ -30,7 +31,9 @@ def ensure_writable_dir(path: Path) -> Path:
     path = Path(path)
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write_probe_{os.getpid()}"
+        # one name per thread: two threads of one process writing into one folder (the
+        # objects of a frame, `app.estimation.scene_estimate`) removed each other's probe
+        probe = path / f".write_probe_{os.getpid()}_{threading.get_ident()}"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:

@@ -232,7 +232,7 @@ def score_fast_part(x: torch.Tensor, grp: Grouping, bins: torch.Tensor | None, w
 
     SA1 runs a chunk of hypotheses at a time through work buffers that stay in cache
     (`_fast_sa1`); SA2, SA3 and the head run on blocks of `_BLOCK` hypotheses
-    (`_fast_sa2_head`). Both loops are TorchScript (see `USE_TORCHSCRIPT`). Every gather
+    (`_fast_sa2_head`). Both loops are TorchScript (`app.scoring.script`). Every gather
     is one `index_select` over a chunk flattened to rows, so hypotheses of different
     viewing directions share a chunk. ReLU(a - c) is computed as max(a, c) - c: the
     max(a, c) pass replaces a subtraction and a ReLU pass over the widest tensor, and the
