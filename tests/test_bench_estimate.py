@@ -25,3 +25,13 @@ def test_bench_estimate_reports_both_paths_and_the_same_poses(tmp_path, capfd):
     assert d["identical_poses"]["lmo-like"] == "4 of 4"
     assert d["s_per_object"]["lmo-like"] < d["s_per_image"]["lmo-like"]
     assert d["targets_s_per_image"] == {"lmo-like": 6.0} and set(d["met"]) == {"lmo-like"}
+
+
+def test_the_images_are_spread_over_the_whole_set():
+    from app.bench.estimate import spread_images
+
+    ims = [(s, i) for s in range(7) for i in range(10)]
+    got = spread_images(ims, 12)
+    assert len(got) == len(set(got)) == 12 and got[0] == ims[0] and got[-1] == ims[-1]
+    assert len({s for s, _ in got}) == 7  # every scene
+    assert spread_images(ims[:5], 12) == ims[:5]

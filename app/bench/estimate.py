@@ -1,8 +1,8 @@
 """`bench estimate`: every object of a benchmark image in one call, against the per-object path.
 
-For each benchmark (`lmo-like`, `ycbv-like`: the datasets of `python -m app benchmark`) the
-first `--images` target images are estimated twice, alternating image by image so that the
-machine's load falls on both alike:
+For each benchmark (`lmo-like`, `ycbv-like`: the datasets of `python -m app benchmark`)
+`--images` target images, spread evenly over its scenes, are estimated twice, alternating image
+by image so that the machine's load falls on both alike:
 
 * `estimate_scene`: all target objects of the image on one shared `Scene`, on
   `--object-threads` threads (the product's path);
@@ -50,7 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "as `python -m app benchmark` renders them")
     parser.add_argument("--benchmarks", nargs="+", choices=[b.name for b in BENCHMARKS],
                         default=[b.name for b in BENCHMARKS])
-    parser.add_argument("--images", type=int, default=10, help="first N target images of each benchmark")
+    parser.add_argument("--images", type=int, default=12,
+                        help="N target images of each benchmark, spread evenly over its scenes (default 12)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the per-object path")
     parser.add_argument("--no-hypotheses-scene", action="store_true",
                         help="skip the one-object run on the `bench hypotheses` scene")
@@ -82,11 +83,20 @@ def run(args: argparse.Namespace) -> dict:
     return out
 
 
+def spread_images(images: list, n: int) -> list:
+    """`n` of `images` spread evenly over the list (the first and the last included): a
+    benchmark's scenes differ in how many objects they hold, and the first n images would be
+    one or two scenes only."""
+    if n >= len(images):
+        return list(images)
+    return [images[int(round(i))] for i in np.linspace(0, len(images) - 1, n)]
+
+
 def _one_benchmark(name: str, ds: BopDataset, args, method: str, scorer, config, out: dict) -> None:
     by_image: dict[tuple[int, int], list[int]] = defaultdict(list)
     for t in ds.targets("test"):
         by_image[(t.scene_id, t.im_id)].append(t.obj_id)
-    images = sorted(by_image)[: args.images]
+    images = spread_images(sorted(by_image), args.images)
     ids = sorted({o for k in images for o in by_image[k]})
     lib = prepare_library(ds, ids, ds.root / "library", progress=False)
     objs = {o: lib.load(library_name(o)) for o in ids}

@@ -406,8 +406,11 @@ def report_markdown(report: dict) -> str:
     L = ["# ZePHyR benchmark report", "",
          f"Regenerate: `{report['command']}` ({report.get('seconds', 0):.0f} s in this invocation, which reuses the "
          "hypotheses and runs it finds under its output folder; a first run takes much longer). "
-         "AR is the BOP 2019 average recall (VSD, MSSD, MSPD) from `app.evaluation.ar`; times are wall "
-         "seconds per image on the shared 2-core CPU.", ""]
+         "AR is the BOP 2019 average recall (VSD, MSSD, MSPD) from `app.evaluation.ar`. Times are seconds per "
+         "image on the shared 2-core CPU: an image's wall time plus the generators' seconds replayed from the "
+         "cache (the methods share hypotheses; made with the objects on two threads, a replayed set counts the "
+         "seconds its thread took, so these overstate a cold run). A cold run's wall time, every object of an "
+         "image in one call: `python -m app bench estimate` (docs/notes/speed.md).", ""]
     if report.get("environment"):
         L += [f"Made with {describe(report['environment'])}.", ""]
     for n in names:
@@ -468,7 +471,7 @@ def report_markdown(report: dict) -> str:
                 L.append(f"| {n} | {m} | {_fmt(r.get('AR'))} | {_fmt(r.get('time_per_image'), 2)} | "
                          f"{_fmt(d.get('AR'))} (k = {a.get('default_k')}) | {_fmt(d.get('time_per_image'), 2)} |")
         L.append("")
-    L += ["## Stage time breakdown (mean seconds per image)", "",
+    L += ["## Stage time breakdown (mean thread seconds per image)", "",
           "| benchmark | method | " + " | ".join(STAGES) + " | total | hypotheses/img |",
           "|---|---|" + "---|" * (len(STAGES) + 2)]
     for n in names:
@@ -483,8 +486,9 @@ def report_markdown(report: dict) -> str:
           "(ZePHyR), `scoring` the rating (network or hand-written score), `support_plane` the rule that drops poses "
           "sunk into the table (`rating.support_plane_threshold`), `scoring_exact` the exact network on the best "
           "`rating.exact_top_n` (ZePHyR), `icp` refinement, `turns` the choice among the refined pose's shape turns "
-          "by colour (`refine.turn_by_colour`); total is the image's wall time (it also holds the observation's "
-          "preprocessing)."]
+          "by colour (`refine.turn_by_colour`). Each is summed over the image's objects, which run on two threads "
+          "(`--object-threads`), so these are thread seconds: total (the objects' own totals, observation included) "
+          "exceeds the image's wall time."]
     L += ["", "Paper (GPU): YCB-V 0.619 s (SIFT 0.142, PPF 0.291, projection 0.051, scoring 0.135); "
           "LM-O 2.949 s (PPF 2.900, projection 0.014, scoring 0.034).", "",
           "## Time vs accuracy over PPF settings", ""]
