@@ -199,17 +199,21 @@ OLD_FLAT_DEFAULTS = {"ppf_top_k": 100, "sift_max": 1000, "free_space_threshold":
 
 
 def test_cache_keys_of_the_default_configuration_are_unchanged():
-    from app.studies.hypothesis_cache import CachingGenerator
+    from app.studies.hypothesis_cache import GENERATORS_VERSION, CachingGenerator
 
     assert legacy_dict(EstimatorConfig()) == OLD_FLAT_DEFAULTS  # the calibration's evidence cache key
     frame = argparse.Namespace(scene_id=1, im_id=2)
     obj = argparse.Namespace(name="obj_000001")
 
     def old_key(settings, seed=0):
-        h = hashlib.sha1(f"{json.dumps(settings, sort_keys=True)}|{seed}".encode()).hexdigest()[:10]
+        # the key as first written, plus the generators' version (2: PPF's clustering changed,
+        # docs/notes/speed.md): sets made by older generators are not replayed
+        h = hashlib.sha1(f"{json.dumps(settings, sort_keys=True)}|{seed}|{GENERATORS_VERSION}".encode()).hexdigest()[:10]
         return (1, 2, "obj_000001", h)
 
     est = CachingGenerator()
+    unversioned = hashlib.sha1(f"{json.dumps({'s': {}, 'k': 100}, sort_keys=True)}|0".encode()).hexdigest()[:10]
+    assert GENERATORS_VERSION == 2 and est.key(frame, obj, "ppf", EstimatorConfig())[4] != unversioned
     assert est.key(frame, obj, "ppf", EstimatorConfig())[4] == old_key({"s": {}, "k": 100})[3]
     assert est.key(frame, obj, "sift", EstimatorConfig())[4] == old_key({"m": 1000})[3]
     sweep = EstimatorConfig(ppf=PPFConfig(ref_step=20))

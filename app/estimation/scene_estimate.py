@@ -32,9 +32,9 @@ def for_each_object(items: Sequence[T], work: Callable[[T], R], threads: int, co
     """[work(x) for x in items] in order, on up to `threads` threads (torch single-threaded
     meanwhile; `app.core.cores.spread`), the items of highest `cost` first (a long one last
     would run alone). An exception in one item is raised here, after the running ones finish."""
-    order = None if cost is None else sorted(range(len(items)), key=lambda i: -cost(items[i]))
     if min(int(threads), len(items)) <= 1:
-        return spread(items, work, 1, order)
+        return spread(items, work, 1)
+    order = None if cost is None else sorted(range(len(items)), key=lambda i: -cost(items[i]))
     with single_threaded_ops():
         return spread(items, work, threads, order)
 
@@ -42,7 +42,8 @@ def for_each_object(items: Sequence[T], work: Callable[[T], R], threads: int, co
 def object_cost(obj) -> float:
     """A library object's expected share of a frame's time: PPF's pairs, most of it, grow as
     1 / diameter^2 (the scene is sampled at a step relative to the diameter)."""
-    return 1.0 / max(float(obj.model.diameter), 1e-3) ** 2
+    diameter = getattr(getattr(obj, "model", None), "diameter", None)
+    return 0.0 if diameter is None else 1.0 / max(float(diameter), 1e-3) ** 2
 
 
 def estimate_scene(frame: RGBDFrame | Scene, objects: Sequence, method: str = DEFAULT_METHOD, scorer=None,
