@@ -54,3 +54,29 @@ def test_an_object_not_in_the_library_is_a_clean_error(world, tmp_path, capfd):
     assert rc != 0
     err = capfd.readouterr().err
     assert "nothere" in err and "Traceback" not in err
+
+
+def test_the_picture_of_several_objects_draws_only_the_ones_found(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    import app.viewers.pictures as pictures
+    from app.commands.estimate import _picture
+
+    drawn = []
+    monkeypatch.setattr(pictures, "hypotheses_overlay", lambda img, *a, **k: drawn.append(k.get("label")) or img)
+    frame = SimpleNamespace(rgb=np.zeros((8, 8, 3), np.uint8), K=np.eye(3))
+
+    def obj(name):
+        return SimpleNamespace(name=name, model=SimpleNamespace(points=np.zeros((3, 3))))
+
+    def est(found):
+        return SimpleNamespace(found=found, hypotheses=SimpleNamespace(T_cam_obj=np.zeros((0, 4, 4))),
+                               hypothesis_scores=np.zeros(0), T_cam_obj=np.eye(4))
+
+    _picture(tmp_path / "p.png", frame, [(obj("a"), est(True)), (obj("b"), est(False))], several=True)
+    assert drawn == ["1 of 2 objects found: a"] and (tmp_path / "p.png").is_file()
+    drawn.clear()
+    _picture(tmp_path / "q.png", frame, [(obj("b"), est(False))], several=True)
+    assert drawn == ["0 of 1 objects found"]  # the frame with the label, no pose

@@ -160,7 +160,7 @@ def run(args) -> int:
         atomic_write_json(args.json, result)
     drawn = [(o, ests[0]) for o, ests in zip(objs, per_object, strict=True) if ests]
     if args.picture:
-        _picture(args.picture, frame, drawn)
+        _picture(args.picture, frame, drawn, several=len(objs) > 1 or args.all)
     if args.out:
         from app.viewers.run_folder import save_run_frame
 
@@ -198,17 +198,22 @@ def _summary(name: str, ests: list) -> str:
             f"{len(ests)} instance(s), {len(est.hypotheses)} hypotheses, {est.timings_s.get('total', 0):.2f} s")
 
 
-def _picture(path, frame, drawn: list) -> None:
-    """One overlay of every estimated object: its best hypotheses outlined, its pose filled."""
+def _picture(path, frame, drawn: list, several: bool) -> None:
+    """One overlay: one object's best hypotheses and its pose (labelled found or not), or, for
+    several objects, the poses of those found only (a pose not trusted is not drawn as one)."""
     from app.viewers._common import confidence_text
     from app.viewers.pictures import hypotheses_overlay, save_png
 
     img = np.asarray(frame.rgb)
-    for i, (o, est) in enumerate(drawn):
-        last = i == len(drawn) - 1
-        label = confidence_text(est) if len(drawn) == 1 else (
-            f"{sum(e.found for _, e in drawn)} of {len(drawn)} objects found" if last else None)
+    shown = [(o, e) for o, e in drawn if e.found] if several else drawn
+    label = (f"{len(shown)} of {len(drawn)} objects found" + (": " + ", ".join(o.name for o, _ in shown) if shown else "")
+             if several else None)
+    for i, (o, est) in enumerate(shown):
+        last = i == len(shown) - 1
         img = hypotheses_overlay(img, frame.K, o.model.points, est.hypotheses.T_cam_obj, est.hypothesis_scores,
-                                 chosen_T=est.T_cam_obj, top_k=10 if len(drawn) == 1 else 3, colorbar=last,
-                                 label=label)
+                                 chosen_T=est.T_cam_obj, top_k=3 if several else 10, colorbar=last,
+                                 label=(label if last else None) if several else confidence_text(est))
+    if several and not shown:  # nothing found: the frame with the label
+        img = hypotheses_overlay(img, frame.K, np.zeros((1, 3)), np.zeros((0, 4, 4)), np.zeros(0), top_k=0,
+                                 colorbar=False, label=label)
     save_png(path, img)
