@@ -122,7 +122,7 @@ def _objects(args):
 def run(args) -> int:
     from app.commands.estimator_flags import estimator_config, method_of, scorer_of
     from app.estimation.estimator import estimate_poses, parse_instances
-    from app.estimation.scene_estimate import estimate_scene, for_each_object
+    from app.estimation.scene_estimate import estimate_scene, for_each_object, object_cost
     from app.geometry.scene import Scene
 
     config, method = estimator_config(args), method_of(args)
@@ -150,7 +150,7 @@ def run(args) -> int:
     else:
         per_object = for_each_object(objs, lambda o: estimate_poses(scene, o, method, instances, scorer=scorer,
                                                                     config=config, gt_T_cam_obj=gt_for_oracle),
-                                     config.threads)
+                                     config.threads, object_cost)
     seconds = time.perf_counter() - started
     results = [_object_json(o, ests, gts, instances) for o, ests in zip(objs, per_object, strict=True)]
     result = results[0] if len(objs) == 1 and not args.all else {

@@ -7,7 +7,7 @@ support plane), each built once by the first object that needs it; the per-objec
 Open3D release the GIL inside their kernels, so two threads use both cores; torch runs one
 intra-op thread meanwhile, so the two threads do not fight over the cores; an object's own
 stages split only onto a core left idle (`app.core.cores`). Every object's pose
-is the one its own `estimate_pose` gives (tests/test_scene_estimate.py): the threads only
+is the one its own `estimate_pose` gives (tests/test_scene.py): the threads only
 change when the work is done.
 """
 

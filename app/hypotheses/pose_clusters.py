@@ -33,7 +33,9 @@ def _neighbours(c: np.ndarray, Rf: np.ndarray, max_dist: float, cos_thr: float) 
     j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
     d = c[i] - c[j]
     ok = ((d**2).sum(-1) < max_dist**2) & (np.einsum("pk,pk->p", Rf[i], Rf[j]) > cos_thr)
-    return csr_matrix((np.ones(int(ok.sum()), dtype=bool), (i[ok], j[ok])), shape=(n, n))
+    near = csr_matrix((np.ones(int(ok.sum()), dtype=bool), (i[ok], j[ok])), shape=(n, n))
+    near.sort_indices()  # each row's members in index order, as a boolean mask gives them (`cluster_poses`)
+    return near
 
 
 def cluster_poses(

@@ -30,7 +30,7 @@ from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
-from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, rotations_to_x
+from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses
@@ -106,9 +106,7 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         # np.take: row gathers ~6x faster than fancy indexing, same values
         p1, p2 = np.take(pts, ri, axis=0), np.take(pts, cj, axis=0)
         f = q.raw(p1, np.take(nrm, ri, axis=0), p2, np.take(nrm, cj, axis=0))
-        d = p2 - p1  # pair_alpha's two rows that matter, without gathering whole rotations
-        a_s = q.alpha_bin(np.arctan2(np.einsum("ij,ij->i", np.take(R_y, ci, axis=0), d),
-                                     np.einsum("ij,ij->i", np.take(R_z, ci, axis=0), d)))
+        a_s = q.alpha_bin(pair_alpha(np.take(R_y, ci, axis=0), np.take(R_z, ci, axis=0), p2 - p1))
         pidx, keys = _expand_neighbour_bins(f, q, st.neighbour_margin)
         local = (ci[pidx] - r0).astype(np.int64)
         # one vote per (reference, feature, alpha_s) (Vidal 2018)

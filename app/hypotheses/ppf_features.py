@@ -113,7 +113,8 @@ class FeatureQuantiser:
         return np.minimum((a / (TWO_PI / self.n_alpha)).astype(np.int64), self.n_alpha - 1)
 
 
-def pair_alpha(R_ref: np.ndarray, p_ref: np.ndarray, p_other: np.ndarray) -> np.ndarray:
-    """Angle about local x that brings T(p_other) into the half-plane y = 0, z > 0."""
-    q = np.einsum("pij,pj->pi", R_ref, p_other - p_ref)
-    return np.arctan2(q[:, 1], q[:, 2])
+def pair_alpha(r_y: np.ndarray, r_z: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Angle about local x that brings the partner into the half-plane y = 0, z > 0: `r_y`,
+    `r_z` (P, 3) the reference's rotation rows 1 and 2 (`rotations_to_x`), `d` (P, 3) the
+    partner minus the reference. Rows, not whole rotations: the scene side gathers them per pair."""
+    return np.arctan2(np.einsum("ij,ij->i", r_y, d), np.einsum("ij,ij->i", r_z, d))

@@ -148,7 +148,7 @@ def build_ppf_model(
         f = q.raw(p64[i], n64[i], p64[j], n64[j])
         keys_l.append(q.key(q.bins(f)).astype(np.int32))
         ref_l.append(i.astype(np.int32))
-        alpha_l.append(q.alpha_bin(pair_alpha(R[i], p64[i], p64[j])).astype(np.uint8))
+        alpha_l.append(q.alpha_bin(pair_alpha(R[i, 1], R[i, 2], p64[j] - p64[i])).astype(np.uint8))
     keys = np.concatenate(keys_l)
     ref = np.concatenate(ref_l)
     alpha = np.concatenate(alpha_l)

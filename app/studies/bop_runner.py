@@ -120,8 +120,7 @@ def estimate_image(ds: BopDataset, split: str, scene_id: int, im_id: int, obj_co
         return [] if est is None else [est]
 
     order = sorted(objs)
-    threads = getattr(config, "threads", 1) if config is not None else 1
-    per_object = for_each_object(order, one, threads, lambda o: object_cost(objs[o]))  # on `threads` threads
+    per_object = for_each_object(order, one, getattr(config, "threads", 1), lambda o: object_cost(objs[o]))
     ests = []
     stage_sum: dict[str, float] = defaultdict(float)
     n_hyps = 0
