@@ -161,3 +161,18 @@ def test_the_bop_csv_score_is_the_confidence(tmp_path):
     run_bop(toy, "ppf", tmp_path / "r.csv", estimator=stub, get_object=lambda o: o, config=object(), progress=False)
     rows = load_results_csv(tmp_path / "r.csv")
     assert rows and all(abs(r.score - (0.25 + 0.01 * r.obj_id)) < 1e-6 for r in rows)
+
+
+def test_the_evidence_cache_is_rebuilt_for_retrained_weights_of_the_same_size(tmp_path, monkeypatch):
+    """A retrained network has the same byte size as the old one; its evidence must not be
+    mistaken for the old network's (the calibration cache was keyed by the size)."""
+    from app.studies import calibration as cal
+
+    w = tmp_path / "w.pt"
+    w.write_bytes(b"a" * 64)
+    monkeypatch.setattr(cal, "DEFAULT_WEIGHTS", w)
+    before = cal._settings_key("both+zephyr", EstimatorConfig())
+    w.write_bytes(b"b" * 64)
+    assert cal._settings_key("both+zephyr", EstimatorConfig()) != before
+    w.write_bytes(b"a" * 64)
+    assert cal._settings_key("both+zephyr", EstimatorConfig()) == before

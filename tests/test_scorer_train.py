@@ -127,7 +127,8 @@ def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
     out = tmp_path / "w.pt"
     args = parser.parse_args(["--data", str(data), "--real", "6", "3", "--epochs", "1", "--out", str(out),
                               "--hypotheses-per-image", "8", "--hypotheses-per-step", "6", "--points", "96",
-                              "--threads", "1", "--quiet", "--val-fraction", "0.5", "--init", str(_shipped())])
+                              "--threads", "1", "--quiet", "--val-fraction", "0.5", "--init", str(_shipped()),
+                              "--scene-negatives", "5"])
     assert cmd.run(args) == 0
     cache = next((tmp_path / "cache").glob("sim_h8_ppf6_sift3_p96_s0"))
     samples = load_samples(cache)
@@ -141,6 +142,9 @@ def test_train_on_simulated_bop_scenes_with_real_hypotheses(tmp_path):
     assert (data / "library").is_dir()
     log = json.loads((tmp_path / "w.pt.log.json").read_text())
     assert log["config"]["init"] == str(_shipped()) and log["config"]["val_without_gt_like"]
+    # a fine-tune rates its start first and keeps it unless an epoch beats it
+    assert [r["epoch"] for r in log["epochs"]] == [0, 1] and np.isfinite(log["epochs"][0]["val_error_m"])
+    assert log["meta"]["scene_negatives"] == 5 * log["meta"]["n_train_samples"]
     assert load_scorer(out).score(torch.randn(3, 96, 7)).shape == (3,)
 
 
@@ -306,3 +310,61 @@ def test_validate_compares_weights_on_the_validation_samples_only(tmp_path, caps
     assert validate([cache], [None], align=0)["weights"]["shipped"]["fast"] == without  # deterministic
     assert main(["validate", "--data", str(tmp_path)]) == 2
     assert "not a sample cache" in capsys.readouterr().out
+
+
+def _frame_with_a_hole(h: int = 120, w: int = 160):
+    """A table 0.8 m away seen head-on, with a 20 x 20 pixel hole of missing depth."""
+    depth = np.full((h, w), 0.8, np.float32)
+    depth[10:30, 120:140] = 0.0
+    K = np.array([[150.0, 0, w / 2], [0, 150.0, h / 2], [0, 0, 1]])
+    return depth, K
+
+
+def test_scene_negatives_lie_where_real_frames_mislead():
+    """Each kind is where it says: behind the surface (every point hidden), off the image, over
+    the hole, at another object; all far from the truth by ADD."""
+    from app.scoring.samples import SCENE_NEGATIVE_KINDS, scene_negatives
+
+    m = _can_model(symmetric=False)
+    depth, K = _frame_with_a_hole()
+    T_gt = np.eye(4)
+    T_gt[:3, 3] = [0.0, 0.0, 0.65] - m.points.mean(0)
+    other = np.array([[0.15, 0.05, 0.7]])
+    T = scene_negatives(T_gt, m, depth, K, 5 * len(SCENE_NEGATIVE_KINDS), np.random.default_rng(3), other)
+    R = T[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9) and np.allclose(np.linalg.det(R), 1.0)
+    c = np.einsum("mij,j->mi", R, m.points.mean(0)) + T[:, :3, 3]
+    uv = (c @ K.T)[:, :2] / c[:, 2:]
+    kind = np.array([SCENE_NEGATIVE_KINDS[i % len(SCENE_NEGATIVE_KINDS)] for i in range(len(T))])
+    pts = np.einsum("mij,nj->mni", R, m.points) + T[:, None, :3, 3]
+    assert (pts[kind == "behind"][..., 2] > 0.8).all()  # behind the table: nothing of it is seen
+    u, v = uv[kind == "off_image"].T
+    assert ((u < 0.05 * 160) | (u > 0.95 * 160) | (v < 0.05 * 120) | (v > 0.95 * 120)).all()
+    u, v = uv[kind == "hole"].T
+    assert ((u >= 119) & (u <= 141) & (v >= 9) & (v <= 31)).all()
+    assert (np.linalg.norm(c[kind == "other"] - other[0], axis=1) < 0.05).all()
+    clutter = c[kind == "clutter"]  # a third of a diameter beyond an observed point of the table
+    assert (np.abs(clutter[:, 2] - 0.8) < 0.1).all()
+    assert (pose_errors(m, T, T_gt) > 0.05).all()
+
+
+def test_scene_negatives_are_added_to_training_samples_only_with_the_images_other_objects():
+    from app.scoring.samples import SCENE_NEGATIVE_KINDS, Sample, add_scene_negatives
+
+    m = _can_model(symmetric=False)
+    depth, K = _frame_with_a_hole()
+
+    def sample(name, x, is_val, key="0/0"):
+        T = np.eye(4)
+        T[:3, 3] = [x, 0.0, 0.6]
+        return Sample(np.zeros((*depth.shape, 3), np.uint8), depth, K, np.repeat(T[None], 3, 0),
+                      np.zeros(3, np.float32), T, name, np.arange(10), key, is_val)
+
+    a, b, va = sample("can", 0.0, False), sample("can2", 0.2, False), sample("can", 0.0, True, key="1/0")
+    n = len(SCENE_NEGATIVE_KINDS)
+    assert add_scene_negatives([a, b, va], {"can": m, "can2": m}, n, seed=0) == 2 * n
+    assert a.T_hyps.shape == (3 + n, 4, 4) and a.errors.shape == (3 + n,) and (a.errors[3:] > 0.05).all()
+    assert va.T_hyps.shape == (3, 4, 4)
+    other = a.T_hyps[3 + SCENE_NEGATIVE_KINDS.index("other")]  # placed at can2, the image's other object
+    centre = other[:3, :3] @ m.points.mean(0) + other[:3, 3]
+    assert np.linalg.norm(centre - (m.points.mean(0) + [0.2, 0.0, 0.6])) < 0.05

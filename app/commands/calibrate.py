@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"evidence to fit on, comma-separated, of: {', '.join(FEATURES)}")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where the per-dataset evidence caches go (default: the system temp folder)")
+    p.add_argument("--hypotheses-cache", type=Path, default=None, metavar="DIR",
+                   help="keep the generated hypotheses here (one folder per dataset), so a refit after the "
+                        "rater changes only rates them again")
     p.add_argument("--figure", type=output_file, default=None, help="reliability diagram PNG (with --check)")
     p.add_argument("--report", type=output_file, default=None, help="figures as JSON (with --check)")
     p.add_argument("--limit", type=int, default=None, help="only the first N images of each dataset")
@@ -49,6 +52,13 @@ def _cache_path(args, dataset: Path) -> Path:
     root = args.cache_dir or Path(tempfile.gettempdir()) / "zephyr_calibration"
     tag = hashlib.sha1(f"{dataset.resolve()}|{args.method}|{args.absent}".encode()).hexdigest()[:12]
     return root / f"{dataset.name}_{tag}.npz"
+
+
+def _hypotheses_dir(args, dataset: Path) -> Path | None:
+    if args.hypotheses_cache is None:
+        return None
+    tag = hashlib.sha1(str(dataset.resolve()).encode()).hexdigest()[:12]
+    return args.hypotheses_cache / f"{dataset.name}_{tag}"
 
 
 def run(args) -> int:
@@ -62,7 +72,8 @@ def run(args) -> int:
     _, rater = parse_method(args.method)
 
     def gather(dirs):
-        return [cal.collect(d, _cache_path(args, d), args.library, args.method, absent=args.absent, limit=args.limit)
+        return [cal.collect(d, _cache_path(args, d), args.library, args.method, absent=args.absent, limit=args.limit,
+                            hypotheses_dir=_hypotheses_dir(args, d))
                 for d in dirs]
 
     if args.data:

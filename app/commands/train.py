@@ -54,6 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--axis-negatives", type=non_negative_int, default=0, metavar="N",
                         help="add N hard negatives per training sample: the ground truth turned about a "
                         "principal axis of the model (depth-perfect on cans and boxes, wrong print)")
+    parser.add_argument("--scene-negatives", type=non_negative_int, default=0, metavar="N",
+                        help="add N hard negatives per training sample where real frames mislead: behind the "
+                        "observed surface, off the image, over missing depth, on other objects, on clutter")
     parser.add_argument("--align", type=non_negative_int, default=0, metavar="ITERS",
                         help="align every hypothesis onto the observed surface first, as the estimator "
                         "does before rating (EstimatorConfig.rating.align_iterations; the shipped weights: 3)")
@@ -93,7 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from app.scoring.samples import add_axis_negatives, load_objects, load_samples
+    from app.scoring.samples import add_axis_negatives, add_scene_negatives, load_objects, load_samples
     from app.studies.train import TrainConfig, prepare, train
     from app.studies.training_data import add_ppf_hypotheses, align_samples, generate_cache, open_data
 
@@ -142,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
                 samples += s
                 models.update(m)
                 metas.append({"source": str(d), **meta})
+    n_scene = add_scene_negatives(samples, models, args.scene_negatives, args.seed)  # before the alignment, as at test time
     n_aligned = align_samples(samples, models, args.align, progress=not args.quiet)
     n_axis = add_axis_negatives(samples, models, args.axis_negatives, args.seed)
     data_s = time.perf_counter() - t0
@@ -156,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
                       val_without_gt_like=args.real is not None or any(m.get("real_hypotheses") for m in metas),
                       lr=args.lr, loader_workers=max(0, args.loader_workers), milestones=tuple(args.milestones),
                       init=str(args.init) if args.init else None, color_jitter=tuple(args.color_jitter))
-    meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va), "axis_negatives": n_axis,
+    meta = {"data": metas, "n_train_samples": len(tr), "n_val_samples": len(va), "axis_negatives": n_axis, "scene_negatives": n_scene,
             "aligned_hypotheses": n_aligned, "align_iterations": args.align,
             "objects": sorted(models), "data_prep_s": data_s,
             "command": "python -m app train " + " ".join(_argv_of(args))}

@@ -96,6 +96,99 @@ def add_axis_negatives(samples: list[Sample], models: dict[str, ObjectModel], n:
     return added
 
 
+SCENE_NEGATIVE_KINDS = ("behind", "off_image", "hole", "other", "clutter")
+"""The poses a real frame offers that a render of a clean table rarely does (issue 20): the
+object pushed behind the observed surface (every point reads as occluded), off the image
+(points clamped to the border), over missing depth, on another object, on background clutter."""
+
+
+def _random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.random(n, random_state=int(rng.integers(2**31))).as_matrix()
+
+
+def scene_negatives(T_gt: np.ndarray, model: ObjectModel, depth: np.ndarray, K: np.ndarray, n: int,
+                    rng: np.random.Generator, others: np.ndarray | None = None) -> np.ndarray:
+    """(n, 4, 4) hard negatives placed where a real frame misleads a scorer, the kinds of
+    `SCENE_NEGATIVE_KINDS` in turn. Each keeps the object's size on screen about right (same
+    depth range as the truth), so only *what lies under it* tells it from a right pose.
+    `others`: (k, 3) centres of the image's other objects, in the camera frame."""
+    h, w = depth.shape
+    centre = (np.asarray(T_gt)[:3, :3] @ model.points.mean(axis=0)) + np.asarray(T_gt)[:3, 3]
+    z0 = max(float(centre[2]), 0.1)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    d = float(model.diameter)
+    holes = np.flatnonzero(depth.ravel() <= 0)
+    valid = np.flatnonzero(depth.ravel() > 0)
+    R = _random_rotations(n, rng)
+    R[::2] = np.asarray(T_gt)[:3, :3]  # half keep the true rotation: the place alone is wrong
+    c = np.empty((n, 3))
+
+    def ray(u, v, z):
+        return np.array([(u - cx) / fx * z, (v - cy) / fy * z, z])
+
+    for i in range(n):
+        kind = SCENE_NEGATIVE_KINDS[i % len(SCENE_NEGATIVE_KINDS)]
+        if kind == "hole" and len(holes) == 0:
+            kind = "behind"
+        if kind == "other" and (others is None or len(others) == 0):
+            kind = "clutter"
+        if kind == "clutter" and len(valid) == 0:
+            kind = "behind"
+        if kind == "behind":  # past the surface seen along its ray: all of it hidden
+            u, v = fx * centre[0] / z0 + cx, fy * centre[1] / z0 + cy
+            seen = depth[int(v), int(u)] if 0 <= u < w and 0 <= v < h else 0.0
+            z = max(z0, float(seen)) + d / 2 + rng.uniform(0.05, 2.0) * d
+            c[i] = centre * z / z0
+        elif kind == "off_image":
+            side = rng.integers(4)
+            out = rng.uniform(-0.15, 0.05)
+            u = (out if side == 0 else 1 - out) * w if side < 2 else rng.uniform(0, w)
+            v = (out if side == 2 else 1 - out) * h if side >= 2 else rng.uniform(0, h)
+            c[i] = ray(u, v, z0 * rng.uniform(0.8, 1.25))
+        elif kind == "hole":
+            k = holes[rng.integers(len(holes))]
+            c[i] = ray(k % w, k // w, z0 * rng.uniform(0.8, 1.25))
+        elif kind == "other":
+            c[i] = others[rng.integers(len(others))] + rng.normal(size=3) * 0.1 * d
+        else:
+            k = valid[rng.integers(len(valid))]
+            p = ray(k % w, k // w, float(depth.ravel()[k]))
+            c[i] = p + p / np.linalg.norm(p) * d / 3
+    T = np.repeat(np.eye(4)[None], n, axis=0)
+    T[:, :3, :3] = R
+    T[:, :3, 3] = c - R @ model.points.mean(axis=0)
+    return T
+
+
+def add_scene_negatives(samples: list[Sample], models: dict[str, ObjectModel], n: int, seed: int) -> int:
+    """Append `n` `scene_negatives` (and their errors) to every *training* sample, in place,
+    with the other objects of the same image as the "other" places. Returns the count added."""
+    if n <= 0:
+        return 0
+    rng = np.random.default_rng([seed, 2020])
+    centres: dict[tuple, list[tuple[str, np.ndarray]]] = {}
+
+    def image_of(s: Sample) -> tuple:  # image keys repeat across datasets; the depth tells them apart
+        return s.image_key, hash(np.ascontiguousarray(s.depth[::16, ::16]).tobytes())
+
+    for s in samples:
+        m = models[s.obj]
+        centres.setdefault(image_of(s), []).append((s.obj, s.T_gt[:3, :3] @ m.points.mean(axis=0) + s.T_gt[:3, 3]))
+    added = 0
+    for s in samples:
+        if s.is_val:
+            continue
+        m = models[s.obj]
+        others = np.array([c for o, c in centres[image_of(s)] if o != s.obj]).reshape(-1, 3)
+        T = scene_negatives(s.T_gt, m, s.depth, s.K, n, rng, others)
+        s.T_hyps = np.concatenate([s.T_hyps, T.astype(s.T_hyps.dtype)])
+        s.errors = np.concatenate([s.errors, adds_or_add_torch(m, T, s.T_gt).astype(s.errors.dtype)])
+        added += n
+    return added
+
+
 @dataclass
 class Sample:
     """One (image, object) training sample as cached on disk."""

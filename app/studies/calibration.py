@@ -58,17 +58,22 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
 
 def _settings_key(method: str, config) -> str:
+    """Of the method, the settings and the weights' *content*: a retrained network has the same
+    size as the old one, and evidence rated by the old one must not be reused for it."""
     w = Path(DEFAULT_WEIGHTS)
-    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": w.stat().st_size if w.is_file() else 0},
+    weights = hashlib.sha1(w.read_bytes()).hexdigest() if w.is_file() else ""
+    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
 
 def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | None = None, method: str = "both+zephyr",
             split: str = "test", absent: str = "auto", config=None, limit: int | None = None,
-            progress: bool = True) -> dict[str, np.ndarray]:
+            progress: bool = True, hypotheses_dir: Path | str | None = None) -> dict[str, np.ndarray]:
     """The evidence and correctness of every query of `dataset`, cached in `cache` (.npz,
-    saved after each image, resumed; rebuilt when the estimator's settings changed)."""
+    saved after each image, resumed; rebuilt when the estimator's settings changed).
+    `hypotheses_dir`: keep the generators' hypotheses there too (they do not depend on the
+    rater), so a refit after retraining rates them again instead of generating them again."""
     from tqdm import tqdm
 
     config = config or EstimatorConfig(confidence=ConfidenceConfig(calibration=""))  # the raw evidence only
@@ -95,6 +100,11 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
         from app.scoring.weights import load_scorer
 
         scorer = load_scorer()
+    generator = None
+    if hypotheses_dir is not None:
+        from app.studies.hypothesis_cache import CachingGenerator
+
+        generator = CachingGenerator(Path(hypotheses_dir))
     by_image: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for s, i, o, n in qs:
         by_image.setdefault((s, i), []).append((o, n))
@@ -106,7 +116,7 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
                 objs[obj_id] = lib.load(library_name(obj_id))
                 syms[obj_id] = symmetry_transforms(objs[obj_id].model.symmetries)
             obj = objs[obj_id]
-            est = estimate_pose(frame, obj, method, scorer=scorer, config=config)
+            est = estimate_pose(frame, obj, method, scorer=scorer, config=config, generator=generator)
             err = np.inf
             for g in gts:
                 if g.obj_id == obj_id and est is not None:

@@ -314,6 +314,10 @@ def train(train_data: list[PreparedSample], val_data: list[PreparedSample], cfg:
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=ms, gamma=0.1)
     log: list[dict] = []
     best, best_state = (math.inf,), None
+    if cfg.init is not None:  # the start is a candidate too: a fine-tune that only loses keeps it
+        rec = {"epoch": 0, "train_loss": float("nan"), "lr": 0.0, "epoch_s": 0.0, **evaluate(net, val_data, cfg)}
+        best, best_state, rec["best"] = selection_key(rec, cfg), copy.deepcopy(net.state_dict()), True
+        log.append(rec)
     bar = tqdm(total=cfg.epochs * len(train_data), desc="training scorer", disable=not progress, unit="img")
     for epoch in range(cfg.epochs):
         net.train()
