@@ -96,8 +96,10 @@ def run(args) -> Path:
     quick = args.quick
     n_scenes = args.scenes if args.scenes is not None else (2 if quick else 8)
     n_passes = 1 if args.single_pass else 2
-    n_frames = args.frames if args.frames is not None else ((16 if quick else 36) if n_passes == 1 else
-                                                            (12 if quick else 24))
+    from reconstruction.sim_scan import FRAMES_PER_PASS, FRAMES_SINGLE_PASS, PASSES
+
+    n_frames = args.frames if args.frames is not None else ((16 if quick else FRAMES_SINGLE_PASS) if n_passes == 1
+                                                            else (12 if quick else FRAMES_PER_PASS))
     out = args.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
     name = args.name or (args.mesh.stem if args.mesh is not None and args.scan_dir is None else args.object)
     timings: dict[str, float] = {}
@@ -110,15 +112,16 @@ def run(args) -> Path:
         t = time.perf_counter()
         if args.mesh is not None:
             scan = stages.ScanOutcome(args.mesh.resolve(), {"source": "mesh", "mesh": str(args.mesh)})
+        elif args.scan_dir is None:  # the simulated scan: render each pass, then reconstruct
+            from reconstruction.sim_scan import scan_simulated_object
+
+            scan = scan_simulated_object(args.object, tmp / "work", tmp / "scan", n_frames, args.estimator.seed,
+                                         passes=PASSES[:n_passes], board=args.board)
+            timings["scan_render"] = scan.timings_s["render"]
+            timings["scan_reconstruct"] = scan.timings_s["reconstruct"]
         else:
-            scan_dir = args.scan_dir
-            if scan_dir is None:
-                scan_dir = [stages.simulate_scan(tmp / "work" / f"scan_data_{pose}", args.object, n_frames,
-                                                 args.estimator.seed,
-                                                 640, 480, pose=pose) for pose in ("upright", "flipped")[:n_passes]]
-                timings["scan_render"] = time.perf_counter() - t
             t_rec = time.perf_counter()
-            scan = stages.reconstruct_scan(scan_dir, args.board, tmp / "scan")
+            scan = stages.reconstruct_scan(args.scan_dir, args.board, tmp / "scan")
             timings["scan_reconstruct"] = time.perf_counter() - t_rec
         timings["scan"] = time.perf_counter() - t
 

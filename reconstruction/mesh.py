@@ -42,6 +42,16 @@ class ObjectMesh:
     """(H, W, 3) uint8 RGB texture map."""
 
 
+def mesh_in_frame(mesh: ObjectMesh, T_new_obj: np.ndarray) -> ObjectMesh:
+    """The same mesh with its coordinates in another frame: `T_new_obj` maps the mesh's object
+    frame into the new one (e.g. a scan's `T_true_scan`); colours, faces and texture unchanged."""
+    from dataclasses import replace
+
+    T = np.asarray(T_new_obj, dtype=np.float64)
+    return replace(mesh, vertices=mesh.vertices @ T[:3, :3].T + T[:3, 3], vertex_normals=mesh.vertex_normals @ T[:3, :3].T,
+                   T_up_obj=mesh.T_up_obj @ np.linalg.inv(T))
+
+
 def _legacy(v, f, c=None):
     import open3d as o3d
 

@@ -6,7 +6,6 @@ the run folder; nothing here knows about the command line.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,30 +16,15 @@ from app.bop.dataset import load_scene_frame
 from app.core.errors import AppError
 from app.estimation.scene_estimate import estimate_scene
 from app.evaluation.metrics import mssd, symmetry_transforms
-from app.geometry.board import load_board
 from app.geometry.depth import project
 from app.geometry.transforms import rotate_vectors, rotation_error_deg, transform_points
 from app.library.library import ObjectLibrary
 from app.registration import register_object
-from app.sim.synth import synthesize
 from app.studies.grasp_trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
-from reconstruction.evaluate import reconstruction_errors
-from reconstruction.measure import true_mesh_of_bop_scene
-from reconstruction.scan import ScanOptions, reconstruct, write_outputs
+from reconstruction.sim_scan import ScanOutcome, reconstruct_scan, scan_chamfer_mm, simulate_scan  # noqa: F401 - the demo's scan stage
 
 MESH_FORMATS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
 BOP_THRESHOLDS = np.arange(0.05, 0.51, 0.05)
-
-
-@dataclass
-class ScanOutcome:
-    mesh_path: Path
-    report: dict
-    chamfer_mm: dict | None = None
-    """{'scan_to_true', 'true_to_scan', 'mean'} in mm, where the true mesh is known (simulation)."""
-    seconds: float = 0.0
-    T_true_scan: np.ndarray | None = None
-    """Pose of the scanned mesh's frame in the true object's frame (simulated scans only)."""
 
 
 @dataclass
@@ -64,56 +48,6 @@ def check_mesh_file(path: Path) -> Path:
     if path.suffix.lower() not in MESH_FORMATS:
         raise AppError(f"unknown mesh format '{path.suffix}' for {path}; use one of {', '.join(MESH_FORMATS)}")
     return path
-
-
-def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: int, height: int,
-                  pose: str = "upright") -> Path:
-    """Render a scan of `object_name` on the default ChArUco board; returns the scene folder.
-
-    `pose` 'flipped' turns the object over first (the second pass of a two-sided scan)."""
-    synthesize("scan", work, scenes=1, images_per_scene=frames, seed=seed, width=width, height=height,
-               scan_object=object_name, scan_pose=pose, split_name="test", progress=True)
-    return work / "test" / "000000"
-
-
-def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: float = 0.002) -> ScanOutcome:
-    """Reconstruct one scan folder, or several passes over one object (fused in the first's frame)."""
-    t0 = time.perf_counter()
-    dirs = [Path(d) for d in scan_dirs] if isinstance(scan_dirs, list | tuple) else [Path(scan_dirs)]
-    for d in dirs:
-        if not d.is_dir():
-            raise AppError(f"scan folder {d} does not exist")
-    scan_dir = dirs[0]
-    if board is None:
-        if not (scan_dir / "board.json").is_file():
-            raise AppError(f"{scan_dir} has no board.json; pass --board board.json (the board you printed)")
-        board = scan_dir / "board.json"
-    spec = load_board(board)
-    result = reconstruct(dirs, spec, ScanOptions(voxel_size=voxel), progress=True)
-    write_outputs(result, out_dir, overwrite=True)
-    chamfer, T_true_scan = None, None
-    if (scan_dir / "scene_gt.json").is_file() and (scan_dir / "gt" / "board_pose.json").is_file():
-        from reconstruction.measure import true_pose_of_bop_scene
-
-        chamfer = scan_chamfer_mm(scan_dir, result)
-        T_up_true, _, _ = true_pose_of_bop_scene(scan_dir)
-        T_true_scan = np.linalg.inv(T_up_true) @ result.mesh.T_up_obj
-    return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0, T_true_scan)
-
-
-def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
-    """Chamfer (mm, both directions) and colour error of the scan against the simulated object.
-
-    Uses `reconstruction.evaluate` (board-up frame, the unseen bottom left out of completeness).
-    """
-    try:
-        true_mesh, _ = true_mesh_of_bop_scene(scan_dir)
-    except (OSError, KeyError, StopIteration, ValueError):
-        return None
-    m = result.mesh
-    e = reconstruction_errors(m.vertices + m.T_up_obj[:3, 3], m.faces, m.vertex_colors, true_mesh)
-    return {"scan_to_true": e["chamfer_rec_to_true_mm"]["mean"], "true_to_scan": e["chamfer_true_to_rec_mm"]["mean"],
-            "mean": e["chamfer_mm"], "colour_mae_rgb": e["colour_mae_rgb"]}
 
 
 # ----------------------------------------------------------------------------- register
