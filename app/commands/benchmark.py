@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import output_folder, positive_float
+from app.core.validate import output_folder, positive_float, positive_int
 
 HELP = "regenerate the benchmark datasets and the report with the paper's tables"
 
@@ -30,6 +30,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-minutes", type=positive_float, default=None,
                         help="stop adding images when this much time is spent (methods advance together, so the "
                              "report covers the same first images for all); a rerun resumes")
+    parser.add_argument("--models", choices=("true", "scanned", "both"), default="true",
+                        help="rate with the datasets' true meshes (default), with each object's own simulated "
+                             "two-sided scan (the demo's, built once into DATASET/library-scanned-KEY), or both side "
+                             "by side; poses are always scored against the true models' ground truth")
+    parser.add_argument("--scan-frames", type=positive_int, default=None,
+                        help="with --models scanned|both: simulated scan frames per pass (default: the demo's 24)")
     parser.add_argument("--report-only", action="store_true",
                         help="only rewrite OUT/report.md (and the plot) from OUT/report.json")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -65,6 +71,10 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
         kw["methods"] = ms
+    if args.scan_frames is not None:
+        from app.studies.scanned_library import ScanSettings
+
+        kw["scan_settings"] = ScanSettings(frames=args.scan_frames)
     from app.commands.estimator_flags import estimator_config, scorer_of
     from app.studies.parallel import pool_from_args
 
@@ -74,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
                                      regenerate=args.regenerate,
                                      time_budget_s=args.budget_minutes * 60 if args.budget_minutes else None,
                                      progress=not args.quiet, weights=scorer_of(args), pool=pool,
-                                     config=estimator_config(args), **kw)
+                                     config=estimator_config(args), models=args.models, **kw)
     except KeyboardInterrupt:
         print(f"interrupted; runs finished so far are kept under {args.out}/runs and resume on the next call",
               file=sys.stderr)

@@ -18,7 +18,7 @@ import hashlib
 import io as _io
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -30,11 +30,18 @@ from app.core.errors import AppError
 from app.core.io import atomic_write_bytes, atomic_write_json, atomic_write_text, to_jsonable
 from app.estimation.config import EstimatorConfig, PPFConfig
 from app.evaluation.ar import eval_dataset, evaluate
+from app.library import ObjectLibrary
 from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
 from app.studies.bop_runner import library_name, prepare_library, run_bop, stages_path
 from app.studies.hypothesis_cache import CachedEstimator
 from app.studies.parallel import WorkerLost
 from app.studies.run_names import run_name
+from app.studies.scanned_library import ScanSettings, build_scanned_library
+
+MODELS = ("true", "scanned", "both")
+"""`--models`: rate with the datasets' true meshes, with each object's own simulated scan
+(`app.studies.scanned_library`), or both side by side. Every pose is scored against the dataset's
+ground truth with its true models."""
 
 
 @dataclass(frozen=True)
@@ -206,6 +213,36 @@ def _library_getter(ds_dir: Path, obj_ids: list[int], progress: bool):
     return get
 
 
+def _scanned_getter(library: Path):
+    lib = ObjectLibrary(library)
+    cache: dict = {}
+
+    def get(obj_id: int):
+        if obj_id not in cache:
+            cache[obj_id] = lib.load(library_name(obj_id))
+        return cache[obj_id]
+
+    return get
+
+
+def scanned_library_dir(ds_dir: Path, settings: ScanSettings) -> Path:
+    """Where a dataset's scanned library lives, beside its true one, keyed by the scan settings."""
+    return Path(ds_dir) / f"library-scanned-{settings.key()}"
+
+
+def _scan_summary(figures: dict) -> dict:
+    """Per object: the scan's Chamfer / colour figures and its model, for the report."""
+    out = {}
+    for o, f in figures.items():
+        c = f.get("chamfer_mm") or {}
+        out[str(o)] = {"object": f["object"], "scan_to_true_mm": c.get("scan_to_true"),
+                       "true_to_scan_mm": c.get("true_to_scan"), "colour_mae_rgb": c.get("colour_mae_rgb"),
+                       "frame_check_mm": f.get("frame_check_mm"), "n_points": f.get("n_points"),
+                       "diameter_mm": f.get("diameter_mm"), "true_diameter_mm": f.get("true_diameter_mm"),
+                       "pass_fitness": [p.get("fitness") for p in f.get("passes", [])[1:]]}
+    return out
+
+
 def run_benchmark(
     out: Path | str,
     quick: bool = False,
@@ -225,8 +262,19 @@ def run_benchmark(
     weights: Path | str | None = None,
     pool=None,
     config=None,
+    models: str = "true",
+    scan_settings: ScanSettings | None = None,
 ) -> dict:
     """Everything above; returns the report dict (also written as report.json / report.md).
+
+    `models` (`MODELS`): 'scanned' rates every benchmark with each object's own simulated scan
+    instead of its true mesh (`build_scanned_library`, `scan_settings`, default the demo's scan;
+    the library is kept in DATASET/library-scanned-KEY, KEY a hash of the settings), with its own
+    hypothesis cache (OUT/cache/NAME-scanned-KEY) and runs (OUT/runs/NAME-scanned-KEY), so the
+    two never mix; the poses are scored against the dataset's ground truth with its true models.
+    Its results go to `benchmarks[NAME]["scanned"]`; 'both' runs the two side by side (the
+    ablations, sweep and pictures with the true meshes only). An injected `get_object` serves
+    both kinds.
 
     `weights`: the scorer to rate with (default: the shipped one); `config`: the estimator's
     `EstimatorConfig` (default: its defaults). Each run's CSV is named by its method, settings and
@@ -244,6 +292,10 @@ def run_benchmark(
     The pictures are drawn in this process.
     """
     out = Path(out)
+    if models not in MODELS:
+        raise AppError(f"unknown --models {models!r}; choose one of {', '.join(MODELS)}")
+    kinds = ("true", "scanned") if models == "both" else (models,)
+    scan_settings = scan_settings or ScanSettings()
     if pool is not None:
         chunk_images *= pool.workers
     out.mkdir(parents=True, exist_ok=True)
@@ -254,7 +306,8 @@ def run_benchmark(
     deadline = t0 + time_budget_s if time_budget_s else None
     scorer, tag = _scorer_and_tag(weights, methods)
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
-                    + (" --quick" if quick else "") + (f" --weights {weights}" if weights else ""),
+                    + (" --quick" if quick else "") + (f" --weights {weights}" if weights else "")
+                    + (f" --models {models}" if models != "true" else ""),
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag},
                     "environment": environment()}
     config = config or EstimatorConfig()
@@ -267,30 +320,45 @@ def run_benchmark(
         ds_dir = ensure_dataset(spec, datasets_dir, quick, regenerate, make_dataset)
         targets = BopDataset(ds_dir).targets("test")
         images = sorted({(t.scene_id, t.im_id) for t in targets})
-        run_dir = out / "runs" / spec.name
-        est = estimator if estimator is not None else CachedEstimator(out / "cache" / spec.name)
-        lib = ds_dir / "library"
-        get = get_object or _library_getter(ds_dir, sorted({t.obj_id for t in targets}), progress)
-        run_get = get if pool is None else get_object  # workers load from the library themselves
+        obj_ids = sorted({t.obj_id for t in targets})
+        variants: dict[str, dict] = {}
+        if "true" in kinds:
+            run_dir = out / "runs" / spec.name
+            est = estimator if estimator is not None else CachedEstimator(out / "cache" / spec.name)
+            lib = ds_dir / "library"
+            get = get_object or _library_getter(ds_dir, obj_ids, progress)
+            run_get = get if pool is None else get_object  # workers load from the library themselves
+            variants["true"] = {"run_dir": run_dir, "est": est, "lib": lib, "run_get": run_get}
+        if "scanned" in kinds:
+            skey = scan_settings.key()
+            slib = scanned_library_dir(ds_dir, scan_settings)
+            figures = build_scanned_library(ds_dir, slib, scan_settings, obj_ids=obj_ids, progress=progress)
+            sget = get_object or _scanned_getter(slib)
+            variants["scanned"] = {
+                "run_dir": out / "runs" / f"{spec.name}-scanned-{skey}",
+                "est": estimator if estimator is not None else CachedEstimator(out / "cache" / f"{spec.name}-scanned-{skey}"),
+                "lib": slib, "run_get": sget if pool is None else get_object, "figures": figures}
         bench_deadline = None
         if deadline is not None:
             now = time.perf_counter()
             bench_deadline = now + 0.85 * max(deadline - now, 0.0) / (len(benchmarks) - i_spec)
-        errors: dict[str, str] = {}
+        all_errors: dict[str, dict[str, str]] = {kind: {} for kind in variants}
         k = 0
         while k < len(images):
             k = min(k + chunk_images, len(images))
-            for m in methods:
-                if m in errors:
-                    continue
-                try:
-                    run_bop(ds_dir, m, csv(run_dir, m), library_dir=lib, estimator=est, limit=k,
-                            get_object=run_get, progress=progress, scorer=scorer if m.endswith("+zephyr") else None,
-                            pool=pool, config=config)
-                except WorkerLost:
-                    raise
-                except (ImportError, NotImplementedError, AppError) as e:
-                    errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
+            for kind, v in variants.items():
+                errors = all_errors[kind]
+                for m in methods:
+                    if m in errors:
+                        continue
+                    try:
+                        run_bop(ds_dir, m, csv(v["run_dir"], m), library_dir=v["lib"], estimator=v["est"], limit=k,
+                                get_object=v["run_get"], progress=progress,
+                                scorer=scorer if m.endswith("+zephyr") else None, pool=pool, config=config)
+                    except WorkerLost:
+                        raise
+                    except (ImportError, NotImplementedError, AppError) as e:
+                        errors[m] = f"{type(e).__name__}: {e}"  # a stage not built yet or missing weights
             if bench_deadline is not None and time.perf_counter() > bench_deadline:
                 break
         limit = None if k >= len(images) else k
@@ -299,11 +367,25 @@ def run_benchmark(
         res: dict = {"dataset": str(ds_dir), "n_targets": n_eval, "n_targets_dataset": len(targets),
                      "n_images": k, "n_images_dataset": len(images), "min_targets": spec.min_targets,
                      "paper": spec.paper, "methods": {}}
-        for m in methods:
-            if m in errors:
-                res["methods"][m] = {"method": m, "error": errors[m]}
-            else:
-                res["methods"][m] = _evaluate_run(sub, csv(run_dir, m), m)
+        for kind, v in variants.items():
+            errors = all_errors[kind]
+            into = res["methods"] if kind == "true" else {}
+            for m in methods:
+                if m in errors:
+                    into[m] = {"method": m, "error": errors[m]}
+                else:
+                    into[m] = _evaluate_run(sub, csv(v["run_dir"], m), m)
+            if kind == "scanned":
+                res["scanned"] = {"library": str(v["lib"]), "settings": asdict(scan_settings), "settings_key": skey,
+                                  "methods": into, "scans": _scan_summary(v["figures"]),
+                                  "ratio_to_true": {m: into[m]["AR"] / res["methods"][m]["AR"] for m in methods
+                                                    if into[m].get("AR") is not None
+                                                    and (res["methods"].get(m) or {}).get("AR")}}
+        if "true" not in variants:
+            report["benchmarks"][spec.name] = res
+            report["seconds"] = time.perf_counter() - t0
+            _write_report(out, report)
+            continue
         # The paper refines only the top-rated pose; our default refines the best k and rates them
         # again (EstimatorConfig.refine.top_k). Both are reported, on the same hypotheses.
         res["refine_ablation"] = {"default_k": refine_k, "methods": {}}
@@ -401,6 +483,40 @@ def _fmt(x, nd=3) -> str:
     return f"{x:.{nd}f}" if isinstance(x, (int, float)) else str(x)
 
 
+def _per_object_ar(r: dict | None) -> dict:
+    return {str(o): v.get("AR") for o, v in ((r or {}).get("per_object") or {}).items()}
+
+
+def scanned_markdown(report: dict) -> list[str]:
+    """The scanned-model section: AR ratio scanned / true and, per object, its scan and AR."""
+    L = ["", "## Scanned models: every object through its own simulated scan", "",
+         "Each test object scanned as the demo does (`app.studies.scanned_library`: the simulator's two-sided "
+         "scan, reconstructed, placed in the true object's frame with the scan's ground truth, registered with the "
+         "dataset's symmetries); the methods rate the same scenes with these models, and the poses are scored "
+         "against the ground truth with the true models. Chamfer: mean mm, scan -> true (accuracy) / true -> scan "
+         "(completeness, the board contact left out); colour MAE on 0-255 against the albedo.", ""]
+    for n, b in report["benchmarks"].items():
+        sc = b.get("scanned")
+        if not sc:
+            continue
+        st = sc.get("settings") or {}
+        L += [f"**{n}** (scan: {st.get('frames')} frames per pass, {'+'.join(st.get('passes', []))}, "
+              f"{st.get('width')}x{st.get('height')}, seed {st.get('seed')}; library `{sc['library']}`)", ""]
+        for m, q in (sc.get("ratio_to_true") or {}).items():
+            L.append(f"- {m}: AR scanned / true = {_fmt(sc['methods'][m]['AR'])} / {_fmt(b['methods'][m]['AR'])} "
+                     f"= **{_fmt(q)}**")
+        m = "both+zephyr" if "both+zephyr" in sc["methods"] else next(iter(sc["methods"]), None)
+        ar_t, ar_s = _per_object_ar(b["methods"].get(m)), _per_object_ar(sc["methods"].get(m))
+        L += ["", f"| obj | object | Chamfer scan->true / true->scan mm | colour MAE | model points | "
+              f"{m} AR true | {m} AR scanned |", "|---|---|---|---|---|---|---|"]
+        for o, f in (sc.get("scans") or {}).items():
+            L.append(f"| {o} | {f['object']} | {_fmt(f.get('scan_to_true_mm'), 2)} / {_fmt(f.get('true_to_scan_mm'), 2)} "
+                     f"| {_fmt(f.get('colour_mae_rgb'), 1)} | {f.get('n_points')} | {_fmt(ar_t.get(str(o)))} "
+                     f"| {_fmt(ar_s.get(str(o)))} |")
+        L.append("")
+    return L
+
+
 def report_markdown(report: dict) -> str:
     names = list(report["benchmarks"])
     L = ["# ZePHyR benchmark report", "",
@@ -423,20 +539,31 @@ def report_markdown(report: dict) -> str:
     L += ["", "## Table 1 analogue (AR)", "",
           "| method | " + " | ".join(f"{n} AR | {n} s/img | paper (real)" for n in names) + " |",
           "|---|" + "---|---|---|" * len(names)]
+    scanned = any("scanned" in report["benchmarks"][n] for n in names)
     for m in TABLE1:
-        cells = []
-        for n in names:
-            r = report["benchmarks"][n]["methods"].get(m, {})
-            if "error" in r:
-                cells += ["n/a", "n/a", _fmt(report["benchmarks"][n]["paper"].get(m))]
-            else:
-                cells += [_fmt(r.get("AR")), _fmt(r.get("time_per_image"), 2), _fmt(report["benchmarks"][n]["paper"].get(m))]
-        L.append(f"| {m} | " + " | ".join(cells) + " |")
+        rows = [("true", m)] if not scanned or any(m in report["benchmarks"][n]["methods"] for n in names) else []
+        if any(m in (report["benchmarks"][n].get("scanned") or {}).get("methods", {}) for n in names):
+            rows.append(("scanned", f"{m} (scanned)"))
+        for kind, label in rows:
+            cells = []
+            for n in names:
+                b = report["benchmarks"][n]
+                ms = b["methods"] if kind == "true" else (b.get("scanned") or {}).get("methods", {})
+                r = ms.get(m, {})
+                paper = _fmt(b["paper"].get(m)) if kind == "true" else "—"
+                if "error" in r:
+                    cells += ["n/a", "n/a", paper]
+                else:
+                    cells += [_fmt(r.get("AR")), _fmt(r.get("time_per_image"), 2), paper]
+            L.append(f"| {label} | " + " | ".join(cells) + " |")
     errs: dict[str, list[str]] = {}
     for n in names:
         for m, r in report["benchmarks"][n]["methods"].items():
             if "error" in r:
                 errs.setdefault(r["error"], []).append(f"{n} {m}")
+        for m, r in (report["benchmarks"][n].get("scanned") or {}).get("methods", {}).items():
+            if "error" in r:
+                errs.setdefault(r["error"], []).append(f"{n} {m} (scanned)")
     if errs:
         L += [""] + [f"Not run ({', '.join(who)}): {e}" for e, who in errs.items()]
     L += ["", "### AR components", "", "| benchmark | method | AR_VSD | AR_MSSD | AR_MSPD | failed targets |",
@@ -445,10 +572,18 @@ def report_markdown(report: dict) -> str:
         for m, r in report["benchmarks"][n]["methods"].items():
             if "error" not in r:
                 L.append(f"| {n} | {m} | {_fmt(r['AR_VSD'])} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} | {r['n_failed']} |")
+        for m, r in (report["benchmarks"][n].get("scanned") or {}).get("methods", {}).items():
+            if "error" not in r:
+                L.append(f"| {n} | {m} (scanned) | {_fmt(r['AR_VSD'])} | {_fmt(r['AR_MSSD'])} | {_fmt(r['AR_MSPD'])} "
+                         f"| {r['n_failed']} |")
+    if scanned:
+        L += scanned_markdown(report)
     L += ["", "## Hypothesis ablation (AR by hypothesis source and rating)", "",
           "Generator = the source's own ranking; oracle = the hypothesis closest to GT (upper bound of any rater).", ""]
     for n in names:
         ms = report["benchmarks"][n]["methods"]
+        if not ms:  # scanned models only
+            continue
 
         def ar(m, ms=ms):
             r = ms.get(m)
