@@ -2,7 +2,8 @@
 
 For every object of a BOP dataset made by our simulator (its `objects.json` names the catalogue
 object of each obj id): the demo's simulated two-sided scan (`reconstruction.sim_scan`: the same
-frames per pass, resolution, upright + flipped passes), its reconstruction, the scanned mesh moved
+frames per pass, resolution, upright + flipped passes), its reconstruction (the first pass alone
+where the second pass's alignment is refused, recorded as `refused_pass`), the scanned mesh moved
 into the TRUE object's frame with the scan's ground truth `T_true_scan` (so that a pose of the
 scanned model compares directly with the dataset's ground truth, and the dataset's symmetries
 apply), registered under `library_name(obj_id)`. The benchmark then rates its scenes with these
