@@ -28,11 +28,13 @@ class Alignment:
     ransac_fitness: float
 
 
-def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float):
+def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float, colours: np.ndarray | None = None):
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    if colours is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours, np.float64), 0, 1))
     return pc.voxel_down_sample(voxel)
 
 
@@ -47,10 +49,12 @@ class PartialScanAligner:
     """
 
     def __init__(self, source_pts, source_nrm, target_pts, target_nrm, voxel: float = 0.002,
-                 feature_voxel: float = 0.004):
+                 feature_voxel: float = 0.004, source_col=None, target_col=None):
         self.voxel, self.feature_voxel = voxel, feature_voxel
-        self.src = _cloud(source_pts, source_nrm, voxel)
-        self.tgt = _cloud(target_pts, target_nrm, voxel)
+        self.has_colour = source_col is not None and target_col is not None
+        self.src = _cloud(source_pts, source_nrm, voxel, source_col if self.has_colour else None)
+        self.tgt = _cloud(target_pts, target_nrm, voxel, target_col if self.has_colour else None)
+        self._tgt_tree = None
         self.src_c = _cloud(source_pts, source_nrm, feature_voxel)
         self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel)
         self._features = None
@@ -85,6 +89,39 @@ class PartialScanAligner:
             reg.RANSACConvergenceCriteria(200000, 0.9995))
         return self.refine(r.transformation, ransac_fitness=float(r.fitness))
 
+    def colour_residual(self, T: np.ndarray) -> tuple[float | None, float]:
+        """(residual, share): how far the source's colours are from the target's where `T` puts
+        them on it, and the share of source points within 2 x voxel of a target point (the
+        fitness, without ICP). The residual is the mean distance of the two chromaticities
+        (r, g, b) / (r + g + b) over those pairs: shading changes the brightness of a surface
+        between the passes (it faces the light another way once turned over) but hardly its
+        hue, and a wrong twin that keeps every face towards the light it had matched the raw
+        colours better than the right pose did (measured: a labelled can). None without colours
+        or where fewer than 200 points pair."""
+        from scipy.spatial import cKDTree
+
+        if not self.has_colour:
+            return None, 0.0
+        if self._tgt_tree is None:
+            self._tgt_tree = cKDTree(np.asarray(self.tgt.points))
+            self._chroma = (_chroma(np.asarray(self.src.colors)), _chroma(np.asarray(self.tgt.colors)))
+        p = np.asarray(self.src.points) @ T[:3, :3].T + T[:3, 3]
+        d, j = self._tgt_tree.query(p, distance_upper_bound=2 * self.voxel)
+        ok = np.isfinite(d)
+        share = float(ok.mean()) if len(ok) else 0.0
+        if ok.sum() < 200:
+            return None, share
+        a, b = self._chroma[0][ok], self._chroma[1][j[ok]]
+        return float(np.linalg.norm(a - b, axis=1).mean()), share
+
+    def target_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centroid, 3x3 rows = principal axes) of the target surface: where a shape's turns
+        about itself (a box's half turns, a can's axis) are looked for."""
+        P = np.asarray(self.tgt.points)
+        c = P.mean(0)
+        _, _, vt = np.linalg.svd(P - c, full_matrices=False)
+        return c, vt
+
     def rotation_starts(self) -> list[Alignment]:
         """ICP from the 60 rotations of the icosahedral group (neighbours ~ 40 deg apart)."""
         from scipy.spatial.transform import Rotation
@@ -98,6 +135,22 @@ class PartialScanAligner:
             T[:3, 3] = ct - R @ cs
             out.append(self.refine(T, start_distance=10 * self.feature_voxel))
         return out
+
+
+def _chroma(colours: np.ndarray) -> np.ndarray:
+    """(r, g, b) / (r + g + b), with the sum floored at 0.1 (near black the hue is noise)."""
+    return colours / np.maximum(colours.sum(1, keepdims=True), 0.1)
+
+
+def turn(T: np.ndarray, axis: np.ndarray, centre: np.ndarray, angle: float) -> np.ndarray:
+    """`T` followed by a turn of `angle` (radians) about `axis` through `centre`."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle).as_matrix()
+    D = np.eye(4)
+    D[:3, :3] = R
+    D[:3, 3] = centre - R @ centre
+    return D @ T
 
 
 def align_partial_scans(source_pts: np.ndarray, source_nrm: np.ndarray, target_pts: np.ndarray,

@@ -27,7 +27,7 @@ from app.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, to_js
 from app.core.validate import check_intrinsics
 from app.geometry.board import BoardSpec, T_up_board, board_size_m
 from app.geometry.transforms import look_at
-from reconstruction.align import PartialScanAligner, distinct, seen_through, window_min_depth
+from reconstruction.align import PartialScanAligner, distinct, seen_through, turn, window_min_depth
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import (
     FusionBox,
@@ -87,6 +87,15 @@ class ScanOptions:
     """... and at most this share of either pass lies where the other pass saw empty space."""
     alignment_tries: int = 8
     """RANSAC seeds tried per later pass (besides ICP from 60 rotations)."""
+    colour_alignment: bool = True
+    """Let the colours choose among the poses the shape allows (see `_turn_by_colour`)."""
+    colour_tries: int = 6
+    """Poses the colours judge beside the geometric choice, and poses refined (`_turn_by_colour`)."""
+    colour_turn_deg: float = 10.0
+    """Step of the turns about the first pass's principal axes that the colours judge."""
+    colour_ratio: float = 0.6
+    """A pose other than the geometric choice is taken only where its colour residual is below
+    this share of the geometric choice's (an even colour never tells poses apart this clearly)."""
 
 
 @dataclass
@@ -279,14 +288,16 @@ def _fuse(frames, options: ScanOptions, progress: bool):
 
 
 def _partial_surface(p: _Pass, spec: BoardSpec, options: ScanOptions, progress: bool):
-    """(points, outward normals) of one pass's fused surface above its board, for alignment."""
-    dv, df, _, _, _ = _fuse(p.frames(), options, progress)
+    """(points, outward normals, colours 0-1) of one pass's fused surface above its board, for
+    alignment."""
+    dv, df, dc, _, _ = _fuse(p.frames(), options, progress)
     if len(df) < 20:
         raise AppError(f"the scan {p.scan_dir} fused to no surface; check that the object is on the board")
     _, dn = outward_normals(dv, df)
     half = np.array(board_size_m(spec)) / 2
     keep = (dv[:, 2] > options.z_cut + 2 * options.voxel_size) & (np.abs(dv[:, :2]) < half).all(1)
-    return dv[keep], dn[keep]
+    dc = dc if dc.shape[1:] == (3,) else np.full((len(dv), 3), 0.5)
+    return dv[keep], dn[keep], dc[keep]
 
 
 def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, progress: bool) -> list[dict]:
@@ -300,24 +311,32 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
         return [(window_min_depth(d), K, np.linalg.inv(T)) for d, K, T in zip(q.depths, q.Ks, q.T_up_cams, strict=True)]
 
     surfaces = [_partial_surface(p, spec, options, progress) for p in passes]
-    p0, (pts0, nrm0) = passes[0], surfaces[0]
+    p0, (pts0, nrm0, col0) = passes[0], surfaces[0]
     views0 = views(p0)
     out = [{"scan_dir": str(p0.scan_dir), "T_pass0_pass": np.eye(4), "fitness": 1.0, "rmse_mm": 0.0}]
-    for p, (pts, nrm) in zip(passes[1:], surfaces[1:], strict=True):
-        aligner = PartialScanAligner(pts, nrm, pts0, nrm0, voxel=options.voxel_size)
+    for p, (pts, nrm, col) in zip(passes[1:], surfaces[1:], strict=True):
+        aligner = PartialScanAligner(pts, nrm, pts0, nrm0, voxel=options.voxel_size,
+                                     source_col=col if options.colour_alignment else None, target_col=col0)
         candidates = [aligner.ransac(seed) for seed in range(options.alignment_tries)] + aligner.rotation_starts()
         views_p = views(p)
-        best = None
-        for a in distinct(candidates):
-            T_inv = np.linalg.inv(a.T)
-            seen = max(seen_through(pts @ a.T[:3, :3].T + a.T[:3, 3], nrm @ a.T[:3, :3].T, views0),
+
+        def seen_of(T, pts=pts, nrm=nrm, views_p=views_p):
+            T_inv = np.linalg.inv(T)
+            return max(seen_through(pts @ T[:3, :3].T + T[:3, 3], nrm @ T[:3, :3].T, views0),
                        seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3], nrm0 @ T_inv[:3, :3].T, views_p))
-            if best is None or a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
+
+        scored = [(a, seen_of(a.T)) for a in distinct(candidates)]
+        best = scored[0]
+        for a, seen in scored[1:]:
+            if a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
                 best = (a, seen)
+        colour = {}
+        if aligner.has_colour:
+            best, colour = _turn_by_colour(aligner, scored, best, seen_of, options)
         a, seen = best
         rec = {"scan_dir": str(p.scan_dir), "T_pass0_pass": a.T, "fitness": a.fitness,
                "rmse_mm": a.rmse_m * 1000, "ransac_fitness": a.ransac_fitness,
-               "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen}
+               "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen, **colour}
         if a.fitness < options.min_alignment_fitness or seen > options.max_seen_through:
             raise AppError(
                 f"could not align the scan {p.scan_dir} to {p0.scan_dir}: after registration {a.fitness:.0%} of "
@@ -327,6 +346,70 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
                 "but with its sides in view in both (scan the sides, not only the top and the underside)")
         out.append(rec)
     return out
+
+
+def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen_of, options: ScanOptions):
+    """((alignment, seen-through), report fields): the pose of a later pass whose colours agree
+    best with the first pass's, among those the shape allows, or the geometric choice `best`.
+
+    The geometry cannot tell a box or a can from its turned twin, and fitness even prefers the
+    wrong twin: turned back the way it came, the flipped pass lies wholly on the upright pass's
+    surface (fitness 1.00), where the right pose leaves its underside where the upright pass
+    could not look (0.6); neither puts surface where a camera saw empty space. The fused texture
+    then mixes the label with its turned copy, and the underside is never added. The colours
+    tell them apart (`PartialScanAligner.colour_residual`, on hue: shading differs between
+    the passes). Candidates: the geometric choice and the `colour_tries` candidates whose colours
+    agree best among those that pass the refusal rules, each also turned about the first pass's
+    principal axes in `colour_turn_deg` steps (a can's label may sit at any angle about its
+    axis) where the turn keeps 90 % of its fitness; the `colour_tries` best of those are refined
+    by ICP and checked by the refusal rules again, the winner's angle is refined by smaller
+    turns, and it is taken if its residual is below `colour_ratio` x the geometric choice's;
+    otherwise (an untextured object: every pose gives about the same residual) the geometric
+    choice stays as it was."""
+    def admissible(a, seen):
+        return a.fitness >= options.min_alignment_fitness and seen <= options.max_seen_through
+
+    r_geo, _ = aligner.colour_residual(best[0].T)
+    info = {"colour_residual_geometric": r_geo, "colour_residual": r_geo, "turned_by_colour": False}
+    if r_geo is None or not admissible(*best):
+        return best, info
+    rated = sorted(((r, i, a) for i, (a, seen) in enumerate(scored) if admissible(a, seen) and a is not best[0]
+                    for r in [aligner.colour_residual(a.T)[0]] if r is not None), key=lambda t: t[:2])
+    bases = [best[0]] + [a for _, _, a in rated[:options.colour_tries]]
+    centre, axes = aligner.target_axes()
+    steps = np.deg2rad(np.arange(options.colour_turn_deg, 360 - 1e-6, options.colour_turn_deg))
+    turned = []
+    for b in bases:
+        turned.append((aligner.colour_residual(b.T)[0], len(turned), b.T))
+        for ax in axes:
+            for ang in steps:
+                T = turn(b.T, ax, centre, ang)
+                r, share = aligner.colour_residual(T)
+                if r is not None and share >= 0.9 * b.fitness:
+                    turned.append((r, len(turned), T))
+    turned.sort(key=lambda t: t[:2])
+    pool = []
+
+    def consider(T):
+        a = aligner.refine(T)
+        seen = seen_of(a.T)
+        r, _ = aligner.colour_residual(a.T)
+        if r is not None and admissible(a, seen):
+            pool.append((r, len(pool), a, seen))
+
+    for _, _, T in turned[:options.colour_tries]:
+        consider(T)
+    if not pool:
+        return best, info
+    win = min(pool, key=lambda t: t[:2])
+    for ax in axes:
+        for ang in np.deg2rad([-0.5, -0.25, 0.25, 0.5]) * options.colour_turn_deg:
+            consider(turn(win[2].T, ax, centre, ang))
+    r, _, a, seen = min(pool, key=lambda t: t[:2])
+    if r < options.colour_ratio * r_geo:
+        info.update(colour_residual=r, turned_by_colour=True)
+        return (a, seen), info
+    return best, info
 
 
 def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptions = ScanOptions(),

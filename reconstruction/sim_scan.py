@@ -74,7 +74,6 @@ def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: 
         board = scan_dir / "board.json"
     spec = load_board(board)
     result = reconstruct(dirs, spec, ScanOptions(voxel_size=voxel), progress=progress)
-    write_outputs(result, out_dir, overwrite=True)
     chamfer, T_true_scan = None, None
     if (scan_dir / "scene_gt.json").is_file() and (scan_dir / "gt" / "board_pose.json").is_file():
         from reconstruction.measure import true_pose_of_bop_scene
@@ -82,8 +81,28 @@ def reconstruct_scan(scan_dirs: Path | list[Path], board, out_dir: Path, voxel: 
         chamfer = scan_chamfer_mm(scan_dir, result)
         T_up_true, _, _ = true_pose_of_bop_scene(scan_dir)
         T_true_scan = np.linalg.inv(T_up_true) @ result.mesh.T_up_obj
+        for d, rec in zip(dirs[1:], result.report.get("passes", [])[1:], strict=False):
+            rec["gt_error"] = pass_alignment_error(T_up_true, d, rec["T_pass0_pass"])
+    write_outputs(result, out_dir, overwrite=True)
     return ScanOutcome(Path(out_dir) / "mesh.obj", result.report, chamfer, time.perf_counter() - t0, T_true_scan,
                        mesh=result.mesh)
+
+
+def pass_alignment_error(T_up0_true: np.ndarray, pass_dir: Path, T_pass0_pass) -> dict | None:
+    """{'deg', 'mm'}: how far a later pass's alignment onto the first is from the simulated truth
+    (the object's true pose in each pass's board-up frame; includes the board poses' errors).
+    `T_up0_true`: the object's true pose in the first pass's board-up frame."""
+    from reconstruction.measure import true_pose_of_bop_scene
+
+    try:
+        T_upk_true, _, _ = true_pose_of_bop_scene(pass_dir)
+    except (OSError, KeyError, StopIteration, ValueError):
+        return None
+    T_gt = T_up0_true @ np.linalg.inv(T_upk_true)
+    T = np.asarray(T_pass0_pass, np.float64)
+    c = (np.trace(T[:3, :3].T @ T_gt[:3, :3]) - 1) / 2
+    return {"deg": float(np.degrees(np.arccos(np.clip(c, -1, 1)))),
+            "mm": float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)}
 
 
 def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:

@@ -38,8 +38,14 @@ from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
 from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, reconstruct_scan, simulate_scan
 
-SCAN_VERSION = 1
-"""Part of the settings key: raised when the scan or its placement changes for the same settings."""
+SCAN_VERSION = 2
+"""Part of the settings key: raised when the scan or its placement changes for the same settings
+(2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`)."""
+
+PASS_FIGURES = ("fitness", "rmse_mm", "seen_through", "turned_by_colour", "colour_residual_geometric",
+                "colour_residual", "gt_error")
+"""What LIB_scans.json keeps of each pass's alignment (`scan.reconstruct`'s report; gt_error: against
+the simulated truth, `sim_scan.pass_alignment_error`)."""
 
 
 @dataclass(frozen=True)
@@ -157,7 +163,7 @@ def build_scanned_library(dataset_dir: Path | str, out_library: Path | str, sett
         figures[obj_id] = {
             "object": name, "settings": asdict(settings), "settings_key": key,
             "chamfer_mm": scan.chamfer_mm, "frame_check_mm": frame_check_mm(mesh_true, ds.model_path(obj_id)),
-            "passes": [{k: p.get(k) for k in ("fitness", "rmse_mm", "seen_through")} for p in scan.report.get("passes", [])],
+            "passes": [{k: p.get(k) for k in PASS_FIGURES} for p in scan.report.get("passes", [])],
             "refused_pass": refused,
             "frames": scan.report.get("frames"),
             "n_points": reg.n_points, "diameter_mm": reg.diameter * 1000,
