@@ -54,9 +54,9 @@ class PartialScanAligner:
         self.has_colour = source_col is not None and target_col is not None
         self.src = _cloud(source_pts, source_nrm, voxel, source_col if self.has_colour else None)
         self.tgt = _cloud(target_pts, target_nrm, voxel, target_col if self.has_colour else None)
-        self._tgt_tree = None
-        self.src_c = _cloud(source_pts, source_nrm, feature_voxel)
-        self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel)
+        self._colour_index = {}
+        self.src_c = _cloud(source_pts, source_nrm, feature_voxel, source_col if self.has_colour else None)
+        self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel, target_col if self.has_colour else None)
         self._features = None
 
     def refine(self, T0: np.ndarray, start_distance: float | None = None, ransac_fitness: float = 0.0) -> Alignment:
@@ -89,7 +89,7 @@ class PartialScanAligner:
             reg.RANSACConvergenceCriteria(200000, 0.9995))
         return self.refine(r.transformation, ransac_fitness=float(r.fitness))
 
-    def colour_residual(self, T: np.ndarray) -> tuple[float | None, float]:
+    def colour_residual(self, T: np.ndarray, coarse: bool = False) -> tuple[float | None, float]:
         """(residual, share): how far the source's colours are from the target's where `T` puts
         them on it, and the share of source points within 2 x voxel of a target point (the
         fitness, without ICP). The residual is the mean distance of the two chromaticities
@@ -97,21 +97,24 @@ class PartialScanAligner:
         between the passes (it faces the light another way once turned over) but hardly its
         hue, and a wrong twin that keeps every face towards the light it had matched the raw
         colours better than the right pose did (measured: a labelled can). None without colours
-        or where fewer than 200 points pair."""
+        or where fewer than 200 points pair (50 on the `coarse` clouds: `feature_voxel`, 4 x fewer
+        points, for a first sort)."""
         from scipy.spatial import cKDTree
 
         if not self.has_colour:
             return None, 0.0
-        if self._tgt_tree is None:
-            self._tgt_tree = cKDTree(np.asarray(self.tgt.points))
-            self._chroma = (_chroma(np.asarray(self.src.colors)), _chroma(np.asarray(self.tgt.colors)))
-        p = np.asarray(self.src.points) @ T[:3, :3].T + T[:3, 3]
-        d, j = self._tgt_tree.query(p, distance_upper_bound=2 * self.voxel)
+        if coarse not in self._colour_index:
+            src, tgt = (self.src_c, self.tgt_c) if coarse else (self.src, self.tgt)
+            self._colour_index[coarse] = (np.asarray(src.points), cKDTree(np.asarray(tgt.points)),
+                                          _chroma(np.asarray(src.colors)), _chroma(np.asarray(tgt.colors)))
+        pts, tree, ca, cb = self._colour_index[coarse]
+        p = pts @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(p, distance_upper_bound=2 * (self.feature_voxel if coarse else self.voxel))
         ok = np.isfinite(d)
         share = float(ok.mean()) if len(ok) else 0.0
-        if ok.sum() < 200:
+        if ok.sum() < (50 if coarse else 200):
             return None, share
-        a, b = self._chroma[0][ok], self._chroma[1][j[ok]]
+        a, b = ca[ok], cb[j[ok]]
         return float(np.linalg.norm(a - b, axis=1).mean()), share
 
     def target_axes(self) -> tuple[np.ndarray, np.ndarray]:

@@ -373,20 +373,23 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     info = {"colour_residual_geometric": r_geo, "colour_residual": r_geo, "turned_by_colour": False}
     if r_geo is None or not admissible(*best):
         return best, info
-    rated = sorted(((r, i, a) for i, (a, seen) in enumerate(scored) if admissible(a, seen) and a is not best[0]
-                    for r in [aligner.colour_residual(a.T)[0]] if r is not None), key=lambda t: t[:2])
-    bases = [best[0]] + [a for _, _, a in rated[:options.colour_tries]]
+    # first sorts on the coarse clouds; the poses that go on are refined and rated on the fine ones
+    rated = sorted(
+        (r, i, a)
+        for i, (a, seen) in enumerate(scored)
+        if admissible(a, seen) and a is not best[0]
+        for r in [aligner.colour_residual(a.T, coarse=True)[0]]
+        if r is not None
+    )
+    bases = [best[0]] + [a for _, _, a in rated[: options.colour_tries]]
     centre, axes = aligner.target_axes()
     steps = np.deg2rad(np.arange(options.colour_turn_deg, 360 - 1e-6, options.colour_turn_deg))
     turned = []
     for b in bases:
-        turned.append((aligner.colour_residual(b.T)[0], len(turned), b.T))
-        for ax in axes:
-            for ang in steps:
-                T = turn(b.T, ax, centre, ang)
-                r, share = aligner.colour_residual(T)
-                if r is not None and share >= 0.9 * b.fitness:
-                    turned.append((r, len(turned), T))
+        for T in [b.T] + [turn(b.T, ax, centre, ang) for ax in axes for ang in steps]:
+            r, share = aligner.colour_residual(T, coarse=True)
+            if r is not None and share >= 0.9 * b.fitness:
+                turned.append((r, len(turned), T))
     turned.sort(key=lambda t: t[:2])
     pool = []
 
@@ -397,17 +400,22 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
         if r is not None and admissible(a, seen):
             pool.append((r, len(pool), a, seen))
 
-    for _, _, T in turned[:options.colour_tries]:
+    for _, _, T in turned[: options.colour_tries]:
         consider(T)
     if not pool:
         return best, info
-    win = min(pool, key=lambda t: t[:2])
+    win = min(pool, key=lambda t: t[:2])[2].T
+    r_win, _ = aligner.colour_residual(win, coarse=True)
     for ax in axes:
         for ang in np.deg2rad([-0.5, -0.25, 0.25, 0.5]) * options.colour_turn_deg:
-            consider(turn(win[2].T, ax, centre, ang))
+            T = turn(win, ax, centre, ang)
+            r, share = aligner.colour_residual(T, coarse=True)
+            if r is not None and r < r_win:
+                consider(T)
     r, _, a, seen = min(pool, key=lambda t: t[:2])
     if r < options.colour_ratio * r_geo:
-        info.update(colour_residual=r, turned_by_colour=True)
+        info.update(colour_residual=r, turned_by_colour=True, T_pass0_pass_geometric=best[0].T,
+                    fitness_geometric=best[0].fitness)
         return (a, seen), info
     return best, info
 
