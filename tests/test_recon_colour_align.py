@@ -11,7 +11,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 import trimesh
 
 from app.geometry.board import DEFAULT_BOARD, load_board
