@@ -28,11 +28,13 @@ class Alignment:
     ransac_fitness: float
 
 
-def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float):
+def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float, colours: np.ndarray | None = None):
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    if colours is not None:
+        pc.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours, np.float64), 0, 1))
     return pc.voxel_down_sample(voxel)
 
 
@@ -47,12 +49,14 @@ class PartialScanAligner:
     """
 
     def __init__(self, source_pts, source_nrm, target_pts, target_nrm, voxel: float = 0.002,
-                 feature_voxel: float = 0.004):
+                 feature_voxel: float = 0.004, source_col=None, target_col=None):
         self.voxel, self.feature_voxel = voxel, feature_voxel
-        self.src = _cloud(source_pts, source_nrm, voxel)
-        self.tgt = _cloud(target_pts, target_nrm, voxel)
-        self.src_c = _cloud(source_pts, source_nrm, feature_voxel)
-        self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel)
+        self.has_colour = source_col is not None and target_col is not None
+        self.src = _cloud(source_pts, source_nrm, voxel, source_col if self.has_colour else None)
+        self.tgt = _cloud(target_pts, target_nrm, voxel, target_col if self.has_colour else None)
+        self._colour_index = {}
+        self.src_c = _cloud(source_pts, source_nrm, feature_voxel, source_col if self.has_colour else None)
+        self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel, target_col if self.has_colour else None)
         self._features = None
 
     def refine(self, T0: np.ndarray, start_distance: float | None = None, ransac_fitness: float = 0.0) -> Alignment:
@@ -85,6 +89,42 @@ class PartialScanAligner:
             reg.RANSACConvergenceCriteria(200000, 0.9995))
         return self.refine(r.transformation, ransac_fitness=float(r.fitness))
 
+    def colour_residual(self, T: np.ndarray, coarse: bool = False) -> tuple[float | None, float]:
+        """(residual, share): how far the source's colours are from the target's where `T` puts
+        them on it, and the share of source points within 2 x voxel of a target point (the
+        fitness, without ICP). The residual is the mean distance of the two chromaticities
+        (r, g, b) / (r + g + b) over those pairs: shading changes the brightness of a surface
+        between the passes (it faces the light another way once turned over) but hardly its
+        hue, and a wrong twin that keeps every face towards the light it had matched the raw
+        colours better than the right pose did (measured: a labelled can). None without colours
+        or where fewer than 200 points pair (50 on the `coarse` clouds: `feature_voxel`, 4 x fewer
+        points, for a first sort)."""
+        from scipy.spatial import cKDTree
+
+        if not self.has_colour:
+            return None, 0.0
+        if coarse not in self._colour_index:
+            src, tgt = (self.src_c, self.tgt_c) if coarse else (self.src, self.tgt)
+            self._colour_index[coarse] = (np.asarray(src.points), cKDTree(np.asarray(tgt.points)),
+                                          _chroma(np.asarray(src.colors)), _chroma(np.asarray(tgt.colors)))
+        pts, tree, ca, cb = self._colour_index[coarse]
+        p = pts @ T[:3, :3].T + T[:3, 3]
+        d, j = tree.query(p, distance_upper_bound=2 * (self.feature_voxel if coarse else self.voxel))
+        ok = np.isfinite(d)
+        share = float(ok.mean()) if len(ok) else 0.0
+        if ok.sum() < (50 if coarse else 200):
+            return None, share
+        a, b = ca[ok], cb[j[ok]]
+        return float(np.linalg.norm(a - b, axis=1).mean()), share
+
+    def target_axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centroid, 3x3 rows = principal axes) of the target surface: where a shape's turns
+        about itself (a box's half turns, a can's axis) are looked for."""
+        P = np.asarray(self.tgt.points)
+        c = P.mean(0)
+        _, _, vt = np.linalg.svd(P - c, full_matrices=False)
+        return c, vt
+
     def rotation_starts(self) -> list[Alignment]:
         """ICP from the 60 rotations of the icosahedral group (neighbours ~ 40 deg apart)."""
         from scipy.spatial.transform import Rotation
@@ -98,6 +138,22 @@ class PartialScanAligner:
             T[:3, 3] = ct - R @ cs
             out.append(self.refine(T, start_distance=10 * self.feature_voxel))
         return out
+
+
+def _chroma(colours: np.ndarray) -> np.ndarray:
+    """(r, g, b) / (r + g + b), with the sum floored at 0.1 (near black the hue is noise)."""
+    return colours / np.maximum(colours.sum(1, keepdims=True), 0.1)
+
+
+def turn(T: np.ndarray, axis: np.ndarray, centre: np.ndarray, angle: float) -> np.ndarray:
+    """`T` followed by a turn of `angle` (radians) about `axis` through `centre`."""
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle).as_matrix()
+    D = np.eye(4)
+    D[:3, :3] = R
+    D[:3, 3] = centre - R @ centre
+    return D @ T
 
 
 def align_partial_scans(source_pts: np.ndarray, source_nrm: np.ndarray, target_pts: np.ndarray,
