@@ -104,3 +104,7 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     rep2 = B.run_benchmark(tmp_path / "rep", weights=other, **kw)
     assert len({p.name for p in runs.glob("both+zephyr.k*.w*.csv")} - shipped) == 2  # re-rated, not reused
     assert rep2["weights"]["path"] == str(other)
+    # the report's "Regenerate" command is the one that made it: the subset of methods and
+    # benchmarks given (it left them out, so the command redid every method)
+    assert rep2["command"] == (f"python -m app benchmark --out {tmp_path / 'rep'} --quick --weights {other}"
+                               " --methods ppf,both+zephyr,both+handcrafted --only toy-like")

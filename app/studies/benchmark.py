@@ -299,6 +299,7 @@ def run_benchmark(
     if pool is not None:
         chunk_images *= pool.workers
     out.mkdir(parents=True, exist_ok=True)
+    given_datasets = datasets_dir
     datasets_dir = Path(datasets_dir) if datasets_dir else out / "datasets"
     sweep = sweep if sweep is not None else (PPF_SWEEP_QUICK if quick else PPF_SWEEP)
     sweep_images = sweep_images if sweep_images is not None else (1 if quick else 2)
@@ -307,7 +308,10 @@ def run_benchmark(
     scorer, tag = _scorer_and_tag(weights, methods)
     report: dict = {"quick": quick, "benchmarks": {}, "command": "python -m app benchmark --out " + str(out)
                     + (" --quick" if quick else "") + (f" --weights {weights}" if weights else "")
-                    + (f" --models {models}" if models != "true" else ""),
+                    + (f" --datasets {given_datasets}" if given_datasets else "")
+                    + (f" --models {models}" if models != "true" else "")
+                    + (" --methods " + ",".join(methods) if tuple(methods) != TABLE1 + ABLATION_EXTRA else "")
+                    + ("".join(f" --only {b.name}" for b in benchmarks) if tuple(benchmarks) != BENCHMARKS else ""),
                     "weights": {"path": str(weights) if weights else "shipped", "sha1": tag},
                     "environment": environment()}
     config = config or EstimatorConfig()
