@@ -85,6 +85,10 @@ class ScanOptions:
     """A later pass is fused only if this share of its surface fits the first pass's."""
     max_seen_through: float = 0.05
     """... and at most this share of either pass lies where the other pass saw empty space."""
+    seen_through_tolerance: float = 0.01
+    """Candidates whose seen-through share is within this of the least count as equally
+    uncontradicted (a fifth of `max_seen_through`: sensor noise and thin rims); fitness decides
+    among them."""
     alignment_tries: int = 8
     """RANSAC seeds tried per later pass (besides ICP from 60 rotations)."""
     colour_alignment: bool = True
@@ -326,10 +330,7 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
                        seen_through(pts0 @ T_inv[:3, :3].T + T_inv[:3, 3], nrm0 @ T_inv[:3, :3].T, views_p))
 
         scored = [(a, seen_of(a.T)) for a in distinct(candidates)]
-        best = scored[0]
-        for a, seen in scored[1:]:
-            if a.fitness - 2 * seen > best[0].fitness - 2 * best[1]:
-                best = (a, seen)
+        best = _least_contradicted(scored, options)
         colour = {}
         if aligner.has_colour:
             best, colour = _turn_by_colour(aligner, scored, best, seen_of, options)
@@ -348,6 +349,22 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
     return out
 
 
+def _least_contradicted(scored: list, options: ScanOptions) -> tuple:
+    """The candidate (alignment, seen-through share) that the free space contradicts least, the
+    best fitness among those within `seen_through_tolerance` of the least; fitness alone
+    decides when nothing fits the floor.
+
+    Why not fitness first: a turned-over pass aligned wrongly (upside down) covers more of the
+    first pass than the right pose does, whose underside the first pass never saw (fitness 0.90
+    against 0.49 on a blob), but it puts surface where the first pass's cameras saw empty space
+    (3.5 % against 0.0 %). Surface in seen-empty space is a contradiction; uncovered surface is
+    expected of two passes that see different sides."""
+    fit = [c for c in scored if c[0].fitness >= options.min_alignment_fitness] or scored
+    least = min(seen for _, seen in fit)
+    near = [c for c in fit if c[1] <= least + options.seen_through_tolerance]
+    return max(near, key=lambda c: c[0].fitness)
+
+
 def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen_of, options: ScanOptions):
     """((alignment, seen-through), report fields): the pose of a later pass whose colours agree
     best with the first pass's, among those the shape allows, or the geometric choice `best`.
@@ -359,7 +376,8 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     then mixes the label with its turned copy, and the underside is never added. The colours
     tell them apart (`PartialScanAligner.colour_residual`, on hue: shading differs between
     the passes). Candidates: the geometric choice and the `colour_tries` candidates whose colours
-    agree best among those that pass the refusal rules, each also turned about the first pass's
+    agree best among those that pass the refusal rules and the free space contradicts no more
+    than the geometric choice (`seen_through_tolerance`), each also turned about the first pass's
     principal axes in `colour_turn_deg` steps (a can's label may sit at any angle about its
     axis) where the turn keeps 90 % of its fitness; the `colour_tries` best of those are refined
     by ICP and checked by the refusal rules again, the winner's angle is refined by smaller
@@ -369,6 +387,9 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     def admissible(a, seen):
         return a.fitness >= options.min_alignment_fitness and seen <= options.max_seen_through
 
+    def as_uncontradicted(a, seen):  # colour chooses among poses the free space cannot tell apart
+        return admissible(a, seen) and seen <= best[1] + options.seen_through_tolerance
+
     r_geo, _ = aligner.colour_residual(best[0].T)
     info = {"colour_residual_geometric": r_geo, "colour_residual": r_geo, "turned_by_colour": False}
     if r_geo is None or not admissible(*best):
@@ -377,7 +398,7 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     rated = sorted(
         (r, i, a)
         for i, (a, seen) in enumerate(scored)
-        if admissible(a, seen) and a is not best[0]
+        if as_uncontradicted(a, seen) and a is not best[0]
         for r in [aligner.colour_residual(a.T, coarse=True)[0]]
         if r is not None
     )
@@ -397,7 +418,7 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
         a = aligner.refine(T)
         seen = seen_of(a.T)
         r, _ = aligner.colour_residual(a.T)
-        if r is not None and admissible(a, seen):
+        if r is not None and as_uncontradicted(a, seen):
             pool.append((r, len(pool), a, seen))
 
     for _, _, T in turned[: options.colour_tries]:

@@ -83,3 +83,21 @@ def test_a_second_pass_of_another_object_is_refused(passes, tmp_path):
                                supersample=1)
     with pytest.raises(AppError, match="could not align the scan .*same object"):
         reconstruct([passes[0], can], SPEC, ScanOptions(), progress=False)
+
+
+def test_the_least_contradicted_alignment_wins_over_the_best_fitting_one():
+    """A turned-over pass aligned upside down fits more of the first pass (it covers the top the
+    first pass saw) but puts surface where the first pass's cameras saw empty space: the numbers
+    of a blob's flipped pass (fitness 0.90 / 3.5 % seen through wrong, 0.49 / 0.0 % right)."""
+    from types import SimpleNamespace as NS
+
+    from reconstruction.scan import ScanOptions, _least_contradicted
+
+    o = ScanOptions()
+    wrong, right, far = NS(fitness=0.903), NS(fitness=0.488), NS(fitness=0.388)
+    assert _least_contradicted([(wrong, 0.0348), (right, 0.0), (far, 0.0143)], o)[0] is right
+    # within the tolerance of the least contradicted, fitness decides (a box's twins: colour then)
+    twin_a, twin_b = NS(fitness=1.0), NS(fitness=0.6)
+    assert _least_contradicted([(twin_b, 0.0), (twin_a, 0.0005)], o)[0] is twin_a
+    # a candidate under the fitness floor does not win on its empty free space
+    assert _least_contradicted([(wrong, 0.03), (NS(fitness=0.2), 0.0)], o)[0] is wrong

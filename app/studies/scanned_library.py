@@ -38,7 +38,7 @@ from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
 from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, reconstruct_scan, simulate_scan
 
-SCAN_VERSION = 2
+SCAN_VERSION = 3
 """Part of the settings key: raised when the scan or its placement changes for the same settings
 (2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`)."""
 
