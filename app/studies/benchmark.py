@@ -202,19 +202,15 @@ def _pictures(ds_dir: Path, estimator, get_object, out_dir: Path, n: int, scorer
 
 
 def _library_getter(ds_dir: Path, obj_ids: list[int], progress: bool):
-    lib = prepare_library(BopDataset(ds_dir), obj_ids, ds_dir / "library", progress=progress)
-    cache: dict = {}
-
-    def get(obj_id: int):
-        if obj_id not in cache:
-            cache[obj_id] = lib.load(library_name(obj_id))
-        return cache[obj_id]
-
-    return get
+    return _loader(prepare_library(BopDataset(ds_dir), obj_ids, ds_dir / "library", progress=progress))
 
 
 def _scanned_getter(library: Path):
-    lib = ObjectLibrary(library)
+    return _loader(ObjectLibrary(library))
+
+
+def _loader(lib: ObjectLibrary):
+    """obj_id -> the library's object, each loaded once."""
     cache: dict = {}
 
     def get(obj_id: int):
