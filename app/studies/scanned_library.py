@@ -40,7 +40,8 @@ from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, reco
 
 SCAN_VERSION = 3
 """Part of the settings key: raised when the scan or its placement changes for the same settings
-(2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`)."""
+(2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`;
+3: the least contradicted alignment first, `scan._least_contradicted`)."""
 
 PASS_FIGURES = ("fitness", "rmse_mm", "seen_through", "turned_by_colour", "colour_residual_geometric",
                 "colour_residual", "gt_error")
