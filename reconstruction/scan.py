@@ -338,7 +338,7 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
         rec = {"scan_dir": str(p.scan_dir), "T_pass0_pass": a.T, "fitness": a.fitness,
                "rmse_mm": a.rmse_m * 1000, "ransac_fitness": a.ransac_fitness,
                "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen, **colour}
-        if a.fitness < options.min_alignment_fitness or seen > options.max_seen_through:
+        if not _acceptable(a, seen, options):
             raise AppError(
                 f"could not align the scan {p.scan_dir} to {p0.scan_dir}: after registration {a.fitness:.0%} of "
                 f"its surface lies within {a.max_distance_m * 1000:.0f} mm of the first pass's (need "
@@ -347,6 +347,12 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
                 "but with its sides in view in both (scan the sides, not only the top and the underside)")
         out.append(rec)
     return out
+
+
+def _acceptable(a, seen: float, options: ScanOptions) -> bool:
+    """The refusal rules of a later pass's alignment: enough shared surface, little surface where
+    the other pass saw empty space."""
+    return a.fitness >= options.min_alignment_fitness and seen <= options.max_seen_through
 
 
 def _least_contradicted(scored: list, options: ScanOptions) -> tuple:
@@ -384,15 +390,12 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     turns, and it is taken if its residual is below `colour_ratio` x the geometric choice's;
     otherwise (an untextured object: every pose gives about the same residual) the geometric
     choice stays as it was."""
-    def admissible(a, seen):
-        return a.fitness >= options.min_alignment_fitness and seen <= options.max_seen_through
-
     def as_uncontradicted(a, seen):  # colour chooses among poses the free space cannot tell apart
-        return admissible(a, seen) and seen <= best[1] + options.seen_through_tolerance
+        return _acceptable(a, seen, options) and seen <= best[1] + options.seen_through_tolerance
 
     r_geo, _ = aligner.colour_residual(best[0].T)
     info = {"colour_residual_geometric": r_geo, "colour_residual": r_geo, "turned_by_colour": False}
-    if r_geo is None or not admissible(*best):
+    if r_geo is None or not _acceptable(*best, options):
         return best, info
     # first sorts on the coarse clouds; the poses that go on are refined and rated on the fine ones
     rated = sorted(

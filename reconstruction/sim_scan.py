@@ -18,6 +18,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.geometry.board import load_board
+from app.geometry.transforms import rotation_error_deg
 from reconstruction.evaluate import reconstruction_errors
 from reconstruction.measure import true_mesh_of_bop_scene
 from reconstruction.mesh import ObjectMesh
@@ -100,8 +101,7 @@ def pass_alignment_error(T_up0_true: np.ndarray, pass_dir: Path, T_pass0_pass) -
         return None
     T_gt = T_up0_true @ np.linalg.inv(T_upk_true)
     T = np.asarray(T_pass0_pass, np.float64)
-    c = (np.trace(T[:3, :3].T @ T_gt[:3, :3]) - 1) / 2
-    return {"deg": float(np.degrees(np.arccos(np.clip(c, -1, 1)))),
+    return {"deg": float(rotation_error_deg(T[:3, :3], T_gt[:3, :3])),
             "mm": float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)}
 
 

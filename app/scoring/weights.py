@@ -20,6 +20,14 @@ from app.scoring.network import ZephyrScorer
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "zephyr_scorer.pt"
 
 
+def weights_digest(path: str | Path) -> str:
+    """sha1 of a weights file's bytes: what names a rating by its network (a retrained network has
+    the same size as the one before, so size or date would not do)."""
+    import hashlib
+
+    return hashlib.sha1(Path(path).read_bytes()).hexdigest()
+
+
 def n_parameters(net: nn.Module) -> int:
     return sum(p.numel() for p in net.parameters())
 

@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import io as _io
 import json
 import time
@@ -31,7 +30,7 @@ from app.core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from app.estimation.config import EstimatorConfig, PPFConfig
 from app.evaluation.ar import eval_dataset, evaluate
 from app.library import ObjectLibrary
-from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer
+from app.scoring.weights import DEFAULT_WEIGHTS, load_scorer, weights_digest
 from app.studies.bop_runner import library_name, prepare_library, run_bop, stages_path
 from app.studies.hypothesis_cache import CachedEstimator
 from app.studies.parallel import WorkerLost
@@ -87,7 +86,7 @@ def _scorer_and_tag(weights, methods) -> tuple[object, str | None]:
         if weights:
             raise AppError(f"--weights {weights} does not exist")
         return None, None  # no shipped weights: the +zephyr methods report why (n/a)
-    return load_scorer(path), hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+    return load_scorer(path), weights_digest(path)[:8]
 
 
 # ------------------------------------------------------------------------- datasets

@@ -23,7 +23,7 @@ from app.estimation.confidence import FEATURES, LogisticCalibration
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
 from app.evaluation.metrics import mssd, symmetry_transforms
-from app.scoring.weights import DEFAULT_WEIGHTS
+from app.scoring.weights import DEFAULT_WEIGHTS, weights_digest
 from app.sim.synth import ABSENT_TARGETS_FILE
 from app.studies.bop_runner import library_name, prepare_library
 
@@ -61,7 +61,7 @@ def _settings_key(method: str, config) -> str:
     """Of the method, the settings and the weights' *content*: a retrained network has the same
     size as the old one, and evidence rated by the old one must not be reused for it."""
     w = Path(DEFAULT_WEIGHTS)
-    weights = hashlib.sha1(w.read_bytes()).hexdigest() if w.is_file() else ""
+    weights = weights_digest(w) if w.is_file() else ""
     blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
