@@ -17,6 +17,7 @@ from app.geometry.transforms import random_rotation
 from app.scoring import fast_path, script
 from app.scoring.grouping import (
     Grouping,
+    _ball_query_reference,
     ball_query,
     bucketed_grouping,
     compact_grouping,
@@ -62,7 +63,41 @@ def test_fps_spreads_points_and_ball_query_respects_radius():
     nb = ball_query(xyz, c, 0.1, 8)
     d = (torch.gather(xyz, 1, nb.reshape(2, -1, 1).expand(-1, -1, 2)).view(2, 16, 8, 2) - c[:, :, None]).norm(dim=-1)
     assert (d <= 0.1 + 1e-6).all()
-    assert (nb[..., 0] == idx).all()  # the nearest (padding) is the centroid itself
+    assert (nb == idx[..., None]).any(-1).all()  # a centroid of the set is in its own group
+
+
+def _as_sets(nb: torch.Tensor) -> torch.Tensor:
+    v = torch.sort(nb, -1).values
+    dup = torch.zeros_like(v, dtype=torch.bool)
+    dup[..., 1:] = v[..., 1:] == v[..., :-1]
+    return torch.where(dup, -1, v).sort(-1).values
+
+
+def test_ball_query_groups_the_sets_of_the_papers_query():
+    g = torch.Generator().manual_seed(3)
+    xyz = torch.cat([torch.randn(4, 300, 2, generator=g), 0.02 * torch.randn(4, 60, 2, generator=g)], 1)
+    centers = torch.cat([xyz[:, :40], torch.full((4, 3, 2), 9.0)], 1)  # dense (> k inside) and empty groups
+    nb = ball_query(xyz, centers, 0.2, 32)
+    ref = _ball_query_reference(xyz, centers, 0.2, 32)
+    counts = (torch.cdist(centers, xyz) <= 0.2).sum(-1)
+    assert (counts > 32).any() and (counts == 0).any() and ((counts > 0) & (counts <= 32)).any()
+    assert nb.shape == ref.shape
+    assert torch.equal(_as_sets(nb), _as_sets(ref))
+
+
+def test_exact_scores_do_not_depend_on_the_order_within_a_group():
+    net = _randomise_bn(ZephyrScorer())
+    x = _features(6, 500, seed=4)
+    g = exact_grouping(x)
+    p1 = torch.argsort(torch.rand(g.n1.shape, generator=torch.Generator().manual_seed(5)), -1)
+    p2 = torch.argsort(torch.rand(g.n2.shape, generator=torch.Generator().manual_seed(6)), -1)
+    shuffled = Grouping(g.c1, torch.gather(g.n1, -1, p1), g.c2, torch.gather(g.n2, -1, p2))
+    ref_n1 = _ball_query_reference(x[..., :2].contiguous(), torch.gather(x[..., :2], 1, g.c1[..., None].expand(-1, -1, 2)),
+                                   0.2, 32)
+    with torch.no_grad():
+        a = net(x, g)
+        assert torch.equal(a, net(x, shuffled))
+        assert torch.equal(a, net(x, Grouping(g.c1, ref_n1, g.c2, g.n2)))
 
 
 def _fps_reference(xyz, n):

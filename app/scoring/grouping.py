@@ -69,9 +69,40 @@ def farthest_point_sample(xyz: torch.Tensor, n: int) -> torch.Tensor:
 def ball_query(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) -> torch.Tensor:
     """Up to k nearest points of `xyz` (B, N, D) within `radius` of each of `centers` (B, S, D).
 
-    Returns (B, S, k) indices; slots without a point inside the radius are padded with the
-    nearest point (the centroid itself when it belongs to the set).
+    Returns (B, S, k) indices: a centroid's points within the radius, the k nearest of them
+    where there are more, slots left over padded with one of them (the nearest point when none
+    is inside). Every user of a group max-pools over it (or dedupes it), so a group is a set:
+    its order and its padding do not change a score, bit for bit
+    (tests/test_scorer_network.py). A `topk` over all N points per centroid was 85 % of the
+    query; only the rare centroid with more than k points inside still takes one
+    (docs/notes/speed.md).
     """
+    B, N, _ = xyz.shape
+    S = centers.shape[1]
+    k = min(k, N)
+    d = torch.cdist(centers, xyz).view(B * S, N)
+    inside = d <= radius
+    cnt = inside.sum(-1)
+    row, col = inside.nonzero(as_tuple=True)  # row-major: each centroid's points in index order
+    rank = torch.arange(len(row), device=d.device) - (cnt.cumsum(0) - cnt)[row]
+    first = torch.empty(B * S, dtype=torch.long, device=d.device)
+    at0 = rank == 0
+    first[row[at0]] = col[at0]
+    empty = (cnt == 0).nonzero().flatten()
+    if len(empty):
+        first[empty] = torch.topk(d[empty], 1, dim=-1, largest=False).indices[:, 0]
+    out = first[:, None].expand(-1, k).contiguous()
+    fits = (rank < k) & (cnt[row] <= k)
+    out[row[fits], rank[fits]] = col[fits]
+    over = (cnt > k).nonzero().flatten()
+    if len(over):
+        out[over] = torch.topk(d[over], k, dim=-1, largest=False, sorted=True).indices
+    return out.view(B, S, k)
+
+
+def _ball_query_reference(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) -> torch.Tensor:
+    """The paper's ball query (the k nearest, sorted, padded with the nearest): the test's
+    reference for `ball_query`'s sets."""
     k = min(k, xyz.shape[1])
     d = torch.cdist(centers, xyz)
     dk, ik = torch.topk(d, k, dim=-1, largest=False, sorted=True)
