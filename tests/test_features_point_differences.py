@@ -284,6 +284,9 @@ def test_exact_cascade_ranks_the_exactly_rated_first():
             assert exact
             return feats[:, 0, 0] * 10.0  # the "exact" score of each row
 
+        def score_point_sets(self, feats, sets):
+            return [self.score(feats if i is None else feats[:, i], exact=True) for i in sets]
+
     fast = np.array([3.0, -np.inf, 1.0, 2.0, 0.5, 5.0])
     feats = torch.tensor([0.1, 0.0, 0.7, 0.9, 0.2, -0.3])[:, None, None].expand(6, 4, 7).clone()
     out = exact_cascade(Stub(), feats, fast, 3)  # top 3 by the fast rating: 5, 0, 3
@@ -326,6 +329,9 @@ def test_exact_cascade_averages_over_point_subsets_deterministically():
         def score(self, feats, exact=False):
             seen.append(feats.shape[1])
             return feats[..., 0].mean(dim=1)
+
+        def score_point_sets(self, feats, sets):
+            return [self.score(feats if i is None else feats[:, i], exact=True) for i in sets]
 
     g = torch.Generator().manual_seed(0)
     feats = torch.rand(5, 40, 7, generator=g)

@@ -9,7 +9,7 @@ from app.core.errors import AppError
 from app.core.types import SOURCE_PPF, RGBDFrame
 from app.geometry.transforms import rotation_error_deg
 from app.hypotheses.ppf import ppf_hypotheses
-from app.hypotheses.ppf_features import rotations_to_x
+from app.hypotheses.ppf_features import FeatureQuantiser, pair_alpha, pair_alpha_columns, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel, build_ppf_model
 from app.studies.hypothesis_scenes import object_model_from_mesh, render_scene, textured_box
 
@@ -36,6 +36,34 @@ def test_rotations_to_x():
     R = rotations_to_x(n)
     assert np.allclose(np.einsum("nij,nj->ni", R, n), [1, 0, 0], atol=1e-9)
     assert np.allclose(np.linalg.det(R), 1.0)
+
+
+def _raw_reference(q, p1, n1, p2, n2):
+    """The pair feature as first written, on rows of 3 (einsum and norm)."""
+    d = p2 - p1
+    dist = np.linalg.norm(d, axis=1)
+    dn = d / np.maximum(dist, 1e-12)[:, None]
+    a = np.pi / q.n_angle
+    dots = [np.einsum("ij,ij->i", x, y) for x, y in ((n1, dn), (n2, dn), (n1, n2))]
+    return np.stack([dist / q.dist_step] + [np.arccos(np.clip(c, -1, 1)) / a for c in dots], 1).astype(np.float32)
+
+
+def test_column_features_are_the_row_features_bit_for_bit():
+    rng = np.random.default_rng(7)
+    p1, p2 = (0.1 * rng.normal(size=(20_000, 3)) for _ in range(2))
+    n1, n2 = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (rng.normal(size=(20_000, 3)) for _ in range(2)))
+    q = FeatureQuantiser(0.005, 20)
+    assert np.array_equal(q.raw(p1, n1, p2, n2), _raw_reference(q, p1, n1, p2, n2))
+    R = rotations_to_x(n1)
+    cols = [tuple(x[:, k] for k in range(3)) for x in (R[:, 1], R[:, 2], p2 - p1)]
+    assert np.array_equal(pair_alpha_columns(*cols), pair_alpha(R[:, 1], R[:, 2], p2 - p1))
+
+
+def test_reference_batches_do_not_change_the_poses(box):
+    mesh, model, ppf = box
+    frame = render_scene(mesh, seed=0, depth_noise=0.0005).frame
+    a, b = (ppf_hypotheses(frame, ppf, model, chunk_refs=n) for n in (3, 48))
+    assert len(a) > 0 and np.array_equal(a.T_cam_obj, b.T_cam_obj) and np.array_equal(a.scores, b.scores)
 
 
 @pytest.mark.parametrize("seed", [0, 3])

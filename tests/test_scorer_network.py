@@ -85,6 +85,17 @@ def test_ball_query_groups_the_sets_of_the_papers_query():
     assert torch.equal(_as_sets(nb), _as_sets(ref))
 
 
+def test_point_sets_grouped_together_score_as_each_alone():
+    net = _randomise_bn(ZephyrScorer())
+    x = _features(5, 400, seed=8)
+    rng = np.random.default_rng(9)
+    sets = [None] + [torch.as_tensor(np.sort(rng.choice(400, 300, replace=False))) for _ in range(3)]
+    got = net.score_point_sets(x, sets)
+    assert len(got) == 4
+    for s, g in zip(sets, got, strict=True):
+        assert torch.equal(g, net.score(x if s is None else x[:, s], exact=True))
+
+
 def test_exact_scores_do_not_depend_on_the_order_within_a_group():
     net = _randomise_bn(ZephyrScorer())
     x = _features(6, 500, seed=4)

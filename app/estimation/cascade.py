@@ -34,12 +34,14 @@ def exact_cascade(scorer, feats, scores: np.ndarray, n: int, subsets: int = 0, s
     n_pts = f.shape[1]
     k = max(1, int(round(subset_fraction * n_pts)))
     point_sets = [None] + [torch.as_tensor(np.sort(rng.choice(n_pts, k, replace=False))) for _ in range(int(subsets))]
+    # the subsets two at a time (`score_point_sets` groups them in one batch)
+    batches = [point_sets[:1]] + [point_sets[i : i + 2] for i in range(1, len(point_sets), 2)]
 
-    def rated(idx):
-        return scorer.score(f if idx is None else f[:, idx], exact=True).cpu().numpy().astype(np.float64)
+    def rated(batch):
+        return [x.cpu().numpy().astype(np.float64) for x in scorer.score_point_sets(f, batch)]
 
-    with single_threaded_ops():  # the sets on idle cores (`app.core.cores`), each on one torch thread
-        parts = map_spare(rated, point_sets)
+    with single_threaded_ops():  # the batches on idle cores (`app.core.cores`), each on one torch thread
+        parts = [p for batch in map_spare(rated, batches) for p in batch]
     exact = parts[0]
     for p in parts[1:]:  # summed in the sets' order: the same bits however they ran
         exact += p

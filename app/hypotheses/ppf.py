@@ -30,7 +30,7 @@ from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
-from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha, rotations_to_x
+from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha_columns, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses
@@ -90,7 +90,9 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
     prof["pairs_s"] = time.perf_counter() - t0
     prof["n_pairs"] = int(len(pi))
     R_ref = rotations_to_x(nrm[refs])
-    R_y, R_z = np.ascontiguousarray(R_ref[:, 1]), np.ascontiguousarray(R_ref[:, 2])
+    # coordinates as columns: each pair's values gathered column by column (`raw_columns`)
+    cols = tuple(tuple(np.ascontiguousarray(x[:, k]) for k in range(3)) for x in (pts, nrm))
+    R_y, R_z = (tuple(np.ascontiguousarray(R_ref[:, r, k]) for k in range(3)) for r in (1, 2))
     out_r, out_m, out_a, out_v = [], [], [], []
     t_feat = t_vote = 0.0
     n_votes = 0
@@ -103,10 +105,11 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         ci, cj = pi[a:b], pj[a:b]
         r0 = c * st.chunk_refs
         ri = refs[ci]
-        # np.take: row gathers ~6x faster than fancy indexing, same values
-        p1, p2 = np.take(pts, ri, axis=0), np.take(pts, cj, axis=0)
-        f = q.raw(p1, np.take(nrm, ri, axis=0), p2, np.take(nrm, cj, axis=0))
-        a_s = q.alpha_bin(pair_alpha(np.take(R_y, ci, axis=0), np.take(R_z, ci, axis=0), p2 - p1))
+        p1, n1 = (tuple(np.take(col, ri) for col in x) for x in cols)
+        p2, n2 = (tuple(np.take(col, cj) for col in x) for x in cols)
+        d = tuple(v - u for u, v in zip(p1, p2, strict=True))
+        f = q.raw_columns(p1, n1, p2, n2, d)
+        a_s = q.alpha_bin(pair_alpha_columns(*(tuple(np.take(col, ci) for col in r) for r in (R_y, R_z)), d))
         pidx, keys = _expand_neighbour_bins(f, q, st.neighbour_margin)
         local = (ci[pidx] - r0).astype(np.int64)
         # one vote per (reference, feature, alpha_s) (Vidal 2018)

@@ -86,15 +86,24 @@ class FeatureQuantiser:
 
     def raw(self, p1, n1, p2, n2):
         """Continuous features in bin units: (P, 4) float32 (dist/step, angles/step)."""
-        d = p2 - p1
-        dist = np.linalg.norm(d, axis=1)
-        dn = d / np.maximum(dist, 1e-12)[:, None]
+        return self.raw_columns(*(tuple(x[:, k] for k in range(3)) for x in (p1, n1, p2, n2)))
+
+    def raw_columns(self, p1, n1, p2, n2, d=None):
+        """`raw` of pairs given as coordinate columns (each a tuple of three (P,) arrays; `d`
+        the columns of p2 - p1 when the caller has them): contiguous 1-D arithmetic instead of
+        rows of 3, 2x faster on the scene side, which gathers each column by itself. The
+        sums run in the order `np.einsum("ij,ij->i")` and `np.linalg.norm` use ((x + z) + y and
+        (x + y) + z), so the features are theirs, bit for bit (tests/test_ppf.py)."""
+        if d is None:
+            d = tuple(b - a for a, b in zip(p1, p2, strict=True))
+        dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+        inv = np.maximum(dist, 1e-12)
+        dn = tuple(c / inv for c in d)
         a_step = np.pi / self.n_angle
-        f = np.empty((len(d), 4), dtype=np.float32)
+        f = np.empty((len(dist), 4), dtype=np.float32)
         f[:, 0] = dist / self.dist_step
-        f[:, 1] = np.arccos(np.clip(np.einsum("ij,ij->i", n1, dn), -1, 1)) / a_step
-        f[:, 2] = np.arccos(np.clip(np.einsum("ij,ij->i", n2, dn), -1, 1)) / a_step
-        f[:, 3] = np.arccos(np.clip(np.einsum("ij,ij->i", n1, n2), -1, 1)) / a_step
+        for k, (a, b) in enumerate(((n1, dn), (n2, dn), (n1, n2)), start=1):
+            f[:, k] = np.arccos(np.clip(_dot(a, b), -1, 1)) / a_step
         return f
 
     def bins(self, f: np.ndarray) -> np.ndarray:
@@ -113,8 +122,18 @@ class FeatureQuantiser:
         return np.minimum((a / (TWO_PI / self.n_alpha)).astype(np.int64), self.n_alpha - 1)
 
 
+def _dot(a, b):
+    """Row dot products of column triples, in `np.einsum("ij,ij->i")`'s order of terms."""
+    return (a[0] * b[0] + a[2] * b[2]) + a[1] * b[1]
+
+
 def pair_alpha(r_y: np.ndarray, r_z: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Angle about local x that brings the partner into the half-plane y = 0, z > 0: `r_y`,
     `r_z` (P, 3) the reference's rotation rows 1 and 2 (`rotations_to_x`), `d` (P, 3) the
     partner minus the reference. Rows, not whole rotations: the scene side gathers them per pair."""
     return np.arctan2(np.einsum("ij,ij->i", r_y, d), np.einsum("ij,ij->i", r_z, d))
+
+
+def pair_alpha_columns(r_y, r_z, d) -> np.ndarray:
+    """`pair_alpha` of column triples (see `FeatureQuantiser.raw_columns`), bit for bit."""
+    return np.arctan2(_dot(r_y, d), _dot(r_z, d))

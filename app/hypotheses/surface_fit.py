@@ -43,15 +43,16 @@ def rescore_poses(
     facing = (n * x).sum(1) < 0
     inside = (z > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     vis = facing & inside
-    uc, vc = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
-    d_obs = frame.depth[vc, uc]
-    n_obs = obs_normals[vc, uc]  # (M, N, 3)
+    pix = np.clip(v, 0, H - 1) * W + np.clip(u, 0, W - 1)
+    # np.take of flat rows: the values of depth[v, u], several times faster
+    d_obs = np.take(frame.depth.reshape(-1), pix)
+    n_obs = np.take(obs_normals.reshape(-1, 3), pix, axis=0)  # (M, N, 3)
     valid = vis & (d_obs > 0)
     diff = z - d_obs
     cos = np.einsum("mdn,mnd->mn", n, n_obs)
     fit = valid & (np.abs(diff) < fit_tol) & (cos >= normal_cos)
     if exclude is not None:
-        fit &= ~exclude[vc, uc]
+        fit &= ~np.take(exclude.reshape(-1), pix)
     front = valid & (diff < -front_tol)
     n_vis = vis.sum(1)
     denom = np.maximum(n_vis, 1)

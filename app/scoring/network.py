@@ -189,6 +189,29 @@ class ZephyrScorer(nn.Module):
         finally:
             self.train(was_training)
 
+    @torch.no_grad()
+    def score_point_sets(self, features: torch.Tensor, point_sets: list) -> list[torch.Tensor]:
+        """The exact network's scores (B,) of `features` (B, N, C) on each of `point_sets`
+        (None: all N points; else an index tensor of the points kept), in eval mode.
+
+        Sets of one size are grouped in one batch: farthest point sampling is ~150 small steps
+        whatever the batch, so grouping 2 x 16 hypotheses costs little more than 16. Each set's
+        groups, and so its scores, are the ones it gets alone, bit for bit (tests/test_scorer_network.py).
+        """
+        x = torch.as_tensor(features, dtype=torch.float32)
+        sets = [x if idx is None else x[:, idx] for idx in point_sets]
+        if self.variant == "pointnet" or len(x) == 0:
+            return [self.score(s, exact=True) for s in sets]
+        out: list = [None] * len(sets)
+        b = len(x)
+        for n in sorted({s.shape[1] for s in sets}):
+            same = [i for i, s in enumerate(sets) if s.shape[1] == n]
+            g = exact_grouping(torch.cat([sets[i] for i in same]))
+            for j, i in enumerate(same):
+                part = Grouping(*(t[j * b : (j + 1) * b] for t in (g.c1, g.n1, g.c2, g.n2)))
+                out[i] = self.score(sets[i], grouping=part)
+        return out
+
     def _cached_grouping(self, points: np.ndarray, views: bool = False):
         key = (views, points.shape, hash(np.ascontiguousarray(points, dtype=np.float32).tobytes()))
         cache = self.__dict__.setdefault("_grouping_cache", {})
