@@ -46,9 +46,9 @@ class PPFSettings:
     (docs/notes/hypotheses.md)."""
     front_weight: float = 1.0
     """Weight of the free-space violations in the surface-fit re-score."""
-    chunk_refs: int = 8
-    """Reference points voted per batch (memory and speed, not results: a batch's accumulator
-    of 8 x model points x alpha bins stays in cache; 48 made PPF 15-20 % slower,
-    docs/notes/speed.md)."""
+    chunk_refs: int = 48
+    """Reference points voted per batch (memory and speed, not results). Measured with two
+    objects on two threads, 8 was 20-50 % slower than 32-48 (more, shorter numpy calls, each
+    taking the GIL), though 15 % faster on one thread (docs/notes/speed.md)."""
     depth_stride: int = 2
     """Every n-th depth pixel becomes a scene point."""
