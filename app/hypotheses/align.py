@@ -66,36 +66,46 @@ def align_hypotheses(
     return T
 
 
-def _rotated(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """(M, N, 3) = R_m p_n: `np.einsum("mij,nj->mni", R, p)` written out, 4x faster. The terms
-    are added in einsum's order ((x + z) + y), so the poses are the ones it gave, bit for bit."""
-    out = np.empty((len(R), len(p), 3))
+def _rotated(R: np.ndarray, p: np.ndarray, t: np.ndarray | None = None) -> list[np.ndarray]:
+    """The three coordinates (M, N) of R_m p_n (+ t_m): `np.einsum("mij,nj->mni", R, p)`
+    written out, 4x faster, as columns. The terms are added in einsum's order ((x + z) + y),
+    so the poses are the ones it gave, bit for bit."""
+    out = []
     for i in range(3):
-        xi = np.multiply(R[:, i, 0:1], p[:, 0], out=out[..., i])
+        xi = R[:, i, 0:1] * p[:, 0]
         xi += R[:, i, 2:3] * p[:, 2]
         xi += R[:, i, 1:2] * p[:, 1]
+        if t is not None:
+            xi += t[:, i : i + 1]
+        out.append(xi)
     return out
 
 
 def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
+    """Every array as coordinate columns (M, N): no reductions over a last axis of 3, which
+    were a fifth of the stage; each sum keeps the order of terms of `.sum(-1)` and `np.cross`."""
     H, W = obs.shape[:2]
-    obs_rows, nobs_rows = obs.reshape(-1, 3), nobs.reshape(-1, 3)
+    obs_c = [np.ascontiguousarray(obs[..., k]).reshape(-1) for k in range(3)]
+    nobs_c = [np.ascontiguousarray(nobs[..., k]).reshape(-1) for k in range(3)]
     for it in range(iterations):
         tau = tolerances[min(it, len(tolerances) - 1)]
         R, t = T[:, :3, :3], T[:, :3, 3]
-        x = _rotated(R, p) + t[:, None]
+        x = _rotated(R, p, t)
         n = _rotated(R, pn)
-        z = x[..., 2]
+        z = x[2]
         zs = np.where(z > 1e-3, z, 1.0)
-        u = np.rint(K[0, 0] * x[..., 0] / zs + K[0, 2]).astype(np.int64)
-        v = np.rint(K[1, 1] * x[..., 1] / zs + K[1, 2]).astype(np.int64)
+        u = np.rint(K[0, 0] * x[0] / zs + K[0, 2]).astype(np.int64)
+        v = np.rint(K[1, 1] * x[1] / zs + K[1, 2]).astype(np.int64)
         inside = (z > 1e-3) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         pix = np.clip(v, 0, H - 1) * W + np.clip(u, 0, W - 1)
-        q, nq = np.take(obs_rows, pix, axis=0), np.take(nobs_rows, pix, axis=0)  # ~6x faster than obs[v, u]
-        pair = inside & ((n * x).sum(-1) < 0) & (q[..., 2] > 0) & (np.abs(z - q[..., 2]) < tau)
+        q = [np.take(c, pix) for c in obs_c]
+        nq = [np.take(c, pix) for c in nobs_c]
+        facing = (n[0] * x[0] + n[1] * x[1]) + n[2] * x[2] < 0
+        pair = inside & facing & (q[2] > 0) & (np.abs(z - q[2]) < tau)
         w = pair.astype(np.float64)
-        r = ((x - q) * nq).sum(-1)
-        J = np.concatenate([np.cross(x, nq), nq], axis=-1)  # d r / d (rotation vector, translation)
+        r = ((x[0] - q[0]) * nq[0] + (x[1] - q[1]) * nq[1]) + (x[2] - q[2]) * nq[2]
+        cross = (x[1] * nq[2] - x[2] * nq[1], x[2] * nq[0] - x[0] * nq[2], x[0] * nq[1] - x[1] * nq[0])
+        J = np.stack([*cross, *nq], axis=-1)  # d r / d (rotation vector, translation)
         A = np.einsum("mni,mnj,mn->mij", J, J, w) + 1e-6 * np.eye(6)
         b = -np.einsum("mni,mn,mn->mi", J, r, w)
         xi = np.linalg.solve(A, b[..., None])[..., 0]
