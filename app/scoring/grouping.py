@@ -31,16 +31,15 @@ def _fps_steps(xyz: torch.Tensor, cols: list[torch.Tensor], far: torch.Tensor, d
                steps: int) -> None:
     """`steps` picks of farthest point sampling into `idx` (one call: no Python, no GIL between
     the ~6 small ops of each pick; `app.scoring.script`)."""
-    ar = torch.arange(xyz.shape[0], device=xyz.device)
     d = torch.empty_like(dist)
     t = torch.empty_like(dist)
     for i in range(steps):
         idx[:, i] = far
-        c = xyz[ar, far]
-        torch.sub(cols[0], c[:, :1], out=d)
+        at = far[:, None]
+        torch.sub(cols[0], cols[0].gather(1, at), out=d)
         d.mul_(d)
         for k in range(1, len(cols)):
-            torch.sub(cols[k], c[:, k : k + 1], out=t)
+            torch.sub(cols[k], cols[k].gather(1, at), out=t)
             t.mul_(t)
             d.add_(t)
         torch.minimum(dist, d, out=dist)
