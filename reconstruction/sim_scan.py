@@ -46,6 +46,8 @@ class ScanOutcome:
     """The reconstructed mesh (in the scan's object frame), where it was reconstructed here."""
     timings_s: dict = field(default_factory=dict)
     """'render' and 'reconstruct' seconds, where `scan_simulated_object` made the scan."""
+    refused_pass: str | None = None
+    """Why a later pass was refused, where `scan_simulated_object` fell back to the first pass."""
 
 
 def simulate_scan(work: Path, object_name: str, frames: int, seed: int, width: int, height: int,
@@ -122,14 +124,27 @@ def scan_chamfer_mm(scan_dir: Path, result) -> dict | None:
 
 def scan_simulated_object(object_name: str, work: Path, out_dir: Path, frames: int = FRAMES_PER_PASS, seed: int = 0,
                           width: int = WIDTH, height: int = HEIGHT, passes: tuple[str, ...] = PASSES,
-                          board=None, voxel: float = 0.002, progress: bool = True) -> ScanOutcome:
+                          board=None, voxel: float = 0.002, progress: bool = True,
+                          first_pass_if_refused: bool = False) -> ScanOutcome:
     """Render every pass of `object_name` (WORK/scan_data_POSE, each `frames` frames with the same
-    seed) and reconstruct them into OUT_DIR (mesh.obj, report.json, ...): the demo's simulated scan."""
+    seed) and reconstruct them into OUT_DIR (mesh.obj, report.json, ...): the demo's simulated scan.
+
+    `first_pass_if_refused`: when a later pass's alignment is refused (e.g. a symmetric object),
+    reconstruct the first pass alone, as a user would have to, and say why in `refused_pass`
+    (the scanned-model benchmark); otherwise the refusal is the caller's error."""
     t = time.perf_counter()
     dirs = [simulate_scan(Path(work) / f"scan_data_{pose}", object_name, frames, seed, width, height, pose=pose,
                           progress=progress) for pose in passes]
     render = time.perf_counter() - t
     t = time.perf_counter()
-    out = reconstruct_scan(dirs, board, out_dir, voxel=voxel, progress=progress)
+    refused = None
+    try:
+        out = reconstruct_scan(dirs, board, out_dir, voxel=voxel, progress=progress)
+    except AppError as e:
+        if not first_pass_if_refused or len(dirs) == 1:
+            raise
+        refused = str(e)
+        out = reconstruct_scan(dirs[:1], board, out_dir, voxel=voxel, progress=progress)
+    out.refused_pass = refused
     out.timings_s = {"render": render, "reconstruct": time.perf_counter() - t}
     return out

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
+import reconstruction.sim_scan as sim_scan
 from app.cli import main as cli
 from app.core.errors import AppError
 from app.geometry.board import DEFAULT_BOARD, T_up_board, load_board
@@ -101,3 +102,22 @@ def test_the_least_contradicted_alignment_wins_over_the_best_fitting_one():
     assert _least_contradicted([(twin_b, 0.0), (twin_a, 0.0005)], o)[0] is twin_a
     # a candidate under the fitness floor does not win on its empty free space
     assert _least_contradicted([(wrong, 0.03), (NS(fitness=0.2), 0.0)], o)[0] is wrong
+
+
+def test_a_refused_later_pass_falls_back_to_the_first_pass_only_when_asked(tmp_path, monkeypatch):
+    """The scanned-model benchmark reconstructs the first pass alone when the second is
+    refused (and says why); the demo's scan raises the refusal."""
+    calls = []
+    monkeypatch.setattr(sim_scan, "simulate_scan", lambda work, *a, pose="upright", **k: Path(work))
+
+    def reconstruct(dirs, board, out_dir, voxel=0.002, progress=True):
+        calls.append(len(dirs))
+        if len(dirs) > 1:
+            raise AppError("the flipped pass is refused: its alignment is contradicted")
+        return sim_scan.ScanOutcome(Path(out_dir) / "mesh.obj", {})
+
+    monkeypatch.setattr(sim_scan, "reconstruct_scan", reconstruct)
+    with pytest.raises(AppError, match="refused"):
+        sim_scan.scan_simulated_object("duck", tmp_path, tmp_path / "out", progress=False)
+    out = sim_scan.scan_simulated_object("duck", tmp_path, tmp_path / "out", progress=False, first_pass_if_refused=True)
+    assert calls == [2, 2, 1] and "refused" in out.refused_pass and set(out.timings_s) == {"render", "reconstruct"}

@@ -30,7 +30,13 @@ from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
-from app.hypotheses.ppf_features import TWO_PI, FeatureQuantiser, normal_aware_downsample, pair_alpha_columns, rotations_to_x
+from app.hypotheses.ppf_features import (
+    TWO_PI,
+    FeatureQuantiser,
+    normal_aware_downsample,
+    pair_alpha_columns,
+    rotations_to_x,
+)
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses

@@ -91,9 +91,9 @@ class FeatureQuantiser:
     def raw_columns(self, p1, n1, p2, n2, d=None):
         """`raw` of pairs given as coordinate columns (each a tuple of three (P,) arrays; `d`
         the columns of p2 - p1 when the caller has them): contiguous 1-D arithmetic instead of
-        rows of 3, 2x faster on the scene side, which gathers each column by itself. The
-        sums run in the order `np.einsum("ij,ij->i")` and `np.linalg.norm` use ((x + z) + y and
-        (x + y) + z), so the features are theirs, bit for bit (tests/test_ppf.py)."""
+        rows of 3, for the scene side, which gathers each column by itself. The sums run in
+        the order `np.einsum("ij,ij->i")` and `np.linalg.norm` use ((x + z) + y and
+        (x + y) + z), so the features are theirs, bit for bit (tests/test_hypotheses_ppf.py)."""
         if d is None:
             d = tuple(b - a for a, b in zip(p1, p2, strict=True))
         dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])

@@ -47,8 +47,8 @@ class PPFSettings:
     front_weight: float = 1.0
     """Weight of the free-space violations in the surface-fit re-score."""
     chunk_refs: int = 48
-    """Reference points voted per batch (memory and speed, not results). Measured with two
-    objects on two threads, 8 was 20-50 % slower than 32-48 (more, shorter numpy calls, each
-    taking the GIL), though 15 % faster on one thread (docs/notes/speed.md)."""
+    """Reference points voted per batch (memory and speed, not results). Smaller batches keep
+    the accumulator in cache but multiply the numpy calls, each taking the GIL: with two
+    objects on two threads 48 was measured faster than 8 (docs/notes/speed.md)."""
     depth_stride: int = 2
     """Every n-th depth pixel becomes a scene point."""

@@ -72,16 +72,15 @@ def ball_query(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) 
     where there are more, slots left over padded with one of them (the nearest point when none
     is inside). Every user of a group max-pools over it (or dedupes it), so a group is a set:
     its order and its padding do not change a score, bit for bit
-    (tests/test_scorer_network.py). A `topk` over all N points per centroid was 85 % of the
-    query; only the rare centroid with more than k points inside still takes one
-    (docs/notes/speed.md).
+    (tests/test_scorer_network.py). So the mask gives the groups, and only the rare centroid
+    with more than k points inside pays for a `topk` over all N (docs/notes/speed.md).
     """
     B, N, _ = xyz.shape
     S = centers.shape[1]
     k = min(k, N)
     d = torch.cdist(centers, xyz).view(B * S, N)
     row, col = (d <= radius).nonzero(as_tuple=True)  # row-major: each centroid's points in index order
-    cnt = torch.bincount(row, minlength=B * S)  # 4x faster than summing the mask
+    cnt = torch.bincount(row, minlength=B * S)  # cheaper than summing the bool mask
     rank = torch.arange(len(row), device=d.device) - (cnt.cumsum(0) - cnt)[row]
     first = torch.empty(B * S, dtype=torch.long, device=d.device)
     at0 = rank == 0

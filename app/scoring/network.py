@@ -67,9 +67,9 @@ def _fold(layer: nn.ModuleDict, use_bias: bool = False) -> tuple[torch.Tensor, t
 
 
 def _pool_groups(x: torch.Tensor) -> torch.Tensor:
-    """Max over each group's last axis. `amax` at inference: the same values, 8x faster than
-    `max(...).values` on SA1's shape, which also finds the indices; in training `max`, whose
-    gradient goes to one member of a tie (as the shipped weights were trained)."""
+    """Max over each group's last axis. `amax` at inference: the same values without finding
+    the indices as `max(...).values` does; in training `max`, whose gradient goes to one
+    member of a tie, as the shipped weights were trained."""
     return x.max(-1).values if torch.is_grad_enabled() and x.requires_grad else x.amax(-1)
 
 

@@ -36,7 +36,7 @@ from app.library import ObjectLibrary
 from app.registration import register_object
 from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
-from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, reconstruct_scan, simulate_scan
+from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, scan_simulated_object
 
 SCAN_VERSION = 3
 """Part of the settings key: raised when the scan or its placement changes for the same settings
@@ -133,22 +133,11 @@ def build_scanned_library(dataset_dir: Path | str, out_library: Path | str, sett
         out_dir = scans_dir(out_library) / library_name(obj_id)
         out_library.mkdir(parents=True, exist_ok=True)
         work = Path(tempfile.mkdtemp(prefix=f".scan_{library_name(obj_id)}_", dir=out_library.parent))
-        refused = None
         try:
-            t = time.perf_counter()
-            dirs = [simulate_scan(work / f"scan_data_{pose}", name, settings.frames, settings.seed, settings.width,
-                                  settings.height, pose=pose, progress=False) for pose in settings.passes]
-            t_render = time.perf_counter() - t
-            try:
-                scan = reconstruct_scan(dirs, None, out_dir, voxel=settings.voxel, progress=False)
-            except AppError as e:
-                if len(dirs) == 1:
-                    raise
-                # a later pass whose alignment is refused (e.g. a symmetric object): the first pass alone,
-                # as a user would have to do; recorded in the figures
-                refused = str(e)
-                scan = reconstruct_scan(dirs[:1], None, out_dir, voxel=settings.voxel, progress=False)
-            scan.timings_s = {"render": t_render, "reconstruct": time.perf_counter() - t - t_render}
+            # a refused later pass (e.g. a symmetric object): the first pass alone, recorded in the figures
+            scan = scan_simulated_object(name, work, out_dir, settings.frames, settings.seed, settings.width,
+                                         settings.height, settings.passes, voxel=settings.voxel, progress=False,
+                                         first_pass_if_refused=True)
         except AppError as e:
             raise AppError(f"scanning object {obj_id} ('{name}') of {ds.root} failed: {e}") from None
         finally:
@@ -165,7 +154,7 @@ def build_scanned_library(dataset_dir: Path | str, out_library: Path | str, sett
             "object": name, "settings": asdict(settings), "settings_key": key,
             "chamfer_mm": scan.chamfer_mm, "frame_check_mm": frame_check_mm(mesh_true, ds.model_path(obj_id)),
             "passes": [{k: p.get(k) for k in PASS_FIGURES} for p in scan.report.get("passes", [])],
-            "refused_pass": refused,
+            "refused_pass": scan.refused_pass,
             "frames": scan.report.get("frames"),
             "n_points": reg.n_points, "diameter_mm": reg.diameter * 1000,
             "true_diameter_mm": float(ds.models_info[obj_id]["diameter"]) * 1000,
