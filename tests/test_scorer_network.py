@@ -17,7 +17,6 @@ from app.geometry.transforms import random_rotation
 from app.scoring import fast_path, script
 from app.scoring.grouping import (
     Grouping,
-    _ball_query_reference,
     ball_query,
     bucketed_grouping,
     compact_grouping,
@@ -64,6 +63,13 @@ def test_fps_spreads_points_and_ball_query_respects_radius():
     d = (torch.gather(xyz, 1, nb.reshape(2, -1, 1).expand(-1, -1, 2)).view(2, 16, 8, 2) - c[:, :, None]).norm(dim=-1)
     assert (d <= 0.1 + 1e-6).all()
     assert (nb == idx[..., None]).any(-1).all()  # a centroid of the set is in its own group
+
+
+def _ball_query_reference(xyz, centers, radius, k):
+    """The paper's ball query (the k nearest, sorted, padded with the nearest)."""
+    k = min(k, xyz.shape[1])
+    dk, ik = torch.topk(torch.cdist(centers, xyz), k, dim=-1, largest=False, sorted=True)
+    return torch.where(dk > radius, ik[..., :1], ik)
 
 
 def _as_sets(nb: torch.Tensor) -> torch.Tensor:

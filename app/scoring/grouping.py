@@ -97,15 +97,6 @@ def ball_query(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) 
     return out.view(B, S, k)
 
 
-def _ball_query_reference(xyz: torch.Tensor, centers: torch.Tensor, radius: float, k: int) -> torch.Tensor:
-    """The paper's ball query (the k nearest, sorted, padded with the nearest): the test's
-    reference for `ball_query`'s sets."""
-    k = min(k, xyz.shape[1])
-    d = torch.cdist(centers, xyz)
-    dk, ik = torch.topk(d, k, dim=-1, largest=False, sorted=True)
-    return torch.where(dk > radius, ik[..., :1], ik)
-
-
 def index_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Gather rows of x (B, N, C) by idx (B or 1, *S) -> (B, *S, C)."""
     B = x.shape[0]
