@@ -113,7 +113,12 @@ def test_interrupted_run_leaves_nothing_complete(tmp_path):
     # The child starts with SIGINT at its default, as from a terminal. Bug: a suite started in
     # the background (`make test &`) ignores SIGINT, the demo inherited that, never saw the
     # Ctrl-C and finished with 0.
-    p = subprocess.Popen([sys.executable, str(ROOT / "run_demo.py"), "--quick", "--out", str(out)], cwd=ROOT, env=ENV,
+    # 8 scenes (~1.6 s each): the scene stage outlasts three presses 5 s apart, so a press that
+    # goes unseen (below) is followed by one that lands while there is still work (with the
+    # quick run's 2 scenes, the faster estimator finished before a second press: a clean-clone
+    # run exited 0).
+    p = subprocess.Popen([sys.executable, str(ROOT / "run_demo.py"), "--quick", "--scenes", "8", "--out", str(out)],
+                         cwd=ROOT, env=ENV,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     # Interrupt in the middle of the work, whatever the machine's speed: once the stage line
