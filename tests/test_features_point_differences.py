@@ -274,18 +274,22 @@ def test_stage_timings_do_not_count_the_alignment_twice(scene, monkeypatch):
     assert timings["align"] >= 0.3 and timings["observation"] < 0.3
 
 
+class _SetsOneByOne:
+    """A stub scorer's `score_point_sets`: its exact `score` on each point set."""
+
+    def score_point_sets(self, feats, sets):
+        return [self.score(feats if i is None else feats[:, i], exact=True) for i in sets]
+
+
 def test_exact_cascade_ranks_the_exactly_rated_first():
     """The n best fast ratings are replaced by the exact network's; the rest keep their order
     below them, and pruned hypotheses stay pruned."""
     from app.estimation.cascade import exact_cascade
 
-    class Stub:
+    class Stub(_SetsOneByOne):
         def score(self, feats, exact=False):
             assert exact
             return feats[:, 0, 0] * 10.0  # the "exact" score of each row
-
-        def score_point_sets(self, feats, sets):
-            return [self.score(feats if i is None else feats[:, i], exact=True) for i in sets]
 
     fast = np.array([3.0, -np.inf, 1.0, 2.0, 0.5, 5.0])
     feats = torch.tensor([0.1, 0.0, 0.7, 0.9, 0.2, -0.3])[:, None, None].expand(6, 4, 7).clone()
@@ -325,13 +329,10 @@ def test_exact_cascade_averages_over_point_subsets_deterministically():
 
     seen = []
 
-    class Stub:
+    class Stub(_SetsOneByOne):
         def score(self, feats, exact=False):
             seen.append(feats.shape[1])
             return feats[..., 0].mean(dim=1)
-
-        def score_point_sets(self, feats, sets):
-            return [self.score(feats if i is None else feats[:, i], exact=True) for i in sets]
 
     g = torch.Generator().manual_seed(0)
     feats = torch.rand(5, 40, 7, generator=g)
