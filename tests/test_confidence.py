@@ -176,3 +176,76 @@ def test_the_evidence_cache_is_rebuilt_for_retrained_weights_of_the_same_size(tm
     assert cal._settings_key("both+zephyr", EstimatorConfig()) != before
     w.write_bytes(b"a" * 64)
     assert cal._settings_key("both+zephyr", EstimatorConfig()) == before
+
+
+def test_the_colour_gap_tells_the_object_from_a_surface_of_its_shape_in_other_colours(scenes):
+    """The same depth, the box's print replaced by one flat colour (what an absent object's best
+    pose lies on: some other surface): the colour gap grows, the colour fit falls."""
+    from app.estimation.confidence import pose_evidence
+    from app.scoring.features import prepare_observation
+
+    f = scenes.present
+    painted = RGBDFrame(np.where((f.depth > 0)[..., None] & (f.rgb != 150).any(-1, keepdims=True),
+                                 np.array([30, 160, 40], np.uint8), f.rgb), f.depth, f.camera)
+    hyps = _hyps(scenes.T[None])
+    ev = {k: pose_evidence(prepare_observation(fr), scenes.obj, scenes.T, hyps, np.zeros(1), 0, "handcrafted")
+          for k, fr in (("there", f), ("painted", painted))}
+    assert ev["there"]["colour_gap"] < 0.5 * ev["painted"]["colour_gap"]
+    assert ev["there"]["colour_fit"] > ev["painted"]["colour_fit"]
+    assert ev["there"]["support"] == ev["painted"]["support"]  # the geometry is the same
+
+
+def test_a_colourless_model_is_weighed_by_the_fit_without_colour(scenes, tmp_path):
+    """A model without colours has no colour gap (NaN): its confidence comes from the rater's
+    `/no_colour` entry, never from a colour it does not have; without that entry it gets none."""
+    from app.estimation.confidence import NO_COLOUR, calibration_for, confidence_of, pose_evidence
+    from app.scoring.features import prepare_observation
+
+    plain = SimpleNamespace(name="box", model=replace_colours(scenes.model))
+    ev = pose_evidence(prepare_observation(scenes.present), plain, scenes.T, _hyps(scenes.T[None]), np.zeros(1), 0,
+                       "handcrafted")
+    assert np.isnan(ev["colour_gap"]) and np.isfinite(ev["colour_fit"])
+    with_colour = LogisticCalibration(("margin", "colour_gap"), np.zeros(2), np.ones(2), np.array([1.0, -5.0]), 0.0)
+    without = LogisticCalibration(("margin",), np.zeros(1), np.ones(1), np.array([0.2]), -1.0)
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps({"raters": {"handcrafted": with_colour.to_json(),
+                                        "handcrafted" + NO_COLOUR: without.to_json()}}))
+    assert calibration_for(ev, "handcrafted", p).features == ("margin",)
+    assert confidence_of(ev, "handcrafted", p) == pytest.approx(without.probability(ev))
+    coloured = {**ev, "colour_gap": 0.1}
+    assert confidence_of(coloured, "handcrafted", p) == pytest.approx(with_colour.probability(coloured))
+    p.write_text(json.dumps({"raters": {"handcrafted": with_colour.to_json()}}))
+    assert confidence_of(ev, "handcrafted", p) is None
+
+
+def replace_colours(model):
+    from dataclasses import replace
+
+    return replace(model, colors=np.zeros_like(model.colors), has_color=False)
+
+
+def test_the_fit_and_its_colourless_twin_weigh_every_query():
+    """Synthetic evidence where the colour gap tells right from wrong and the margin only
+    partly: the colour fit separates better; queries of colourless models (NaN gap) get the
+    twin's probability, not 0 and not NaN."""
+    from app.studies import calibration as cal
+
+    rng = np.random.default_rng(0)
+    n = 400
+    y = rng.random(n) < 0.4
+    x = np.full((n, len(FEATURES)), 0.0)
+    x[:, FEATURES.index("margin")] = np.where(y, 2.0, 0.0) + rng.normal(0, 1.5, n)
+    x[:, FEATURES.index("colour_gap")] = np.where(y, 0.1, 0.5) + rng.normal(0, 0.08, n)
+    x[:, FEATURES.index("colour_fit")] = rng.normal(0, 0.05, n)
+    x[::10, FEATURES.index("colour_gap")] = np.nan  # colourless models
+    data = {"x": x, "right": y, "present": np.ones(n, bool), "features": np.array(FEATURES)}
+    feats = ("margin", "colour_fit", "colour_gap")
+    model = cal.fit_logistic(x, y, features=feats)
+    twin = cal.fit_logistic(x, y, features=cal.without_colour(feats))
+    assert twin.features == ("margin", "colour_fit")
+    p = cal.probabilities(model, data, twin)
+    assert np.isfinite(p).all() and (p[::10] > 0).all()
+    np.testing.assert_allclose(p[::10], cal.probabilities(twin, {**data, "x": x[::10], "right": y[::10]}))
+    coloured = np.isfinite(x[:, FEATURES.index("colour_gap")])
+    acc = lambda q: ((q > 0.5) == y)[coloured].mean()  # noqa: E731
+    assert acc(p) > 0.95 and acc(p) > acc(cal.probabilities(twin, data)) + 0.1

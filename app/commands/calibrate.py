@@ -63,7 +63,7 @@ def _hypotheses_dir(args, dataset: Path) -> Path | None:
 
 def run(args) -> int:
     from app.core.io import atomic_write_json
-    from app.estimation.confidence import CALIBRATION_PATH, load_calibration
+    from app.estimation.confidence import CALIBRATION_PATH, NO_COLOUR, load_calibration
     from app.estimation.estimator import parse_method
     from app.studies import calibration as cal
 
@@ -84,11 +84,13 @@ def run(args) -> int:
             raise AppError(f"unknown --features {', '.join(unknown)}; choose from {', '.join(FEATURES)}")
         out = args.out or CALIBRATION_PATH
         data = cal.merge(gather(args.data))
-        model = cal.fit_logistic(data["x"], data["right"], features=args.features.split(","))
-        p = cal.probabilities(model, data)
+        features = args.features.split(",")
+        model = cal.fit_logistic(data["x"], data["right"], features=features)
+        plain = cal.fit_logistic(data["x"], data["right"], features=cal.without_colour(features))
+        p = cal.probabilities(model, data, plain)
         fig = cal.check(p, data, args.min_confidence)
         old = json.loads(Path(out).read_text()) if Path(out).is_file() else {}
-        raters = {**old.get("raters", {}), rater: model.to_json()}
+        raters = {**old.get("raters", {}), rater: model.to_json(), rater + NO_COLOUR: plain.to_json()}
         fitted = {**old.get("fitted", {}), rater: {"method": args.method, "data": [str(d) for d in args.data],
                                                     "n_queries": fig["n_queries"], "n_right": fig["n_right"],
                                                     "n_absent": fig["n_absent"], "ece_on_fit": fig["ece"]}}
@@ -101,7 +103,7 @@ def run(args) -> int:
     if model is None:
         raise AppError(f"no calibration for rater '{rater}'; fit one with --data")
     data = cal.merge(gather(args.check))
-    p = cal.probabilities(model, data)
+    p = cal.probabilities(model, data, load_calibration(rater + NO_COLOUR, args.calibration))
     fig = cal.check(p, data, args.min_confidence)
     print(json.dumps(fig, indent=2))
     if args.report:

@@ -26,14 +26,27 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.config import NEIGHBOUR_RADIUS
-from app.scoring.features import free_space_from_features, point_differences_full
+from app.scoring.features import CHANNELS, free_space_from_features, point_differences_full
+from app.scoring.handcrafted import scores_from_features
 from app.scoring.visibility import visible_support
 
 CALIBRATION_PATH = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "calibration.json"
 
 
-FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreement", "log_hypotheses")
+FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreement", "log_hypotheses",
+            "colour_fit", "colour_gap")
 """Evidence of one chosen pose; `pose_evidence` computes them, the calibration weighs them."""
+
+NO_COLOUR_GAP = 1.0
+"""`colour_gap` where no point of the pose lies on agreeing depth: as far off as hue plus
+saturation differences go on average for unrelated surfaces."""
+
+COLOUR_FEATURES = ("colour_gap",)
+"""Evidence that a model without colours cannot give (NaN in its evidence)."""
+
+NO_COLOUR = "/no_colour"
+"""Suffix of a rater's calibration entry fitted without `COLOUR_FEATURES`: the one a colourless
+model's evidence is weighed by."""
 
 
 def centres(model_points: np.ndarray, T: np.ndarray) -> np.ndarray:
@@ -51,12 +64,11 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
     pd = point_differences_full(obs, obj.model, one, need_mask=True)
     support = float(visible_support(pd.features, pd.valid)[0])
     free = float(free_space_from_features(pd.features, pd.valid).numpy()[0])
+    colour_fit = float(np.asarray(scores_from_features(pd.features, pd.valid, obj.model))[0])
     if rater == "zephyr" and scorer is not None:
         refined = float(scorer.score(pd.features, model_points=obj.model.points, poses=one.T_cam_obj).cpu().numpy()[0])
     else:
-        from app.scoring.handcrafted import scores_from_features
-
-        refined = float(np.asarray(scores_from_features(pd.features, pd.valid, obj.model))[0])
+        refined = colour_fit
     finite = np.isfinite(ratings)
     score = float(ratings[chosen]) if finite[chosen] else refined
     c = centres(obj.model.points, hyps.T_cam_obj)
@@ -71,7 +83,19 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
         "margin": float(np.clip(margin, -10.0, 10.0)),
         "agreement": float((near & finite).sum() / max(int(finite.sum()), 1)),
         "log_hypotheses": float(np.log1p(finite.sum())),
+        "colour_fit": colour_fit,
+        "colour_gap": colour_gap(pd.features, pd.valid) if getattr(obj.model, "has_color", True) else float("nan"),
     }
+
+
+def colour_gap(features, valid, depth_tol: float = 0.01) -> float:
+    """Mean |hue| + |saturation| difference over the pose's points on agreeing depth: an absent
+    object's best pose lies on some other surface, which seldom has its colours. Value is left
+    out (shading moves it even at the true pose)."""
+    H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
+    f, v = features[0].numpy(), valid[0].numpy()
+    on = v & (np.abs(f[:, D]) < depth_tol)
+    return float((np.abs(f[on, H]) + np.abs(f[on, S])).mean()) if on.any() else NO_COLOUR_GAP
 
 
 @dataclass(frozen=True)
@@ -118,9 +142,18 @@ def load_calibration(rater: str, path: Path | str | None = None) -> LogisticCali
     return _load(str(p), p.stat().st_mtime).get(rater)
 
 
+def calibration_for(evidence: dict[str, float], rater: str, path: Path | str | None = None) -> LogisticCalibration | None:
+    """The rater's fit, or its colourless twin (`NO_COLOUR`) where the evidence lacks a feature
+    the fit weighs (a model without colours)."""
+    cal = load_calibration(rater, path)
+    if cal is not None and not all(np.isfinite(float(evidence.get(f, np.nan))) for f in cal.features):
+        cal = load_calibration(rater + NO_COLOUR, path)
+    return cal
+
+
 def confidence_of(evidence: dict[str, float] | None, rater: str, path: Path | str | None = None) -> float | None:
     """`path` "" switches the confidence off (the calibration's own pass needs only evidence)."""
     if not evidence or path == "":
         return None
-    cal = load_calibration(rater, path)
+    cal = calibration_for(evidence, rater, path)
     return None if cal is None else cal.probability(evidence)

@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bop import BopDataset
 from app.core.errors import AppError
-from app.estimation.confidence import FEATURES, LogisticCalibration
+from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibration
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
 from app.evaluation.metrics import mssd, symmetry_transforms
@@ -27,10 +27,10 @@ from app.scoring.weights import DEFAULT_WEIGHTS, weights_digest
 from app.sim.synth import ABSENT_TARGETS_FILE
 from app.studies.bop_runner import library_name, prepare_library
 
-FIT_FEATURES = ("support", "free_space", "refined_score", "margin")
-"""The evidence the shipped fit weighs: of six sets named before looking, the one with the lowest
-leave-one-scene-out log loss on the fit set (tied with a five-feature set, lower ECE; the
-figures are in docs/notes/calibration.md)."""
+FIT_FEATURES = ("margin", "colour_fit", "colour_gap")
+"""The evidence the shipped fit weighs: of seven sets named before looking, the one with the
+lowest leave-one-scene-out log loss on the fit sets (docs/notes/calibration.md, sixteenth
+session). A colourless model's evidence is weighed by the same fit without `colour_gap`."""
 
 RIGHT_MSSD = 0.1
 """A pose is right when its MSSD is under this share of the diameter (the issue's definition)."""
@@ -62,7 +62,7 @@ def _settings_key(method: str, config) -> str:
     size as the old one, and evidence rated by the old one must not be reused for it."""
     w = Path(DEFAULT_WEIGHTS)
     weights = weights_digest(w) if w.is_file() else ""
-    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights},
+    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 
@@ -178,14 +178,25 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, features=FEATURES, l2: float = 1e
     return LogisticCalibration(tuple(features), mean, scale, res.x[:-1], float(res.x[-1]))
 
 
-def probabilities(cal: LogisticCalibration, data: dict[str, np.ndarray]) -> np.ndarray:
-    """Confidence of every query; 0 where the estimator returned no pose."""
+def without_colour(features) -> tuple[str, ...]:
+    """`features` less the ones a colourless model cannot give: its fallback fit's."""
+    return tuple(f for f in features if f not in COLOUR_FEATURES)
+
+
+def probabilities(cal: LogisticCalibration, data: dict[str, np.ndarray],
+                  fallback: LogisticCalibration | None = None) -> np.ndarray:
+    """Confidence of every query; `fallback` (the colourless fit) where `cal` lacks a feature;
+    0 where the estimator returned no pose."""
     names = list(data.get("features", FEATURES))
-    cols = [names.index(f) for f in cal.features]
     out = np.zeros(len(data["right"]))
     for k, row in enumerate(data["x"]):
-        if np.isfinite(row[cols]).all():
-            out[k] = cal.probability(dict(zip(cal.features, row[cols], strict=True)))
+        for m in (cal, fallback):
+            if m is None:
+                continue
+            x = row[[names.index(f) for f in m.features]]
+            if np.isfinite(x).all():
+                out[k] = m.probability(dict(zip(m.features, x, strict=True)))
+                break
     return out
 
 
