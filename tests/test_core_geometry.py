@@ -95,3 +95,27 @@ def test_projection_and_back_projection_round_trip():
         fp, flat = fusion_backproject(depth, K, stride)  # the scanner's: same pixels, float64 points
         assert fp.dtype == np.float64 and np.array_equal(fp.astype(np.float32), pts)
         assert np.array_equal(flat, v * depth.shape[1] + u)
+
+
+def test_one_sided_normals_keep_a_rim_beside_missing_depth():
+    """A tilted face whose depth misses in scattered pixels (as sensors drop it at a small
+    object's rim): central differences 5 px apart lose every pixel with a hole 5 px away, the
+    one-sided form keeps them with the face's normal, and equals the central form where both
+    neighbours are there."""
+    cam = CameraIntrinsics.from_fov(160, 120, 45)
+    R = trimesh.transformations.rotation_matrix(np.radians(30), [1, 0, 0])[:3, :3]
+    slab = trimesh.creation.box((0.5, 0.5, 0.01))
+    hits = MeshRaycaster.from_trimesh(slab).render(cam.K, 160, 120, make_T(R, [0.0, 0.0, 0.6]))
+    depth = hits.depth.copy()
+    holes = np.random.default_rng(0).random(depth.shape) < 0.1
+    depth[holes] = 0.0
+    central = normals_from_depth(depth, cam.K, step=5)
+    one = normals_from_depth(depth, cam.K, step=5, one_sided=True)
+    face = (depth > 0) & (hits.depth > 0)
+    face[:8], face[-8:], face[:, :8], face[:, -8:] = False, False, False, False
+    has_c, has_o = (np.abs(central).sum(-1) > 0) & face, (np.abs(one).sum(-1) > 0) & face
+    assert has_c.sum() < 0.75 * face.sum() and has_o.sum() > 0.95 * face.sum()
+    expected = -(R @ np.array([0.0, 0.0, 1.0]))  # the face normal, turned to the camera
+    expected *= np.sign(-expected[2])
+    assert (one[has_o] @ expected > 0.999).all()
+    assert np.array_equal(one[has_c], central[has_c])

@@ -100,3 +100,32 @@ def test_empty_depth_is_an_error(box):
     empty = RGBDFrame(f.rgb, np.zeros_like(f.depth), f.camera)
     with pytest.raises(AppError, match="no valid pixels"):
         ppf_hypotheses(empty, ppf, model)
+
+
+def test_holes_neutral_surface_fit_forgives_dropped_rim_depth_but_never_rewards_holes():
+    """The true pose of a box whose depth misses on a third of its pixels fits better when the
+    holes count neither way; a pose over nothing but holes still scores nothing, and on full
+    depth the score is the plain one."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _objects import box_on_plane
+
+    from app.geometry.depth import normals_from_depth
+    from app.hypotheses.surface_fit import rescore_poses
+
+    frame, model, T = box_on_plane()
+    N = normals_from_depth(frame.depth, frame.K, step=5)
+    holed = frame.depth.copy()
+    holed[np.random.default_rng(1).random(holed.shape) < 0.33] = 0.0
+    empty = np.zeros_like(holed)
+
+    def fit(depth, neutral):
+        f = RGBDFrame(frame.rgb, depth, frame.camera)
+        return float(rescore_poses(f, N, model, T[None], 0.005, 0.02, 0.0, holes_neutral=neutral)[0])
+
+    full, plain, neutral = fit(frame.depth, False), fit(holed, False), fit(holed, True)
+    assert plain < 0.8 * full and neutral > 0.95 * full
+    assert fit(empty, True) == 0.0 and fit(empty, False) == 0.0
+    assert fit(frame.depth, True) == full  # nothing missing: the same score

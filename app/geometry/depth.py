@@ -42,14 +42,19 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, stride: int = 1, mask: np.
     return backproject_pixels(u, v, z, K).astype(np.float32), np.stack([u, v], axis=1)
 
 
-def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_jump: float = 0.03) -> np.ndarray:
+def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_jump: float = 0.03,
+                       one_sided: bool = False) -> np.ndarray:
     """Per-pixel normals from central differences of back-projected points, oriented to the camera.
 
     Cross product of the horizontal and vertical tangents (`step` pixels apart): the
     integral-image plane fit of the reference at a fraction of the cost. Pixels whose
     neighbours are missing or jump by more than `max_rel_jump` x depth (occlusion edges) get
-    a zero normal, which the features treat as undefined.
+    a zero normal, which the features treat as undefined. `one_sided`: where only one neighbour
+    of an axis is there (or agrees), its one-sided difference stands in for the central one, so
+    a small object's rim beside missing depth keeps its normals (docs/notes/hypotheses.md).
     """
+    if one_sided:
+        return _normals_one_sided(depth, K, step, max_rel_jump)
     P = backproject(depth, K)
     h, w = depth.shape
     s = step
@@ -73,6 +78,37 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 2, max_rel_
     # Orient towards the camera: n . p < 0.
     flip = np.sum(n * c, axis=-1) > 0
     n[flip] *= -1
+    N[s:-s, s:-s] = n
+    return N
+
+
+def _normals_one_sided(depth: np.ndarray, K: np.ndarray, s: int, max_rel_jump: float) -> np.ndarray:
+    """`normals_from_depth` whose tangents fall back to one side: central difference where both
+    neighbours `s` pixels away are there and within the jump limit of this pixel, else the one
+    that is (half the baseline, half the limit), else undefined."""
+    h, w = depth.shape
+    N = np.zeros((h, w, 3), dtype=np.float32)
+    if h <= 2 * s or w <= 2 * s:
+        return N
+    P = backproject(depth, K)
+    z = depth.astype(np.float32)
+    c, zc = P[s:-s, s:-s], z[s:-s, s:-s]
+    lim = max_rel_jump * zc * s
+
+    def tangent(lo, hi):
+        (p0, z0), (p1, z1) = lo, hi
+        ok0 = (z0 > 0) & (np.abs(z0 - zc) < lim)
+        ok1 = (z1 > 0) & (np.abs(z1 - zc) < lim)
+        t = np.where((ok0 & ok1)[..., None], p1 - p0, np.where(ok1[..., None], p1 - c, c - p0))
+        return t, ok0 | ok1
+
+    tx, okx = tangent((P[s:-s, : -2 * s], z[s:-s, : -2 * s]), (P[s:-s, 2 * s :], z[s:-s, 2 * s :]))
+    ty, oky = tangent((P[: -2 * s, s:-s], z[: -2 * s, s:-s]), (P[2 * s :, s:-s], z[2 * s :, s:-s]))
+    n = np.cross(tx, ty)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    ok = (zc > 0) & okx & oky & (norm[..., 0] > 0)
+    n = np.where(ok[..., None], n / np.maximum(norm, 1e-12), 0.0)
+    n[np.sum(n * c, axis=-1) > 0] *= -1
     N[s:-s, s:-s] = n
     return N
 

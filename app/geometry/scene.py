@@ -84,9 +84,10 @@ class Scene:
                 self._memo[key] = build()
         return self._memo[key]  # type: ignore[return-value]
 
-    def normals(self, step: int) -> np.ndarray:
+    def normals(self, step: int, one_sided: bool = False) -> np.ndarray:
         """(H, W, 3) float32 camera-facing normals (`normals_from_depth` at `step` pixels)."""
-        return self.memo(("normals", step), lambda: _frozen(normals_from_depth(self.depth, self.K, step=step)))
+        key = ("normals", step) if not one_sided else ("normals", step, "one_sided")
+        return self.memo(key, lambda: _frozen(normals_from_depth(self.depth, self.K, step=step, one_sided=one_sided)))
 
     def points(self, stride: int) -> tuple[np.ndarray, np.ndarray]:
         """(points (N, 3) float32, pixels (N, 2) [u, v]) of every `stride`-th valid pixel."""

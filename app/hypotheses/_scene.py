@@ -24,20 +24,22 @@ class SceneCloud:
     """(H, W, 3) float32 per-pixel normals (zeros where undefined)."""
 
 
-def scene_cloud(frame: RGBDFrame | Scene, stride: int = 2, normal_step: int = 5) -> SceneCloud:
+def scene_cloud(frame: RGBDFrame | Scene, stride: int = 2, normal_step: int = 5, one_sided: bool = False) -> SceneCloud:
     """Points (every `stride`-th pixel) and normals of `frame`; raises AppError on empty depth.
     Made once per scene and parameters: every object of a frame shares it.
 
     `normal_step`: pixel distance of the central differences of `normals_from_depth` (larger =
     smoother normals under sensor noise; 5 by measurement, docs/notes/hypotheses.md).
+    `one_sided`: normals beside missing depth from one-sided differences (`normals_from_depth`).
     """
     scene = Scene.of(frame)
-    return scene.memo(("scene_cloud", stride, normal_step), lambda: _cloud(scene, stride, normal_step))
+    key = ("scene_cloud", stride, normal_step) + (("one_sided",) if one_sided else ())
+    return scene.memo(key, lambda: _cloud(scene, stride, normal_step, one_sided))
 
 
-def _cloud(scene: Scene, stride: int, normal_step: int) -> SceneCloud:
+def _cloud(scene: Scene, stride: int, normal_step: int, one_sided: bool = False) -> SceneCloud:
     scene.check_depth()
-    N = scene.normals(normal_step)
+    N = scene.normals(normal_step, one_sided)
     pts, px = scene.points(stride)
     n = N[px[:, 1], px[:, 0]]
     ok = np.abs(n).sum(1) > 0

@@ -205,7 +205,7 @@ def ppf_hypotheses(
     frame.check_depth()
     scene_given = scene
     if scene is None:
-        scene = scene_cloud(frame, stride=st.depth_stride)
+        scene = scene_cloud(frame, stride=st.depth_stride, one_sided=st.one_sided_normals)
     t1 = time.perf_counter()
     pts, nrm = scene.points, scene.normals
     plane = None
@@ -246,6 +246,7 @@ def ppf_hypotheses(
         st.normal_cos,
         st.front_weight,
         exclude=plane_pixel_mask(frame, plane),
+        holes_neutral=st.holes_neutral,
     )
     score = fit + 1e-3 * support / max(1.0, float(support.max(initial=1.0)))
     order = np.argsort(-score, kind="stable")[:top_k]

@@ -19,6 +19,7 @@ def rescore_poses(
     normal_cos: float,
     front_weight: float = 1.0,
     exclude: np.ndarray | None = None,
+    holes_neutral: bool = False,
 ) -> np.ndarray:
     """Share of camera-visible model points explained by the depth image minus the share in front.
 
@@ -28,6 +29,9 @@ def rescore_poses(
     the observed surface. Poses showing fewer than 5 % of the model points score 0.
     `exclude` (H, W) marks pixels that cannot explain a model point (the removed table plane):
     without it a box sunk into the table with one face flush to it fits perfectly.
+    `holes_neutral`: the shares are of the visible points on observed depth, not of all visible
+    ones, but never of fewer than half of them: sensors drop depth at a small object's rim, and a
+    pose must not gain by lying over holes.
     """
     if len(T) == 0:
         return np.zeros(0)
@@ -55,7 +59,7 @@ def rescore_poses(
         fit &= ~np.take(exclude.reshape(-1), pix)
     front = valid & (diff < -front_tol)
     n_vis = vis.sum(1)
-    denom = np.maximum(n_vis, 1)
+    denom = np.maximum(np.maximum(valid.sum(1), 0.5 * n_vis) if holes_neutral else n_vis, 1)
     score = fit.sum(1) / denom - front_weight * front.sum(1) / denom
     score[n_vis < 0.05 * len(model.points)] = 0.0
     return score

@@ -174,7 +174,7 @@ def evaluate(frames, use_sift: bool, use_opencv: bool, thr: float = 0.1, ppf=Non
     for frame, targets in frames:
         frame: RGBDFrame
         t = time.perf_counter()
-        scene = scene_cloud(frame, stride=2)
+        scene = scene_cloud(frame, stride=ppf.depth_stride, one_sided=ppf.one_sided_normals)
         scene_s = time.perf_counter() - t
         for ob, T_gt in targets:
             row = {"object": ob.key, "scene_s": scene_s}
