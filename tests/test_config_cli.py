@@ -207,13 +207,14 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 
     def old_key(settings, seed=0):
         # the key as first written, plus the generators' version (2: PPF's clustering changed,
-        # docs/notes/speed.md): sets made by older generators are not replayed
+        # docs/notes/speed.md; 3: PPF's scene normals and re-score): sets made by older
+        # generators are not replayed
         h = hashlib.sha1(f"{json.dumps(settings, sort_keys=True)}|{seed}|{GENERATORS_VERSION}".encode()).hexdigest()[:10]
         return (1, 2, "obj_000001", h)
 
     est = CachingGenerator()
     unversioned = hashlib.sha1(f"{json.dumps({'s': {}, 'k': 100}, sort_keys=True)}|0".encode()).hexdigest()[:10]
-    assert GENERATORS_VERSION == 2 and est.key(frame, obj, "ppf", EstimatorConfig())[4] != unversioned
+    assert GENERATORS_VERSION == 3 and est.key(frame, obj, "ppf", EstimatorConfig())[4] != unversioned
     assert est.key(frame, obj, "ppf", EstimatorConfig())[4] == old_key({"s": {}, "k": 100})[3]
     assert est.key(frame, obj, "sift", EstimatorConfig())[4] == old_key({"m": 1000})[3]
     sweep = EstimatorConfig(ppf=PPFConfig(ref_step=20))
@@ -221,24 +222,30 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 
 
 def test_default_run_names_are_unchanged():
+    """The names of the eleventh session's runs, plus the generators' version from 3 on (`.g3`:
+    PPF's defaults changed, the same settings give other hypotheses)."""
+    from app.hypotheses import GENERATORS_VERSION
     from app.studies.run_names import run_name
 
-    want = {"ppf": "ppf", "sift": "sift", "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t.x16r4.wabc12345",
-            "sift+zephyr": "sift+zephyr.k5.a3.s5.t.x16r4.wabc12345",
-            "both+zephyr": "both+zephyr.k5.a3.s5.t.x16r4.wabc12345", "both+handcrafted": "both+handcrafted.k5.a3.s5.t",
-            "both+oracle": "both+oracle.a3.t", "ppf+oracle": "ppf+oracle.a3.t"}
+    g = f".g{GENERATORS_VERSION}"
+    assert GENERATORS_VERSION == 3
+
+    want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t.x16r4.wabc12345" + g,
+            "sift+zephyr": "sift+zephyr.k5.a3.s5.t.x16r4.wabc12345" + g,
+            "both+zephyr": "both+zephyr.k5.a3.s5.t.x16r4.wabc12345" + g, "both+handcrafted": "both+handcrafted.k5.a3.s5.t" + g,
+            "both+oracle": "both+oracle.a3.t" + g, "ppf+oracle": "ppf+oracle.a3.t" + g}
     assert {m: run_name(m, EstimatorConfig(), "abc12345") for m in want} == want
-    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t.x16r4"  # no weights file: no tag
+    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t.x16r4" + g  # no weights file: no tag
     k1 = EstimatorConfig().replace(refine__top_k=1)  # the refinement ablation
-    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t"
-    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t.x16r4.wabc12345"
+    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t" + g
+    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t.x16r4.wabc12345" + g
     for st, label in (({"ref_step": 20}, "ref_step20"), ({"ref_step": 10}, "ref_step10"), ({}, "default")):
         cfg = EstimatorConfig(ppf=PPFConfig(**st))  # the PPF sweep
-        assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}"
-        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t.x16r4.wabc12345"
+        assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}" + g
+        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t.x16r4.wabc12345" + g
     off = EstimatorConfig().replace(rating__align_iterations=0, rating__exact_top_n=0, rating__support_plane_threshold=None,
                                     refine__turn_by_colour=False)
-    assert run_name("both+zephyr", off) == "both+zephyr.k5" and run_name("both+oracle", off) == "both+oracle"
+    assert run_name("both+zephyr", off) == "both+zephyr.k5" + g and run_name("both+oracle", off) == "both+oracle" + g
 
 
 def test_other_settings_get_their_own_run_names():
@@ -249,7 +256,7 @@ def test_other_settings_get_their_own_run_names():
     assert not names & {run_name(m) for m in ("ppf", "sift", "both+zephyr")}
     assert all(".c" in n for n in names)
     # a setting the method does not use leaves its name alone
-    assert run_name("ppf", EstimatorConfig().replace(sift__max_hypotheses=10)) == "ppf"
+    assert run_name("ppf", EstimatorConfig().replace(sift__max_hypotheses=10)) == run_name("ppf")
     assert run_name("both+handcrafted", EstimatorConfig().replace(rating__exact_top_n=4)) == run_name("both+handcrafted")
     seeded = run_name("ppf", EstimatorConfig().replace(seed=1))
     assert seeded.startswith("ppf.c") and seeded != run_name("ppf", EstimatorConfig().replace(seed=2))

@@ -8,3 +8,10 @@ Public entry points (docs/design.md):
 Imported lazily by the callers (`from app.hypotheses.ppf import ...`) so that importing the
 package does not pull in OpenCV or Open3D.
 """
+
+GENERATORS_VERSION = 3
+"""Raised whenever the generators' output changes for the same settings, and part of every key
+and name that stands for their output (hypothesis caches, benchmark runs, the calibration's
+evidence), so that nothing made by older generators is replayed. 2: PPF's clustering with a
+strict angle threshold (docs/notes/speed.md); 3: PPF's one-sided scene normals and holes-neutral
+re-score by default (docs/notes/hypotheses.md, sixteenth session)."""

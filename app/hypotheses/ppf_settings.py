@@ -52,9 +52,10 @@ class PPFSettings:
     objects on two threads 48 was measured faster than 8 (docs/notes/speed.md)."""
     depth_stride: int = 2
     """Every n-th depth pixel becomes a scene point."""
-    one_sided_normals: bool = False
+    one_sided_normals: bool = True
     """Scene normals beside missing depth from one-sided differences: a small object's rim,
-    where sensors drop depth, keeps its points and normals (`app.geometry.depth`)."""
-    holes_neutral: bool = False
+    where sensors drop depth, keeps its points and normals (`app.geometry.depth`; measured in
+    docs/notes/hypotheses.md)."""
+    holes_neutral: bool = True
     """In the surface-fit re-score, a model point over missing depth counts neither for nor
     against the pose (up to half of its visible points; `app.hypotheses.surface_fit`)."""

@@ -23,6 +23,7 @@ from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibra
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
 from app.evaluation.metrics import mssd, symmetry_transforms
+from app.hypotheses import GENERATORS_VERSION
 from app.scoring.weights import DEFAULT_WEIGHTS, weights_digest
 from app.sim.synth import ABSENT_TARGETS_FILE
 from app.studies.bop_runner import library_name, prepare_library
@@ -62,7 +63,8 @@ def _settings_key(method: str, config) -> str:
     size as the old one, and evidence rated by the old one must not be reused for it."""
     w = Path(DEFAULT_WEIGHTS)
     weights = weights_digest(w) if w.is_file() else ""
-    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES},
+    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES,
+                       "generators": GENERATORS_VERSION},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 

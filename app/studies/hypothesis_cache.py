@@ -21,10 +21,7 @@ from app.core.types import PoseHypotheses
 from app.estimation.config import EstimatorConfig
 from app.estimation.estimator import estimate_pose
 from app.estimation.stages import generate_source
-
-GENERATORS_VERSION = 2
-"""Part of every key: raised when the generators' output changes for the same settings (2: PPF's
-clustering with a strict angle threshold, docs/notes/speed.md), so that an old cache is not replayed."""
+from app.hypotheses import GENERATORS_VERSION
 
 
 class CachingGenerator:

@@ -5,13 +5,15 @@ exactly when its results may: every setting the method uses is in it. The settin
 far have their own short tags (the names of runs made before the configuration had sections,
 kept so that those folders are reused):
 
-    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>]
+    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.g<version>]
 
 `.k`, `.s` on rated methods (zephyr, handcrafted), `.a`, `.t` on every method with a rater
 (oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr. Any other setting the
 method uses that differs from the defaults goes into `.c`, a short hash of those settings, so
 that a default configuration's names carry none. `_PPF` names the PPF settings of the
-time-accuracy sweep (`ref_step20`, `default`).
+time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
+(`app.hypotheses.GENERATORS_VERSION`) from version 3 on: the same settings gave other hypotheses
+before, and a run made then must not be replayed (the names of version 2 carry none).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import hashlib
 import json
 
 from app.estimation.config import EstimatorConfig
+from app.hypotheses import GENERATORS_VERSION
 
 TAGGED = ("refine.top_k", "rating.align_iterations", "rating.support_plane_threshold", "refine.turn_by_colour",
           "rating.exact_top_n", "rating.exact_subsets")
@@ -73,4 +76,6 @@ def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: st
         name += ".c" + hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
     if weights_tag and rater == "zephyr":
         name += f".w{weights_tag}"
+    if GENERATORS_VERSION > 2:
+        name += f".g{GENERATORS_VERSION}"
     return name
