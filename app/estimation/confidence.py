@@ -38,8 +38,8 @@ FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreem
 """Evidence of one chosen pose; `pose_evidence` computes them, the calibration weighs them."""
 
 NO_COLOUR_GAP = 1.0
-"""`colour_gap` where no point of the pose lies on agreeing depth: as far off as hue plus
-saturation differences go on average for unrelated surfaces."""
+"""`colour_gap` where no point of the pose lies on agreeing depth: beyond what absent objects'
+poses show (docs/notes/calibration.md), since nothing there confirms the object."""
 
 COLOUR_FEATURES = ("colour_gap",)
 """Evidence that a model without colours cannot give (NaN in its evidence)."""
