@@ -61,7 +61,8 @@ def test_a_part_is_made_once_per_parameters_and_read_only():
 def test_objects_on_one_scene_get_the_poses_they_get_alone(world, monkeypatch):
     made = []
     real = scene_mod.normals_from_depth
-    monkeypatch.setattr(scene_mod, "normals_from_depth", lambda *a, **k: made.append(k.get("step")) or real(*a, **k))
+    monkeypatch.setattr(scene_mod, "normals_from_depth",
+                        lambda *a, **k: made.append((k.get("step"), k.get("one_sided", False))) or real(*a, **k))
     cfg = EstimatorConfig(seed=0)
     alone = [estimate_pose(world.frame, o, "ppf+oracle", config=cfg, gt_T_cam_obj=world.T) for o in world.objs]
     shared = Scene(world.frame)
@@ -71,7 +72,8 @@ def test_objects_on_one_scene_get_the_poses_they_get_alone(world, monkeypatch):
         np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
         np.testing.assert_array_equal(a.hypotheses.T_cam_obj, b.hypotheses.T_cam_obj)
         assert a.score == b.score
-    assert sorted(made) == [5]  # PPF's and the alignment's normals: one image for both objects
+    # PPF's (one-sided) and the alignment's (central) normals: one image each for both objects
+    assert sorted(made) == [(5, False), (5, True)]
 
 
 def test_ppf_on_a_used_scene_equals_ppf_on_the_frame(world):
