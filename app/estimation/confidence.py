@@ -26,7 +26,8 @@ import numpy as np
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.config import NEIGHBOUR_RADIUS
-from app.scoring.features import CHANNELS, free_space_from_features, point_differences_full
+from app.estimation.turns import colour_disagreement_of
+from app.scoring.features import free_space_from_features, point_differences_full
 from app.scoring.handcrafted import scores_from_features
 from app.scoring.visibility import visible_support
 
@@ -89,13 +90,10 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
 
 
 def colour_gap(features, valid, depth_tol: float = 0.01) -> float:
-    """Mean |hue| + |saturation| difference over the pose's points on agreeing depth: an absent
-    object's best pose lies on some other surface, which seldom has its colours. Value is left
-    out (shading moves it even at the true pose)."""
-    H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
-    f, v = features[0].numpy(), valid[0].numpy()
-    on = v & (np.abs(f[:, D]) < depth_tol)
-    return float((np.abs(f[on, H]) + np.abs(f[on, S])).mean()) if on.any() else NO_COLOUR_GAP
+    """`colour_disagreement` of the final pose: an absent object's best pose lies on some other
+    surface, which seldom has its colours."""
+    gap = float(colour_disagreement_of(features.numpy(), valid.numpy(), depth_tol)[0])
+    return gap if np.isfinite(gap) else NO_COLOUR_GAP
 
 
 @dataclass(frozen=True)

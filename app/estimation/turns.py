@@ -72,11 +72,15 @@ def colour_disagreement(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.
     """(M,) mean |H_diff| + |S_diff| over each pose's points that project into the image with a
     depth within `depth_tol` of the observed one (inf where none does). V is left out: shading
     moves it by 0.2-0.4 even at the true pose."""
-    H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
     M = len(T_cam_obj)
     f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
                                  return_valid=True)
-    f, valid = f.numpy(), valid.numpy()
+    return colour_disagreement_of(f.numpy(), valid.numpy(), depth_tol)
+
+
+def colour_disagreement_of(f: np.ndarray, valid: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
+    """`colour_disagreement` of already computed point differences (M, N, 7) and validity (M, N)."""
+    H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
     m = valid & (np.abs(f[..., D]) < depth_tol)
     n = m.sum(axis=1)
     total = np.where(m, np.abs(f[..., H]) + np.abs(f[..., S]), 0.0).sum(axis=1)
