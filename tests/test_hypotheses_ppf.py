@@ -77,6 +77,15 @@ def test_known_object_on_plane(box, seed):
     assert np.any((te < 0.01) & (re < 5.0)), f"closest: {te.min():.3f} m, {re.min():.1f} deg"
 
 
+def test_neighbouring_bins_find_the_box_too(box):
+    """`neighbour_margin` takes the float-feature path (the default takes table bins)."""
+    mesh, model, ppf = box
+    sc = render_scene(mesh, seed=0, depth_noise=0.0005)
+    h = ppf_hypotheses(sc.frame, ppf, model, top_k=100, neighbour_margin=0.2)
+    te, re = _box_errors(h.T_cam_obj, sc.T_cam_obj)
+    assert np.any((te < 0.01) & (re < 5.0))
+
+
 def test_absent_object_low_scores(box):
     mesh, model, ppf = box
     present = ppf_hypotheses(render_scene(mesh, seed=0).frame, ppf, model)

@@ -34,7 +34,6 @@ from app.hypotheses.ppf_features import (
     TWO_PI,
     FeatureQuantiser,
     normal_aware_downsample,
-    pair_alpha_columns,
     rotations_to_x,
 )
 from app.hypotheses.ppf_model import PPFModel
@@ -86,40 +85,40 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
     refs = np.arange(0, n_s, max(1, st.ref_step))
     t0 = time.perf_counter()
     tree = cKDTree(pts)
-    pairs = cKDTree(pts[refs]).sparse_distance_matrix(tree, ppf.diameter, output_type="ndarray")
-    pi, pj = pairs["i"], pairs["j"]
-    keep = refs[pi] != pj
-    pi, pj = pi[keep], pj[keep]
-    # stable: pairs keep the tree's order within a reference; a 16-bit key sorts by radix (~10x)
-    order = np.argsort(pi.astype(np.uint16) if len(refs) <= 65535 else pi, kind="stable")
-    pi, pj = pi[order], pj[order]
-    prof["pairs_s"] = time.perf_counter() - t0
-    prof["n_pairs"] = int(len(pi))
+    t_pairs = time.perf_counter() - t0
     R_ref = rotations_to_x(nrm[refs])
     # coordinates as columns: each pair's values gathered column by column (`raw_columns`)
     cols = tuple(tuple(np.ascontiguousarray(x[:, k]) for k in range(3)) for x in (pts, nrm))
     R_y, R_z = (tuple(np.ascontiguousarray(R_ref[:, r, k]) for k in range(3)) for r in (1, 2))
     out_r, out_m, out_a, out_v = [], [], [], []
     t_feat = t_vote = 0.0
-    n_votes = 0
-    bounds = np.searchsorted(pi, np.arange(0, len(refs) + st.chunk_refs, st.chunk_refs))
-    for c in range(len(bounds) - 1):
-        a, b = bounds[c], bounds[c + 1]
-        if a == b:
+    n_votes = n_pairs = 0
+    for r0 in range(0, len(refs), st.chunk_refs):
+        t1 = time.perf_counter()
+        # each chunk's partners by their own query: the same pairs as one query of all references
+        # (a distance is a function of its two points), already grouped, so nothing is sorted
+        chunk = refs[r0 : r0 + st.chunk_refs]
+        pairs = cKDTree(pts[chunk]).sparse_distance_matrix(tree, ppf.diameter, output_type="ndarray")
+        li, cj = pairs["i"], pairs["j"]
+        keep = chunk[li] != cj
+        ci, cj = li[keep] + r0, cj[keep]
+        n_pairs += len(ci)
+        t_pairs += time.perf_counter() - t1
+        if len(ci) == 0:
             continue
         t1 = time.perf_counter()
-        ci, cj = pi[a:b], pj[a:b]
-        r0 = c * st.chunk_refs
         ri = refs[ci]
         p1, n1 = (tuple(np.take(col, ri) for col in x) for x in cols)
         p2, n2 = (tuple(np.take(col, cj) for col in x) for x in cols)
         d = tuple(v - u for u, v in zip(p1, p2, strict=True))
-        f = q.raw_columns(p1, n1, p2, n2, d)
-        a_s = q.alpha_bin(pair_alpha_columns(*(tuple(np.take(col, ci) for col in r) for r in (R_y, R_z)), d))
-        pidx, keys = _expand_neighbour_bins(f, q, st.neighbour_margin)
-        local = (ci[pidx] - r0).astype(np.int64)
+        a_s = q.alpha_bins_columns(*(tuple(np.take(col, ci) for col in r) for r in (R_y, R_z)), d)
+        if st.neighbour_margin > 0:
+            pidx, keys = _expand_neighbour_bins(q.raw_columns(p1, n1, p2, n2, d), q, st.neighbour_margin)
+            local, a_s = (ci[pidx] - r0).astype(np.int64), a_s[pidx]
+        else:
+            keys, local = q.keys_columns(n1, n2, d), (ci - r0).astype(np.int64)
         # one vote per (reference, feature, alpha_s) (Vidal 2018)
-        code = _sorted_unique((local * q.n_keys + keys) * na + a_s[pidx])
+        code = _sorted_unique((local * q.n_keys + keys) * na + a_s)
         as_u = code % na
         rest = code // na
         keys_u = rest % q.n_keys
@@ -156,6 +155,8 @@ def _vote(scene: SceneCloud, ppf: PPFModel, st: PPFSettings, prof: dict):
         out_v.append(v.ravel())
         t_feat += t2 - t1
         t_vote += time.perf_counter() - t2
+    prof["pairs_s"] = t_pairs
+    prof["n_pairs"] = n_pairs
     prof["features_s"] = t_feat
     prof["votes_s"] = t_vote
     prof["n_votes"] = n_votes

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.geometry.sphere import fibonacci_sphere
+from app.hypotheses.bin_tables import alpha_bins, angle_bins
 
 TWO_PI = 2.0 * np.pi
 
@@ -105,6 +106,24 @@ class FeatureQuantiser:
         for k, (a, b) in enumerate(((n1, dn), (n2, dn), (n1, n2)), start=1):
             f[:, k] = np.arccos(np.clip(_dot(a, b), -1, 1)) / a_step
         return f
+
+    def keys_columns(self, n1, n2, d) -> np.ndarray:
+        """`key(bins(raw_columns(p1, n1, p2, n2, d)))`, bit for bit, without the float features:
+        the scene side needs only the keys, and its angles' bins come from tables
+        (`app.hypotheses.bin_tables`) at a fifth of `arccos`'s cost."""
+        dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+        inv = np.maximum(dist, 1e-12)
+        dn = tuple(c / inv for c in d)
+        key = np.floor((dist / self.dist_step).astype(np.float32)).astype(np.int64)
+        np.clip(key, 0, self.n_dist - 1, out=key)
+        for a, b in ((n1, dn), (n2, dn), (n1, n2)):
+            key *= self.n_angle
+            key += angle_bins(_dot(a, b), self.n_angle)
+        return key
+
+    def alpha_bins_columns(self, r_y, r_z, d) -> np.ndarray:
+        """`alpha_bin(pair_alpha_columns(r_y, r_z, d))`, bit for bit, by table."""
+        return alpha_bins(_dot(r_y, d), _dot(r_z, d), self.n_alpha)
 
     def bins(self, f: np.ndarray) -> np.ndarray:
         """(P, 4) raw -> (P, 4) int64 bins, clipped to the valid range."""
