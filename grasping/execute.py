@@ -66,6 +66,11 @@ class PlanConfig:
     """With the target's points (`rank_grasps`), a grasp variant whose closing region holds
     fewer of them closes on air: the shallower variant of a grasp annotated 5 mm below a
     bar's top edge puts the finger pads above the bar."""
+    pad_friction: float = 0.5
+    """With the target's normals (`rank_grasps`), a grasp variant where either closing pad first
+    meets the surface outside the friction cone of this coefficient (the annotation's own, 26.6
+    degrees) is tried only after the others: the pad, not the annotated contact, decides where
+    the hand pushes (`grasping.hand.pad_contact_cosines`)."""
     clutter_penetration: float = -0.006
     """On the approach and at the grasp the fingers may press this far into a *movable*
     neighbour (it gets nudged aside, as fingers do in real clutter); the palm, the arm and the
@@ -171,6 +176,7 @@ def rank_grasps(
     target_points: np.ndarray | None = None,
     obstacle_points: np.ndarray | None = None,
     observed_target: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
 ):
     """Vectorised pre-filter and ranking, best first.
 
@@ -181,7 +187,8 @@ def rank_grasps(
     `obstacle_points`, e.g. the observed depth cloud without table and target) whose hand meets
     them at the pre-grasp, half-way or at the grasp. With `observed_target` (the observed points
     of the target, world frame), grasps with fewer than `cfg.min_observed_between` of them
-    between the fingers rank after the rest.
+    between the fingers rank after the rest; with `target_normals` (those of `target_points`),
+    so do grasps whose pads first meet the surface outside `cfg.pad_friction`'s cone.
     """
     T0 = grasps_in_frame(T_world_obj, grasps)
     _, widths, quality = grasps_to_arrays(grasps)
@@ -228,6 +235,10 @@ def rank_grasps(
         ok[sel] = _cloud_free(tp, T[sel], opening[sel], 0.001)
         sel = np.flatnonzero(ok)
         ok[sel] = hand.points_between_fingers(tp, T[sel, :3, :3], T[sel, :3, 3], opening[sel]) >= cfg.min_target_between
+        if target_normals is not None:
+            sel = np.flatnonzero(ok)
+            cos = hand.pad_contact_cosines(tp, target_normals, T[sel, :3, :3], T[sel, :3, 3], opening[sel])
+            score[sel[cos.min(axis=1) < np.cos(np.arctan(cfg.pad_friction))]] -= FALLBACK
     if obstacle_points is not None and len(obstacle_points):
         # As in PyBullet below: the fingers may nudge the clutter on the approach and at the
         # grasp (the cloud cannot tell a loose neighbour from a fixed one, the table is gone
@@ -274,6 +285,7 @@ def plan_grasp(
     obstacle_points: np.ndarray | None = None,
     movable: tuple[int, ...] | list[int] = (),
     observed_target: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
 ) -> PlanResult:
     """Best reachable, collision-free grasp for the object believed at `T_world_obj_est`.
 
@@ -283,7 +295,8 @@ def plan_grasp(
     `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
     differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
     table top height, for a quick vectorised rejection of grasps that would put the hand into it;
-    `target_points` / `obstacle_points` / `observed_target` (world frame): see `rank_grasps`.
+    `target_points` / `target_normals` / `obstacle_points` / `observed_target` (world frame): see
+    `rank_grasps`.
     """
     client = panda.client
     loose = set(movable)
@@ -292,7 +305,7 @@ def plan_grasp(
     if not grasps:
         return PlanResult(None, "no_feasible_grasp", message="the object has no grasp annotations")
     T_c, widths, gidx, score, n_geometric = rank_grasps(
-        panda, T_world_obj_est, grasps, cfg, table_z, target_points, obstacle_points, observed_target
+        panda, T_world_obj_est, grasps, cfg, table_z, target_points, obstacle_points, observed_target, target_normals
     )
     if len(T_c) == 0:
         outcome = "unreachable" if n_geometric else "no_feasible_grasp"
@@ -442,6 +455,7 @@ def rehearse_grasp(
     obstacle_points: np.ndarray | None = None,
     movable: tuple[int, ...] | list[int] = (),
     observed_target: np.ndarray | None = None,
+    target_normals: np.ndarray | None = None,
 ) -> TrialResult:
     """Plan from the estimated pose, then execute on the real scene (`movable`: see `plan_grasp`).
 
@@ -461,6 +475,7 @@ def rehearse_grasp(
         obstacle_points,
         movable,
         observed_target,
+        target_normals,
     )
     t1 = time.perf_counter()
     common = dict(n_grasps=pr.n_grasps, n_reachable=pr.n_reachable, n_collision_free=pr.n_collision_free)

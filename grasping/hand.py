@@ -122,3 +122,39 @@ def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray
         inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
         out[sl] = inside.sum(axis=0)
     return out
+
+
+def pad_contact_cosines(
+    points: np.ndarray, normals: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray,
+    edge: float = 0.002,
+) -> np.ndarray:
+    """(M, 2) for grasp m and each finger (+x, -x): the cosine between the outward surface normal
+    where the closing pad first meets the object and the direction the pad pushes from.
+
+    Why: an annotation's contacts are where its ray met the surface, on the grasp axis; a pad is
+    2 cm wide and 5 cm long, and closes on whatever of the object lies furthest out within its
+    footprint. On a duck the pad met the slope of its back first (a normal 57 degrees from the
+    closing axis) and the duck squeezed out of the hand (docs/notes/grasping.md). Where the first
+    points (within `edge` of the furthest out) lie on an edge, the best-aligned of them counts:
+    a pad on a box's top edge rests on its side face. With no point in a pad's footprint
+    (closing on air) the cosine is -1. `points` (N, 3) and unit `normals` (N, 3) sample the
+    surface in the frame of R (M, 3, 3) and origin (M, 3).
+    """
+    out = np.full((len(R), 2), -1.0)
+    if len(R) == 0 or len(points) == 0:
+        return out
+    half_all = np.broadcast_to(np.asarray(opening, dtype=np.float32) / 2.0, (len(R),))
+    n_all = np.asarray(normals, dtype=np.float32)
+    chunk = max(1, 2_000_000 // len(points))
+    for s in range(0, len(R), chunk):
+        sl = slice(s, s + chunk)
+        local = _in_grasp_frames(points, R[sl], origin[sl])
+        foot = (np.abs(local[..., 1]) < FINGER_HALF_WIDTH) & (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
+        foot &= np.abs(local[..., 0]) < half_all[sl][None]
+        nx = n_all @ np.asarray(R[sl][:, :, 0], dtype=np.float32).T  # (N, m): normals along each closing axis
+        for k, sign in enumerate((1.0, -1.0)):
+            reach = np.where(foot, sign * local[..., 0], -np.inf)  # how far out towards this pad
+            first = reach >= reach.max(axis=0, keepdims=True) - edge
+            best = np.where(first & foot, sign * nx, -np.inf).max(axis=0)
+            out[sl, k] = np.where(np.isfinite(best), best, -1.0)
+    return out

@@ -198,3 +198,61 @@ def test_grasps_the_camera_confirms_come_first():
         assert nothing.plan is not None
     finally:
         p.disconnect(cid)
+
+
+def _surface(mesh, n=4000):
+    pts, face = trimesh.sample.sample_surface_even(mesh, n, seed=0)
+    return pts.astype(np.float32), mesh.face_normals[face].astype(np.float32)
+
+
+def test_pad_contacts_see_the_overhang_the_annotated_contact_misses():
+    """A block that widens upwards (an overhang sloping out 45 degrees above z = 3 cm): a
+    top-down grasp whose axis meets the vertical faces low down has its +x pad meet the
+    overhang first (its top edge: cosine < 0.8); the same grasp on a plain block meets faces
+    (cosine 1, its top edges included); above the object, air (-1)."""
+    from shapely.geometry import Polygon
+
+    from grasping import hand
+
+    def prism(profile):  # (x, z) profile extruded 6 cm along y
+        m = trimesh.creation.extrude_polygon(Polygon(profile), 0.06)
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+        m.apply_translation([0, 0.03, 0])
+        return m
+
+    overhang = prism([(-0.02, 0), (0.02, 0), (0.02, 0.03), (0.035, 0.045), (-0.02, 0.045)])
+    block = prism([(-0.02, 0), (0.02, 0), (0.02, 0.045), (-0.02, 0.045)])
+    down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]]).T  # x closing, approach -z (columns x, y, z)
+    R = np.stack([down] * 2)
+    origin = np.array([[0, 0, 0.015], [0, 0, 0.2]])
+    for mesh, want in ((overhang, "slope"), (block, "faces")):
+        pts, nrm = _surface(mesh)
+        cos = hand.pad_contact_cosines(pts, nrm, R, origin, np.full(2, 0.08))
+        assert cos[0, 1] > 0.99 and (cos[0, 0] < 0.8 if want == "slope" else cos[0, 0] > 0.99), (want, cos)
+        assert np.all(cos[1] == -1.0)
+
+
+def test_planner_prefers_grasps_whose_pads_meet_the_faces():
+    """The ranking takes a grasp whose pads meet the box's faces before an equally good one
+    whose pad footprint meets its edge; without normals the ranking is as before."""
+    from grasping.execute import FALLBACK, PlanConfig, rank_grasps
+
+    ext = (0.05, 0.06, 0.07)
+    mesh = trimesh.creation.box(ext)
+    grasps = annotate_grasps(mesh, seed=0)
+    cid, panda, table, box, T_box = box_scene(ext, (0.1, 0.0))
+    try:
+        pts, nrm = _surface(mesh)
+        P, N = pts @ T_box[:3, :3].T + T_box[:3, 3], nrm @ T_box[:3, :3].T
+        plain = rank_grasps(panda, T_box, grasps, PlanConfig(), TABLE_TOP, P)
+        aware = rank_grasps(panda, T_box, grasps, PlanConfig(), TABLE_TOP, P, target_normals=N)
+        assert len(plain[0]) == len(aware[0])
+        from grasping import hand
+
+        cos = hand.pad_contact_cosines(P, N, aware[0][:, :3, :3], aware[0][:, :3, 3], hand.opening_for(aware[1]))
+        bad = cos.min(axis=1) < np.cos(np.arctan(PlanConfig().pad_friction))
+        assert bad.any() and not bad[0]
+        assert np.all(aware[3][bad] < np.min(aware[3][~bad]) + 1e-9 - FALLBACK / 2)
+    finally:
+        p.disconnect(cid)
+

@@ -20,7 +20,7 @@ from app.geometry.depth import project
 from app.geometry.transforms import rotate_vectors, rotation_error_deg, transform_points
 from app.library.library import ObjectLibrary
 from app.registration import register_object
-from app.studies.grasp_trials import CellConfig, convex_hull_points, run_trial, simulator_grasps
+from app.studies.grasp_trials import CellConfig, convex_hull_surface, run_trial, simulator_grasps
 from reconstruction.sim_scan import ScanOutcome, reconstruct_scan, scan_chamfer_mm, simulate_scan  # noqa: F401 - the demo's scan stage
 
 MESH_FORMATS = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
@@ -114,7 +114,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
     grasps = simulator_grasps(obj, seed)
     if not grasps:
         raise AppError(f"object '{obj.name}' has no feasible grasp for the Panda's 8 cm opening")
-    hull_pts = convex_hull_points(obj.mesh, seed)
+    hull = convex_hull_surface(obj.mesh, seed)
     outcomes = []
     bar = tqdm(total=n_scenes, desc="scenes: estimate + grasp", disable=not progress)
     cell = CellConfig(min_visib_fract=min_visible)
@@ -124,7 +124,7 @@ def simulated_scenes(obj, n_scenes: int, seed: int, scorer, method: str = "both+
         def observe(frame, estimate, T_cam_obj_gt, T_world_cam, _seen=seen):
             _seen.update(frame=frame, estimate=estimate, gt=T_cam_obj_gt, T_world_cam=T_world_cam)
 
-        rec = run_trial(obj, grasps, i, seed, "estimated", cell=cell, scorer=scorer, hull_points=hull_pts,
+        rec = run_trial(obj, grasps, i, seed, "estimated", cell=cell, scorer=scorer, hull_surface=hull,
                         method=method, observe=observe, sim_spec=sim_spec, T_sim_obj=T_sim_obj, trace=True,
                         config=config)
         est = seen.get("estimate")

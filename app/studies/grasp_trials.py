@@ -125,7 +125,7 @@ def run_trial(
     exec_cfg: ExecConfig | None = None,
     trace: bool = False,
     pose_noise: tuple[float, float] = (0.0, 0.0),
-    hull_points: np.ndarray | None = None,
+    hull_surface: tuple[np.ndarray, np.ndarray] | None = None,
     method: str | None = None,
     observe=None,
     sim_spec=None,
@@ -213,7 +213,8 @@ def run_trial(
             [scene.table_body] if scene.table_body >= 0 else []
         )
         t_pts = time.perf_counter()
-        target_pts, cloud, seen_target = planning_points(obj, frame, T_world_cam, T_world_obj_est, hull_points)
+        target_pts, target_nrm, cloud, seen_target = planning_points(obj, frame, T_world_cam, T_world_obj_est,
+                                                                     hull_surface)
         t_pts = time.perf_counter() - t_pts
         tr: dict | None = {} if trace else None
         res = rehearse_grasp(
@@ -228,6 +229,7 @@ def run_trial(
             trace=tr,
             table_z=0.0 if scene.table_body >= 0 else None,
             target_points=target_pts,
+            target_normals=target_nrm,
             obstacle_points=cloud,
             observed_target=seen_target,
             movable=[o.body for o in scene.objects if o.body != target],
@@ -290,26 +292,27 @@ def planning_points(
     frame,
     T_world_cam,
     T_world_obj_est,
-    hull_points=None,
+    hull_surface=None,
     crop: float = 0.3,
     table_clearance: float = 0.015,
     target_radius: float = 0.02,
 ):
-    """What the planner knows of the scene, world frame: (target points at the estimated pose,
-    observed depth points that are neither table nor the estimated target, within `crop` m,
-    observed depth points of the estimated target).
+    """What the planner knows of the scene, world frame: (target points and their outward
+    normals at the estimated pose, observed depth points that are neither table nor the
+    estimated target, within `crop` m, observed depth points of the estimated target).
     Points lower than `table_clearance` count as table: depth noise (~4 mm at 0.8 m) puts many
     table points a few millimetres up, where the fingertips go. Points within `target_radius` of
     the estimated object count as the object: with a pose error of a centimetre or two the
     object's own surface would otherwise block every grasp of it.
 
-    `hull_points` (object frame) stand in for the target's shape where given (the simulator's
-    bodies are convex hulls); otherwise the model points.
+    `hull_surface` (points, normals; object frame) stands in for the target's shape where given
+    (the simulator's bodies are convex hulls); otherwise the model points and normals.
     """
     from scipy.spatial import cKDTree
 
-    pts_obj = obj.model.points if hull_points is None else hull_points
+    pts_obj, nrm_obj = (obj.model.points, obj.model.normals) if hull_surface is None else hull_surface
     target = transform_points(T_world_obj_est, np.asarray(pts_obj, dtype=np.float64))
+    normals = np.asarray(nrm_obj, dtype=np.float64) @ T_world_obj_est[:3, :3].T
     cloud_cam, _ = depth_to_points(frame.depth, frame.K, stride=3)
     cloud = transform_points(T_world_cam, cloud_cam.astype(np.float64))
     centre = T_world_obj_est[:3, 3]
@@ -321,7 +324,7 @@ def planning_points(
         near = np.concatenate([target, transform_points(T_world_obj_est, np.asarray(obj.model.points, np.float64))])
         d, _ = cKDTree(near).query(cloud, distance_upper_bound=target_radius)
         seen, cloud = cloud[np.isfinite(d)], cloud[~np.isfinite(d)]
-    return target.astype(np.float32), cloud.astype(np.float32), seen.astype(np.float32)
+    return target.astype(np.float32), normals.astype(np.float32), cloud.astype(np.float32), seen.astype(np.float32)
 
 
 def perturb_pose(T: np.ndarray, centre: np.ndarray, noise: tuple[float, float], rng) -> np.ndarray:
@@ -343,12 +346,16 @@ def _link_pose(world, body: int) -> np.ndarray:
     return pq_to_pose(*p.getBasePositionAndOrientation(body, physicsClientId=world.client))
 
 
-def convex_hull_points(mesh, seed: int = 0, n: int = 1500) -> np.ndarray:
-    """(n, 3) points on the mesh's convex hull (object frame): the simulated body's shape."""
+def convex_hull_surface(mesh, seed: int = 0, n: int = 1500) -> tuple[np.ndarray, np.ndarray]:
+    """(points (n + V, 3), outward unit normals) on the mesh's convex hull (object frame): the
+    simulated body's shape, its samples' face normals and its vertices' normals."""
     import trimesh
 
-    pts, _ = trimesh.sample.sample_surface_even(mesh.convex_hull, n, seed=seed)
-    return np.concatenate([pts, mesh.convex_hull.vertices]).astype(np.float32)
+    hull = mesh.convex_hull
+    pts, face = trimesh.sample.sample_surface_even(hull, n, seed=seed)
+    points = np.concatenate([pts, hull.vertices]).astype(np.float32)
+    normals = np.concatenate([hull.face_normals[face], hull.vertex_normals]).astype(np.float32)
+    return points, normals
 
 
 def hull_grasps(obj, seed: int = 0) -> list:
@@ -430,7 +437,7 @@ def run_trials(
     if camera_target is not None:
         cell_kw["camera_target_base"] = tuple(float(v) for v in camera_target)
     cell = CellConfig(**cell_kw)
-    hull_pts = convex_hull_points(obj.mesh, seed)
+    hull = convex_hull_surface(obj.mesh, seed)
     scorer = None
     if method is not None and pose_source != "estimated":
         raise AppError("--method applies to --pose-source estimated only")
@@ -464,7 +471,7 @@ def run_trials(
                 exec_cfg,
                 trace=rec is not None,
                 pose_noise=pose_noise,
-                hull_points=hull_pts,
+                hull_surface=hull,
                 method=method,
                 config=config,
             )
