@@ -249,3 +249,37 @@ def test_the_fit_and_its_colourless_twin_weigh_every_query():
     coloured = np.isfinite(x[:, FEATURES.index("colour_gap")])
     acc = lambda q: ((q > 0.5) == y)[coloured].mean()  # noqa: E731
     assert acc(p) > 0.95 and acc(p) > acc(cal.probabilities(twin, data)) + 0.1
+
+
+def _bent_evidence(n: int, seed: int):
+    """Evidence whose P(right) is a steep step in the margin (0.1 below 1, 0.9 above), which a
+    logistic of the margin smooths into a slope: too high below the step, too low above."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, len(FEATURES)))
+    m = rng.normal(1.0, 1.5, n)
+    x[:, FEATURES.index("margin")] = m
+    y = rng.random(n) < np.where(m > 1.0, 0.9, 0.1)
+    return x, y, np.arange(n) // 10  # ten queries per "scene"
+
+
+def test_the_isotonic_map_calibrates_what_the_logistic_cannot_and_keeps_its_ranking(tmp_path):
+    from app.studies import calibration as cal
+
+    x, y, groups = _bent_evidence(3000, 0)
+    feats = ("margin",)
+    plain = cal.fit_logistic(x, y, features=feats)
+    bent = cal.fit_calibration(x, y, groups, features=feats)
+    assert np.all(np.diff(bent.iso_x) > 0) and np.all(np.diff(bent.iso_y) > 0)  # strictly increasing
+    xt, yt, _ = _bent_evidence(3000, 1)  # new queries
+    data = {"x": xt, "right": yt, "present": np.ones(len(yt), bool), "features": np.array(FEATURES)}
+    p0, p1 = cal.probabilities(plain, data), cal.probabilities(bent, data)
+    e0, e1 = cal.expected_calibration_error(p0, yt), cal.expected_calibration_error(p1, yt)
+    assert e1 < 0.03 < e0, (e0, e1)
+    assert np.array_equal(np.argsort(p0, kind="stable"), np.argsort(p1, kind="stable"))  # the same ranking
+    # the map travels in the calibration file; a file without it is read as the plain logistic
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"raters": {"zephyr": bent.to_json(), "other": plain.to_json()}}))
+    again, old = load_calibration("zephyr", path), load_calibration("other", path)
+    ev = {"margin": 1.7}
+    assert again.probability(ev) == bent.probability(ev) and old.iso_x is None
+    assert old.probability(ev) == plain.probability(ev) != again.probability(ev)

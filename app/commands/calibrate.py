@@ -62,6 +62,8 @@ def _hypotheses_dir(args, dataset: Path) -> Path | None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from app.core.io import atomic_write_json
     from app.estimation.confidence import CALIBRATION_PATH, NO_COLOUR, load_calibration
     from app.estimation.estimator import parse_method
@@ -83,10 +85,13 @@ def run(args) -> int:
         if unknown:
             raise AppError(f"unknown --features {', '.join(unknown)}; choose from {', '.join(FEATURES)}")
         out = args.out or CALIBRATION_PATH
-        data = cal.merge(gather(args.data))
+        parts = gather(args.data)
+        data = cal.merge(parts)
+        # one group per scene of each dataset: the isotonic map's folds leave out whole scenes
+        groups = np.concatenate([k * 100_000 + part["scene_id"].astype(np.int64) for k, part in enumerate(parts)])
         features = args.features.split(",")
-        model = cal.fit_logistic(data["x"], data["right"], features=features)
-        plain = cal.fit_logistic(data["x"], data["right"], features=cal.without_colour(features))
+        model = cal.fit_calibration(data["x"], data["right"], groups, features=features)
+        plain = cal.fit_calibration(data["x"], data["right"], groups, features=cal.without_colour(features))
         p = cal.probabilities(model, data, plain)
         fig = cal.check(p, data, args.min_confidence)
         old = json.loads(Path(out).read_text()) if Path(out).is_file() else {}

@@ -98,27 +98,44 @@ def colour_gap(features, valid, depth_tol: float = 0.01) -> float:
 
 @dataclass(frozen=True)
 class LogisticCalibration:
-    """P(right) = sigmoid(w . (x - mean) / scale + b) over `features`."""
+    """P(right) = sigmoid(w . (x - mean) / scale + b) over `features`, then, where fitted, a
+    monotone map of that probability (`iso_x` -> `iso_y`, linear between knots).
+
+    Why the map: on a 1019-query check set the logistic alone was too low between 0.2 and 0.9
+    and too high below 0.25 (docs/notes/calibration.md, seventeenth session); a monotone map
+    keeps the ranking (so every threshold's recall / false-accept trade-off) and bends the
+    values to the shares the fit data showed."""
 
     features: tuple[str, ...]
     mean: np.ndarray
     scale: np.ndarray
     weights: np.ndarray
     bias: float
+    iso_x: np.ndarray | None = None
+    iso_y: np.ndarray | None = None
 
-    def probability(self, evidence: dict[str, float]) -> float:
+    def logistic(self, evidence: dict[str, float]) -> float:
         x = np.array([float(evidence[f]) for f in self.features])
         z = float(((x - self.mean) / self.scale) @ self.weights + self.bias)
         return float(1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0))))
 
+    def probability(self, evidence: dict[str, float]) -> float:
+        p = self.logistic(evidence)
+        return p if self.iso_x is None else float(np.interp(p, self.iso_x, self.iso_y))
+
     @classmethod
     def from_json(cls, d: dict) -> "LogisticCalibration":
+        iso = d.get("isotonic")
         return cls(tuple(d["features"]), np.asarray(d["mean"], float), np.asarray(d["scale"], float),
-                   np.asarray(d["weights"], float), float(d["bias"]))
+                   np.asarray(d["weights"], float), float(d["bias"]),
+                   None if iso is None else np.asarray(iso["x"], float), None if iso is None else np.asarray(iso["y"], float))
 
     def to_json(self) -> dict:
-        return {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
-                "weights": self.weights.tolist(), "bias": self.bias}
+        out = {"features": list(self.features), "mean": self.mean.tolist(), "scale": self.scale.tolist(),
+               "weights": self.weights.tolist(), "bias": self.bias}
+        if self.iso_x is not None:
+            out["isotonic"] = {"x": self.iso_x.tolist(), "y": self.iso_y.tolist()}
+        return out
 
 
 @lru_cache(maxsize=8)

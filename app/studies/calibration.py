@@ -180,6 +180,47 @@ def fit_logistic(x: np.ndarray, y: np.ndarray, features=FEATURES, l2: float = 1e
     return LogisticCalibration(tuple(features), mean, scale, res.x[:-1], float(res.x[-1]))
 
 
+def fit_calibration(x: np.ndarray, y: np.ndarray, groups: np.ndarray, features=FEATURES, folds: int = 5,
+                    columns=FEATURES) -> LogisticCalibration:
+    """`fit_logistic` on all rows, then an isotonic map (scipy) from its probability to the share
+    of right poses, fitted on out-of-fold probabilities: the logistic refitted without each fifth
+    of the scenes (`groups`, one id per scene) rates the scenes it has not seen, so the map
+    corrects what the logistic gets wrong on new scenes, not what it memorised. Each step's
+    share is shrunk towards 1/2 by one right and one wrong pseudo-count (a step of a few queries
+    never says 0 or 1)."""
+    from scipy.optimize import isotonic_regression
+
+    model = fit_logistic(x, y, features, columns=columns)
+    cols = [list(columns).index(f) for f in features]
+    ok = np.isfinite(np.asarray(x, dtype=np.float64)[:, cols]).all(axis=1)
+    x, y, groups = np.asarray(x)[ok], np.asarray(y)[ok].astype(np.float64), np.asarray(groups)[ok]
+    ids = np.unique(groups)
+    fold = dict(zip(ids, np.random.default_rng(0).permutation(len(ids)) % folds, strict=True))
+    k = np.array([fold[g] for g in groups])
+    p = np.zeros(len(y))
+    for f in range(folds):
+        held = k == f
+        if not held.any() or len(np.unique(y[~held])) < 2:
+            continue
+        m = fit_logistic(x[~held], y[~held], features, columns=columns)
+        p[held] = [m.logistic(dict(zip(columns, row, strict=True))) for row in x[held]]
+    order = np.argsort(p, kind="stable")
+    ps, ys = p[order], y[order]
+    steps = isotonic_regression(ys, increasing=True).x
+    # the map's knots: every step's mean probability and its share shrunk by the pseudo-counts,
+    # joined linearly (with 0 -> 0 and 1 -> 1 at the ends), strictly increasing: the map keeps
+    # the logistic's ranking, so no two poses it told apart get one confidence
+    edges = np.flatnonzero(np.diff(steps)) + 1
+    bounds = list(zip(np.r_[0, edges], np.r_[edges, len(ys)], strict=True))
+    kx = np.array([ps[a:b].mean() for a, b in bounds])
+    share = np.array([(ys[a:b].sum() + 1.0) / (b - a + 2.0) for a, b in bounds])
+    share = np.maximum.accumulate(share) + 1e-6 * np.arange(len(share))
+    kx, keep = np.unique(kx, return_index=True)
+    inner = (kx > 0.0) & (kx < 1.0)
+    kx, ky = np.r_[0.0, kx[inner], 1.0], np.r_[0.0, share[keep][inner], 1.0]
+    return LogisticCalibration(model.features, model.mean, model.scale, model.weights, model.bias, kx, ky)
+
+
 def without_colour(features) -> tuple[str, ...]:
     """`features` less the ones a colourless model cannot give: its fallback fit's."""
     return tuple(f for f in features if f not in COLOUR_FEATURES)
