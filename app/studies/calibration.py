@@ -197,7 +197,8 @@ def fit_calibration(x: np.ndarray, y: np.ndarray, groups: np.ndarray, features=F
     ids = np.unique(groups)
     fold = dict(zip(ids, np.random.default_rng(0).permutation(len(ids)) % folds, strict=True))
     k = np.array([fold[g] for g in groups])
-    p = np.zeros(len(y))
+    # a fold that cannot be refitted (one class left) keeps the full fit's probabilities
+    p = np.array([model.logistic(dict(zip(columns, row, strict=True))) for row in x])
     for f in range(folds):
         held = k == f
         if not held.any() or len(np.unique(y[~held])) < 2:
