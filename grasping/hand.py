@@ -105,6 +105,13 @@ def hand_corners(opening: np.ndarray) -> np.ndarray:
     return out
 
 
+def _closing_region(local: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(N, M) True where point n, in grasp m's frame (`local` (N, M, 3)), lies between its open
+    fingers (`half` (M,) the half opening) within the pads' width and length."""
+    inside = (np.abs(local[..., 0]) < half[None]) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
+    return inside & (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
+
+
 def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray, opening: np.ndarray) -> np.ndarray:
     """(M,) how many of `points` (N, 3) lie in the closing region of grasp m: between the open
     fingers, within the pads' width and length. Chunked over grasps so that the (N, M, 3)
@@ -116,11 +123,7 @@ def points_between_fingers(points: np.ndarray, R: np.ndarray, origin: np.ndarray
     chunk = max(1, 2_000_000 // len(points))
     for s in range(0, len(R), chunk):
         sl = slice(s, s + chunk)
-        local = _in_grasp_frames(points, R[sl], origin[sl])
-        half = half_all[sl][None]
-        inside = (np.abs(local[..., 0]) < half) & (np.abs(local[..., 1]) < FINGER_HALF_WIDTH)
-        inside &= (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
-        out[sl] = inside.sum(axis=0)
+        out[sl] = _closing_region(_in_grasp_frames(points, R[sl], origin[sl]), half_all[sl]).sum(axis=0)
     return out
 
 
@@ -149,8 +152,7 @@ def pad_contact_cosines(
     for s in range(0, len(R), chunk):
         sl = slice(s, s + chunk)
         local = _in_grasp_frames(points, R[sl], origin[sl])
-        foot = (np.abs(local[..., 1]) < FINGER_HALF_WIDTH) & (local[..., 2] > FINGER_Z[0]) & (local[..., 2] < FINGER_Z[1])
-        foot &= np.abs(local[..., 0]) < half_all[sl][None]
+        foot = _closing_region(local, half_all[sl])
         nx = n_all @ np.asarray(R[sl][:, :, 0], dtype=np.float32).T  # (N, m): normals along each closing axis
         for k, sign in enumerate((1.0, -1.0)):
             reach = np.where(foot, sign * local[..., 0], -np.inf)  # how far out towards this pad

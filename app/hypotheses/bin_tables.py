@@ -32,10 +32,15 @@ def angle_bins_exact(c: np.ndarray, n_angle: int) -> np.ndarray:
     return np.clip(np.floor(f).astype(np.int64), 0, n_angle - 1)
 
 
-def alpha_bins_exact(y: np.ndarray, x: np.ndarray, n_alpha: int) -> np.ndarray:
-    """The bin of arctan2(y, x) in [0, 2 pi) as the quantiser computes it."""
-    a = np.mod(np.arctan2(y, x), TWO_PI)
+def alpha_bin_of_angle(alpha: np.ndarray, n_alpha: int) -> np.ndarray:
+    """The bin of an angle in [0, 2 pi) (any angle, wrapped): the quantiser's alpha bin."""
+    a = np.mod(alpha, TWO_PI)
     return np.minimum((a / (TWO_PI / n_alpha)).astype(np.int64), n_alpha - 1)
+
+
+def alpha_bins_exact(y: np.ndarray, x: np.ndarray, n_alpha: int) -> np.ndarray:
+    """The bin of arctan2(y, x) as the quantiser computes it."""
+    return alpha_bin_of_angle(np.arctan2(y, x), n_alpha)
 
 
 def _straddle_table(exact: Callable[[np.ndarray], np.ndarray], lo: float, hi: float, cells: int) -> np.ndarray:

@@ -28,14 +28,10 @@ from scipy.spatial import cKDTree
 from app.core.types import SOURCE_PPF, ObjectModel, PoseHypotheses, RGBDFrame
 from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
+from app.hypotheses.bin_tables import TWO_PI
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
 from app.hypotheses.pose_clusters import cluster_poses
-from app.hypotheses.ppf_features import (
-    TWO_PI,
-    FeatureQuantiser,
-    normal_aware_downsample,
-    rotations_to_x,
-)
+from app.hypotheses.ppf_features import FeatureQuantiser, normal_aware_downsample, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
 from app.hypotheses.surface_fit import rescore_poses

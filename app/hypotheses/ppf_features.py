@@ -16,9 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from app.geometry.sphere import fibonacci_sphere
-from app.hypotheses.bin_tables import alpha_bins, angle_bins
-
-TWO_PI = 2.0 * np.pi
+from app.hypotheses.bin_tables import alpha_bin_of_angle, alpha_bins, angle_bins
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -97,9 +95,7 @@ class FeatureQuantiser:
         (x + y) + z), so the features are theirs, bit for bit (tests/test_hypotheses_ppf.py)."""
         if d is None:
             d = tuple(b - a for a, b in zip(p1, p2, strict=True))
-        dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
-        inv = np.maximum(dist, 1e-12)
-        dn = tuple(c / inv for c in d)
+        dist, dn = _length_and_direction(d)
         a_step = np.pi / self.n_angle
         f = np.empty((len(dist), 4), dtype=np.float32)
         f[:, 0] = dist / self.dist_step
@@ -111,9 +107,7 @@ class FeatureQuantiser:
         """`key(bins(raw_columns(p1, n1, p2, n2, d)))`, bit for bit, without the float features:
         the scene side needs only the keys, and its angles' bins come from tables
         (`app.hypotheses.bin_tables`) at a fifth of `arccos`'s cost."""
-        dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
-        inv = np.maximum(dist, 1e-12)
-        dn = tuple(c / inv for c in d)
+        dist, dn = _length_and_direction(d)
         key = np.floor((dist / self.dist_step).astype(np.float32)).astype(np.int64)
         np.clip(key, 0, self.n_dist - 1, out=key)
         for a, b in ((n1, dn), (n2, dn), (n1, n2)):
@@ -137,8 +131,14 @@ class FeatureQuantiser:
         return ((b[:, 0] * na + b[:, 1]) * na + b[:, 2]) * na + b[:, 3]
 
     def alpha_bin(self, alpha: np.ndarray) -> np.ndarray:
-        a = np.mod(alpha, TWO_PI)
-        return np.minimum((a / (TWO_PI / self.n_alpha)).astype(np.int64), self.n_alpha - 1)
+        return alpha_bin_of_angle(alpha, self.n_alpha)
+
+
+def _length_and_direction(d):
+    """|d| and d / |d| of column triples, the sums in `np.linalg.norm`'s order (see `raw_columns`)."""
+    dist = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+    inv = np.maximum(dist, 1e-12)
+    return dist, tuple(c / inv for c in d)
 
 
 def _dot(a, b):
