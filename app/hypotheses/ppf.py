@@ -38,14 +38,13 @@ from app.hypotheses.surface_fit import rescore_poses
 
 
 def _expand_neighbour_bins(f: np.ndarray, q: FeatureQuantiser, margin: float):
-    """Bins of each feature plus the neighbouring bin per dimension where the value is near an edge.
+    """Bins of each feature plus the neighbouring bin per dimension where the value is near an edge
+    (`margin` > 0: the voting takes the table bins of `FeatureQuantiser.keys_columns` otherwise).
 
     Returns (pair index (Q,), keys (Q,)) over all valid combinations.
     """
     b = q.bins(f)
     idx = np.arange(len(f))
-    if margin <= 0:
-        return idx, q.key(b)
     frac = f - np.floor(f)
     hi = np.array([q.n_dist, q.n_angle, q.n_angle, q.n_angle]) - 1
     for d in range(4):
