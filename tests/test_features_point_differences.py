@@ -392,6 +392,31 @@ def test_shape_turns_follow_the_shape():
     assert len(turns(blob)) == 0
 
 
+def test_the_colour_test_holds_under_another_light(monkeypatch):
+    """A box whose opposite sides differ by what a tinted light does to a colour, seen under
+    that light: raw hue and saturation take the half turn that swaps the sides (the real
+    frames' gelatin box, scorer note, eighteenth session); with the lighting taken out the
+    colour test keeps the truth, from every turn."""
+    import _objects
+
+    from app.core.types import RGBDFrame
+    from app.estimation.turns import choose_turn, colour_disagreement_of, shape_turns, turn_candidates
+
+    light = np.array([1.0, 0.7, 1.3])
+    sides = np.array([[150, 110, 60], [60, 150, 100], [120, 90, 150]], float)
+    monkeypatch.setattr(_objects, "SIDE_COLORS", np.stack([sides, (sides * light).round()], axis=1).reshape(6, 3).astype(np.uint8))
+    frame, model, T = _objects.box_on_plane()
+    lit = RGBDFrame(np.clip(frame.rgb * light, 0, 255).astype(np.uint8), frame.depth, frame.camera)
+    obs = prepare_observation(lit)
+    turns = shape_turns(model.points, model.normals)
+    cand = turn_candidates(T, turns)
+    f, valid = point_differences(obs, model, PoseHypotheses(cand, np.zeros(len(cand)), np.zeros(len(cand), np.int8)),
+                                 return_valid=True)
+    assert int(np.argmin(colour_disagreement_of(f.numpy(), valid.numpy()))) != 0  # raw colours pick a wrong turn
+    for start in [T] + [T @ S for S in turns]:
+        assert np.allclose(choose_turn(obs, model, start, turns)[1], T, atol=1e-9)
+
+
 def test_the_colour_test_undoes_a_turn_the_shape_cannot_see(scene):
     """The textured box (one colour per side) turned half way about an axis fits depth and
     normals exactly; choose_turn brings back the true pose, and the estimator does the same

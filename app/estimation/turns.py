@@ -10,6 +10,14 @@ saturation on the points whose depth agrees in 0.87. So after the best pose is c
 refined, its turns are compared by colour alone (`choose_turn`); the geometry, which the
 network and ICP settled, stays.
 
+The comparison takes the lighting out first (`balanced_colour_residual`): a real camera's white
+balance and a room's light tint every colour of a frame alike, and a model's colours were
+captured under other light, so raw hue and saturation differences can favour the wrong turn by
+more than the print separates them (docs/notes/scorer.md, eighteenth session). Per point, log
+RGB of the observation minus the model's, less its mean over the channels, is free of the
+point's shading; less its median over the pose's points, of one gain per channel (von Kries'
+model of a change of illuminant). What is left is the print's disagreement.
+
 The turns are found from the model points, not from declared symmetries (a printed can has
 none): every rotation in 15-degree steps about each principal axis through the centroid whose
 turned points lie, on average, within 0.55 of the point spacing of the model's points, with
@@ -32,6 +40,14 @@ MAX_GAP = 0.55
 """Mean nearest-neighbour distance of the turned points, in units of the points' own spacing
 (cans and bottles: 0.2-0.52; the nearest non-symmetric turn of a blob or the duck: 0.62)."""
 MIN_NORMAL_COS = 0.95
+
+COLOUR_FLOOR = 5.0 / 255.0
+"""Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
+MIN_COLOUR_POINTS = 10
+"""A pose whose depth agrees on fewer points has no colour verdict (inf)."""
+TURNS_VERSION = 2
+"""In the benchmark's run names and the calibration's evidence key: the same settings choose other
+turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`)."""
 
 _CACHE: dict[str, np.ndarray] = {}
 
@@ -68,23 +84,44 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return T
 
 
-def colour_disagreement(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
-    """(M,) mean |H_diff| + |S_diff| over each pose's points that project into the image with a
-    depth within `depth_tol` of the observed one (inf where none does). V is left out: shading
-    moves it by 0.2-0.4 even at the true pose."""
-    M = len(T_cam_obj)
-    f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
-                                 return_valid=True)
-    return colour_disagreement_of(f.numpy(), valid.numpy(), depth_tol)
-
-
 def colour_disagreement_of(f: np.ndarray, valid: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
-    """`colour_disagreement` of already computed point differences (M, N, 7) and validity (M, N)."""
+    """(M,) mean |H_diff| + |S_diff| over each pose's points (of already computed point
+    differences (M, N, 7) and validity (M, N)) that project into the image with a depth within
+    `depth_tol` of the observed one (inf where none does); the confidence's `colour_gap`. V is
+    left out: shading moves it by 0.2-0.4 even at the true pose."""
     H, S, D = (CHANNELS.index(c) for c in ("H_diff", "S_diff", "D_diff"))
     m = valid & (np.abs(f[..., D]) < depth_tol)
     n = m.sum(axis=1)
     total = np.where(m, np.abs(f[..., H]) + np.abs(f[..., S]), 0.0).sum(axis=1)
     return np.where(n > 0, total / np.maximum(n, 1), np.inf)
+
+
+def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
+    """(M,) per pose: the mean over its points whose depth agrees within `depth_tol` of the
+    summed absolute log-RGB difference to the model's colours once the point's shading and one
+    gain per channel are taken out (inf on fewer than `MIN_COLOUR_POINTS`). The observed colour
+    is the 5x5 Gaussian-blurred image's, as the HSV features' is."""
+    import cv2
+
+    M = len(T_cam_obj)
+    f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
+                                 return_valid=True)
+    agree = valid.numpy() & (np.abs(f.numpy()[..., CHANNELS.index("D_diff")]) < depth_tol)
+    rgb = cv2.GaussianBlur(np.ascontiguousarray(obs.rgb, dtype=np.float32), (5, 5), 0)
+    T = np.asarray(T_cam_obj, dtype=np.float64)
+    cam = np.einsum("mij,nj->mni", T[:, :3, :3], np.asarray(model.points, dtype=np.float64)) + T[:, None, :3, 3]
+    uvw = cam @ np.asarray(obs.K, dtype=np.float64).T
+    z = np.where(np.abs(uvw[..., 2]) > 1e-9, uvw[..., 2], 1e-9)
+    u = np.clip(np.floor(uvw[..., 0] / z + 0.5), 0, obs.width - 1).astype(np.intp)
+    v = np.clip(np.floor(uvw[..., 1] / z + 0.5), 0, obs.height - 1).astype(np.intp)
+    d = np.log(np.maximum(rgb[v, u], COLOUR_FLOOR)) - np.log(np.maximum(np.asarray(model.colors, np.float32), COLOUR_FLOOR))
+    d -= d.mean(axis=2, keepdims=True)
+    out = np.full(M, np.inf)
+    for j in range(M):
+        if agree[j].sum() >= MIN_COLOUR_POINTS:
+            dj = d[j][agree[j]]
+            out[j] = float(np.abs(dj - np.median(dj, axis=0)).sum(axis=1).mean())
+    return out
 
 
 def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:
@@ -94,7 +131,8 @@ def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:
 
 def choose_turn(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[int, np.ndarray]:
     """(j, pose): j = 0 keeps `T_cam_obj`, j > 0 is its turn by turns[j - 1], whichever has the
-    least colour disagreement (ties keep the pose)."""
+    least colour disagreement with the lighting taken out (ties, and no verdict, keep the pose)."""
     cand = turn_candidates(T_cam_obj, turns)
-    j = int(np.argmin(colour_disagreement(obs, model, cand)))
+    r = balanced_colour_residual(obs, model, cand)
+    j = int(np.argmin(r)) if np.isfinite(r).any() else 0
     return j, cand[j]

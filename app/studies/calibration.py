@@ -22,6 +22,7 @@ from app.core.errors import AppError
 from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibration
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
+from app.estimation.turns import TURNS_VERSION
 from app.evaluation.metrics import mssd, symmetry_transforms
 from app.hypotheses import GENERATORS_VERSION
 from app.scoring.weights import DEFAULT_WEIGHTS, weights_digest
@@ -64,7 +65,7 @@ def _settings_key(method: str, config) -> str:
     w = Path(DEFAULT_WEIGHTS)
     weights = weights_digest(w) if w.is_file() else ""
     blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES,
-                       "generators": GENERATORS_VERSION},
+                       "generators": GENERATORS_VERSION, "turns": TURNS_VERSION},
                       sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:16]
 

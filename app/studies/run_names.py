@@ -5,7 +5,7 @@ exactly when its results may: every setting the method uses is in it. The settin
 far have their own short tags (the names of runs made before the configuration had sections,
 kept so that those folders are reused):
 
-    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.g<version>]
+    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.g<version>]
 
 `.k`, `.s` on rated methods (zephyr, handcrafted), `.a`, `.t` on every method with a rater
 (oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr. Any other setting the
@@ -13,7 +13,9 @@ method uses that differs from the defaults goes into `.c`, a short hash of those
 that a default configuration's names carry none. `_PPF` names the PPF settings of the
 time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
 (`app.hypotheses.GENERATORS_VERSION`) from version 3 on: the same settings gave other hypotheses
-before, and a run made then must not be replayed (the names of version 2 carry none).
+before, and a run made then must not be replayed (the names of version 2 carry none). On rated
+methods `.t` carries the turns' version (`app.estimation.turns.TURNS_VERSION`, the colour test)
+from version 2 on, for the same reason (the oracle chooses its turn by the ground truth).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import hashlib
 import json
 
 from app.estimation.config import EstimatorConfig
+from app.estimation.turns import TURNS_VERSION
 from app.hypotheses import GENERATORS_VERSION
 
 TAGGED = ("refine.top_k", "rating.align_iterations", "rating.support_plane_threshold", "refine.turn_by_colour",
@@ -65,7 +68,7 @@ def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: st
     if rater in RATED and plane is not None:
         name += f".s{round(100 * plane)}"
     if rater and f.turn_by_colour:
-        name += ".t"
+        name += ".t" + (str(TURNS_VERSION) if rater in RATED and TURNS_VERSION > 1 else "")
     if rater == "zephyr" and r.exact_top_n:
         name += f".x{r.exact_top_n}" + (f"r{r.exact_subsets}" if r.exact_subsets else "")
     rest = {p: v for p, v in config.changes().items()
