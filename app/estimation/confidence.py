@@ -90,8 +90,8 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
 
 
 def colour_gap(features, valid, depth_tol: float = 0.01) -> float:
-    """`colour_disagreement_of` the final pose: an absent object's best pose lies on some other
-    surface, which seldom has its colours."""
+    """The final pose's raw hue and saturation disagreement (`colour_disagreement_of`): an absent
+    object's best pose lies on some other surface, which seldom has its colours."""
     gap = float(colour_disagreement_of(features.numpy(), valid.numpy(), depth_tol)[0])
     return gap if np.isfinite(gap) else NO_COLOUR_GAP
 

@@ -15,8 +15,9 @@ balance and a room's light tint every colour of a frame alike, and a model's col
 captured under other light, so raw hue and saturation differences can favour the wrong turn by
 more than the print separates them (docs/notes/scorer.md, eighteenth session). Per point, log
 RGB of the observation minus the model's, less its mean over the channels, is free of the
-point's shading; less its median over the pose's points, of one gain per channel (von Kries'
-model of a change of illuminant). What is left is the print's disagreement.
+point's shading; less, per channel, its median over the pose's points, it is free of one gain
+per channel too (von Kries' model of a change of light). What is left is the print's
+disagreement.
 
 The turns are found from the model points, not from declared symmetries (a printed can has
 none): every rotation in 15-degree steps about each principal axis through the centroid whose
@@ -133,6 +134,5 @@ def choose_turn(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[i
     """(j, pose): j = 0 keeps `T_cam_obj`, j > 0 is its turn by turns[j - 1], whichever has the
     least colour disagreement with the lighting taken out (ties, and no verdict, keep the pose)."""
     cand = turn_candidates(T_cam_obj, turns)
-    r = balanced_colour_residual(obs, model, cand)
-    j = int(np.argmin(r)) if np.isfinite(r).any() else 0
+    j = int(np.argmin(balanced_colour_residual(obs, model, cand)))  # all inf: 0
     return j, cand[j]
