@@ -34,6 +34,8 @@ import hashlib
 import numpy as np
 
 from app.core.types import PoseHypotheses
+from app.geometry.depth import project
+from app.geometry.transforms import transform_points
 from app.scoring.features import CHANNELS, point_differences
 
 STEP_DEG = 15
@@ -109,12 +111,10 @@ def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float
                                  return_valid=True)
     agree = valid.numpy() & (np.abs(f.numpy()[..., CHANNELS.index("D_diff")]) < depth_tol)
     rgb = cv2.GaussianBlur(np.ascontiguousarray(obs.rgb, dtype=np.float32), (5, 5), 0)
-    T = np.asarray(T_cam_obj, dtype=np.float64)
-    cam = np.einsum("mij,nj->mni", T[:, :3, :3], np.asarray(model.points, dtype=np.float64)) + T[:, None, :3, 3]
-    uvw = cam @ np.asarray(obs.K, dtype=np.float64).T
-    z = np.where(np.abs(uvw[..., 2]) > 1e-9, uvw[..., 2], 1e-9)
-    u = np.clip(np.floor(uvw[..., 0] / z + 0.5), 0, obs.width - 1).astype(np.intp)
-    v = np.clip(np.floor(uvw[..., 1] / z + 0.5), 0, obs.height - 1).astype(np.intp)
+    cam = transform_points(np.asarray(T_cam_obj, dtype=np.float64), np.asarray(model.points, dtype=np.float64))
+    uv = np.floor(project(cam, np.asarray(obs.K, dtype=np.float64)) + 0.5)  # the nearest pixel
+    u = np.clip(uv[..., 0], 0, obs.width - 1).astype(np.intp)
+    v = np.clip(uv[..., 1], 0, obs.height - 1).astype(np.intp)
     d = np.log(np.maximum(rgb[v, u], COLOUR_FLOOR)) - np.log(np.maximum(np.asarray(model.colors, np.float32), COLOUR_FLOOR))
     d -= d.mean(axis=2, keepdims=True)
     out = np.full(M, np.inf)
