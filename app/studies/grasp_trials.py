@@ -23,7 +23,7 @@ from app.core.errors import AppError
 from app.core.types import CameraIntrinsics, RGBDFrame
 from app.geometry.depth import depth_to_points
 from app.geometry.pose_error import adds_or_add
-from app.geometry.transforms import invert_T, look_at, make_T, rotation_error_deg, transform_points
+from app.geometry.transforms import invert_T, look_at, make_T, rotate_vectors, rotation_error_deg, transform_points
 from app.library.library import ObjectLibrary
 from app.sim.catalog import ObjectSpec, get_object, list_objects
 from app.sim.gt import instance_gt, lone_object_depth
@@ -312,7 +312,7 @@ def planning_points(
 
     pts_obj, nrm_obj = (obj.model.points, obj.model.normals) if hull_surface is None else hull_surface
     target = transform_points(T_world_obj_est, np.asarray(pts_obj, dtype=np.float64))
-    normals = np.asarray(nrm_obj, dtype=np.float64) @ T_world_obj_est[:3, :3].T
+    normals = rotate_vectors(T_world_obj_est, np.asarray(nrm_obj, dtype=np.float64))
     cloud_cam, _ = depth_to_points(frame.depth, frame.K, stride=3)
     cloud = transform_points(T_world_cam, cloud_cam.astype(np.float64))
     centre = T_world_obj_est[:3, 3]
