@@ -6,7 +6,7 @@ import trimesh
 
 from app.core.types import Symmetries
 from app.evaluation import metrics as M
-from app.evaluation.render import DepthRenderer
+from app.geometry.depth_render import DepthRenderer
 from app.geometry.transforms import make_T, random_rotation
 
 K = np.array([[500.0, 0.0, 79.5], [0.0, 500.0, 59.5], [0.0, 0.0, 1.0]])

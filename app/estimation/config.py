@@ -128,10 +128,13 @@ class RefineConfig:
     """ICP-refine the k best-rated hypotheses, rate them again with the same rater and keep the
     best (1 = the paper): near-correct hypotheses often sit just below a wrong top-1."""
     turn_by_colour: bool = field(default=True, metadata=flag(
-        "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour"))
+        "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour "
+                                       "(or, for a mug, its turns about its axis by depth)"))
     """Compare the refined pose with its shape turns (rotations that map the model's points onto
     themselves, `app.estimation.turns`) by colour and keep the best: depth and normals cannot
-    tell them apart. Rated methods on coloured objects; the oracle takes the closest turn."""
+    tell them apart. Rated methods on coloured objects; the oracle takes the closest turn. A
+    model without shape turns that is a body of revolution with a part (a mug) is compared with
+    its near turns about its axis by what each explains of the observed depth instead."""
 
 
 @dataclass(frozen=True)

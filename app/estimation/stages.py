@@ -10,7 +10,9 @@ key the benchmark's stage table reads.
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -23,7 +25,8 @@ from app.estimation.cascade import exact_cascade
 from app.estimation.confidence import confidence_of, pose_evidence
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
 from app.estimation.support_plane import plane_penetration, support_plane
-from app.estimation.turns import choose_turn, shape_turns, turn_candidates
+from app.estimation.turns import choose_near_turn, choose_turn, near_turns, shape_turns, turn_candidates
+from app.geometry.depth_render import DepthRenderer
 from app.geometry.pose_error import adds_or_add
 from app.geometry.scene import Scene
 from app.hypotheses.align import NORMALS_STEP, align_hypotheses
@@ -226,24 +229,58 @@ class Refine:
 class Turns:
     """The refined pose or one of its shape turns (rotations that map the model's points onto
     themselves), by colour for a rater, by the ground truth for the oracle: depth and normals
-    cannot tell them apart."""
+    cannot tell them apart. A model with no shape turn that is a body of revolution with a part
+    (a mug) has near turns about its axis instead, which depth can tell apart by what each
+    explains (`app.estimation.turns.choose_near_turn`); a near turn taken is refined by ICP."""
 
     def __init__(self, refine: RefineConfig, rater: str):
         self.rater = rater
         self.on = refine.turn_by_colour and rater in (*RERATABLE, "oracle")
+        self.icp = refine.icp
 
     def __call__(self, c: Candidates, T: np.ndarray) -> np.ndarray:
-        if not self.on or (self.rater != "oracle" and not getattr(c.obj.model, "has_color", True)):
+        if not self.on:
             return T
         t = time.perf_counter()
-        turns = shape_turns(c.obj.model.points, c.obj.model.normals)
+        model = c.obj.model
+        turns = shape_turns(model.points, model.normals)
         if len(turns) and self.rater == "oracle":
             cand = turn_candidates(T, turns)
-            T = cand[int(np.argmin(adds_or_add(c.obj.model, cand, c.gt_T_cam_obj)))]
-        elif len(turns):
-            T = choose_turn(prepare_observation(c.scene), c.obj.model, T, turns)[1]
+            T = cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
+        elif len(turns) and getattr(model, "has_color", True):
+            T = choose_turn(prepare_observation(c.scene), model, T, turns)[1]
+        elif not len(turns):
+            T = self._near(c, T)
         c.timings["turns"] = time.perf_counter() - t
         return T
+
+    def _near(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        model = c.obj.model
+        near = near_turns(model.points, model.normals)
+        mesh = getattr(c.obj, "mesh", None) if len(near) else None
+        if mesh is None:
+            return T
+        if self.rater == "oracle":
+            cand = turn_candidates(T, near)
+            return cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
+        j, turned = choose_near_turn(c.scene.depth, c.scene.K, _renderer(mesh), model.diameter, T, near)
+        if j and self.icp:
+            res = refine_pose(c.scene, model, turned)
+            if res.converged:
+                turned = res.T_cam_obj
+        return turned
+
+
+_RENDERERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_RENDERERS_LOCK = threading.Lock()
+
+
+def _renderer(mesh) -> DepthRenderer:
+    """One depth renderer per mesh (a library object's), kept while the mesh lives."""
+    with _RENDERERS_LOCK:
+        if mesh not in _RENDERERS:
+            _RENDERERS[mesh] = DepthRenderer.from_trimesh(mesh)
+        return _RENDERERS[mesh]
 
 
 class Confidence:

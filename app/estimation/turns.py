@@ -25,6 +25,14 @@ turned points lie, on average, within 0.55 of the point spacing of the model's p
 normals that agree (mean cosine > 0.95). A can or bottle gets its 23 turns about the axis
 (plus the half turns that flip a can end over end), a box its half turns (and quarter turns
 about a square section), a mug or a blob none.
+
+A mug is the other case: a body of revolution with a part. Turned about its axis its body stays
+where it was and only the handle moves, and both raters, which average over the visible points,
+see little difference when the turn hides the handle behind the body (docs/notes/scorer.md,
+nineteenth session). So a model without shape turns whose points mostly map onto themselves
+about an axis of revolution (`near_turns`) has its pose compared with its turns about that axis
+by depth (`choose_near_turn`): the count of rendered pixels the observation confirms, less
+those it sees through, wins; the count, not the share, so that the handle's pixels count.
 """
 
 from __future__ import annotations
@@ -48,9 +56,21 @@ COLOUR_FLOOR = 5.0 / 255.0
 """Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
-TURNS_VERSION = 2
+TURNS_VERSION = 3
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
-turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`)."""
+turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`;
+3: the near turns of a body of revolution with a part, `near_turns`)."""
+
+NEAR_SHARE = 0.5
+"""A model is a body of revolution with a part (a mug and its handle) when every 15-degree turn
+about its axis of revolution puts at least this share of its points within one point spacing of
+a model point with an agreeing normal (cos > `NEAR_NORMAL_COS`). Set on the YCB catalogue and
+the simulator's test objects (docs/notes/scorer.md, nineteenth session): mugs 0.56-0.80, the
+nearest model that is no body of revolution (a sponge) 0.46, blobs and the duck below 0.3."""
+NEAR_NORMAL_COS = 0.9
+NEAR_MARGIN = 0.02
+"""A near turn replaces the pose only when its depth verdict is better by this share of the
+pose's rendered area: the part is a small share of it, and noise must not turn a pose."""
 
 _CACHE: dict[str, np.ndarray] = {}
 
@@ -85,6 +105,101 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         _CACHE.clear()
     _CACHE[key] = T
     return T
+
+
+def revolution_axis(points: np.ndarray, normals: np.ndarray, keep: float = 0.8) -> tuple[np.ndarray, np.ndarray] | None:
+    """(unit direction, a point on it) of the line that the points' normal lines meet best, or
+    None: on a surface of revolution every normal line meets the axis (Pottmann and Randrup
+    1998: the normals form a linear line complex), so the axis is the smallest eigenvector of
+    one 6 x 6 moment matrix of the normals' Pluecker coordinates. The normals that miss it most
+    (a mug's handle) are dropped and the fit repeated, keeping `keep` of them."""
+    P = np.asarray(points, dtype=np.float64)
+    N = np.asarray(normals, dtype=np.float64)
+    c = P.mean(axis=0)
+    scale = float(np.linalg.norm(P - c, axis=1).max()) or 1.0
+    X = (P - c) / scale
+    lines = np.concatenate([np.cross(X, N), N], axis=1)  # (moment, direction): a . m + abar . n = 0
+    use = np.ones(len(X), dtype=bool)
+    for _ in range(4):
+        w, v = np.linalg.eigh(lines[use].T @ lines[use])
+        a, abar = v[:3, 0], v[3:, 0]
+        if np.linalg.norm(a) < 1e-6:
+            return None
+        r = np.abs(lines @ v[:, 0]) / np.linalg.norm(a)
+        use = r <= np.quantile(r, keep)
+    direction = a / np.linalg.norm(a)
+    # the line's point nearest the centroid: abar = x0 x a, so x0 = a x abar / |a|^2
+    x0 = np.cross(a, abar) / float(a @ a)
+    return direction, c + scale * x0
+
+
+def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(23, 4, 4) object-frame turns in 15-degree steps about the model's axis of revolution
+    when it is a body of revolution with a part (`NEAR_SHARE`) and has no shape turn; else
+    (0, 4, 4). Cached by the points' bytes."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    N = np.ascontiguousarray(normals, dtype=np.float64)
+    key = "near" + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
+    if key in _CACHE:
+        return _CACHE[key]
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    T = np.zeros((0, 4, 4))
+    axis = revolution_axis(P, N) if len(shape_turns(P, N)) == 0 else None
+    if axis is not None:
+        direction, x0 = axis
+        angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
+        R = Rotation.from_rotvec(direction[None] * angles[:, None]).as_matrix()
+        tree = cKDTree(P)
+        spacing = float(tree.query(P, k=2)[0][:, 1].mean())
+        Y = np.einsum("rij,nj->rni", R, P - x0) + x0
+        dist, idx = tree.query(Y.reshape(-1, 3))
+        dist, idx = dist.reshape(len(R), -1), idx.reshape(len(R), -1)
+        cos = np.einsum("rij,nj,rni->rn", R, N, N[idx])
+        share = ((dist < spacing) & (cos > NEAR_NORMAL_COS)).mean(axis=1)
+        if share.min() >= NEAR_SHARE:
+            T = np.tile(np.eye(4), (len(R), 1, 1))
+            T[:, :3, :3] = R
+            T[:, :3, 3] = x0 - R @ x0
+    if len(_CACHE) > 256:
+        _CACHE.clear()
+    _CACHE[key] = T
+    return T
+
+
+def depth_verdict(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T_cam_obj: np.ndarray) -> np.ndarray:
+    """(M,) per pose: of the pixels where its rendered surface (`renderer`, an
+    `app.geometry.depth_render.DepthRenderer` of the model's mesh) meets observed depth, the
+    count within max(5 mm, 0.02 d) of it less twice the count where the observation lies behind
+    it by more (free space), over the pixels the first pose renders. Counts, not shares of the
+    visible surface: a mug turned so that its handle hides behind the body agrees as well, per
+    visible pixel, as the right pose, and only the count of what it explains (the handle's
+    pixels) tells them apart; rendered, not the model's points, since only a z-buffer knows
+    what the body hides (points gave no peak at the right turn: docs/notes/scorer.md)."""
+    depth = np.asarray(depth, dtype=np.float32)
+    H, W = depth.shape
+    tol = max(0.005, 0.02 * float(diameter))
+    seen = depth > 0
+    out, area = np.zeros(len(T_cam_obj)), 0
+    for j, T in enumerate(T_cam_obj):
+        r = renderer.render_depth(K, W, H, T)
+        on = (r > 0) & seen
+        out[j] = float((on & (np.abs(depth - r) < tol)).sum()) - 2.0 * float((on & (depth > r + tol)).sum())
+        area = area or int((r > 0).sum())
+    return out / max(area, 1)
+
+
+def choose_near_turn(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T_cam_obj: np.ndarray,
+                     turns: np.ndarray) -> tuple[int, np.ndarray]:
+    """(j, pose) as `choose_turn`, among the near turns by `depth_verdict`: the pose is kept
+    unless a turn explains more of the observation by `NEAR_MARGIN` of its rendered area."""
+    cand = turn_candidates(T_cam_obj, turns)
+    score = depth_verdict(depth, K, renderer, diameter, cand)
+    j = int(np.argmax(score))
+    if score[j] < score[0] + NEAR_MARGIN:
+        j = 0
+    return j, cand[j]
 
 
 def colour_disagreement_of(f: np.ndarray, valid: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:

@@ -70,7 +70,7 @@ class _ObjectData:
     @property
     def renderer(self):
         if self._renderer is None:
-            from app.evaluation.render import DepthRenderer
+            from app.geometry.depth_render import DepthRenderer
 
             self._renderer = DepthRenderer.from_trimesh(self.mesh)
         return self._renderer

@@ -6,7 +6,7 @@ exactly (the same visibility rule, the same symmetry discretisation, the same st
 inequalities), so our AR figures can be compared with published BOP numbers; the only change is
 that everything is vectorised over model points and symmetry transforms.
 
-Depth rendering (for VSD) lives in `app.evaluation.render`; `vsd` itself takes depth images so
+Depth rendering (for VSD) lives in `app.geometry.depth_render`; `vsd` itself takes depth images so
 that importing the metrics never pulls in a renderer.
 """
 
@@ -206,7 +206,7 @@ def vsd(
     """Visible Surface Discrepancy for each tau, (T,) in [0, 1].
 
     depth_est, depth_gt: (H, W) float z-depth (metres, 0 = no surface) of the model rendered in
-    the estimated and the GT pose (`app.evaluation.render.DepthRenderer`); depth_test: (H, W)
+    the estimated and the GT pose (`app.geometry.depth_render.DepthRenderer`); depth_test: (H, W)
     observed depth (metres, 0 = missing); K: (3, 3); diameter, delta in metres.
     """
     K = np.asarray(K, dtype=np.float64)

@@ -1,4 +1,5 @@
-"""Depth rendering of an object model for VSD, on Open3D's CPU ray casting (headless).
+"""Depth rendering of an object model (for VSD, and the near turns of `app.estimation.turns`), on
+Open3D's CPU ray casting (headless).
 
 Wraps `app.geometry.raycast.MeshRaycaster` but casts rays only inside the image box that the
 model's 3D bounding box projects to: VSD needs a full-size depth image, yet an object covers a
