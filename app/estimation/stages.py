@@ -231,12 +231,11 @@ class Turns:
     themselves), by colour for a rater, by the ground truth for the oracle: depth and normals
     cannot tell them apart. A model with no shape turn that is a body of revolution with a part
     (a mug) has near turns about its axis instead, which depth can tell apart by what each
-    explains (`app.estimation.turns.choose_near_turn`); a near turn taken is refined by ICP."""
+    explains (`app.estimation.turns.choose_near_turn`)."""
 
     def __init__(self, refine: RefineConfig, rater: str):
         self.rater = rater
         self.on = refine.turn_by_colour and rater in (*RERATABLE, "oracle")
-        self.icp = refine.icp
 
     def __call__(self, c: Candidates, T: np.ndarray) -> np.ndarray:
         if not self.on:
@@ -263,12 +262,9 @@ class Turns:
         if self.rater == "oracle":
             cand = turn_candidates(T, near)
             return cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
-        j, turned = choose_near_turn(c.scene.depth, c.scene.K, _renderer(mesh), model.diameter, T, near)
-        if j and self.icp:
-            res = refine_pose(c.scene, model, turned)
-            if res.converged:
-                turned = res.T_cam_obj
-        return turned
+        # not refined again: the turn keeps the body where ICP put it, and ICP from the turned
+        # pose drifted right poses away on the tuning sets (docs/notes/scorer.md)
+        return choose_near_turn(c.scene.depth, c.scene.K, _renderer(mesh), model.diameter, T, near)[1]
 
 
 _RENDERERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -15,7 +15,8 @@ time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
 (`app.hypotheses.GENERATORS_VERSION`) from version 3 on: the same settings gave other hypotheses
 before, and a run made then must not be replayed (the names of version 2 carry none). On rated
 methods `.t` carries the turns' version (`app.estimation.turns.TURNS_VERSION`, the colour test)
-from version 2 on, for the same reason (the oracle chooses its turn by the ground truth).
+from version 2 on, for the same reason, and the oracle's from version 3 on (it chose its shape
+turns by the ground truth before, and takes the closest near turn too since).
 """
 
 from __future__ import annotations
@@ -68,7 +69,8 @@ def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: st
     if rater in RATED and plane is not None:
         name += f".s{round(100 * plane)}"
     if rater and f.turn_by_colour:
-        name += ".t" + (str(TURNS_VERSION) if rater in RATED and TURNS_VERSION > 1 else "")
+        # the oracle's turns changed with version 3 (it takes the closest near turn too)
+        name += ".t" + (str(TURNS_VERSION) if TURNS_VERSION > (1 if rater in RATED else 2) else "")
     if rater == "zephyr" and r.exact_top_n:
         name += f".x{r.exact_top_n}" + (f"r{r.exact_subsets}" if r.exact_subsets else "")
     rest = {p: v for p, v in config.changes().items()
