@@ -256,12 +256,12 @@ class Turns:
     def _near(self, c: Candidates, T: np.ndarray) -> np.ndarray:
         model = c.obj.model
         near = near_turns(model.points, model.normals)
-        mesh = getattr(c.obj, "mesh", None) if len(near) else None
-        if mesh is None:
-            return T
-        if self.rater == "oracle":
+        if len(near) and self.rater == "oracle":
             cand = turn_candidates(T, near)
             return cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
+        mesh = getattr(c.obj, "mesh", None) if len(near) else None
+        if mesh is None:  # nothing to render (a model built in memory): the pose stays
+            return T
         # not refined again: the turn keeps the body where ICP put it, and ICP from the turned
         # pose drifted right poses away on the tuning sets (docs/notes/scorer.md)
         return choose_near_turn(c.scene.depth, c.scene.K, _renderer(mesh), model.diameter, T, near)[1]

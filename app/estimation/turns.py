@@ -82,21 +82,15 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     key = hashlib.sha1(P.tobytes() + np.ascontiguousarray(normals, dtype=np.float64).tobytes()).hexdigest()
     if key in _CACHE:
         return _CACHE[key]
-    from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
     N = np.asarray(normals, dtype=np.float64)
     c = P.mean(axis=0)
     X = P - c
     _, axes = np.linalg.eigh(np.cov(X.T))
-    tree = cKDTree(X)
-    spacing = float(tree.query(X, k=2)[0][:, 1].mean())
     angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
     R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()  # (3A, 3, 3)
-    Y = np.einsum("rij,nj->rni", R, X)
-    dist, idx = tree.query(Y.reshape(-1, 3))
-    dist, idx = dist.reshape(len(R), -1), idx.reshape(len(R), -1)
-    cos = np.einsum("rij,nj,rni->rn", R, N, N[idx])
+    dist, cos, spacing = _turned_onto_itself(X, N, R)
     ok = (dist.mean(axis=1) < MAX_GAP * spacing) & (cos.mean(axis=1) > MIN_NORMAL_COS)
     T = np.tile(np.eye(4), (int(ok.sum()), 1, 1))
     T[:, :3, :3] = R[ok]
@@ -105,6 +99,20 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         _CACHE.clear()
     _CACHE[key] = T
     return T
+
+
+def _turned_onto_itself(X: np.ndarray, N: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """For points `X` (about the turns' pivot) with normals `N`, each turned by each of `R`
+    (K, 3, 3): the distance to the nearest unturned point and the cosine between the turned
+    normal and that point's, both (K, N), and the points' mean spacing."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(X)
+    spacing = float(tree.query(X, k=2)[0][:, 1].mean())
+    Y = np.einsum("rij,nj->rni", R, X)
+    dist, idx = tree.query(Y.reshape(-1, 3))
+    dist, idx = dist.reshape(len(R), -1), idx.reshape(len(R), -1)
+    return dist, np.einsum("rij,nj,rni->rn", R, N, N[idx]), spacing
 
 
 def revolution_axis(points: np.ndarray, normals: np.ndarray, keep: float = 0.8) -> tuple[np.ndarray, np.ndarray] | None:
@@ -142,7 +150,6 @@ def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     key = "near" + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
     if key in _CACHE:
         return _CACHE[key]
-    from scipy.spatial import cKDTree
     from scipy.spatial.transform import Rotation
 
     T = np.zeros((0, 4, 4))
@@ -151,12 +158,7 @@ def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         direction, x0 = axis
         angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
         R = Rotation.from_rotvec(direction[None] * angles[:, None]).as_matrix()
-        tree = cKDTree(P)
-        spacing = float(tree.query(P, k=2)[0][:, 1].mean())
-        Y = np.einsum("rij,nj->rni", R, P - x0) + x0
-        dist, idx = tree.query(Y.reshape(-1, 3))
-        dist, idx = dist.reshape(len(R), -1), idx.reshape(len(R), -1)
-        cos = np.einsum("rij,nj,rni->rn", R, N, N[idx])
+        dist, cos, spacing = _turned_onto_itself(P - x0, N, R)
         share = ((dist < spacing) & (cos > NEAR_NORMAL_COS)).mean(axis=1)
         if share.min() >= NEAR_SHARE:
             T = np.tile(np.eye(4), (len(R), 1, 1))
@@ -172,7 +174,8 @@ def depth_verdict(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T
     """(M,) per pose: of the pixels where its rendered surface (`renderer`, an
     `app.geometry.depth_render.DepthRenderer` of the model's mesh) meets observed depth, the
     count within max(5 mm, 0.02 d) of it less twice the count where the observation lies behind
-    it by more (free space), over the pixels the first pose renders. Counts, not shares of the
+    it by more (free space), over the pixels the first pose renders (the first that renders any,
+    if it renders none). Counts, not shares of the
     visible surface: a mug turned so that its handle hides behind the body agrees as well, per
     visible pixel, as the right pose, and only the count of what it explains (the handle's
     pixels) tells them apart; rendered, not the model's points, since only a z-buffer knows
