@@ -66,7 +66,8 @@ NEAR_SHARE = 0.5
 about its axis of revolution puts at least this share of its points within one point spacing of
 a model point with an agreeing normal (cos > `NEAR_NORMAL_COS`). Set on the YCB catalogue and
 the simulator's test objects (docs/notes/scorer.md, nineteenth session): mugs 0.56-0.80, the
-nearest model that is no body of revolution (a sponge) 0.46, blobs and the duck below 0.3."""
+nearest model that is no body of revolution (a sponge) 0.46, the simulator's blobs
+0.15-0.44, the duck 0.36 (its scans 0.32)."""
 NEAR_NORMAL_COS = 0.9
 NEAR_MARGIN = 0.02
 """A near turn replaces the pose only when its depth verdict is better by this share of the
@@ -129,7 +130,7 @@ def revolution_axis(points: np.ndarray, normals: np.ndarray, keep: float = 0.8) 
     lines = np.concatenate([np.cross(X, N), N], axis=1)  # (moment, direction): a . m + abar . n = 0
     use = np.ones(len(X), dtype=bool)
     for _ in range(4):
-        w, v = np.linalg.eigh(lines[use].T @ lines[use])
+        _, v = np.linalg.eigh(lines[use].T @ lines[use])
         a, abar = v[:3, 0], v[3:, 0]
         if np.linalg.norm(a) < 1e-6:
             return None
@@ -175,11 +176,11 @@ def depth_verdict(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T
     `app.geometry.depth_render.DepthRenderer` of the model's mesh) meets observed depth, the
     count within max(5 mm, 0.02 d) of it less twice the count where the observation lies behind
     it by more (free space), over the pixels the first pose renders (the first that renders any,
-    if it renders none). Counts, not shares of the
-    visible surface: a mug turned so that its handle hides behind the body agrees as well, per
-    visible pixel, as the right pose, and only the count of what it explains (the handle's
-    pixels) tells them apart; rendered, not the model's points, since only a z-buffer knows
-    what the body hides (points gave no peak at the right turn: docs/notes/scorer.md)."""
+    if it renders none). Counts, not shares of the visible surface: a mug turned so that its
+    handle hides behind the body agrees as well, per visible pixel, as the right pose, and only
+    the count of what it explains (the handle's pixels) tells them apart; rendered, not the
+    model's points, since only a z-buffer knows what the body hides (points gave no peak at the
+    right turn: docs/notes/scorer.md)."""
     depth = np.asarray(depth, dtype=np.float32)
     H, W = depth.shape
     tol = max(0.005, 0.02 * float(diameter))
