@@ -27,13 +27,14 @@ from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfi
 from app.estimation.support_plane import plane_penetration, support_plane
 from app.estimation.turns import choose_near_turn, choose_turn, near_turns, shape_turns, turn_candidates
 from app.geometry.depth_render import DepthRenderer
-from app.geometry.pose_error import adds_or_add
+from app.geometry.pose_error import add_under_symmetries, adds_or_add
 from app.geometry.scene import Scene
 from app.hypotheses.align import NORMALS_STEP, align_hypotheses
 from app.hypotheses.icp import refine_pose
 from app.hypotheses.ppf import ppf_hypotheses
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.sift import SiftModel, sift_hypotheses
+from app.library.symmetries import symmetry_transforms
 from app.scoring.features import free_space_from_features, point_differences_full, prepare_observation
 from app.scoring.handcrafted import scores_from_features
 from app.scoring.visibility import demote_unsupported, visible_support
@@ -243,9 +244,10 @@ class Turns:
         t = time.perf_counter()
         model = c.obj.model
         turns = shape_turns(model.points, model.normals)
-        if len(turns) and self.rater == "oracle":
+        if len(turns) and self.rater == "oracle":  # the error the metrics see: ADD-S calls a can's flip right
             cand = turn_candidates(T, turns)
-            T = cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
+            T = cand[int(np.argmin(add_under_symmetries(model.points, cand, c.gt_T_cam_obj,
+                                                        symmetry_transforms(model.symmetries))))]
         elif len(turns) and getattr(model, "has_color", True):
             T = choose_turn(prepare_observation(c.scene), model, T, turns)[1]
         elif not len(turns):

@@ -22,9 +22,10 @@ disagreement.
 The turns are found from the model points, not from declared symmetries (a printed can has
 none): every rotation in 15-degree steps about each principal axis through the centroid whose
 turned points lie, on average, within 0.55 of the point spacing of the model's points, with
-normals that agree (mean cosine > 0.95). A can or bottle gets its 23 turns about the axis
-(plus the half turns that flip a can end over end), a box its half turns (and quarter turns
-about a square section), a mug or a blob none.
+normals that agree (mean cosine > 0.95), and every product of those (a turn of a turn maps the
+shape onto itself too). A bottle gets its 23 turns about the axis, a can 47 (each of its 24 about
+the axis, flipped end over end or not), a box its half turns (and quarter turns about a square
+section), a mug or a blob none.
 
 A mug is the other case: a body of revolution with a part. Turned about its axis its body stays
 where it was and only the handle moves, and both raters, which average over the visible points,
@@ -51,15 +52,20 @@ MAX_GAP = 0.55
 """Mean nearest-neighbour distance of the turned points, in units of the points' own spacing
 (cans and bottles: 0.2-0.52; the nearest non-symmetric turn of a blob or the duck: 0.62)."""
 MIN_NORMAL_COS = 0.95
+GROUP_TOL_DEG = 1.0
+"""Two turns closer than this are one (the 15-degree steps' products land within 1e-12 rad)."""
+MAX_TURNS = 96
+"""A can's turns closed under composition are 47 (24 about the axis, each flipped or not)."""
 
 COLOUR_FLOOR = 5.0 / 255.0
 """Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
-TURNS_VERSION = 3
+TURNS_VERSION = 4
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
 turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`;
-3: the near turns of a body of revolution with a part, `near_turns`)."""
+3: the near turns of a body of revolution with a part, `near_turns`; 4: the turns closed under
+composition, and the oracle's turn by the least ADD under the declared symmetries)."""
 
 NEAR_SHARE = 0.5
 """A model is a body of revolution with a part (a mug and its handle) when every 15-degree turn
@@ -93,13 +99,38 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()  # (3A, 3, 3)
     dist, cos, spacing = _turned_onto_itself(X, N, R)
     ok = (dist.mean(axis=1) < MAX_GAP * spacing) & (cos.mean(axis=1) > MIN_NORMAL_COS)
-    T = np.tile(np.eye(4), (int(ok.sum()), 1, 1))
-    T[:, :3, :3] = R[ok]
-    T[:, :3, 3] = c - R[ok] @ c
+    R = _closed(R[ok])
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = c - R @ c
     if len(_CACHE) > 256:
         _CACHE.clear()
     _CACHE[key] = T
     return T
+
+
+def _closed(R: np.ndarray, max_turns: int = MAX_TURNS) -> np.ndarray:
+    """The rotations `R` (K, 3, 3) and every product of them, the identity left out: a turn of a
+    turn maps the shape onto itself too, and a pose may be off by one (a can flipped end over
+    end and turned about its axis is neither turn alone). Products within `GROUP_TOL_DEG` of a
+    rotation already found are the same turn; at most `max_turns`."""
+    found = [np.eye(3)]
+
+    def new(Q):
+        return all(np.arccos(np.clip((np.trace(F.T @ Q) - 1) / 2, -1, 1)) > np.deg2rad(GROUP_TOL_DEG) for F in found)
+
+    for Q in R:
+        if new(Q):
+            found.append(Q)
+    frontier = list(found[1:])
+    while frontier and len(found) <= max_turns:
+        Q = frontier.pop(0)
+        for G in R:
+            P = Q @ G
+            if len(found) <= max_turns and new(P):
+                found.append(P)
+                frontier.append(P)
+    return np.array(found[1:], dtype=np.float64).reshape(-1, 3, 3)
 
 
 def _turned_onto_itself(X: np.ndarray, N: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

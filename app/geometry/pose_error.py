@@ -52,6 +52,17 @@ def adds_or_add(model, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 5
     return add_distance(est, gt)
 
 
+def add_under_symmetries(points: np.ndarray, T_hyps: np.ndarray, T_gt: np.ndarray, syms: np.ndarray,
+                         max_points: int = 500) -> np.ndarray:
+    """(M,) the least ADD of (M, 4, 4) hypotheses against the ground truth moved by any of the
+    symmetry transforms `syms` (S, 4, 4), metres: the error the BOP metrics see, where ADD-S
+    cannot tell a can from the can flipped end over end."""
+    pts = point_subset(points, max_points)
+    gt = transform_points(np.asarray(T_gt) @ np.asarray(syms), pts)  # (S, N, 3)
+    est = transform_points(np.asarray(T_hyps), pts)  # (M, N, 3)
+    return np.linalg.norm(est[:, None] - gt[None], axis=-1).mean(-1).min(-1)
+
+
 def adds_or_add_torch(model, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
     """`adds_or_add` as the training labels compute it (torch float64; see the module note)."""
     import torch

@@ -53,3 +53,46 @@ def symmetries_from_json(d: dict) -> Symmetries:
         continuous_axes=np.asarray(d.get("continuous_axes", []), dtype=np.float64).reshape(-1, 3),
         continuous_offsets=np.asarray(d.get("continuous_offsets", []), dtype=np.float64).reshape(-1, 3),
     )
+
+
+MAX_SYM_DISC_STEP = 0.01
+"""The toolkit's `max_sym_disc_step` for discretising continuous symmetries."""
+
+
+def _axis_angle_matrix(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(A,) angles about one axis (normalised here) -> (A, 3, 3) rotation matrices (Rodrigues)."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    Kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    s = np.sin(angles)[:, None, None]
+    c = np.cos(angles)[:, None, None]
+    return np.eye(3)[None] * c + s * Kx[None] + (1.0 - c) * np.outer(a, a)[None]
+
+
+def symmetry_transforms(symmetries: Symmetries | None, max_sym_disc_step: float = MAX_SYM_DISC_STEP) -> np.ndarray:
+    """All symmetry transforms of an object as (S, 4, 4) in the object frame (metres).
+
+    As `misc.get_symmetry_transformations`: the identity plus the discrete symmetries, each
+    combined with every step of each discretised continuous symmetry
+    (ceil(pi / max_sym_disc_step) steps of 2 pi / count, step 0 = identity, so the identity is
+    always included). Continuous step: R about the axis, t = -R offset + offset; combined:
+    R = R_c R_d, t = R_c t_d + t_c.
+    """
+    disc = [np.eye(4)]
+    if symmetries is not None:
+        disc += [np.asarray(T, dtype=np.float64) for T in symmetries.discrete]
+    disc = np.stack(disc)  # (D, 4, 4)
+    cont = []
+    if symmetries is not None:
+        for axis, offset in zip(symmetries.continuous_axes, symmetries.continuous_offsets, strict=True):
+            n = int(np.ceil(np.pi / max_sym_disc_step))
+            R = _axis_angle_matrix(axis, np.arange(n) * (2.0 * np.pi / n))
+            T = np.tile(np.eye(4), (n, 1, 1))
+            T[:, :3, :3] = R
+            T[:, :3, 3] = -R @ np.asarray(offset, dtype=np.float64) + offset
+            cont.append(T)
+    if not cont:
+        return disc
+    cont = np.concatenate(cont)  # (C, 4, 4)
+    # Order as the toolkit: for each discrete, for each continuous.
+    return np.einsum("cij,djk->dcik", cont, disc).reshape(-1, 4, 4)
