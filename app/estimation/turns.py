@@ -53,7 +53,8 @@ MAX_GAP = 0.55
 (cans and bottles: 0.2-0.52; the nearest non-symmetric turn of a blob or the duck: 0.62)."""
 MIN_NORMAL_COS = 0.95
 GROUP_TOL_DEG = 1.0
-"""Two turns closer than this are one (the 15-degree steps' products land within 1e-12 rad)."""
+"""Two turns closer than this are one (products of the 15-degree turns land on one another up to
+rounding, distinct turns are 7.5 degrees apart or more)."""
 MAX_TURNS = 96
 """A can's turns closed under composition are 47 (24 about the axis, each flipped or not)."""
 
@@ -113,24 +114,28 @@ def _closed(R: np.ndarray, max_turns: int = MAX_TURNS) -> np.ndarray:
     """The rotations `R` (K, 3, 3) and every product of them, the identity left out: a turn of a
     turn maps the shape onto itself too, and a pose may be off by one (a can flipped end over
     end and turned about its axis is neither turn alone). Products within `GROUP_TOL_DEG` of a
-    rotation already found are the same turn; at most `max_turns`."""
-    found = [np.eye(3)]
+    rotation already found are the same turn; at most `max_turns`. Breadth first: `R` in its
+    order, then each layer's products (turn by turn, generator by generator) in order."""
+    cos_tol = np.cos(np.deg2rad(GROUP_TOL_DEG))
+    found = np.eye(3)[None]
 
-    def new(Q):
-        return all(np.arccos(np.clip((np.trace(F.T @ Q) - 1) / 2, -1, 1)) > np.deg2rad(GROUP_TOL_DEG) for F in found)
+    def first_new(C: np.ndarray) -> np.ndarray:
+        """Of candidates C (n, 3, 3), in order, those not within the tolerance of a rotation found
+        or of an earlier one of C (cos of the angle between A and B: (trace(A^T B) - 1) / 2)."""
+        keep = ((np.einsum("fij,nij->nf", found, C) - 1) / 2).max(axis=1) < cos_tol
+        same = (np.einsum("mij,nij->mn", C, C) - 1) / 2 >= cos_tol
+        for j in range(len(C)):
+            if keep[j]:
+                keep[j + 1:] &= ~same[j, j + 1:]
+        return C[keep]
 
-    for Q in R:
-        if new(Q):
-            found.append(Q)
-    frontier = list(found[1:])
-    while frontier and len(found) <= max_turns:
-        Q = frontier.pop(0)
-        for G in R:
-            P = Q @ G
-            if len(found) <= max_turns and new(P):
-                found.append(P)
-                frontier.append(P)
-    return np.array(found[1:], dtype=np.float64).reshape(-1, 3, 3)
+    layer = first_new(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3))
+    found = np.concatenate([found, layer[: max_turns]])
+    while len(layer) and len(found) <= max_turns:
+        layer = first_new((layer[:, None] @ R[None]).reshape(-1, 3, 3))
+        layer = layer[: max_turns + 1 - len(found)]
+        found = np.concatenate([found, layer])
+    return found[1:]
 
 
 def _turned_onto_itself(X: np.ndarray, N: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

@@ -60,7 +60,8 @@ def add_under_symmetries(points: np.ndarray, T_hyps: np.ndarray, T_gt: np.ndarra
     pts = point_subset(points, max_points)
     gt = transform_points(np.asarray(T_gt) @ np.asarray(syms), pts)  # (S, N, 3)
     est = transform_points(np.asarray(T_hyps), pts)  # (M, N, 3)
-    return np.linalg.norm(est[:, None] - gt[None], axis=-1).mean(-1).min(-1)
+    # one hypothesis at a time: a can's 48 turns times its 630 symmetries at once is 0.4 GB
+    return np.array([np.linalg.norm(e[None] - gt, axis=-1).mean(-1).min() for e in est])
 
 
 def adds_or_add_torch(model, T_hyps: np.ndarray, T_gt: np.ndarray, max_points: int = 500) -> np.ndarray:
