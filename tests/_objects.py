@@ -48,24 +48,33 @@ def box_on_plane(w: int = 160, h: int = 120):
     at ~0.36 m; the model is sampled from the same mesh as registration does."""
     from scipy.spatial.transform import Rotation
 
+    from app.geometry.transforms import make_T
+
+    T_world_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+    return on_plane(textured_box(), "box", T_world_obj, -EXTENTS[2] / 2, (0.25, -0.15, 0.2), (150, 150, 150), w, h)
+
+
+def on_plane(mesh: trimesh.Trimesh, name: str, T_world_obj: np.ndarray, plane_z: float, eye, grey, w: int, h: int):
+    """(frame, model, T_cam_obj): `mesh` placed by `T_world_obj` above a grey plane at height
+    `plane_z`, ray-cast with a 45-degree camera at `eye` looking at the origin (texture or vertex
+    colours, no lighting); the model is sampled from the same mesh as registration does."""
     from app.core.types import CameraIntrinsics, ObjectModel, RGBDFrame
     from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-    from app.geometry.transforms import invert_T, look_at, make_T
+    from app.geometry.transforms import invert_T, look_at
     from app.library.mesh import mesh_diameter, sample_model_points
 
-    mesh = textured_box()
     cam = CameraIntrinsics.from_fov(w, h, 45.0)
-    T_cam_world = invert_T(look_at([0.25, -0.15, 0.2], [0, 0, 0], up=(0, 0, 1)))
-    T_world_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, 0.0, 0.0])
+    T_cam_world = invert_T(look_at(list(eye), [0, 0, 0], up=(0, 0, 1)))
     T_cam_obj = T_cam_world @ T_world_obj
     rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T_cam_obj)
     plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
-    plane.apply_translation([0, 0, -EXTENTS[2] / 2 - 0.005])
+    plane.apply_translation([0, 0, plane_z - 0.005])
     pd = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world)
     use_plane = (pd > 0) & ((depth == 0) | (pd < depth))
     depth = np.where(use_plane, pd, depth).astype(np.float32)
     rgb = rgb.copy()
-    rgb[use_plane] = (150, 150, 150)
+    rgb[use_plane] = grey
     sp = sample_model_points(mesh, seed=0)
-    model = ObjectModel("box", sp.points, sp.normals, sp.colors, mesh_diameter(mesh))
+    model = ObjectModel(name, sp.points, sp.normals, sp.colors, mesh_diameter(mesh))
     return RGBDFrame(rgb, depth, cam), model, T_cam_obj
+

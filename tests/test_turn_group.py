@@ -4,14 +4,14 @@ under the declared symmetries, which ADD-S cannot."""
 
 import numpy as np
 import trimesh
+from _objects import on_plane
 from scipy.spatial.transform import Rotation
 
-from app.core.types import CameraIntrinsics, ObjectModel, RGBDFrame, Symmetries
+from app.core.types import Symmetries
 from app.estimation.turns import choose_turn, shape_turns, turn_candidates
 from app.geometry.pose_error import add_under_symmetries, adds_distance
-from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-from app.geometry.transforms import invert_T, look_at, make_T, transform_points
-from app.library.mesh import mesh_diameter, sample_model_points
+from app.geometry.transforms import make_T, transform_points
+from app.library.mesh import sample_model_points
 from app.library.symmetries import symmetry_transforms
 from app.scoring.features import prepare_observation
 
@@ -36,21 +36,8 @@ def labelled_can() -> trimesh.Trimesh:
 def can_scene(w: int = 200, h: int = 150):
     """(frame, model, T_cam_obj): the can lying on its side, seen from above at ~0.35 m so that
     its label and its top end are both in view."""
-    mesh = labelled_can()
-    cam = CameraIntrinsics.from_fov(w, h, 45.0)
-    T_cam_world = invert_T(look_at([0.22, -0.2, 0.18], [0, 0, 0], up=(0, 0, 1)))
     R = Rotation.from_euler("zx", [35, 80], degrees=True).as_matrix()
-    T_cam_obj = T_cam_world @ make_T(R, [0.0, 0.0, RADIUS])
-    rgb, depth, _, _ = TexturedRenderer(mesh).render(cam.K, w, h, T_cam_obj)
-    plane = trimesh.creation.box(extents=(1.0, 1.0, 0.01))
-    plane.apply_translation([0, 0, -0.005])
-    pd = MeshRaycaster.from_trimesh(plane).render_depth(cam.K, w, h, T_cam_world)
-    use_plane = (pd > 0) & ((depth == 0) | (pd < depth))
-    depth = np.where(use_plane, pd, depth).astype(np.float32)
-    rgb = rgb.copy()
-    rgb[use_plane] = (120, 120, 120)
-    sp = sample_model_points(mesh, seed=0)
-    return RGBDFrame(rgb, depth, cam), ObjectModel("can", sp.points, sp.normals, sp.colors, mesh_diameter(mesh)), T_cam_obj
+    return on_plane(labelled_can(), "can", make_T(R, [0.0, 0.0, RADIUS]), 0.0, (0.22, -0.2, 0.18), (120, 120, 120), w, h)
 
 
 def _angle(A, B):
@@ -71,20 +58,28 @@ def test_a_cans_turns_hold_every_flip_of_every_turn():
     assert len(shape_turns(sp.points, sp.normals)) == 3  # the half turns are a group already
 
 
-def test_the_colour_test_undoes_a_flip_and_a_turn_together():
-    """From the can flipped end over end and turned 90 degrees about its axis (no single turn of
-    the points' axes), the colour test brings back the true pose, within half a 15-degree step
-    (the flips are about the points' principal axes, which a round can leaves at any angle)."""
+def test_the_colour_test_undoes_a_flip_and_a_turn_together(monkeypatch):
+    """The can flipped end over end about an axis 22.5 degrees from the points' principal axes
+    and turned 90 degrees about its own axis: no single turn found undoes that (the flips found
+    are about the principal axes), their products do, and the colour test takes it."""
+    import app.estimation.turns as turns_module
+
     frame, model, T = can_scene()
     obs = prepare_observation(frame)
-    turns = shape_turns(model.points, model.normals)
     c = model.points.mean(axis=0)
-    flip_turn = make_T(Rotation.from_euler("xz", [180, 90], degrees=True).as_matrix(), [0, 0, 0])
-    flip_turn[:3, 3] = c - flip_turn[:3, :3] @ c
-    start = T @ flip_turn
+    _, axes = np.linalg.eigh(np.cov((model.points - c).T))
+    axis = axes[:, 2]  # the tall can's own axis: the largest spread
+    w = Rotation.from_rotvec(axis * np.deg2rad(22.5)).apply(axes[:, 0])  # between two flips found
+    F = make_T((Rotation.from_rotvec(w * np.pi) * Rotation.from_rotvec(axis * np.pi / 2)).as_matrix(), [0, 0, 0])
+    F[:3, 3] = c - F[:3, :3] @ c
+    start = T @ F
     assert _angle(start, T) > 150
-    j, kept = choose_turn(obs, model, start, turns)
-    assert j > 0 and _angle(kept, T) < 7.5 and np.linalg.norm(kept[:3, 3] - T[:3, 3]) < 2e-3
+    j, kept = choose_turn(obs, model, start, shape_turns(model.points, model.normals))
+    assert j > 0 and _angle(kept, T) < 3.0 and np.linalg.norm(kept[:3, 3] - T[:3, 3]) < 2e-3
+    monkeypatch.setattr(turns_module, "_CACHE", {})
+    monkeypatch.setattr(turns_module, "_closed", lambda R, max_turns=0: R)  # the turns found alone
+    found = shape_turns(model.points, model.normals)
+    assert len(found) < 47 and min(_angle(x, T) for x in turn_candidates(start, found)) > 20
 
 
 def test_the_oracle_tells_a_cans_ends_apart_under_its_declared_symmetries():
