@@ -100,10 +100,19 @@ def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()  # (3A, 3, 3)
     dist, cos, spacing = _turned_onto_itself(X, N, R)
     ok = (dist.mean(axis=1) < MAX_GAP * spacing) & (cos.mean(axis=1) > MIN_NORMAL_COS)
-    R = _closed(R[ok])
+    return _kept(key, _about(_closed(R[ok]), c))
+
+
+def _about(R: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """(K, 4, 4): the rotations `R` (K, 3, 3) about the point `pivot`."""
     T = np.tile(np.eye(4), (len(R), 1, 1))
     T[:, :3, :3] = R
-    T[:, :3, 3] = c - R @ c
+    T[:, :3, 3] = pivot - R @ pivot
+    return T
+
+
+def _kept(key: str, T: np.ndarray) -> np.ndarray:
+    """`T`, cached under `key` (the cache emptied when it grows past 256 models)."""
     if len(_CACHE) > 256:
         _CACHE.clear()
     _CACHE[key] = T
@@ -198,13 +207,8 @@ def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
         dist, cos, spacing = _turned_onto_itself(P - x0, N, R)
         share = ((dist < spacing) & (cos > NEAR_NORMAL_COS)).mean(axis=1)
         if share.min() >= NEAR_SHARE:
-            T = np.tile(np.eye(4), (len(R), 1, 1))
-            T[:, :3, :3] = R
-            T[:, :3, 3] = x0 - R @ x0
-    if len(_CACHE) > 256:
-        _CACHE.clear()
-    _CACHE[key] = T
-    return T
+            T = _about(R, x0)
+    return _kept(key, T)
 
 
 def depth_verdict(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T_cam_obj: np.ndarray) -> np.ndarray:
