@@ -244,23 +244,28 @@ class Turns:
         t = time.perf_counter()
         model = c.obj.model
         turns = shape_turns(model.points, model.normals)
-        if len(turns) and self.rater == "oracle":  # the error the metrics see: ADD-S calls a can's flip right
-            cand = turn_candidates(T, turns)
-            T = cand[int(np.argmin(add_under_symmetries(model.points, cand, c.gt_T_cam_obj,
-                                                        symmetry_transforms(model.symmetries))))]
-        elif len(turns) and getattr(model, "has_color", True):
-            T = choose_turn(prepare_observation(c.scene), model, T, turns)[1]
-        elif not len(turns):
+        if not len(turns):
             T = self._near(c, T)
+        elif self.rater == "oracle":
+            T = self._closest(c, turn_candidates(T, turns))
+        elif getattr(model, "has_color", True):
+            T = choose_turn(prepare_observation(c.scene), model, T, turns)[1]
         c.timings["turns"] = time.perf_counter() - t
         return T
+
+    @staticmethod
+    def _closest(c: Candidates, cand: np.ndarray) -> np.ndarray:
+        """The oracle's turn: the candidate with the least ADD under the declared symmetries, the
+        error the metrics see (ADD-S calls a can flipped end over end right)."""
+        model = c.obj.model
+        err = add_under_symmetries(model.points, cand, c.gt_T_cam_obj, symmetry_transforms(model.symmetries))
+        return cand[int(np.argmin(err))]
 
     def _near(self, c: Candidates, T: np.ndarray) -> np.ndarray:
         model = c.obj.model
         near = near_turns(model.points, model.normals)
         if len(near) and self.rater == "oracle":
-            cand = turn_candidates(T, near)
-            return cand[int(np.argmin(adds_or_add(model, cand, c.gt_T_cam_obj)))]
+            return self._closest(c, turn_candidates(T, near))
         mesh = getattr(c.obj, "mesh", None) if len(near) else None
         if mesh is None:  # nothing to render (a model built in memory): the pose stays
             return T
