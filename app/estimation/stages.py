@@ -25,7 +25,15 @@ from app.estimation.cascade import exact_cascade
 from app.estimation.confidence import confidence_of, pose_evidence
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
 from app.estimation.support_plane import plane_penetration, support_plane
-from app.estimation.turns import choose_near_turn, choose_turn, near_turns, shape_turns, turn_candidates
+from app.estimation.turns import (
+    choose_near_turn,
+    choose_turn,
+    choose_twin_turn,
+    near_turns,
+    shape_turns,
+    turn_candidates,
+    twin_turns,
+)
 from app.geometry.depth_render import DepthRenderer
 from app.geometry.pose_error import add_under_symmetries, adds_or_add
 from app.geometry.scene import Scene
@@ -232,7 +240,9 @@ class Turns:
     themselves), by colour for a rater, by the ground truth for the oracle: depth and normals
     cannot tell them apart. A model with no shape turn that is a body of revolution with a part
     (a mug) has near turns about its axis instead, which depth can tell apart by what each
-    explains (`app.estimation.turns.choose_near_turn`)."""
+    explains (`app.estimation.turns.choose_near_turn`); any other may have twin turns (a scanned
+    box's half turns), chosen by colour among those depth does not speak against
+    (`app.estimation.turns.choose_twin_turn`)."""
 
     def __init__(self, refine: RefineConfig, rater: str):
         self.rater = rater
@@ -245,7 +255,7 @@ class Turns:
         model = c.obj.model
         turns = shape_turns(model.points, model.normals)
         if not len(turns):
-            T = self._near(c, T)
+            T = self._near(c, T) if len(near_turns(model.points, model.normals)) else self._twin(c, T)
         elif self.rater == "oracle":
             T = self._closest(c, turn_candidates(T, turns))
         elif getattr(model, "has_color", True):
@@ -264,14 +274,31 @@ class Turns:
     def _near(self, c: Candidates, T: np.ndarray) -> np.ndarray:
         model = c.obj.model
         near = near_turns(model.points, model.normals)
-        if len(near) and self.rater == "oracle":
+        if self.rater == "oracle":
             return self._closest(c, turn_candidates(T, near))
-        mesh = getattr(c.obj, "mesh", None) if len(near) else None
+        mesh = getattr(c.obj, "mesh", None)
         if mesh is None:  # nothing to render (a model built in memory): the pose stays
             return T
         # not refined again: the turn keeps the body where ICP put it, and ICP from the turned
         # pose drifted right poses away on the tuning sets (docs/notes/scorer.md)
         return choose_near_turn(c.scene.depth, c.scene.K, _renderer(mesh), model.diameter, T, near)[1]
+
+    def _twin(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        model = c.obj.model
+        twins = twin_turns(model.points, model.normals)
+        mesh = getattr(c.obj, "mesh", None) if len(twins) else None
+        if mesh is None or not getattr(model, "has_color", True):  # colour is the twins' test
+            return T
+
+        def refined(t: np.ndarray) -> np.ndarray:
+            res = refine_pose(c.scene, model, t)
+            return res.T_cam_obj if res.converged else t
+
+        if self.rater == "oracle":
+            cand = turn_candidates(T, twins)
+            return self._closest(c, np.concatenate([cand[:1], np.stack([refined(t) for t in cand[1:]])]))
+        return choose_twin_turn(prepare_observation(c.scene), c.scene.depth, model, _renderer(mesh), T, twins,
+                                refine=refined)[1]
 
 
 _RENDERERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

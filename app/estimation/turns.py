@@ -34,6 +34,13 @@ nineteenth session). So a model without shape turns whose points mostly map onto
 about an axis of revolution (`near_turns`) has its pose compared with its turns about that axis
 by depth (`choose_near_turn`): the count of rendered pixels the observation confirms, less
 those it sees through, wins; the count, not the share, so that the handle's pixels count.
+
+A scanned model is the third case: a scanned box's two halves are never alike point for point, so
+it has no shape turn, yet its half turn puts its surface back within a millimetre or two, and
+depth barely tells them apart (`twin_turns`). Among such twins the colour chooses as among shape
+turns, but only where depth does not speak against the twin (`choose_twin_turn`): a plain
+banana's ends look alike to the colour test, and its flip, which depth sees, must not be taken
+on a hair of colour (docs/notes/scorer.md, eighteenth and twenty-first sessions).
 """
 
 from __future__ import annotations
@@ -62,11 +69,12 @@ COLOUR_FLOOR = 5.0 / 255.0
 """Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
-TURNS_VERSION = 4
+TURNS_VERSION = 5
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
 turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`;
 3: the near turns of a body of revolution with a part, `near_turns`; 4: the turns closed under
-composition, and the oracle's turn by the least ADD under the declared symmetries)."""
+composition, and the oracle's turn by the least ADD under the declared symmetries; 5: the twin
+turns of a scanned model, `twin_turns`)."""
 
 NEAR_SHARE = 0.5
 """A model is a body of revolution with a part (a mug and its handle) when every 15-degree turn
@@ -79,6 +87,17 @@ NEAR_NORMAL_COS = 0.9
 NEAR_MARGIN = 0.02
 """A near turn replaces the pose only when its depth verdict is better by this share of the
 pose's rendered area: the part is a small share of it, and noise must not turn a pose."""
+
+TWIN_GAP = 0.015
+"""A twin turn's turned points lie, on average, within this share of the diameter of the model's
+surface (point to plane) ... """
+TWIN_MOVED = 0.03
+"""... and within this share of how far the turn moved them, so that a small turn of a blob,
+which lands close only because it hardly moved, is no twin."""
+TWIN_NORMAL_COS = 0.9
+"""Set on the models, not on frames (docs/notes/scorer.md, eighteenth session): the YCB scans of
+the cracker box, banana and bleach bottle get their half turns (1.0-1.1 % of the diameter), no
+catalogue test object without shape turns, true or scanned, gets any."""
 
 _CACHE: dict[str, np.ndarray] = {}
 
@@ -211,6 +230,49 @@ def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     return _kept(key, T)
 
 
+def twin_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(J, 4, 4) turns about the principal axes that put a model's surface back onto itself
+    (`TWIN_GAP`, `TWIN_MOVED`, `TWIN_NORMAL_COS`) when it has neither shape nor near turns; else
+    (0, 4, 4). Cached by the points' bytes. A scanned box's two halves are never alike point for
+    point, so `shape_turns` finds none, yet depth may barely tell a half turn from the pose."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    N = np.ascontiguousarray(normals, dtype=np.float64)
+    key = "twin" + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
+    if key in _CACHE:
+        return _CACHE[key]
+    from scipy.spatial.distance import pdist
+    from scipy.spatial.transform import Rotation
+
+    T = np.zeros((0, 4, 4))
+    if len(shape_turns(P, N)) == 0 and len(near_turns(P, N)) == 0:
+        c = P.mean(axis=0)
+        X = P - c
+        _, axes = np.linalg.eigh(np.cov(X.T))
+        angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
+        R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()
+        gap, moved, cos = _surface_gap(X, N, R)
+        diameter = float(pdist(X).max())
+        ok = (gap < TWIN_GAP * diameter) & (gap < TWIN_MOVED * moved) & (cos > TWIN_NORMAL_COS)
+        if ok.any():
+            T = _about(_closed(R[ok]), c)
+    return _kept(key, T)
+
+
+def _surface_gap(X: np.ndarray, N: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For points `X` (about the pivot) with normals `N`, each turned by each of `R` (K, 3, 3):
+    the mean point-to-plane distance to the nearest unturned point, the mean distance the turn
+    moved them and the mean cosine of the normals, each (K,)."""
+    from scipy.spatial import cKDTree
+
+    Y = np.einsum("rij,nj->rni", R, X)
+    _, idx = cKDTree(X).query(Y.reshape(-1, 3))
+    idx = idx.reshape(len(R), -1)
+    gap = np.abs(np.einsum("rni,rni->rn", Y - X[idx], N[idx])).mean(axis=1)
+    moved = np.linalg.norm(Y - X[None], axis=2).mean(axis=1)
+    cos = np.einsum("rij,nj,rni->rn", R, N, N[idx]).mean(axis=1)
+    return gap, moved, cos
+
+
 def depth_verdict(depth: np.ndarray, K: np.ndarray, renderer, diameter: float, T_cam_obj: np.ndarray) -> np.ndarray:
     """(M,) per pose: of the pixels where its rendered surface (`renderer`, an
     `app.geometry.depth_render.DepthRenderer` of the model's mesh) meets observed depth, the
@@ -243,6 +305,24 @@ def choose_near_turn(depth: np.ndarray, K: np.ndarray, renderer, diameter: float
     j = int(np.argmax(score))
     if score[j] < score[0] + NEAR_MARGIN:
         j = 0
+    return j, cand[j]
+
+
+def choose_twin_turn(obs, depth: np.ndarray, model, renderer, T_cam_obj: np.ndarray, turns: np.ndarray,
+                     refine=None) -> tuple[int, np.ndarray]:
+    """(j, pose) as `choose_turn`, among the twin turns, each first moved by `refine` (a pose ->
+    pose callable, ICP) where given: by colour (`balanced_colour_residual`), but only among the
+    candidates whose `depth_verdict` is within `NEAR_MARGIN` of the pose's. A twin is not the same
+    surface: turned, a refined pose lies a few millimetres off (ICP brings it onto the
+    observation), and depth has a say: where the twin explains less than the pose, the colour,
+    which cannot tell a plain banana's ends apart, must not turn it."""
+    cand = turn_candidates(T_cam_obj, turns)
+    if refine is not None:
+        cand[1:] = np.stack([refine(t) for t in cand[1:]])
+    explained = depth_verdict(depth, obs.K, renderer, model.diameter, cand)
+    colour = balanced_colour_residual(obs, model, cand)
+    colour[explained < explained[0] - NEAR_MARGIN] = np.inf
+    j = int(np.argmin(colour))  # all inf: 0
     return j, cand[j]
 
 
