@@ -178,6 +178,26 @@ def test_the_evidence_cache_is_rebuilt_for_retrained_weights_of_the_same_size(tm
     assert cal._settings_key("both+zephyr", EstimatorConfig()) == before
 
 
+def test_the_evidence_cache_keeps_each_final_pose_and_an_older_layout_is_built_again(tmp_path):
+    """The cache holds each query's final pose, so evidence of a new kind can be computed without
+    estimating again; a cache of the older layout (no poses) is not taken for a complete one."""
+    from app.studies import calibration as cal
+
+    T = np.eye(4)
+    T[:3, 3] = (0.1, -0.2, 0.7)
+    row = {"scene_id": 1, "im_id": 2, "obj_id": 3, "inst_count": 1, "present": True, "mssd_d": 0.01, "right": True,
+           "has_pose": True, "x": np.arange(len(FEATURES), dtype=np.float64), "T": T.reshape(16)}
+    absent = dict(row, present=False, right=False, has_pose=False, mssd_d=np.inf, T=np.full(16, np.nan))
+    path = tmp_path / "ev.npz"
+    cal._save(path, [row, absent], "key")
+    back = cal.cached_rows(path, "key")
+    assert len(back) == 2 and np.array_equal(back[0]["T"].reshape(4, 4), T) and np.isnan(back[1]["T"]).all()
+    assert cal.cached_rows(path, "other settings") == []
+    old = {k: v for k, v in np.load(path).items() if k != "T"}
+    np.savez(path, **old)
+    assert cal.cached_rows(path, "key") == []
+
+
 def test_the_colour_gap_tells_the_object_from_a_surface_of_its_shape_in_other_colours(scenes):
     """The same depth, the box's print replaced by one flat colour (what an absent object's best
     pose lies on: some other surface): the colour gap grows, the colour fit falls."""

@@ -85,11 +85,7 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
     images = sorted({(s, i) for s, i, _, _ in qs})[: limit if limit is not None else None]
     key = _settings_key(method, config)
     cache = Path(cache)
-    rows: list[dict] = []
-    if cache.is_file():
-        old = dict(np.load(cache, allow_pickle=False))
-        if str(old.get("settings", "")) == key:
-            rows = [dict(zip(_COLUMNS, r, strict=True)) for r in zip(*(old[c] for c in _COLUMNS), strict=True)]
+    rows = cached_rows(cache, key)
     done = {(int(r["scene_id"]), int(r["im_id"])) for r in rows}
     todo = [k for k in images if k not in done]
     if not todo:
@@ -128,18 +124,34 @@ def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | No
             rows.append({"scene_id": scene_id, "im_id": im_id, "obj_id": obj_id, "inst_count": inst_count,
                          "present": any(g.obj_id == obj_id for g in gts), "mssd_d": err,
                          "right": bool(err < RIGHT_MSSD), "has_pose": bool(ev),
-                         "x": np.array([ev.get(f, np.nan) for f in FEATURES], dtype=np.float64)})
+                         "x": np.array([ev.get(f, np.nan) for f in FEATURES], dtype=np.float64),
+                         "T": (np.asarray(est.T_cam_obj, dtype=np.float64).reshape(16) if est is not None
+                               else np.full(16, np.nan))})
         _save(cache, rows, key)
     return _arrays(rows, key)
 
 
-_COLUMNS = ("scene_id", "im_id", "obj_id", "inst_count", "present", "mssd_d", "right", "has_pose", "x")
+_COLUMNS = ("scene_id", "im_id", "obj_id", "inst_count", "present", "mssd_d", "right", "has_pose", "x", "T")
+"""`T`: the final pose (16 numbers, row-major; NaN without one), so that evidence of a new kind can
+be computed for the cached queries without estimating them again."""
+
+
+def cached_rows(cache: Path, key: str) -> list[dict]:
+    """The rows of `cache` when it holds every column under the settings `key`, else none (a cache
+    of other settings, or of an older layout without the poses, is built again)."""
+    if not cache.is_file():
+        return []
+    old = dict(np.load(cache, allow_pickle=False))
+    if str(old.get("settings", "")) != key or not all(c in old for c in _COLUMNS):
+        return []
+    return [dict(zip(_COLUMNS, r, strict=True)) for r in zip(*(old[c] for c in _COLUMNS), strict=True)]
 
 
 def _arrays(rows: list[dict], key: str) -> dict[str, np.ndarray]:
     out = {c: np.array([r[c] for r in rows]) for c in _COLUMNS}
     if not rows:
         out["x"] = np.zeros((0, len(FEATURES)))
+        out["T"] = np.zeros((0, 16))
     out["settings"] = np.array(key)
     out["features"] = np.array(FEATURES)
     return out
