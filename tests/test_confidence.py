@@ -215,6 +215,30 @@ def test_the_colour_gap_tells_the_object_from_a_surface_of_its_shape_in_other_co
     assert ev["there"]["support"] == ev["painted"]["support"]  # the geometry is the same
 
 
+def test_the_balanced_colour_fit_holds_under_another_exposure_and_white_balance(scenes):
+    """The same frame as a camera with another exposure and white balance would give it (every
+    pixel darker, its blue cut): the raw colour fit falls by half or more, the balanced one stays
+    near the evenly lit frame's and still tells the object from a surface in other colours."""
+    import cv2
+
+    from app.estimation.confidence import pose_evidence
+    from app.scoring.features import prepare_observation
+
+    f = scenes.present
+    hsv = cv2.cvtColor(f.rgb, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 1] *= 0.6  # washed out
+    hsv[..., 2] *= 0.7  # darker
+    relit = RGBDFrame(cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB), f.depth, f.camera)
+    painted = RGBDFrame(np.where((f.depth > 0)[..., None] & (f.rgb != 150).any(-1, keepdims=True),
+                                 np.array([30, 160, 40], np.uint8), f.rgb), f.depth, f.camera)
+    hyps = _hyps(scenes.T[None])
+    ev = {k: pose_evidence(prepare_observation(fr), scenes.obj, scenes.T, hyps, np.zeros(1), 0, "handcrafted")
+          for k, fr in (("there", f), ("relit", relit), ("painted", painted))}
+    assert ev["relit"]["colour_fit"] < 0.5 * ev["there"]["colour_fit"]
+    assert ev["relit"]["colour_fit_balanced"] > 0.8 * ev["there"]["colour_fit_balanced"]
+    assert ev["painted"]["colour_fit_balanced"] < 0.6 * ev["relit"]["colour_fit_balanced"]
+
+
 def test_a_colourless_model_is_weighed_by_the_fit_without_colour(scenes, tmp_path):
     """A model without colours has no colour gap (NaN): its confidence comes from the rater's
     `/no_colour` entry, never from a colour it does not have; without that entry it gets none."""

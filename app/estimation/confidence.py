@@ -22,12 +22,13 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.config import NEIGHBOUR_RADIUS
 from app.estimation.turns import colour_disagreement_of
-from app.scoring.features import free_space_from_features, point_differences_full
+from app.scoring.features import CHANNELS, free_space_from_features, point_differences_full
 from app.scoring.handcrafted import scores_from_features
 from app.scoring.visibility import visible_support
 
@@ -35,7 +36,7 @@ CALIBRATION_PATH = Path(__file__).resolve().parents[2] / "assets" / "scorer" / "
 
 
 FEATURES = ("support", "free_space", "score", "refined_score", "margin", "agreement", "log_hypotheses",
-            "colour_fit", "colour_gap")
+            "colour_fit", "colour_gap", "colour_fit_balanced")
 """Evidence of one chosen pose; `pose_evidence` computes them, the calibration weighs them."""
 
 NO_COLOUR_GAP = 1.0
@@ -66,6 +67,7 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
     support = float(visible_support(pd.features, pd.valid)[0])
     free = float(free_space_from_features(pd.features, pd.valid).numpy()[0])
     colour_fit = float(np.asarray(scores_from_features(pd.features, pd.valid, obj.model))[0])
+    colour_fit_balanced = balanced_colour_fit(pd.features, pd.valid, obj.model)
     if rater == "zephyr" and scorer is not None:
         refined = float(scorer.score(pd.features, model_points=obj.model.points, poses=one.T_cam_obj).cpu().numpy()[0])
     else:
@@ -86,7 +88,25 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
         "log_hypotheses": float(np.log1p(finite.sum())),
         "colour_fit": colour_fit,
         "colour_gap": colour_gap(pd.features, pd.valid) if getattr(obj.model, "has_color", True) else float("nan"),
+        "colour_fit_balanced": colour_fit_balanced,
     }
+
+
+def balanced_colour_fit(features, valid, model, depth_tol: float = 0.01, cos_min: float = 0.8) -> float:
+    """The hand-written score of one pose (`scores_from_features`) once the median saturation and
+    brightness differences over its inliers are taken out. A camera's exposure and white balance,
+    and a model's colours captured under other light, move every point's saturation and brightness
+    alike; on the real frames they took the right poses' colour agreement to nothing (a wood
+    block's saturation 0.26 and brightness 0.18-0.24 off, docs/notes/calibration.md, twenty-first
+    session), and no simulated scene showed it. Hue stays: it is what tells one print from another.
+    `features` (1, N, 7), `valid` (1, N), as `point_differences_full` gives them."""
+    S, V, D, C = (CHANNELS.index(c) for c in ("S_diff", "V_diff", "D_diff", "norm_cos"))
+    f = features.clone()
+    inlier = valid[0] & (f[0, :, D].abs() < depth_tol) & (f[0, :, C] > cos_min)
+    if bool(inlier.any()):
+        for c in (S, V):
+            f[0, :, c] -= torch.median(f[0, inlier, c])
+    return float(np.asarray(scores_from_features(f, valid, model, depth_tol=depth_tol, cos_min=cos_min))[0])
 
 
 def colour_gap(features, valid, depth_tol: float = 0.01) -> float:

@@ -29,10 +29,12 @@ from app.scoring.weights import DEFAULT_WEIGHTS, weights_digest
 from app.sim.synth import ABSENT_TARGETS_FILE
 from app.studies.bop_runner import library_name, prepare_library
 
-FIT_FEATURES = ("margin", "colour_fit", "colour_gap")
+FIT_FEATURES = ("margin", "colour_fit_balanced", "colour_gap")
 """The evidence the shipped fit weighs: of seven sets named before looking, the one with the
 lowest leave-one-scene-out log loss on the fit sets (docs/notes/calibration.md, sixteenth
-session). A colourless model's evidence is weighed by the same fit without `colour_gap`."""
+session), its colour agreement with the camera's exposure and white balance taken out since
+(twenty-first session: the same log loss on the fit sets). A colourless model's evidence is
+weighed by the same fit without `colour_gap`."""
 
 RIGHT_MSSD = 0.1
 """A pose is right when its MSSD is under this share of the diameter (the issue's definition)."""
