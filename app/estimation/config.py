@@ -129,12 +129,15 @@ class RefineConfig:
     best (1 = the paper): near-correct hypotheses often sit just below a wrong top-1."""
     turn_by_colour: bool = field(default=True, metadata=flag(
         "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour "
-                                       "(or, for a mug, its turns about its axis by depth)"))
+                                       "(or, for a mug, its turns about its axis by depth; for a scanned box, "
+                                       "its near half turns)"))
     """Compare the refined pose with its shape turns (rotations that map the model's points onto
     themselves, `app.estimation.turns`) by colour and keep the best: depth and normals cannot
     tell them apart. Rated methods on coloured objects; the oracle takes the closest turn. A
     model without shape turns that is a body of revolution with a part (a mug) is compared with
-    its near turns about its axis by what each explains of the observed depth instead."""
+    its near turns about its axis by what each explains of the observed depth instead; any other
+    with its twin turns (half turns that put a scanned surface back only nearly), refined by ICP
+    and compared by colour among those that explain as much depth as the pose."""
 
 
 @dataclass(frozen=True)

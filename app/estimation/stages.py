@@ -10,6 +10,7 @@ key the benchmark's stage table reads.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import threading
 import time
 import weakref
@@ -201,6 +202,12 @@ class Cascade:
         return c
 
 
+def _icp(scene, model, T: np.ndarray) -> np.ndarray:
+    """`T` after ICP onto the scene (`refine_pose`), or `T` itself where ICP does not converge."""
+    res = refine_pose(scene, model, T)
+    return res.T_cam_obj if res.converged else T
+
+
 class Refine:
     """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
     best refined one. Returns (index of the kept hypothesis, its pose)."""
@@ -217,20 +224,13 @@ class Refine:
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
             top = np.argsort(-ratings, kind="stable")[:k]
-
-            def refined_one(i):
-                res = refine_pose(c.scene, c.obj.model, c.hyps.T_cam_obj[i])
-                return res.T_cam_obj if res.converged else c.hyps.T_cam_obj[i]
-
-            refined = map_spare(refined_one, top)  # k Open3D ICPs, on idle cores too; the re-rating is one batch
+            refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i]), top)  # k ICPs, on idle cores too
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
             j = int(np.argmax(self.rerate(again)))
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
-            res = refine_pose(c.scene, c.obj.model, T)
-            if res.converged:
-                T = res.T_cam_obj
+            T = _icp(c.scene, c.obj.model, T)
         c.timings["icp"] = time.perf_counter() - t
         return chosen, T
 
@@ -289,16 +289,12 @@ class Turns:
         mesh = getattr(c.obj, "mesh", None) if len(twins) else None
         if mesh is None or not getattr(model, "has_color", True):  # colour is the twins' test
             return T
-
-        def refined(t: np.ndarray) -> np.ndarray:
-            res = refine_pose(c.scene, model, t)
-            return res.T_cam_obj if res.converged else t
-
+        icp = functools.partial(_icp, c.scene, model)
         if self.rater == "oracle":
             cand = turn_candidates(T, twins)
-            return self._closest(c, np.concatenate([cand[:1], np.stack([refined(t) for t in cand[1:]])]))
+            return self._closest(c, np.concatenate([cand[:1], np.stack([icp(t) for t in cand[1:]])]))
         return choose_twin_turn(prepare_observation(c.scene), c.scene.depth, model, _renderer(mesh), T, twins,
-                                refine=refined)[1]
+                                refine=icp)[1]
 
 
 _RENDERERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
