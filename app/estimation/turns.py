@@ -105,21 +105,32 @@ _CACHE: dict[str, np.ndarray] = {}
 def shape_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(J, 4, 4) object-frame rotations (about axes through the centroid) other than the
     identity that map the point set onto itself; cached by the points' bytes."""
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    key = hashlib.sha1(P.tobytes() + np.ascontiguousarray(normals, dtype=np.float64).tobytes()).hexdigest()
+    P, N, key = _keyed("", points, normals)
     if key in _CACHE:
         return _CACHE[key]
-    from scipy.spatial.transform import Rotation
-
-    N = np.asarray(normals, dtype=np.float64)
     c = P.mean(axis=0)
     X = P - c
-    _, axes = np.linalg.eigh(np.cov(X.T))
-    angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
-    R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()  # (3A, 3, 3)
+    R = _principal_turns(X)
     dist, cos, spacing = _turned_onto_itself(X, N, R)
     ok = (dist.mean(axis=1) < MAX_GAP * spacing) & (cos.mean(axis=1) > MIN_NORMAL_COS)
     return _kept(key, _about(_closed(R[ok]), c))
+
+
+def _keyed(kind: str, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+    """(points, normals) as contiguous float64 and the cache key of `kind`'s turns of them."""
+    P = np.ascontiguousarray(points, dtype=np.float64)
+    N = np.ascontiguousarray(normals, dtype=np.float64)
+    return P, N, kind + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
+
+
+def _principal_turns(X: np.ndarray) -> np.ndarray:
+    """(3A, 3, 3): the turns in `STEP_DEG` steps about each principal axis of the points `X`
+    (about their centroid), axis by axis."""
+    from scipy.spatial.transform import Rotation
+
+    _, axes = np.linalg.eigh(np.cov(X.T))
+    angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
+    return Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()
 
 
 def _about(R: np.ndarray, pivot: np.ndarray) -> np.ndarray:
@@ -210,9 +221,7 @@ def near_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(23, 4, 4) object-frame turns in 15-degree steps about the model's axis of revolution
     when it is a body of revolution with a part (`NEAR_SHARE`) and has no shape turn; else
     (0, 4, 4). Cached by the points' bytes."""
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    N = np.ascontiguousarray(normals, dtype=np.float64)
-    key = "near" + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
+    P, N, key = _keyed("near", points, normals)
     if key in _CACHE:
         return _CACHE[key]
     from scipy.spatial.transform import Rotation
@@ -235,21 +244,16 @@ def twin_turns(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     (`TWIN_GAP`, `TWIN_MOVED`, `TWIN_NORMAL_COS`) when it has neither shape nor near turns; else
     (0, 4, 4). Cached by the points' bytes. A scanned box's two halves are never alike point for
     point, so `shape_turns` finds none, yet depth may barely tell a half turn from the pose."""
-    P = np.ascontiguousarray(points, dtype=np.float64)
-    N = np.ascontiguousarray(normals, dtype=np.float64)
-    key = "twin" + hashlib.sha1(P.tobytes() + N.tobytes()).hexdigest()
+    P, N, key = _keyed("twin", points, normals)
     if key in _CACHE:
         return _CACHE[key]
     from scipy.spatial.distance import pdist
-    from scipy.spatial.transform import Rotation
 
     T = np.zeros((0, 4, 4))
     if len(shape_turns(P, N)) == 0 and len(near_turns(P, N)) == 0:
         c = P.mean(axis=0)
         X = P - c
-        _, axes = np.linalg.eigh(np.cov(X.T))
-        angles = np.deg2rad(np.arange(STEP_DEG, 360, STEP_DEG))
-        R = Rotation.from_rotvec((axes.T[:, None, :] * angles[None, :, None]).reshape(-1, 3)).as_matrix()
+        R = _principal_turns(X)
         gap, moved, cos = _surface_gap(X, N, R)
         diameter = float(pdist(X).max())
         ok = (gap < TWIN_GAP * diameter) & (gap < TWIN_MOVED * moved) & (cos > TWIN_NORMAL_COS)
