@@ -96,9 +96,9 @@ def balanced_colour_fit(features, valid, model, depth_tol: float = 0.01, cos_min
     """The hand-written score of one pose (`scores_from_features`) once the median saturation and
     brightness differences over its inliers are taken out. A camera's exposure and white balance,
     and a model's colours captured under other light, move every point's saturation and brightness
-    alike; on the real frames they took the right poses' colour agreement to nothing (a wood
-    block's saturation 0.26 and brightness 0.18-0.24 off, docs/notes/calibration.md, twenty-first
-    session), and no simulated scene showed it. Hue stays: it is what tells one print from another.
+    alike; on real frames that took right poses' colour agreement to nothing, which no simulated
+    scene showed (docs/notes/calibration.md, twenty-first session). Hue stays: it is what tells one
+    print from another.
     `features` (1, N, 7), `valid` (1, N), as `point_differences_full` gives them."""
     S, V, D, C = (CHANNELS.index(c) for c in ("S_diff", "V_diff", "D_diff", "norm_cos"))
     f = features.clone()

@@ -95,9 +95,9 @@ TWIN_MOVED = 0.03
 """... and within this share of how far the turn moved them, so that a small turn of a blob,
 which lands close only because it hardly moved, is no twin."""
 TWIN_NORMAL_COS = 0.9
-"""Set on the models, not on frames (docs/notes/scorer.md, eighteenth session): the YCB scans of
-the cracker box, banana and bleach bottle get their half turns (1.0-1.1 % of the diameter), no
-catalogue test object without shape turns, true or scanned, gets any."""
+"""Set on the models, not on frames (docs/notes/scorer.md, eighteenth and twenty-first sessions):
+YCB scans of boxes and bottles get their half turns, no catalogue test object without shape turns,
+true or scanned, gets any."""
 
 _CACHE: dict[str, np.ndarray] = {}
 
