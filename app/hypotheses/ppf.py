@@ -204,7 +204,7 @@ def ppf_hypotheses(
         scene = scene_cloud(frame, stride=st.depth_stride, one_sided=st.one_sided_normals)
     t1 = time.perf_counter()
     pts, nrm = scene.points, scene.normals
-    plane = None
+    plane, band = None, None
     if st.remove_plane and len(pts) > 100:
         voxel = ppf.diameter * (st.scene_sampling or ppf.sampling)
 
@@ -213,7 +213,7 @@ def ppf_hypotheses(
 
         # objects of one size share the scene's plane; a caller's own cloud gets its own
         plane = fit() if scene_given is not None else Scene.of(frame).memo(("ppf_plane", st.depth_stride, voxel, seed), fit)
-        pts, nrm = without_plane(pts, nrm, 0.0, seed, plane)
+        pts, nrm, band = without_plane(pts, nrm, 0.0, seed, plane)
     vox = (st.scene_sampling or ppf.sampling) * ppf.diameter
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)
     # deterministic shuffle so that every k-th reference point covers the image evenly
@@ -241,7 +241,7 @@ def ppf_hypotheses(
         st.front_tol,
         st.normal_cos,
         st.front_weight,
-        exclude=plane_pixel_mask(frame, plane),
+        exclude=plane_pixel_mask(frame, plane, scene.normal_image, band),
         holes_neutral=st.holes_neutral,
     )
     score = fit + 1e-3 * support / max(1.0, float(support.max(initial=1.0)))

@@ -51,7 +51,7 @@ def opencv_ppf_hypotheses(
     pts, nrm = scene.points, scene.normals
     vox = sampling * model.diameter
     if remove_plane and len(pts) > 100:
-        pts, nrm = without_plane(pts, nrm, vox, seed)
+        pts, nrm, _ = without_plane(pts, nrm, vox, seed)
     sp, sn = normal_aware_downsample(pts.astype(np.float64), nrm.astype(np.float64), vox, normal_bins=0)
     if len(sp) < 10:
         return PoseHypotheses.empty()
