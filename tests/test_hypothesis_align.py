@@ -65,3 +65,35 @@ def test_training_samples_are_aligned_and_their_errors_recomputed():
     assert align_samples([s], {"L": m}, 3) == 10
     assert np.median(s.errors) < 0.5 * np.median(before)
     assert np.allclose(s.errors, pose_errors(m, s.T_hyps, T_gt), atol=1e-6)
+
+
+def test_a_step_the_pairs_leave_free_is_not_taken(monkeypatch):
+    """A thin cylinder (a marker) laid on a noisy table at 1.2 m: its pairs constrain almost
+    nothing, and the unguarded solve sent poses metres away (the real frames' hypotheses went
+    behind the camera). Guarded, no model point moves farther than two pairing distances per
+    iteration."""
+    import app.hypotheses.align as align
+
+    rng = np.random.default_rng(0)
+    w, h = 160, 120
+    K = CameraIntrinsics.from_fov(w, h, 60.0).K
+    vv = np.mgrid[0:h, 0:w][0]
+    depth = (1.2 + 0.4 * (vv - h / 2) / h + rng.normal(0, 0.004, (h, w))).astype(np.float32)
+    normals = normals_from_depth(depth, K, step=5)
+    a, z = rng.uniform(0, 2 * np.pi, 400), rng.uniform(-0.06, 0.06, 400)
+    pts = np.column_stack([0.008 * np.cos(a), 0.008 * np.sin(a), z])
+    pn = np.column_stack([np.cos(a), np.sin(a), np.zeros_like(a)])
+    T = np.tile(np.eye(4), (300, 1, 1))
+    T[:, :3, :3] = Rotation.random(300, random_state=1).as_matrix()
+    uv = rng.uniform([20, 20], [w - 20, h - 20], (300, 2))
+    zc = 1.2 + 0.4 * (uv[:, 1] - h / 2) / h - 0.005
+    T[:, :3, 3] = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * zc, (uv[:, 1] - K[1, 2]) / K[1, 1] * zc, zc])
+
+    def farthest_move(T1):
+        d = np.einsum("mij,nj->mni", T1[:, :3, :3] - T[:, :3, :3], pts) + (T1[:, :3, 3] - T[:, :3, 3])[:, None]
+        return np.linalg.norm(d, axis=2).max(1)
+
+    bound = align.MAX_STEP_PAIRINGS * sum(align.TOLERANCES)
+    assert farthest_move(align_hypotheses(depth, K, normals, pts, pn, T, 3)).max() <= bound + 1e-9
+    monkeypatch.setattr(align, "MAX_STEP_PAIRINGS", np.inf)
+    assert (farthest_move(align_hypotheses(depth, K, normals, pts, pn, T, 3)) > 1.0).sum() > 100

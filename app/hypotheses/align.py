@@ -22,6 +22,11 @@ TOLERANCES = (0.015, 0.010, 0.006)
 """Pairing distance along the viewing ray per iteration (metres); the last repeats."""
 MIN_PAIRS = 12
 """A hypothesis with fewer pairs than this stays where it is (nothing to align to)."""
+MAX_STEP_PAIRINGS = 2.0
+"""A step that would move some model point farther than this many pairing distances is not a
+small correction but a system the pairs leave free (one face, a cylinder, a few points): the
+hypothesis stays where it is for that iteration. Unguarded, such steps sent real-frame
+hypotheses metres away and behind the camera."""
 NORMALS_STEP = 5
 """Pixel step of the observed normals (`normals_from_depth`), the PPF scene's: training
 (`align_samples`) and the estimator must align alike."""
@@ -85,6 +90,7 @@ def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
     """Every array as coordinate columns (M, N): no reductions over a last axis of 3, which
     were a fifth of the stage; each sum keeps the order of terms of `.sum(-1)` and `np.cross`."""
     H, W = obs.shape[:2]
+    radius = float(np.sqrt((p * p).sum(1).max(initial=0.0)))  # of the model about its origin
     obs_c = [np.ascontiguousarray(obs[..., k]).reshape(-1) for k in range(3)]
     nobs_c = [np.ascontiguousarray(nobs[..., k]).reshape(-1) for k in range(3)]
     for it in range(iterations):
@@ -111,6 +117,12 @@ def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
         xi = np.linalg.solve(A, b[..., None])[..., 0]
         xi[pair.sum(1) < MIN_PAIRS] = 0.0
         Rd = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+        # the farthest any model point moves is at most |rotation| * radius + the origin's move
+        origin_move = np.linalg.norm(np.einsum("mij,mj->mi", Rd, t) + xi[:, 3:] - t, axis=1)
+        free = np.linalg.norm(xi[:, :3], axis=1) * radius + origin_move > MAX_STEP_PAIRINGS * tau
+        if free.any():
+            xi[free] = 0.0
+            Rd[free] = np.eye(3)
         T[:, :3, :3] = Rd @ R
         T[:, :3, 3] = np.einsum("mij,mj->mi", Rd, t) + xi[:, 3:]
     return T
