@@ -214,7 +214,7 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 
     est = CachingGenerator()
     unversioned = hashlib.sha1(f"{json.dumps({'s': {}, 'k': 100}, sort_keys=True)}|0".encode()).hexdigest()[:10]
-    assert GENERATORS_VERSION == 4 and est.key(frame, obj, "ppf", EstimatorConfig())[4] != unversioned
+    assert GENERATORS_VERSION == 5 and est.key(frame, obj, "ppf", EstimatorConfig())[4] != unversioned
     assert est.key(frame, obj, "ppf", EstimatorConfig())[4] == old_key({"s": {}, "k": 100})[3]
     assert est.key(frame, obj, "sift", EstimatorConfig())[4] == old_key({"m": 1000})[3]
     sweep = EstimatorConfig(ppf=PPFConfig(ref_step=20))
@@ -222,7 +222,7 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 
 
 def test_default_run_names_are_unchanged():
-    """The names of the eleventh session's runs, plus the generators' version from 3 on (`.g3`, `.g4`:
+    """The names of the eleventh session's runs, plus the generators' version from 3 on (`.g3`, `.g4`, `.g5`:
     PPF's defaults changed, the same settings give other hypotheses) and the rated methods'
     turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns)."""
     from app.estimation.turns import TURNS_VERSION
@@ -230,7 +230,7 @@ def test_default_run_names_are_unchanged():
     from app.studies.run_names import run_name
 
     g = f".g{GENERATORS_VERSION}"
-    assert GENERATORS_VERSION == 4 and TURNS_VERSION == 5
+    assert GENERATORS_VERSION == 5 and TURNS_VERSION == 5
 
     want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + g,
             "sift+zephyr": "sift+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + g,

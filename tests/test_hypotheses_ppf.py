@@ -72,7 +72,10 @@ def test_known_object_on_plane(box, seed):
     sc = render_scene(mesh, seed=seed, depth_noise=0.0005)
     h = ppf_hypotheses(sc.frame, ppf, model, top_k=100)
     assert 0 < len(h) <= 100 and np.all(h.source == SOURCE_PPF)
-    assert np.all(np.diff(h.scores) <= 1e-12)
+    assert np.all(np.diff(h.scores[:50]) <= 1e-12) and h.scores[0] == h.scores.max()  # the re-score's best half
+    plain = ppf_hypotheses(sc.frame, ppf, model, top_k=100, place_quota=0)
+    assert np.all(np.diff(plain.scores) <= 1e-12)  # without the quota: the re-score's order
+    assert np.array_equal(plain.T_cam_obj[:50], h.T_cam_obj[:50])
     te, re = _box_errors(h.T_cam_obj, sc.T_cam_obj)
     assert np.any((te < 0.01) & (re < 5.0)), f"closest: {te.min():.3f} m, {re.min():.1f} deg"
 

@@ -78,3 +78,25 @@ def cluster_poses(
     for k in range(len(q_out)):
         out_T[k, :3, 3] = c_out[k] - out_T[k, :3, :3] @ center
     return out_T, np.array(out_s)
+
+
+def place_quota_order(centres: np.ndarray, order: np.ndarray, radius: float, quota: int, free: int = 0) -> np.ndarray:
+    """`order` (best first) with every pose that finds `quota` better poses already taken within
+    `radius` of its centre moved behind the others, both parts in their own order. The first
+    `free` poses are taken whatever their place (and count towards the quota).
+
+    Why: the surface-fit re-score gives a pose flush against a large face as much as it gives a
+    small, half-hidden object at its true place, and one face holds many such poses; without a
+    quota they fill the kept list and the small object's place gets none."""
+    order = np.asarray(order)
+    if quota <= 0 or len(order) == 0:
+        return order
+    c = np.asarray(centres, np.float64)[order]
+    near = cKDTree(c).query_ball_point(c, radius)
+    taken = np.zeros(len(order), dtype=np.int64)  # kept poses within `radius`, per pose
+    keep = np.zeros(len(order), dtype=bool)
+    for i in range(len(order)):
+        if i < free or taken[i] < quota:
+            keep[i] = True
+            taken[near[i]] += 1
+    return np.concatenate([order[keep], order[~keep]])

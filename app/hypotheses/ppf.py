@@ -30,7 +30,7 @@ from app.geometry.scene import Scene
 from app.hypotheses._scene import SceneCloud, scene_cloud
 from app.hypotheses.bin_tables import TWO_PI
 from app.hypotheses.plane import find_plane, plane_pixel_mask, without_plane
-from app.hypotheses.pose_clusters import cluster_poses
+from app.hypotheses.pose_clusters import cluster_poses, place_quota_order
 from app.hypotheses.ppf_features import FeatureQuantiser, normal_aware_downsample, rotations_to_x
 from app.hypotheses.ppf_model import PPFModel
 from app.hypotheses.ppf_settings import PPFSettings
@@ -245,7 +245,12 @@ def ppf_hypotheses(
         holes_neutral=st.holes_neutral,
     )
     score = fit + 1e-3 * support / max(1.0, float(support.max(initial=1.0)))
-    order = np.argsort(-score, kind="stable")[:top_k]
+    order = np.argsort(-score, kind="stable")
+    if st.place_quota > 0:
+        centres = np.einsum("kij,j->ki", Tc[:, :3, :3], ppf.center) + Tc[:, :3, 3]
+        order = place_quota_order(centres, order, st.place_radius * ppf.diameter, st.place_quota,
+                                  free=int(round(st.place_free * top_k)))
+    order = order[:top_k]
     t5 = time.perf_counter()
     prof.update(cluster_s=t4 - t3, rescore_s=t5 - t4, n_peaks=len(v), n_clusters=len(Tc), total_s=t5 - t0)
     return PoseHypotheses(Tc[order], score[order], np.full(len(order), SOURCE_PPF, dtype=np.int8))

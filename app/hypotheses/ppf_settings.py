@@ -36,6 +36,17 @@ class PPFSettings:
     """Rotation threshold of pose clustering."""
     max_clusters: int = 400
     """Clusters re-scored; the best `top_k` are returned."""
+    place_quota: int = 5
+    """After the re-score's best `place_free` x `top_k`, at most this many more poses per place
+    (centres within `place_radius` x diameter) before the others fill up `top_k`
+    (`pose_clusters.place_quota_order`); 0: off. Why: poses flush against one large face crowd
+    out a small, half-hidden object's place (docs/notes/hypotheses.md, twenty-third session)."""
+    place_radius: float = 0.5
+    """What counts as one place for `place_quota`, x diameter: centres closer than half a
+    diameter put most of the two objects' volumes on each other."""
+    place_free: float = 0.5
+    """The share of `top_k` taken by the re-score alone before the quota applies: a fully seen
+    object's right pose may be the sixth best at its own place."""
     fit_tol: float = 0.04
     """Depth agreement for a model point to count as explained (x diameter, at least 5 mm)."""
     front_tol: float = 0.02
