@@ -58,9 +58,9 @@ class Estimator:
         self.rate = Rate(self.rater, scorer)
         self.prune = Prune(config.rating, config.seed, on=rated)
         self.cascade = Cascade(scorer, config.rating, config.seed, on=self.rater == "zephyr")
-        self.refine = Refine(config.refine, rerate=self.rerate if rated else None)
-        self.turns = Turns(config.refine, self.rater)
         self.confidence = Confidence(config.confidence, self.rater, scorer)
+        self.refine = Refine(config.refine, rerate=self.rerate if rated else None, judge=self.confidence.of_candidates)
+        self.turns = Turns(config.refine, self.rater)
 
     def generate(self, scene: Scene, obj, gt_T_cam_obj=None) -> Candidates:
         """The method's generators' hypotheses, concatenated (PPF first), each generator timed."""

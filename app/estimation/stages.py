@@ -212,8 +212,9 @@ class Refine:
     """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
     best refined one. Returns (index of the kept hypothesis, its pose)."""
 
-    def __init__(self, refine: RefineConfig, rerate: Callable[[Candidates], np.ndarray] | None):
-        self.cfg, self.rerate = refine, rerate
+    def __init__(self, refine: RefineConfig, rerate: Callable[[Candidates], np.ndarray] | None,
+                 judge: Callable[[Candidates, np.ndarray, np.ndarray, np.ndarray], np.ndarray | None] | None = None):
+        self.cfg, self.rerate, self.judge = refine, rerate, judge
 
     def __call__(self, c: Candidates, ratings: np.ndarray) -> tuple[int, np.ndarray]:
         chosen = int(np.argmax(ratings))
@@ -227,7 +228,13 @@ class Refine:
             refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i]), top)  # k ICPs, on idle cores too
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
-            j = int(np.argmax(self.rerate(again)))
+            again_r = self.rerate(again)
+            j = int(np.argmax(again_r))
+            if self.cfg.by_confidence and self.judge is not None:
+                conf = self.judge(c, again.hyps.T_cam_obj, top, ratings)
+                if conf is not None and np.isfinite(conf).any():
+                    by_rating = np.argsort(-again_r, kind="stable")  # ties go to the best re-rated
+                    j = int(by_rating[int(np.argmax(np.nan_to_num(conf[by_rating], nan=-1.0)))])
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
             T = _icp(c.scene, c.obj.model, T)
@@ -325,3 +332,13 @@ class Confidence:
         confidence = confidence_of(evidence, self.rater, self.cfg.calibration)
         c.timings["confidence"] = time.perf_counter() - t
         return evidence, confidence
+
+    def of_candidates(self, c: Candidates, T: np.ndarray, chosen: np.ndarray, ratings: np.ndarray) -> np.ndarray | None:
+        """(k,) the confidence of each pose `T[j]` as if hypothesis `chosen[j]` were the one kept
+        (None where the rater has no calibration)."""
+        if self.rater not in RERATABLE:
+            return None
+        obs = prepare_observation(c.scene)
+        out = [confidence_of(pose_evidence(obs, c.obj, Tj, c.hyps, ratings, int(i), self.rater, self.scorer),
+                             self.rater, self.cfg.calibration) for Tj, i in zip(T, chosen, strict=True)]
+        return None if any(p is None for p in out) else np.array(out, dtype=np.float64)
