@@ -123,11 +123,39 @@ def test_without_a_calibration_entry_there_is_no_confidence_and_the_pose_counts_
 
 def test_the_confidence_leaves_the_chosen_pose_alone(scenes, calibration, monkeypatch):
     _given(monkeypatch, _jitter(scenes.T, 30, 4, 0.006, 10.0))
-    a = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(calibration))
+    a = estimate_pose(scenes.present, scenes.obj, "both+handcrafted",
+                      config=_config(calibration, refine__by_confidence=False))
     b = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(""))
     assert b.confidence is None
     np.testing.assert_array_equal(a.T_cam_obj, b.T_cam_obj)
     assert a.chosen_index == b.chosen_index and a.score == b.score
+
+
+def test_refining_by_confidence_keeps_the_candidate_most_likely_right(scenes, tmp_path, monkeypatch):
+    """A rater that prefers a wrong refined pose (a pose on something else, as the learned rater
+    did on real frames) is overruled where the calibrated confidence of another candidate is
+    higher; without the option the best re-rated is kept."""
+    w = np.zeros(len(FEATURES))
+    w[FEATURES.index("colour_fit_balanced")] = 50.0  # P = sigmoid(50 (colour fit - 0.3)): the print decides
+    cal = LogisticCalibration(FEATURES, np.zeros(len(FEATURES)), np.ones(len(FEATURES)), w, -50.0 * 0.3)
+    path = tmp_path / "calibration.json"
+    path.write_text(json.dumps({"raters": {"handcrafted": cal.to_json()}}))
+    right = _jitter(scenes.T, 3, 8, 0.002, 2.0)
+    wrong = scenes.T.copy()
+    wrong[:3, :3] = wrong[:3, :3] @ Rotation.from_euler("z", 180, degrees=True).as_matrix()  # the shape's half turn
+    _given(monkeypatch, np.concatenate([right, wrong[None]]))
+
+    def prefer_far(self, c):  # the re-rating favours the pose farthest from the truth
+        return -np.einsum("mij,ij->m", c.hyps.T_cam_obj[:, :3, :3], scenes.T[:3, :3])
+
+    monkeypatch.setattr(est_mod.Estimator, "rerate", prefer_far)
+    cfg = _config(str(path))
+    by_rating = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=cfg.replace(refine__by_confidence=False))
+    by_conf = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=cfg.replace(refine__by_confidence=True))
+    assert by_rating.chosen_index == 3 and not by_rating.found
+    assert by_conf.chosen_index in (0, 1, 2) and by_conf.found
+    assert by_conf.confidence > by_rating.confidence
+    assert np.linalg.norm(by_conf.T_cam_obj[:3, 3] - scenes.T[:3, 3]) < 0.005
 
 
 def test_suppression_keeps_distinct_instances_and_one_pose_each(scenes, calibration, monkeypatch):
