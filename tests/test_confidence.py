@@ -77,10 +77,14 @@ def scenes():
 
 @pytest.fixture()
 def calibration(tmp_path):
-    """A calibration that trusts visible support alone: P = sigmoid(12 (support - 0.3))."""
+    """A calibration that trusts visible support where the colours agree:
+    P = sigmoid(12 (support - 0.3) - 10 (colour_gap - 0.5)). (Support alone would accept a pose
+    lying flat on the plane of an empty scene, which the refinement, choosing the candidate most
+    likely right, finds.)"""
     w = np.zeros(len(FEATURES))
     w[FEATURES.index("support")] = 12.0
-    cal = LogisticCalibration(FEATURES, np.full(len(FEATURES), 0.0), np.ones(len(FEATURES)), w, -12.0 * 0.3)
+    w[FEATURES.index("colour_gap")] = -10.0
+    cal = LogisticCalibration(FEATURES, np.full(len(FEATURES), 0.0), np.ones(len(FEATURES)), w, -12.0 * 0.3 + 5.0)
     p = tmp_path / "calibration.json"
     p.write_text(json.dumps({"raters": {"handcrafted": cal.to_json(), "zephyr": cal.to_json()}}))
     return str(p)

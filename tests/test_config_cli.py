@@ -201,7 +201,9 @@ OLD_FLAT_DEFAULTS = {"ppf_top_k": 100, "sift_max": 1000, "free_space_threshold":
 def test_cache_keys_of_the_default_configuration_are_unchanged():
     from app.studies.hypothesis_cache import GENERATORS_VERSION, CachingGenerator
 
-    assert legacy_dict(EstimatorConfig()) == OLD_FLAT_DEFAULTS  # the calibration's evidence cache key
+    # the calibration's evidence cache key: the old one, plus the refinement's choice by confidence
+    # (twenty-third session; the generators' version in the key changed with it)
+    assert legacy_dict(EstimatorConfig()) == {**OLD_FLAT_DEFAULTS, "by_confidence": True}
     frame = argparse.Namespace(scene_id=1, im_id=2)
     obj = argparse.Namespace(name="obj_000001")
 
@@ -227,27 +229,32 @@ def test_default_run_names_are_unchanged():
     turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns)."""
     from app.estimation.turns import TURNS_VERSION
     from app.hypotheses import GENERATORS_VERSION
-    from app.studies.run_names import run_name
+    from app.studies.run_names import chooser_tag, run_name
 
     g = f".g{GENERATORS_VERSION}"
     assert GENERATORS_VERSION == 5 and TURNS_VERSION == 5
+    # zephyr's refinement chooses by the shipped calibration (twenty-third session): its digest
+    b = chooser_tag(EstimatorConfig(), "zephyr")
+    assert b.startswith(".b") and len(b) == 10 and chooser_tag(EstimatorConfig(), "handcrafted") == ""  # no fit
+    assert chooser_tag(EstimatorConfig().replace(refine__by_confidence=False), "zephyr") == ""
+    z = b + g
 
-    want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + g,
-            "sift+zephyr": "sift+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + g,
-            "both+zephyr": "both+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + g, "both+handcrafted": "both+handcrafted.k5.a3.s5.t5" + g,
+    want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z,
+            "sift+zephyr": "sift+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z,
+            "both+zephyr": "both+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z, "both+handcrafted": "both+handcrafted.k5.a3.s5.t5" + g,
             "both+oracle": "both+oracle.a3.t5" + g, "ppf+oracle": "ppf+oracle.a3.t5" + g}
     assert {m: run_name(m, EstimatorConfig(), "abc12345") for m in want} == want
-    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t5.x16r4" + g  # no weights file: no tag
-    k1 = EstimatorConfig().replace(refine__top_k=1)  # the refinement ablation
+    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t5.x16r4" + z  # no weights file: no tag
+    k1 = EstimatorConfig().replace(refine__top_k=1)  # the refinement ablation: nothing to choose among
     assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t5" + g
     assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t5.x16r4.wabc12345" + g
     for st, label in (({"ref_step": 20}, "ref_step20"), ({"ref_step": 10}, "ref_step10"), ({}, "default")):
         cfg = EstimatorConfig(ppf=PPFConfig(**st))  # the PPF sweep
         assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}" + g
-        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t5.x16r4.wabc12345" + g
+        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t5.x16r4.wabc12345" + z
     off = EstimatorConfig().replace(rating__align_iterations=0, rating__exact_top_n=0, rating__support_plane_threshold=None,
                                     refine__turn_by_colour=False)
-    assert run_name("both+zephyr", off) == "both+zephyr.k5" + g and run_name("both+oracle", off) == "both+oracle" + g
+    assert run_name("both+zephyr", off) == "both+zephyr.k5" + z and run_name("both+oracle", off) == "both+oracle" + g
 
 
 def test_other_settings_get_their_own_run_names():

@@ -73,9 +73,9 @@ def run(args) -> int:
         raise AppError("give either --data (fit) or --check (measure)")
     _, rater = parse_method(args.method)
 
-    def gather(dirs):
+    def gather(dirs, chosen_by=None):
         return [cal.collect(d, _cache_path(args, d), args.library, args.method, absent=args.absent, limit=args.limit,
-                            hypotheses_dir=_hypotheses_dir(args, d))
+                            hypotheses_dir=_hypotheses_dir(args, d), chosen_by=chosen_by)
                 for d in dirs]
 
     if args.data:
@@ -107,7 +107,7 @@ def run(args) -> int:
     model = load_calibration(rater, args.calibration)
     if model is None:
         raise AppError(f"no calibration for rater '{rater}'; fit one with --data")
-    data = cal.merge(gather(args.check))
+    data = cal.merge(gather(args.check, args.calibration))  # the poses the checked fit chooses
     p = cal.probabilities(model, data, load_calibration(rater + NO_COLOUR, args.calibration))
     fig = cal.check(p, data, args.min_confidence)
     print(json.dumps(fig, indent=2))

@@ -127,11 +127,14 @@ class RefineConfig:
         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)"))
     """ICP-refine the k best-rated hypotheses, rate them again with the same rater and keep the
     best (1 = the paper): near-correct hypotheses often sit just below a wrong top-1."""
-    by_confidence: bool = field(default=False, metadata=flag(
-        "--refine-by-confidence", sets=True,
-        help="keep the refined pose of the K with the highest calibrated confidence instead of the best re-rated"))
-    """Among the k refined poses keep the one most likely right (the calibrated confidence of
-    each, as if it were chosen), ties to the best re-rated; off: the best re-rated."""
+    by_confidence: bool = field(default=True, metadata=flag(
+        "--refine-by-rating", sets=False,
+        help="keep the best re-rated of the K refined poses instead of the one most likely right"))
+    """Among the k refined poses keep the one whose final pose (turned as the estimate's would
+    be) has the highest calibrated confidence, as if it were kept; ties go to the best re-rated.
+    Off, or for a rater without a calibration: the best re-rated. Why: the learned rater put
+    right poses below poses on neighbouring objects whose colours the confidence's evidence
+    rejects (docs/notes/scorer.md, twenty-third session)."""
     turn_by_colour: bool = field(default=True, metadata=flag(
         "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour "
                                        "(or, for a mug, its turns about its axis by depth; for a scanned box, "

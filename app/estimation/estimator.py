@@ -59,8 +59,8 @@ class Estimator:
         self.prune = Prune(config.rating, config.seed, on=rated)
         self.cascade = Cascade(scorer, config.rating, config.seed, on=self.rater == "zephyr")
         self.confidence = Confidence(config.confidence, self.rater, scorer)
-        self.refine = Refine(config.refine, rerate=self.rerate if rated else None, judge=self.confidence.of_candidates)
         self.turns = Turns(config.refine, self.rater)
+        self.refine = Refine(config.refine, rerate=self.rerate if rated else None, judge=self.judge)
 
     def generate(self, scene: Scene, obj, gt_T_cam_obj=None) -> Candidates:
         """The method's generators' hypotheses, concatenated (PPF first), each generator timed."""
@@ -74,6 +74,21 @@ class Estimator:
         c.generation_s, c.rated_at = sum(c.timings.values()), time.perf_counter()
         return self.cascade(self.prune(self.rate(self.align(c))))
 
+    def judge(self, c: Candidates, refined: np.ndarray, chosen: np.ndarray,
+              ratings: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Each refined candidate turned as the estimate's pose would be, and its confidence as if
+        it were kept (None without a calibration for the rater). Candidates that ICP brought to
+        the same pose are turned and weighed once."""
+        if self.confidence.calibration() is None:
+            return None
+        _, first, back = np.unique(refined.reshape(len(refined), 16), axis=0, return_index=True, return_inverse=True)
+        final = np.stack([self.turns(c, refined[i]) for i in first])
+        conf = self.confidence.of_candidates(c, final, chosen[first], ratings)
+        if conf is None:
+            return None
+        back = back.reshape(-1)
+        return conf[back], final[back]
+
     def rerate(self, c: Candidates) -> np.ndarray:
         """Ratings of refined poses, by the same rate -> prune -> cascade."""
         return self.cascade(self.prune(self.rate(c))).ratings
@@ -85,8 +100,9 @@ class Estimator:
         ratings = c.ratings if ratings is None else ratings
         timings = c.timings if first else {}
         c_t = Candidates(c.scene, c.obj, c.hyps, timings, c.gt_T_cam_obj)  # this pose's own timings
-        chosen, T = self.refine(c_t, ratings)
-        T = self.turns(c_t, T)
+        chosen, T, final = self.refine(c_t, ratings)
+        if not final:
+            T = self.turns(c_t, T)
         evidence, confidence = self.confidence(c_t, T, ratings, chosen)
         timings["total"] = c.generation_s + time.perf_counter() - c.rated_at if first else time.perf_counter() - started
         if first and c.replayed:

@@ -23,7 +23,7 @@ from app.core.cores import map_spare
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.cascade import exact_cascade
-from app.estimation.confidence import confidence_of, pose_evidence
+from app.estimation.confidence import confidence_of, load_calibration, pose_evidence
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
 from app.estimation.support_plane import plane_penetration, support_plane
 from app.estimation.turns import (
@@ -208,19 +208,26 @@ def _icp(scene, model, T: np.ndarray) -> np.ndarray:
     return res.T_cam_obj if res.converged else T
 
 
+Judge = Callable[[Candidates, np.ndarray, np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray] | None"]
+"""(candidates, their refined poses (k, 4, 4), their hypothesis indices, the set's ratings) ->
+(each one's confidence, each one's final pose) or None where there is no calibration."""
+
+
 class Refine:
     """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
-    best refined one. Returns (index of the kept hypothesis, its pose)."""
+    best refined one, or, with `by_confidence`, the one whose final pose (`judge`: turned and
+    weighed as the estimate would be) is most likely right. Returns (index of the kept
+    hypothesis, its pose, whether that pose is final: already turned)."""
 
     def __init__(self, refine: RefineConfig, rerate: Callable[[Candidates], np.ndarray] | None,
-                 judge: Callable[[Candidates, np.ndarray, np.ndarray, np.ndarray], np.ndarray | None] | None = None):
+                 judge: Judge | None = None):
         self.cfg, self.rerate, self.judge = refine, rerate, judge
 
-    def __call__(self, c: Candidates, ratings: np.ndarray) -> tuple[int, np.ndarray]:
+    def __call__(self, c: Candidates, ratings: np.ndarray) -> tuple[int, np.ndarray, bool]:
         chosen = int(np.argmax(ratings))
         T = c.hyps.T_cam_obj[chosen]
         if not self.cfg.icp:
-            return chosen, T
+            return chosen, T, False
         t = time.perf_counter()
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
@@ -230,16 +237,18 @@ class Refine:
                                {}, c.gt_T_cam_obj)
             again_r = self.rerate(again)
             j = int(np.argmax(again_r))
-            if self.cfg.by_confidence and self.judge is not None:
-                conf = self.judge(c, again.hyps.T_cam_obj, top, ratings)
-                if conf is not None and np.isfinite(conf).any():
-                    by_rating = np.argsort(-again_r, kind="stable")  # ties go to the best re-rated
-                    j = int(by_rating[int(np.argmax(np.nan_to_num(conf[by_rating], nan=-1.0)))])
+            judged = self.judge(c, again.hyps.T_cam_obj, top, ratings) if self.cfg.by_confidence and self.judge else None
+            if judged is not None and np.isfinite(judged[0]).any():
+                conf, final = judged
+                by_rating = np.argsort(-again_r, kind="stable")  # ties go to the best re-rated
+                j = int(by_rating[int(np.argmax(np.nan_to_num(conf[by_rating], nan=-1.0)))])
+                c.timings["icp"] = time.perf_counter() - t
+                return int(top[j]), final[j], True
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
             T = _icp(c.scene, c.obj.model, T)
         c.timings["icp"] = time.perf_counter() - t
-        return chosen, T
+        return chosen, T, False
 
 
 class Turns:
@@ -332,6 +341,12 @@ class Confidence:
         confidence = confidence_of(evidence, self.rater, self.cfg.calibration)
         c.timings["confidence"] = time.perf_counter() - t
         return evidence, confidence
+
+    def calibration(self):
+        """The fit the confidence is weighed by (None: this rater has none, or is not rated)."""
+        if self.rater not in RERATABLE:
+            return None
+        return load_calibration(self.rater, self.cfg.calibration or None) if self.cfg.calibration != "" else None
 
     def of_candidates(self, c: Candidates, T: np.ndarray, chosen: np.ndarray, ratings: np.ndarray) -> np.ndarray | None:
         """(k,) the confidence of each pose `T[j]` as if hypothesis `chosen[j]` were the one kept

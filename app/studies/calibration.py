@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bop import BopDataset
 from app.core.errors import AppError
-from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibration
+from app.estimation.confidence import CALIBRATION_PATH, COLOUR_FEATURES, FEATURES, LogisticCalibration
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
 from app.estimation.turns import TURNS_VERSION
@@ -63,25 +63,33 @@ def queries(ds, split: str = "test", absent: str = "auto") -> list[tuple[int, in
 
 def _settings_key(method: str, config) -> str:
     """Of the method, the settings and the weights' *content*: a retrained network has the same
-    size as the old one, and evidence rated by the old one must not be reused for it."""
+    size as the old one, and evidence rated by the old one must not be reused for it. Where the
+    refinement keeps the candidate of highest confidence, the calibration that chose is part of
+    the key too (its content: a refit changes the chosen poses)."""
     w = Path(DEFAULT_WEIGHTS)
     weights = weights_digest(w) if w.is_file() else ""
-    blob = json.dumps({"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES,
-                       "generators": GENERATORS_VERSION, "turns": TURNS_VERSION},
-                      sort_keys=True, default=str)
-    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+    blob = {"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES,
+            "generators": GENERATORS_VERSION, "turns": TURNS_VERSION}
+    chooser = config.confidence.calibration
+    chooser = CALIBRATION_PATH if chooser is None else Path(chooser) if chooser else None
+    if config.refine.by_confidence and chooser is not None and chooser.is_file():
+        blob["chosen_by"] = hashlib.sha1(chooser.read_bytes()).hexdigest()[:16]
+    return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def collect(dataset: Path | str, cache: Path | str, library_dir: Path | str | None = None, method: str = "both+zephyr",
             split: str = "test", absent: str = "auto", config=None, limit: int | None = None,
-            progress: bool = True, hypotheses_dir: Path | str | None = None) -> dict[str, np.ndarray]:
+            progress: bool = True, hypotheses_dir: Path | str | None = None,
+            chosen_by: str | None = None) -> dict[str, np.ndarray]:
     """The evidence and correctness of every query of `dataset`, cached in `cache` (.npz,
     saved after each image, resumed; rebuilt when the estimator's settings changed).
     `hypotheses_dir`: keep the generators' hypotheses there too (they do not depend on the
-    rater), so a refit after retraining rates them again instead of generating them again."""
+    rater), so a refit after retraining rates them again instead of generating them again.
+    `chosen_by`: the calibration the refinement chooses by (None: the shipped one), so that the
+    poses are the ones the product returns; the evidence is recorded raw whatever it is."""
     from tqdm import tqdm
 
-    config = config or EstimatorConfig(confidence=ConfidenceConfig(calibration=""))  # the raw evidence only
+    config = config or EstimatorConfig(confidence=ConfidenceConfig(calibration=chosen_by))
     ds = BopDataset(dataset)
     qs = queries(ds, split, absent)
     images = sorted({(s, i) for s, i, _, _ in qs})[: limit if limit is not None else None]

@@ -5,10 +5,11 @@ exactly when its results may: every setting the method uses is in it. The settin
 far have their own short tags (the names of runs made before the configuration had sections,
 kept so that those folders are reused):
 
-    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.g<version>]
+    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.b<calibration>][.g<version>]
 
 `.k`, `.s` on rated methods (zephyr, handcrafted), `.a`, `.t` on every method with a rater
-(oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr. Any other setting the
+(oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr, `.b` (sha1 of the
+calibration that chooses among the refined poses, `chooser_tag`) on a rater it has an entry for. Any other setting the
 method uses that differs from the defaults goes into `.c`, a short hash of those settings, so
 that a default configuration's names carry none. `_PPF` names the PPF settings of the
 time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 from app.estimation.config import EstimatorConfig
 from app.estimation.turns import TURNS_VERSION
@@ -53,6 +55,20 @@ def _uses(path: str, gen: str, rater: str) -> bool:
     return True  # refine.icp, confidence, seed
 
 
+def chooser_tag(config: EstimatorConfig, rater: str) -> str:
+    """`.b<digest>` where the refinement keeps the candidate of highest confidence and the
+    calibration has an entry for `rater` (its content's sha1: a refit changes the chosen poses);
+    empty where the choice is by rating alone."""
+    from app.estimation.confidence import CALIBRATION_PATH, load_calibration
+
+    path = config.confidence.calibration
+    path = CALIBRATION_PATH if path is None else Path(path) if path else None
+    choosing = config.refine.by_confidence and config.refine.icp and config.refine.top_k > 1
+    if not choosing or path is None or not path.is_file() or load_calibration(rater, path) is None:
+        return ""
+    return ".b" + hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+
+
 def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: str | None = None,
              sweep: bool = False) -> str:
     """File stem of the run of `method` with `config` (default: the defaults); `weights_tag`: the
@@ -81,6 +97,8 @@ def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: st
         name += ".c" + hashlib.sha1(json.dumps(rest, sort_keys=True, default=str).encode()).hexdigest()[:8]
     if weights_tag and rater == "zephyr":
         name += f".w{weights_tag}"
+    if rater in RATED:
+        name += chooser_tag(config, rater)
     if GENERATORS_VERSION > 2:
         name += f".g{GENERATORS_VERSION}"
     return name
