@@ -62,34 +62,49 @@ def pose_evidence(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: in
                   scorer=None) -> dict[str, float]:
     """The FEATURES of the final pose `T` of `obj`, chosen as hypothesis `chosen` of `hyps`
     rated `ratings` (-inf: pruned). `obs`: the frame's `prepare_observation`."""
-    one = PoseHypotheses(np.asarray(T, dtype=np.float64)[None], np.zeros(1), np.zeros(1, dtype=np.int8))
-    pd = point_differences_full(obs, obj.model, one, need_mask=True)
-    support = float(visible_support(pd.features, pd.valid)[0])
-    free = float(free_space_from_features(pd.features, pd.valid).numpy()[0])
-    colour_fit = float(np.asarray(scores_from_features(pd.features, pd.valid, obj.model))[0])
-    colour_fit_balanced = balanced_colour_fit(pd.features, pd.valid, obj.model)
+    return pose_evidences(obs, obj, np.asarray(T, dtype=np.float64)[None], hyps, ratings, np.array([chosen]), rater,
+                          scorer)[0]
+
+
+def pose_evidences(obs, obj, T: np.ndarray, hyps, ratings: np.ndarray, chosen: np.ndarray, rater: str,
+                   scorer=None) -> list[dict[str, float]]:
+    """`pose_evidence` of each pose `T[j]` (k, 4, 4) as if hypothesis `chosen[j]` were kept: one
+    projection and one network call for all of them."""
+    T = np.asarray(T, dtype=np.float64)
+    k = len(T)
+    some = PoseHypotheses(T, np.zeros(k), np.zeros(k, dtype=np.int8))
+    pd = point_differences_full(obs, obj.model, some, need_mask=True)
+    support = visible_support(pd.features, pd.valid)
+    free = free_space_from_features(pd.features, pd.valid).numpy()
+    colour_fit = np.asarray(scores_from_features(pd.features, pd.valid, obj.model))
     if rater == "zephyr" and scorer is not None:
-        refined = float(scorer.score(pd.features, model_points=obj.model.points, poses=one.T_cam_obj).cpu().numpy()[0])
+        refined = scorer.score(pd.features, model_points=obj.model.points, poses=some.T_cam_obj).cpu().numpy()
     else:
         refined = colour_fit
     finite = np.isfinite(ratings)
-    score = float(ratings[chosen]) if finite[chosen] else refined
     c = centres(obj.model.points, hyps.T_cam_obj)
-    near = np.linalg.norm(c - c[chosen], axis=1) < NEIGHBOUR_RADIUS * obj.model.diameter
-    far = finite & ~near
-    margin = score - float(ratings[far].max()) if far.any() else 10.0
-    return {
-        "support": support,
-        "free_space": free,
-        "score": score,
-        "refined_score": refined,
-        "margin": float(np.clip(margin, -10.0, 10.0)),
-        "agreement": float((near & finite).sum() / max(int(finite.sum()), 1)),
-        "log_hypotheses": float(np.log1p(finite.sum())),
-        "colour_fit": colour_fit,
-        "colour_gap": colour_gap(pd.features, pd.valid) if getattr(obj.model, "has_color", True) else float("nan"),
-        "colour_fit_balanced": colour_fit_balanced,
-    }
+    has_colour = getattr(obj.model, "has_color", True)
+    out = []
+    for j in range(k):
+        i = int(chosen[j])
+        score = float(ratings[i]) if finite[i] else float(refined[j])
+        near = np.linalg.norm(c - c[i], axis=1) < NEIGHBOUR_RADIUS * obj.model.diameter
+        far = finite & ~near
+        margin = score - float(ratings[far].max()) if far.any() else 10.0
+        f_j, v_j = pd.features[j : j + 1], pd.valid[j : j + 1]
+        out.append({
+            "support": float(support[j]),
+            "free_space": float(free[j]),
+            "score": score,
+            "refined_score": float(refined[j]),
+            "margin": float(np.clip(margin, -10.0, 10.0)),
+            "agreement": float((near & finite).sum() / max(int(finite.sum()), 1)),
+            "log_hypotheses": float(np.log1p(finite.sum())),
+            "colour_fit": float(colour_fit[j]),
+            "colour_gap": colour_gap(f_j, v_j) if has_colour else float("nan"),
+            "colour_fit_balanced": balanced_colour_fit(f_j, v_j, obj.model),
+        })
+    return out
 
 
 def balanced_colour_fit(features, valid, model, depth_tol: float = 0.01, cos_min: float = 0.8) -> float:

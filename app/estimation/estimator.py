@@ -82,7 +82,7 @@ class Estimator:
         if self.confidence.calibration() is None:
             return None
         _, first, back = np.unique(refined.reshape(len(refined), 16), axis=0, return_index=True, return_inverse=True)
-        final = np.stack([self.turns(c, refined[i]) for i in first])
+        final = self.turns.many(c, refined[first])
         conf = self.confidence.of_candidates(c, final, chosen[first], ratings)
         if conf is None:
             return None

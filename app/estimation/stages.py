@@ -23,10 +23,11 @@ from app.core.cores import map_spare
 from app.core.errors import AppError
 from app.core.types import PoseHypotheses
 from app.estimation.cascade import exact_cascade
-from app.estimation.confidence import confidence_of, load_calibration, pose_evidence
+from app.estimation.confidence import confidence_of, load_calibration, pose_evidence, pose_evidences
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
 from app.estimation.support_plane import plane_penetration, support_plane
 from app.estimation.turns import (
+    balanced_colour_residual,
     choose_near_turn,
     choose_turn,
     choose_twin_turn,
@@ -279,6 +280,20 @@ class Turns:
         c.timings["turns"] = time.perf_counter() - t
         return T
 
+    def many(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        """(k, 4, 4): each of the poses `T` as this stage turns it; the shape turns' colour test of
+        all of them in one pass (the refinement's candidates, `Estimator.judge`)."""
+        model = c.obj.model
+        turns = shape_turns(model.points, model.normals) if self.on else np.zeros((0, 4, 4))
+        if not len(turns) or self.rater == "oracle" or not getattr(model, "has_color", True):
+            return np.stack([self(c, Tj) for Tj in T])
+        t = time.perf_counter()
+        cand = np.stack([turn_candidates(Tj, turns) for Tj in T])  # (k, J + 1, 4, 4)
+        residual = balanced_colour_residual(prepare_observation(c.scene), model, cand.reshape(-1, 4, 4))
+        j = np.argmin(residual.reshape(len(T), -1), axis=1)  # as `choose_turn`: all inf keeps the pose
+        c.timings["turns"] = time.perf_counter() - t
+        return cand[np.arange(len(T)), j]
+
     @staticmethod
     def _closest(c: Candidates, cand: np.ndarray) -> np.ndarray:
         """The oracle's turn: the candidate with the least ADD under the declared symmetries, the
@@ -353,7 +368,7 @@ class Confidence:
         (None where the rater has no calibration)."""
         if self.rater not in RERATABLE:
             return None
-        obs = prepare_observation(c.scene)
-        out = [confidence_of(pose_evidence(obs, c.obj, Tj, c.hyps, ratings, int(i), self.rater, self.scorer),
-                             self.rater, self.cfg.calibration) for Tj, i in zip(T, chosen, strict=True)]
+        evidence = pose_evidences(prepare_observation(c.scene), c.obj, T, c.hyps, ratings, chosen, self.rater,
+                                  self.scorer)
+        out = [confidence_of(e, self.rater, self.cfg.calibration) for e in evidence]
         return None if any(p is None for p in out) else np.array(out, dtype=np.float64)
