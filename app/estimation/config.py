@@ -130,11 +130,12 @@ class RefineConfig:
     by_confidence: bool = field(default=True, metadata=flag(
         "--refine-by-rating", sets=False,
         help="keep the best re-rated of the K refined poses instead of the one most likely right"))
-    """Among the k refined poses keep the one whose final pose (turned as the estimate's would
-    be) has the highest calibrated confidence, as if it were kept; ties go to the best re-rated.
-    Off, or for a rater without a calibration: the best re-rated. Why: the learned rater put
-    right poses below poses on neighbouring objects whose colours the confidence's evidence
-    rejects (docs/notes/scorer.md, twenty-third session)."""
+    """Where the best re-rated of the k refined poses is not trusted (its final, turned pose's
+    calibrated confidence is under `min_confidence`), keep the candidate whose final pose has
+    the highest confidence, as if it were kept; ties go to the best re-rated. Off, or for a
+    rater without a calibration: the best re-rated. Why: the learned rater put right poses below
+    poses on neighbouring objects whose colours the confidence's evidence rejects
+    (docs/notes/scorer.md, twenty-third session)."""
     turn_by_colour: bool = field(default=True, metadata=flag(
         "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour "
                                        "(or, for a mug, its turns about its axis by depth; for a scanned box, "

@@ -76,18 +76,29 @@ class Estimator:
 
     def judge(self, c: Candidates, refined: np.ndarray, chosen: np.ndarray,
               ratings: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Each refined candidate turned as the estimate's pose would be, and its confidence as if
-        it were kept (None without a calibration for the rater). Candidates that ICP brought to
-        the same pose are turned and weighed once."""
+        """The refined candidates (best re-rated first) turned as the estimate's pose would be,
+        with their confidences as if each were kept: the first alone where the calibration
+        trusts it (found), else all of them, so that an untrusted pick gives way to the candidate
+        most likely right. None without a calibration for the rater. Candidates that ICP
+        brought to the same pose are turned and weighed once."""
         if self.confidence.calibration() is None:
             return None
+        final = self.turns.many(c, refined[:1])
+        conf = self.confidence.of_candidates(c, final, chosen[:1], ratings)
+        if conf is None or len(refined) == 1 or conf[0] >= self.config.confidence.min_confidence:
+            return None if conf is None else (conf, final)
         _, first, back = np.unique(refined.reshape(len(refined), 16), axis=0, return_index=True, return_inverse=True)
-        final = self.turns.many(c, refined[first])
-        conf = self.confidence.of_candidates(c, final, chosen[first], ratings)
-        if conf is None:
-            return None
-        back = back.reshape(-1)
-        return conf[back], final[back]
+        rep = first[back.reshape(-1)]  # each candidate's first twin; the best re-rated is its own
+        todo = np.array(sorted(set(rep.tolist()) - {0}), dtype=np.intp)
+        finals, confs = {0: final[0]}, {0: float(conf[0])}
+        if len(todo):
+            more_final = self.turns.many(c, refined[todo])
+            more = self.confidence.of_candidates(c, more_final, chosen[todo], ratings)
+            if more is None:
+                return None
+            for j, i in enumerate(todo):
+                finals[int(i)], confs[int(i)] = more_final[j], float(more[j])
+        return np.array([confs[int(r)] for r in rep]), np.stack([finals[int(r)] for r in rep])
 
     def rerate(self, c: Candidates) -> np.ndarray:
         """Ratings of refined poses, by the same rate -> prune -> cascade."""

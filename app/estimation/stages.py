@@ -238,13 +238,14 @@ class Refine:
                                {}, c.gt_T_cam_obj)
             again_r = self.rerate(again)
             j = int(np.argmax(again_r))
-            judged = self.judge(c, again.hyps.T_cam_obj, top, ratings) if self.cfg.by_confidence and self.judge else None
+            by_rating = np.argsort(-again_r, kind="stable")  # by_rating[0] == j
+            judged = (self.judge(c, again.hyps.T_cam_obj[by_rating], top[by_rating], ratings)
+                      if self.cfg.by_confidence and self.judge else None)
             if judged is not None and np.isfinite(judged[0]).any():
-                conf, final = judged
-                by_rating = np.argsort(-again_r, kind="stable")  # ties go to the best re-rated
-                j = int(by_rating[int(np.argmax(np.nan_to_num(conf[by_rating], nan=-1.0)))])
+                conf, final = judged  # of by_rating's first len(conf): ties go to the best re-rated
+                best = int(np.argmax(np.nan_to_num(conf, nan=-1.0)))
                 c.timings["icp"] = time.perf_counter() - t
-                return int(top[j]), final[j], True
+                return int(top[by_rating[best]]), final[best], True
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
             T = _icp(c.scene, c.obj.model, T)
