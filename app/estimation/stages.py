@@ -74,6 +74,9 @@ class Candidates:
     """Seconds of generation served from a cache (reported apart: a cold run's time)."""
     generation_s: float = 0.0
     rated_at: float = field(default_factory=time.perf_counter)
+    weighed: dict = field(default_factory=dict)
+    """(hypothesis index, final pose bytes) -> evidence the refinement's judge computed for one
+    pose alone, which the confidence stage then reuses (the same numbers)."""
 
 
 Generator = Callable[[Scene, object, str, EstimatorConfig], tuple[PoseHypotheses, float, bool]]
@@ -352,8 +355,10 @@ class Confidence:
         if self.rater not in RERATABLE:
             return {}, None
         t = time.perf_counter()
-        evidence = pose_evidence(prepare_observation(c.scene), c.obj, T, c.hyps, ratings, chosen, self.rater,
-                                 self.scorer)
+        evidence = c.weighed.get((int(chosen), np.asarray(T, dtype=np.float64).tobytes()))
+        if evidence is None:
+            evidence = pose_evidence(prepare_observation(c.scene), c.obj, T, c.hyps, ratings, chosen, self.rater,
+                                     self.scorer)
         confidence = confidence_of(evidence, self.rater, self.cfg.calibration)
         c.timings["confidence"] = time.perf_counter() - t
         return evidence, confidence
@@ -371,5 +376,7 @@ class Confidence:
             return None
         evidence = pose_evidences(prepare_observation(c.scene), c.obj, T, c.hyps, ratings, chosen, self.rater,
                                   self.scorer)
+        if len(T) == 1:  # one pose alone: `pose_evidence`'s numbers, kept for the confidence stage
+            c.weighed[(int(chosen[0]), np.asarray(T[0], dtype=np.float64).tobytes())] = evidence[0]
         out = [confidence_of(e, self.rater, self.cfg.calibration) for e in evidence]
         return None if any(p is None for p in out) else np.array(out, dtype=np.float64)
