@@ -213,15 +213,17 @@ def _icp(scene, model, T: np.ndarray) -> np.ndarray:
 
 
 Judge = Callable[[Candidates, np.ndarray, np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray] | None"]
-"""(candidates, their refined poses (k, 4, 4), their hypothesis indices, the set's ratings) ->
-(each one's confidence, each one's final pose) or None where there is no calibration."""
+"""(candidates, their refined poses (k, 4, 4) best re-rated first, their hypothesis indices, the
+set's ratings) -> (confidences, final poses) of the first of them (all k, or the first alone
+where it is trusted), or None where there is no calibration (`Estimator.judge`)."""
 
 
 class Refine:
     """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
-    best refined one, or, with `by_confidence`, the one whose final pose (`judge`: turned and
-    weighed as the estimate would be) is most likely right. Returns (index of the kept
-    hypothesis, its pose, whether that pose is final: already turned)."""
+    best refined one; with `by_confidence`, where that one's final pose is not trusted, the one
+    whose final pose (`judge`: turned and weighed as the estimate would be) is most likely right.
+    Its time, the judge's included, is the "icp" stage's. Returns (index of the kept hypothesis,
+    its pose, whether that pose is final: already turned)."""
 
     def __init__(self, refine: RefineConfig, rerate: Callable[[Candidates], np.ndarray] | None,
                  judge: Judge | None = None):
