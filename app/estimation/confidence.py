@@ -16,6 +16,7 @@ carries no confidence and counts as found.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from functools import lru_cache
@@ -180,6 +181,16 @@ def _load(path: str, mtime: float) -> dict:
     except (OSError, ValueError) as e:
         raise AppError(f"cannot read the calibration {path}: {e}; refit it with `python -m app calibrate`") from e
     return {r: LogisticCalibration.from_json(d) for r, d in raw.get("raters", {}).items()}
+
+
+def calibration_digest(setting: str | None) -> str | None:
+    """sha1 (16 hex) of the calibration file `ConfidenceConfig.calibration` names (None: the
+    shipped one; "": none), None where there is no such file: what keys results that the
+    calibration chooses (the refinement's choice by confidence)."""
+    path = CALIBRATION_PATH if setting is None else Path(setting) if setting else None
+    if path is None or not path.is_file():
+        return None
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
 
 
 def load_calibration(rater: str, path: Path | str | None = None) -> LogisticCalibration | None:

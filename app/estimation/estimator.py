@@ -88,17 +88,17 @@ class Estimator:
         if conf is None or len(refined) == 1 or conf[0] >= self.config.confidence.min_confidence:
             return None if conf is None else (conf, final)
         _, first, back = np.unique(refined.reshape(len(refined), 16), axis=0, return_index=True, return_inverse=True)
-        rep = first[back.reshape(-1)]  # each candidate's first twin; the best re-rated is its own
-        todo = np.array(sorted(set(rep.tolist()) - {0}), dtype=np.intp)
-        finals, confs = {0: final[0]}, {0: float(conf[0])}
+        todo = np.sort(first[first > 0])  # one of each distinct pose; the best re-rated is weighed already
         if len(todo):
-            more_final = self.turns.many(c, refined[todo])
-            more = self.confidence.of_candidates(c, more_final, chosen[todo], ratings)
+            final = np.concatenate([final, self.turns.many(c, refined[todo])])
+            more = self.confidence.of_candidates(c, final[1:], chosen[todo], ratings)
             if more is None:
                 return None
-            for j, i in enumerate(todo):
-                finals[int(i)], confs[int(i)] = more_final[j], float(more[j])
-        return np.array([confs[int(r)] for r in rep]), np.stack([finals[int(r)] for r in rep])
+            conf = np.concatenate([conf, more])
+        row = np.empty(len(refined), dtype=np.intp)  # candidate -> its row in `final`
+        row[np.concatenate([[0], todo]).astype(np.intp)] = np.arange(len(todo) + 1)
+        row = row[first[back.reshape(-1)]]  # each candidate takes its first twin's row
+        return conf[row], final[row]
 
     def rerate(self, c: Candidates) -> np.ndarray:
         """Ratings of refined poses, by the same rate -> prune -> cascade."""

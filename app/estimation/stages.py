@@ -27,9 +27,8 @@ from app.estimation.confidence import confidence_of, load_calibration, pose_evid
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, RatingConfig, RefineConfig
 from app.estimation.support_plane import plane_penetration, support_plane
 from app.estimation.turns import (
-    balanced_colour_residual,
     choose_near_turn,
-    choose_turn,
+    choose_turns,
     choose_twin_turn,
     near_turns,
     shape_turns,
@@ -242,15 +241,15 @@ class Refine:
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
             again_r = self.rerate(again)
+            if self.cfg.by_confidence and self.judge is not None:
+                by_rating = np.argsort(-again_r, kind="stable")  # its first is argmax's
+                judged = self.judge(c, again.hyps.T_cam_obj[by_rating], top[by_rating], ratings)
+                if judged is not None and np.isfinite(judged[0]).any():
+                    conf, final = judged  # of by_rating's first len(conf): ties go to the best re-rated
+                    best = int(np.argmax(np.nan_to_num(conf, nan=-1.0)))
+                    c.timings["icp"] = time.perf_counter() - t
+                    return int(top[by_rating[best]]), final[best], True
             j = int(np.argmax(again_r))
-            by_rating = np.argsort(-again_r, kind="stable")  # by_rating[0] == j
-            judged = (self.judge(c, again.hyps.T_cam_obj[by_rating], top[by_rating], ratings)
-                      if self.cfg.by_confidence and self.judge else None)
-            if judged is not None and np.isfinite(judged[0]).any():
-                conf, final = judged  # of by_rating's first len(conf): ties go to the best re-rated
-                best = int(np.argmax(np.nan_to_num(conf, nan=-1.0)))
-                c.timings["icp"] = time.perf_counter() - t
-                return int(top[by_rating[best]]), final[best], True
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
             T = _icp(c.scene, c.obj.model, T)
@@ -272,33 +271,25 @@ class Turns:
         self.on = refine.turn_by_colour and rater in (*RERATABLE, "oracle")
 
     def __call__(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        return self.many(c, np.asarray(T)[None])[0]
+
+    def many(self, c: Candidates, T: np.ndarray) -> np.ndarray:
+        """(k, 4, 4): each of the poses `T` turned; the shape turns' colour test of all of them in
+        one pass (the refinement's candidates, `Estimator.judge`)."""
         if not self.on:
             return T
         t = time.perf_counter()
         model = c.obj.model
         turns = shape_turns(model.points, model.normals)
         if not len(turns):
-            T = self._near(c, T) if len(near_turns(model.points, model.normals)) else self._twin(c, T)
+            near = len(near_turns(model.points, model.normals))
+            T = np.stack([self._near(c, Tj) if near else self._twin(c, Tj) for Tj in T])
         elif self.rater == "oracle":
-            T = self._closest(c, turn_candidates(T, turns))
+            T = np.stack([self._closest(c, turn_candidates(Tj, turns)) for Tj in T])
         elif getattr(model, "has_color", True):
-            T = choose_turn(prepare_observation(c.scene), model, T, turns)[1]
+            T = choose_turns(prepare_observation(c.scene), model, T, turns)[1]
         c.timings["turns"] = time.perf_counter() - t
         return T
-
-    def many(self, c: Candidates, T: np.ndarray) -> np.ndarray:
-        """(k, 4, 4): each of the poses `T` as this stage turns it; the shape turns' colour test of
-        all of them in one pass (the refinement's candidates, `Estimator.judge`)."""
-        model = c.obj.model
-        turns = shape_turns(model.points, model.normals) if self.on else np.zeros((0, 4, 4))
-        if not len(turns) or self.rater == "oracle" or not getattr(model, "has_color", True):
-            return np.stack([self(c, Tj) for Tj in T])
-        t = time.perf_counter()
-        cand = np.stack([turn_candidates(Tj, turns) for Tj in T])  # (k, J + 1, 4, 4)
-        residual = balanced_colour_residual(prepare_observation(c.scene), model, cand.reshape(-1, 4, 4))
-        j = np.argmin(residual.reshape(len(T), -1), axis=1)  # as `choose_turn`: all inf keeps the pose
-        c.timings["turns"] = time.perf_counter() - t
-        return cand[np.arange(len(T)), j]
 
     @staticmethod
     def _closest(c: Candidates, cand: np.ndarray) -> np.ndarray:

@@ -376,6 +376,14 @@ def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:
 def choose_turn(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[int, np.ndarray]:
     """(j, pose): j = 0 keeps `T_cam_obj`, j > 0 is its turn by turns[j - 1], whichever has the
     least colour disagreement with the lighting taken out (ties, and no verdict, keep the pose)."""
-    cand = turn_candidates(T_cam_obj, turns)
-    j = int(np.argmin(balanced_colour_residual(obs, model, cand)))  # all inf: 0
-    return j, cand[j]
+    j, T = choose_turns(obs, model, np.asarray(T_cam_obj)[None], turns)
+    return int(j[0]), T[0]
+
+
+def choose_turns(obs, model, T_cam_obj: np.ndarray, turns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`choose_turn` of each of the (k, 4, 4) poses, their colour residuals in one pass (each
+    pose's residual is its own: the choices are the one-by-one ones)."""
+    cand = np.stack([turn_candidates(T, turns) for T in T_cam_obj])  # (k, J + 1, 4, 4)
+    residual = balanced_colour_residual(obs, model, cand.reshape(-1, 4, 4)).reshape(len(cand), -1)
+    j = np.argmin(residual, axis=1)  # all inf: 0
+    return j, cand[np.arange(len(cand)), j]

@@ -19,7 +19,7 @@ import numpy as np
 
 from app.bop import BopDataset
 from app.core.errors import AppError
-from app.estimation.confidence import CALIBRATION_PATH, COLOUR_FEATURES, FEATURES, LogisticCalibration
+from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibration, calibration_digest
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
 from app.estimation.turns import TURNS_VERSION
@@ -70,10 +70,9 @@ def _settings_key(method: str, config) -> str:
     weights = weights_digest(w) if w.is_file() else ""
     blob = {"method": method, "config": legacy_dict(config), "weights": weights, "evidence": FEATURES,
             "generators": GENERATORS_VERSION, "turns": TURNS_VERSION}
-    chooser = config.confidence.calibration
-    chooser = CALIBRATION_PATH if chooser is None else Path(chooser) if chooser else None
-    if config.refine.by_confidence and chooser is not None and chooser.is_file():
-        blob["chosen_by"] = hashlib.sha1(chooser.read_bytes()).hexdigest()[:16]
+    chooser = calibration_digest(config.confidence.calibration)
+    if config.refine.by_confidence and chooser is not None:
+        blob["chosen_by"] = chooser
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from pathlib import Path
 
 from app.estimation.config import EstimatorConfig
 from app.estimation.turns import TURNS_VERSION
@@ -59,14 +58,14 @@ def chooser_tag(config: EstimatorConfig, rater: str) -> str:
     """`.b<digest>` where the refinement keeps the candidate of highest confidence and the
     calibration has an entry for `rater` (its content's sha1: a refit changes the chosen poses);
     empty where the choice is by rating alone."""
-    from app.estimation.confidence import CALIBRATION_PATH, load_calibration
+    from app.estimation.confidence import calibration_digest, load_calibration
 
-    path = config.confidence.calibration
-    path = CALIBRATION_PATH if path is None else Path(path) if path else None
+    setting = config.confidence.calibration
+    digest = calibration_digest(setting)
     choosing = config.refine.by_confidence and config.refine.icp and config.refine.top_k > 1
-    if not choosing or path is None or not path.is_file() or load_calibration(rater, path) is None:
+    if not choosing or digest is None or load_calibration(rater, setting) is None:
         return ""
-    return ".b" + hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+    return ".b" + digest[:8]
 
 
 def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: str | None = None,
