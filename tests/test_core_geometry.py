@@ -5,7 +5,15 @@ import trimesh
 from app.core.types import CameraIntrinsics
 from app.geometry.depth import depth_to_points, normals_from_depth, project
 from app.geometry.raycast import MeshRaycaster, TexturedRenderer
-from app.geometry.transforms import invert_T, look_at, make_T, random_rotation, rotation_error_deg, transform_points
+from app.geometry.transforms import (
+    invert_T,
+    look_at,
+    make_T,
+    random_rotation,
+    rotate_vectors,
+    rotation_error_deg,
+    transform_points,
+)
 
 
 def test_transforms_invert_and_batch():
@@ -16,6 +24,21 @@ def test_transforms_invert_and_batch():
     batched = transform_points(T, p)
     assert batched.shape == (5, 7, 3) and np.allclose(batched[2], transform_points(T[2], p))
     assert rotation_error_deg(T[:, :3, :3], T[:, :3, :3]).max() < 1e-5
+
+
+@pytest.mark.parametrize("dtypes", [(np.float64, np.float64), (np.float64, np.float32), (np.float32, np.float64),
+                                    (np.float32, np.float32)])
+@pytest.mark.parametrize("m, n", [(37, 501), (1, 3), (0, 4), (3, 0)])
+def test_batched_transforms_are_einsums_to_the_bit(dtypes, m, n):
+    """The written-out product is a speed-up, not a new answer: poses and scores downstream were
+    measured with einsum's sums."""
+    rng = np.random.default_rng(m + n)
+    T = make_T(random_rotation(rng, m), rng.normal(size=(m, 3))).astype(dtypes[0])
+    p = rng.normal(size=(n, 3)).astype(dtypes[1])
+    want = np.einsum("mij,nj->mni", T[:, :3, :3], p)
+    got = rotate_vectors(T, p)
+    assert got.dtype == want.dtype and np.array_equal(got, want)
+    np.testing.assert_array_equal(transform_points(T, p), want + T[:, None, :3, 3])
 
 
 def test_look_at_opencv_convention():

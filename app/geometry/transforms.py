@@ -33,7 +33,7 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     p = np.asarray(points)
     if T.ndim == 2:
         return p @ T[:3, :3].T + T[:3, 3]
-    return np.einsum("mij,nj->mni", T[:, :3, :3], p) + T[:, None, :3, 3]
+    return rotated(T[:, :3, :3], p) + T[:, None, :3, 3]
 
 
 def rotate_vectors(T: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -41,7 +41,28 @@ def rotate_vectors(T: np.ndarray, v: np.ndarray) -> np.ndarray:
     T = np.asarray(T)
     if T.ndim == 2:
         return np.asarray(v) @ T[:3, :3].T
-    return np.einsum("mij,nj->mni", T[:, :3, :3], v)
+    return rotated(T[:, :3, :3], v)
+
+
+def rotated(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(M, N, 3): each of the rotations R (M, 3, 3) applied to each of the points p (N, 3), as
+    `np.einsum("mij,nj->mni", R, p)` gives it, bit for bit, 5-10x faster in double precision
+    (einsum's generic loop was a tenth of an estimate: docs/notes/speed.md, twenty-fourth
+    session). Written out as columns, the terms added in einsum's order for doubles
+    ((x + z) + y); other precisions go to einsum itself, whose order for them differs."""
+    R = np.asarray(R)
+    p = np.asarray(p)
+    if np.result_type(R, p) != np.float64 or R.ndim != 3 or p.ndim != 2:
+        return np.einsum("mij,nj->mni", R, p)
+    R = R.astype(np.float64, copy=False)
+    p = p.astype(np.float64, copy=False)
+    out = np.empty((len(R), len(p), 3))
+    for i in range(3):
+        xi = R[:, i, 0:1] * p[:, 0]
+        xi += R[:, i, 2:3] * p[:, 2]
+        xi += R[:, i, 1:2] * p[:, 1]
+        out[..., i] = xi
+    return out
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
