@@ -233,9 +233,10 @@ def test_default_run_names_are_unchanged():
 
     g = f".g{GENERATORS_VERSION}"
     assert GENERATORS_VERSION == 5 and TURNS_VERSION == 5
-    # zephyr's refinement chooses by the shipped calibration (twenty-third session): its digest
+    # zephyr's refinement chooses by the shipped calibration (twenty-third session): the choice's
+    # version (every candidate weighed, twenty-fourth) and the calibration's digest
     b = chooser_tag(EstimatorConfig(), "zephyr")
-    assert b.startswith(".b") and len(b) == 10 and chooser_tag(EstimatorConfig(), "handcrafted") == ""  # no fit
+    assert b.startswith(".b2") and len(b) == 11 and chooser_tag(EstimatorConfig(), "handcrafted") == ""  # no fit
     assert chooser_tag(EstimatorConfig().replace(refine__by_confidence=False), "zephyr") == ""
     z = b + g
 

@@ -130,12 +130,12 @@ class RefineConfig:
     by_confidence: bool = field(default=True, metadata=flag(
         "--refine-by-rating", sets=False,
         help="keep the best re-rated of the K refined poses instead of the one most likely right"))
-    """Where the best re-rated of the k refined poses is not trusted (its final, turned pose's
-    calibrated confidence is under `min_confidence`), keep the candidate whose final pose has
-    the highest confidence, as if it were kept; ties go to the best re-rated. Off, or for a
-    rater without a calibration: the best re-rated. Why: the learned rater put right poses below
-    poses on neighbouring objects whose colours the confidence's evidence rejects
-    (docs/notes/scorer.md, twenty-third session)."""
+    """Of the k refined poses keep the one whose final, turned pose has the highest calibrated
+    confidence, as if it were kept; ties go to the best re-rated. Off, or for a rater without a
+    calibration: the best re-rated. Why: the learned rater put right poses below poses on
+    neighbouring objects whose colours the confidence's evidence rejects (docs/notes/scorer.md,
+    twenty-third session), and the rater's pick, trusted or not, gave way to a likelier
+    candidate on 7 of 9 sets (twenty-fourth session)."""
     turn_by_colour: bool = field(default=True, metadata=flag(
         "--no-turns", sets=False, help="keep the refined pose instead of choosing among its shape turns by colour "
                                        "(or, for a mug, its turns about its axis by depth; for a scanned box, "

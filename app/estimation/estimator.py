@@ -77,15 +77,15 @@ class Estimator:
     def judge(self, c: Candidates, refined: np.ndarray, chosen: np.ndarray,
               ratings: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The refined candidates (best re-rated first) turned as the estimate's pose would be,
-        with their confidences as if each were kept: the first alone where the calibration
-        trusts it (found), else all of them, so that an untrusted pick gives way to the candidate
-        most likely right. None without a calibration for the rater. Candidates that ICP
+        with their confidences as if each were kept, so that the rater's pick gives way to the
+        candidate most likely right. None without a calibration for the rater. The first is
+        weighed alone (its evidence is the estimate's if it is kept); candidates that ICP
         brought to the same pose are turned and weighed once."""
         if self.confidence.calibration() is None:
             return None
         final = self.turns.many(c, refined[:1])
         conf = self.confidence.of_candidates(c, final, chosen[:1], ratings)
-        if conf is None or len(refined) == 1 or conf[0] >= self.config.confidence.min_confidence:
+        if conf is None or len(refined) == 1:
             return None if conf is None else (conf, final)
         _, first, back = np.unique(refined.reshape(len(refined), 16), axis=0, return_index=True, return_inverse=True)
         todo = np.sort(first[first > 0])  # one of each distinct pose; the best re-rated is weighed already

@@ -211,16 +211,21 @@ def _icp(scene, model, T: np.ndarray) -> np.ndarray:
     return res.T_cam_obj if res.converged else T
 
 
+CHOOSER_VERSION = 2
+"""In the benchmark's run names and the calibration's evidence key: the same calibration
+chooses other refined poses than before (2: every candidate weighed, not only where the best
+re-rated is untrusted; docs/notes/scorer.md, twenty-fourth session)."""
+
 Judge = Callable[[Candidates, np.ndarray, np.ndarray, np.ndarray], "tuple[np.ndarray, np.ndarray] | None"]
 """(candidates, their refined poses (k, 4, 4) best re-rated first, their hypothesis indices, the
-set's ratings) -> (confidences, final poses) of the first of them (all k, or the first alone
-where it is trusted), or None where there is no calibration (`Estimator.judge`)."""
+set's ratings) -> (confidences, final poses) of each, or None where there is no calibration
+(`Estimator.judge`)."""
 
 
 class Refine:
     """ICP of the best-rated hypothesis, or of the k best, rated again (`rerate`), keeping the
-    best refined one; with `by_confidence`, where that one's final pose is not trusted, the one
-    whose final pose (`judge`: turned and weighed as the estimate would be) is most likely right.
+    best refined one; with `by_confidence`, the one whose final pose (`judge`: turned and weighed
+    as the estimate would be) is most likely right, ties to the best re-rated.
     Its time, the judge's included, is the "icp" stage's. Returns (index of the kept hypothesis,
     its pose, whether that pose is final: already turned)."""
 

@@ -22,6 +22,7 @@ from app.core.errors import AppError
 from app.estimation.confidence import COLOUR_FEATURES, FEATURES, LogisticCalibration, calibration_digest
 from app.estimation.config import ConfidenceConfig, EstimatorConfig, legacy_dict
 from app.estimation.estimator import estimate_pose
+from app.estimation.stages import CHOOSER_VERSION
 from app.estimation.turns import TURNS_VERSION
 from app.evaluation.metrics import mssd, symmetry_transforms
 from app.hypotheses import GENERATORS_VERSION
@@ -73,6 +74,7 @@ def _settings_key(method: str, config) -> str:
     chooser = calibration_digest(config.confidence.calibration)
     if config.refine.by_confidence and chooser is not None:
         blob["chosen_by"] = chooser
+        blob["chooser"] = CHOOSER_VERSION
     return hashlib.sha1(json.dumps(blob, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

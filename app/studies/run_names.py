@@ -8,8 +8,9 @@ kept so that those folders are reused):
     METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.b<calibration>][.g<version>]
 
 `.k`, `.s` on rated methods (zephyr, handcrafted), `.a`, `.t` on every method with a rater
-(oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr, `.b` (sha1 of the
-calibration that chooses among the refined poses, `chooser_tag`) on a rater it has an entry for. Any other setting the
+(oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr, `.b<version>` (the choice's
+version, `app.estimation.stages.CHOOSER_VERSION`, and the sha1 of the calibration that chooses
+among the refined poses, `chooser_tag`) on a rater it has an entry for. Any other setting the
 method uses that differs from the defaults goes into `.c`, a short hash of those settings, so
 that a default configuration's names carry none. `_PPF` names the PPF settings of the
 time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
@@ -26,6 +27,7 @@ import hashlib
 import json
 
 from app.estimation.config import EstimatorConfig
+from app.estimation.stages import CHOOSER_VERSION
 from app.estimation.turns import TURNS_VERSION
 from app.hypotheses import GENERATORS_VERSION
 
@@ -55,7 +57,7 @@ def _uses(path: str, gen: str, rater: str) -> bool:
 
 
 def chooser_tag(config: EstimatorConfig, rater: str) -> str:
-    """`.b<digest>` where the refinement keeps the candidate of highest confidence and the
+    """`.b<version><digest>` where the refinement keeps the candidate of highest confidence and the
     calibration has an entry for `rater` (its content's sha1: a refit changes the chosen poses);
     empty where the choice is by rating alone."""
     from app.estimation.confidence import calibration_digest, load_calibration
@@ -65,7 +67,7 @@ def chooser_tag(config: EstimatorConfig, rater: str) -> str:
     choosing = config.refine.by_confidence and config.refine.icp and config.refine.top_k > 1
     if not choosing or digest is None or load_calibration(rater, setting) is None:
         return ""
-    return ".b" + digest[:8]
+    return f".b{CHOOSER_VERSION}" + digest[:8]
 
 
 def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: str | None = None,
