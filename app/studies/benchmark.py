@@ -597,8 +597,8 @@ def report_markdown(report: dict) -> str:
         L += ["## Refinement: the paper's single ICP vs the best k refined and rated again", "",
               "Same hypotheses and ratings; `k = 1` refines only the top-rated pose (the paper), the default "
               "refines the k best-rated, rates the refined poses again with the same rater and keeps the best, "
-              "or, for a rater with a calibrated confidence (zephyr) whose best re-rated pose is not trusted, the "
-              "one whose turned pose is most likely right (`EstimatorConfig.refine.top_k`, `refine.by_confidence`).",
+              "or, for a rater with a calibrated confidence (zephyr), the one whose turned pose is most likely "
+              "right (`EstimatorConfig.refine.top_k`, `refine.by_confidence`).",
               "",
               "| benchmark | method | AR, k = 1 (paper) | s/img | AR, default k | s/img |", "|---|---|---|---|---|---|"]
         for n, a in abl:
