@@ -51,7 +51,6 @@ import numpy as np
 
 from app.core.types import PoseHypotheses
 from app.geometry.depth import project
-from app.geometry.transforms import transform_points
 from app.scoring.features import CHANNELS, point_differences
 
 STEP_DEG = 15
@@ -68,6 +67,10 @@ MAX_TURNS = 96
 COLOUR_FLOOR = 5.0 / 255.0
 """Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
+COLOUR_WINDOW = 1
+"""Pixels either way the observed colour of a model point may be taken from (3 x 3): depth and
+colour of a structured-light camera are registered to 1-3 px (docs/notes/scorer.md, twenty-fourth
+session)."""
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
 TURNS_VERSION = 5
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
@@ -342,30 +345,69 @@ def colour_disagreement_of(f: np.ndarray, valid: np.ndarray, depth_tol: float = 
     return np.where(n > 0, total / np.maximum(n, 1), np.inf)
 
 
-def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.01) -> np.ndarray:
+def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float = 0.01,
+                             window: int | None = None) -> np.ndarray:
     """(M,) per pose: the mean over its points whose depth agrees within `depth_tol` of the
     summed absolute log-RGB difference to the model's colours once the point's shading and one
     gain per channel are taken out (inf on fewer than `MIN_COLOUR_POINTS`). The observed colour
-    is the 5x5 Gaussian-blurred image's, as the HSV features' is."""
-    import cv2
-
+    is the 5x5 Gaussian-blurred image's, as the HSV features' is, at the pixel within `window`
+    (default `COLOUR_WINDOW`) of the point's whose chromaticity is nearest the model's: a real
+    camera's colour image is registered to its depth only to a pixel or three, and a can's
+    bands, a pixel off, favoured the can upside down."""
+    window = COLOUR_WINDOW if window is None else int(window)
     M = len(T_cam_obj)
     f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
                                  return_valid=True)
     agree = valid.numpy() & (np.abs(f.numpy()[..., CHANNELS.index("D_diff")]) < depth_tol)
-    rgb = cv2.GaussianBlur(np.ascontiguousarray(obs.rgb, dtype=np.float32), (5, 5), 0)
-    cam = transform_points(np.asarray(T_cam_obj, dtype=np.float64), np.asarray(model.points, dtype=np.float64))
+    chroma = log_chromaticity(obs)
+    H, W = chroma.shape[:2]
+    pose, point = np.nonzero(agree)  # pose by pose, as the per-pose segments below need
+    T = np.asarray(T_cam_obj, dtype=np.float64)[pose]
+    p = np.asarray(model.points, dtype=np.float64)[point]
+    cam = np.stack([T[:, i, 0] * p[:, 0] + T[:, i, 1] * p[:, 1] + T[:, i, 2] * p[:, 2] + T[:, i, 3] for i in range(3)], axis=1)
     uv = np.floor(project(cam, np.asarray(obs.K, dtype=np.float64)) + 0.5)  # the nearest pixel
-    u = np.clip(uv[..., 0], 0, obs.width - 1).astype(np.intp)
-    v = np.clip(uv[..., 1], 0, obs.height - 1).astype(np.intp)
-    d = np.log(np.maximum(rgb[v, u], COLOUR_FLOOR)) - np.log(np.maximum(np.asarray(model.colors, np.float32), COLOUR_FLOOR))
-    d -= d.mean(axis=2, keepdims=True)
+    u0, v0 = uv[:, 0].astype(np.intp), uv[:, 1].astype(np.intp)
+    own = np.log(np.maximum(np.asarray(model.colors, np.float32), COLOUR_FLOOR))
+    own = (own - own.mean(axis=1, keepdims=True))[point]
+    flat = chroma.reshape(-1, 3)
+    d = cost = None
+    offsets = sorted(((du, dv) for du in range(-window, window + 1) for dv in range(-window, window + 1)),
+                     key=lambda o: o[0] ** 2 + o[1] ** 2)  # the point's own pixel first: ties keep it
+    for du, dv in offsets:
+        here = flat[np.clip(v0 + dv, 0, H - 1) * W + np.clip(u0 + du, 0, W - 1)]
+        here -= own
+        c = np.abs(here).sum(axis=1)
+        if d is None:
+            d, cost = here, c
+        else:
+            np.copyto(d, here, where=(c < cost)[:, None])
+            np.minimum(cost, c, out=cost)
     out = np.full(M, np.inf)
-    for j in range(M):
-        if agree[j].sum() >= MIN_COLOUR_POINTS:
-            dj = d[j][agree[j]]
-            out[j] = float(np.abs(dj - np.median(dj, axis=0)).sum(axis=1).mean())
+    counts = agree.sum(axis=1)
+    ends = np.cumsum(counts)
+    for j in np.flatnonzero(counts >= MIN_COLOUR_POINTS):
+        dj = d[ends[j] - counts[j]:ends[j]]
+        out[j] = float(np.abs(dj - np.median(dj, axis=0)).sum(axis=1).mean())
     return out
+
+
+_CHROMA: list[tuple[np.ndarray, np.ndarray]] = []
+"""(image, its log chromaticity) of the last few observations (a frame's objects share one)."""
+
+
+def log_chromaticity(obs) -> np.ndarray:
+    """(H, W, 3) float32: log RGB of the 5x5-blurred image less its mean over the channels (free
+    of shading), made once per observation's image."""
+    for image, chroma in _CHROMA:
+        if image is obs.rgb:
+            return chroma
+    import cv2
+
+    rgb = cv2.GaussianBlur(np.ascontiguousarray(obs.rgb, dtype=np.float32), (5, 5), 0)
+    chroma = np.log(np.maximum(rgb, COLOUR_FLOOR))
+    chroma -= chroma.mean(axis=2, keepdims=True)
+    _CHROMA[:] = [(obs.rgb, chroma), *_CHROMA[:3]]
+    return chroma
 
 
 def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:
