@@ -226,13 +226,13 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 def test_default_run_names_are_unchanged():
     """The names of the eleventh session's runs, plus the generators' version from 3 on (`.g3`, `.g4`, `.g5`:
     PPF's defaults changed, the same settings give other hypotheses) and the rated methods'
-    turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns)."""
+    turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns; `.t6`: the colour window)."""
     from app.estimation.turns import TURNS_VERSION
     from app.hypotheses import GENERATORS_VERSION
     from app.studies.run_names import chooser_tag, run_name
 
     g = f".g{GENERATORS_VERSION}"
-    assert GENERATORS_VERSION == 5 and TURNS_VERSION == 5
+    assert GENERATORS_VERSION == 5 and TURNS_VERSION == 6
     # zephyr's refinement chooses by the shipped calibration (twenty-third session): the choice's
     # version (every candidate weighed, twenty-fourth) and the calibration's digest
     b = chooser_tag(EstimatorConfig(), "zephyr")
@@ -240,19 +240,19 @@ def test_default_run_names_are_unchanged():
     assert chooser_tag(EstimatorConfig().replace(refine__by_confidence=False), "zephyr") == ""
     z = b + g
 
-    want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z,
-            "sift+zephyr": "sift+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z,
-            "both+zephyr": "both+zephyr.k5.a3.s5.t5.x16r4.wabc12345" + z, "both+handcrafted": "both+handcrafted.k5.a3.s5.t5" + g,
-            "both+oracle": "both+oracle.a3.t5" + g, "ppf+oracle": "ppf+oracle.a3.t5" + g}
+    want = {"ppf": "ppf" + g, "sift": "sift" + g, "ppf+zephyr": "ppf+zephyr.k5.a3.s5.t6.x16r4.wabc12345" + z,
+            "sift+zephyr": "sift+zephyr.k5.a3.s5.t6.x16r4.wabc12345" + z,
+            "both+zephyr": "both+zephyr.k5.a3.s5.t6.x16r4.wabc12345" + z, "both+handcrafted": "both+handcrafted.k5.a3.s5.t6" + g,
+            "both+oracle": "both+oracle.a3.t6" + g, "ppf+oracle": "ppf+oracle.a3.t6" + g}
     assert {m: run_name(m, EstimatorConfig(), "abc12345") for m in want} == want
-    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t5.x16r4" + z  # no weights file: no tag
+    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t6.x16r4" + z  # no weights file: no tag
     k1 = EstimatorConfig().replace(refine__top_k=1)  # the refinement ablation: nothing to choose among
-    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t5" + g
-    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t5.x16r4.wabc12345" + g
+    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t6" + g
+    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t6.x16r4.wabc12345" + g
     for st, label in (({"ref_step": 20}, "ref_step20"), ({"ref_step": 10}, "ref_step10"), ({}, "default")):
         cfg = EstimatorConfig(ppf=PPFConfig(**st))  # the PPF sweep
         assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}" + g
-        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t5.x16r4.wabc12345" + z
+        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t6.x16r4.wabc12345" + z
     off = EstimatorConfig().replace(rating__align_iterations=0, rating__exact_top_n=0, rating__support_plane_threshold=None,
                                     refine__turn_by_colour=False)
     assert run_name("both+zephyr", off) == "both+zephyr.k5" + z and run_name("both+oracle", off) == "both+oracle" + g

@@ -12,7 +12,14 @@ from _objects import box_on_plane, on_plane, textured_box
 from scipy.spatial.transform import Rotation
 
 from app.core.types import ObjectModel
-from app.estimation.turns import choose_turn, choose_twin_turn, shape_turns, turn_candidates, twin_turns
+from app.estimation.turns import (
+    balanced_colour_residual,
+    choose_turn,
+    choose_twin_turn,
+    shape_turns,
+    turn_candidates,
+    twin_turns,
+)
 from app.geometry.depth_render import DepthRenderer
 from app.geometry.transforms import make_T
 from app.hypotheses.icp import refine_pose
@@ -118,3 +125,39 @@ def test_a_twin_off_by_millimetres_is_refined_before_depth_judges_it():
     assert j == 0  # 7 mm off, the twin explains less than the wrong pose
     j, kept = choose_twin_turn(obs, frame.depth, model, renderer, start, twin, refine=icp)
     assert j == 1 and _angle(kept, T) < 1.0 and np.linalg.norm(kept[:3, 3] - T[:3, 3]) < 2e-3
+
+
+def striped_box() -> trimesh.Trimesh:
+    """A box painted in 8 mm stripes across its length in an order that its half turns about
+    the short axes reverse (the half turn about the long axis keeps every stripe)."""
+    mesh = trimesh.creation.box(extents=EXTENTS)
+    for _ in range(6):
+        mesh = mesh.subdivide()
+    v = mesh.vertices
+    order = np.array([0, 1, 2, 0, 2, 1, 1, 0, 2, 2, 0, 1, 0])
+    paint = np.array([[220, 40, 40], [40, 200, 60], [40, 60, 220]], float)
+    colours = paint[order[np.clip(np.floor((v[:, 0] + EXTENTS[0] / 2) / 0.008).astype(int), 0, 12)]]
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.c_[colours, np.full(len(v), 255)].astype(np.uint8))
+    return mesh
+
+
+def test_the_colour_test_survives_a_colour_image_two_pixels_off_its_depth():
+    """A structured-light camera registers colour to depth to 1-3 px; two pixels off, the
+    nearest pixel's stripes favour the box end for end, the 3 x 3 pixels about each point keep
+    a right turn, and wherever the nearest pixel chose right the window does too."""
+    from app.core.types import RGBDFrame
+
+    pose = make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0, 0, EXTENTS[2] / 2])
+    frame, model, T = on_plane(striped_box(), "striped", pose, 0.0, (0.25, -0.25, 0.3), (128, 128, 128), 160, 120)
+    turns = shape_turns(model.points, model.normals)
+    cand = turn_candidates(T, turns)
+    right = {0} | {j + 1 for j, S in enumerate(turns) if S[0, 0] > 0.99}  # and the turn about x
+    assert len(turns) == 3 and len(right) == 2
+    chosen = {}
+    for shift in [(0, 0), (1, 1), (2, 0), (2, 2), (0, 2), (-2, 2)]:
+        rgb = np.roll(frame.rgb, shift, axis=(1, 0))
+        obs = prepare_observation(RGBDFrame(rgb, frame.depth, frame.camera))
+        chosen[shift] = [int(np.argmin(balanced_colour_residual(obs, model, cand, window=w))) for w in (0, None)]  # None: the default window
+    assert all(w1 in right for w0, w1 in chosen.values() if w0 in right)
+    assert chosen[(2, 0)][0] not in right and chosen[(2, 0)][1] in right
+    assert chosen[(2, 2)][0] not in right and chosen[(2, 2)][1] in right

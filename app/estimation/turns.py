@@ -72,12 +72,13 @@ COLOUR_WINDOW = 1
 colour of a structured-light camera are registered to 1-3 px (docs/notes/scorer.md, twenty-fourth
 session)."""
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
-TURNS_VERSION = 5
+TURNS_VERSION = 6
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
 turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`;
 3: the near turns of a body of revolution with a part, `near_turns`; 4: the turns closed under
 composition, and the oracle's turn by the least ADD under the declared symmetries; 5: the twin
-turns of a scanned model, `twin_turns`)."""
+turns of a scanned model, `twin_turns`; 6: each point's colour from the 3 x 3 pixels about it,
+`COLOUR_WINDOW`)."""
 
 NEAR_SHARE = 0.5
 """A model is a body of revolution with a part (a mug and its handle) when every 15-degree turn
