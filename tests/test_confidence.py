@@ -162,6 +162,30 @@ def test_refining_by_confidence_keeps_the_candidate_most_likely_right(scenes, tm
     assert np.linalg.norm(by_conf.T_cam_obj[:3, 3] - scenes.T[:3, 3]) < 0.005
 
 
+def test_a_trusted_pick_gives_way_to_a_candidate_more_likely_right(scenes, calibration, monkeypatch):
+    """Every refined candidate is weighed, not only where the rater's pick is untrusted: a pick
+    of confidence 0.6 (found) yields to a candidate of 0.9; ties keep the best re-rated."""
+    from app.estimation import stages
+
+    _given(monkeypatch, _jitter(scenes.T, 8, 9, 0.004, 5.0))
+    seen = []
+
+    def weighed(self, c, T, chosen, ratings):  # the first (best re-rated) 0.6, the third 0.9
+        seen.append(len(T))
+        return np.array([0.6] if len(T) == 1 else [0.9 if j == 1 else 0.6 for j in range(len(T))])
+
+    monkeypatch.setattr(stages.Confidence, "of_candidates", weighed)
+    est = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(calibration))
+    by_rating = estimate_pose(scenes.present, scenes.obj, "both+handcrafted",
+                              config=_config(calibration, refine__by_confidence=False))
+    assert seen[:2] == [1, 4]  # the first alone, then the other four
+    assert est.chosen_index != by_rating.chosen_index
+
+    monkeypatch.setattr(stages.Confidence, "of_candidates", lambda self, c, T, chosen, ratings: np.full(len(T), 0.6))
+    tie = estimate_pose(scenes.present, scenes.obj, "both+handcrafted", config=_config(calibration))
+    assert tie.chosen_index == by_rating.chosen_index
+
+
 def test_suppression_keeps_distinct_instances_and_one_pose_each(scenes, calibration, monkeypatch):
     T = np.concatenate([_jitter(scenes.T, 15, 5, 0.004, 5.0), _jitter(scenes.T2, 15, 6, 0.004, 5.0)])
     _given(monkeypatch, T)

@@ -67,11 +67,11 @@ MAX_TURNS = 96
 COLOUR_FLOOR = 5.0 / 255.0
 """Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
+"""A pose whose depth agrees on fewer points has no colour verdict (inf)."""
 COLOUR_WINDOW = 1
 """Pixels either way the observed colour of a model point may be taken from (3 x 3): depth and
 colour of a structured-light camera are registered to 1-3 px (docs/notes/scorer.md, twenty-fourth
 session)."""
-"""A pose whose depth agrees on fewer points has no colour verdict (inf)."""
 TURNS_VERSION = 6
 """In the benchmark's run names and the calibration's evidence key: the same settings choose other
 turns than before (2: the colour test with the lighting taken out, `balanced_colour_residual`;
@@ -399,7 +399,7 @@ _CHROMA: list[tuple[np.ndarray, np.ndarray]] = []
 def log_chromaticity(obs) -> np.ndarray:
     """(H, W, 3) float32: log RGB of the 5x5-blurred image less its mean over the channels (free
     of shading), made once per observation's image."""
-    for image, chroma in _CHROMA:
+    for image, chroma in list(_CHROMA):  # a copy: objects of a frame run on threads
         if image is obs.rgb:
             return chroma
     import cv2
