@@ -48,20 +48,29 @@ def rotated(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     """(M, N, 3): each of the rotations R (M, 3, 3) applied to each of the points p (N, 3), as
     `np.einsum("mij,nj->mni", R, p)` gives it, bit for bit, 5-10x faster in double precision
     (einsum's generic loop was a tenth of an estimate: docs/notes/speed.md, twenty-fourth
-    session). Written out as columns, the terms added in einsum's order for doubles
-    ((x + z) + y); other precisions go to einsum itself, whose order for them differs."""
+    session): `rotated_columns` stacked; other precisions go to einsum itself, whose order of
+    terms for them differs."""
     R = np.asarray(R)
     p = np.asarray(p)
     if np.result_type(R, p) != np.float64 or R.ndim != 3 or p.ndim != 2:
         return np.einsum("mij,nj->mni", R, p)
-    R = R.astype(np.float64, copy=False)
-    p = p.astype(np.float64, copy=False)
     out = np.empty((len(R), len(p), 3))
+    for i, xi in enumerate(rotated_columns(R.astype(np.float64, copy=False), p.astype(np.float64, copy=False))):
+        out[..., i] = xi
+    return out
+
+
+def rotated_columns(R: np.ndarray, p: np.ndarray, t: np.ndarray | None = None) -> list[np.ndarray]:
+    """The three coordinates (M, N) of R_m p_n (+ t_m), written out as columns with the terms
+    added in einsum's order for doubles ((x + z) + y), so that they are its bits."""
+    out = []
     for i in range(3):
         xi = R[:, i, 0:1] * p[:, 0]
         xi += R[:, i, 2:3] * p[:, 2]
         xi += R[:, i, 1:2] * p[:, 1]
-        out[..., i] = xi
+        if t is not None:
+            xi += t[:, i : i + 1]
+        out.append(xi)
     return out
 
 

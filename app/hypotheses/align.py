@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from app.core.cores import map_spare
 from app.geometry.depth import backproject, normals_from_depth
+from app.geometry.transforms import rotated_columns
 
 TOLERANCES = (0.015, 0.010, 0.006)
 """Pairing distance along the viewing ray per iteration (metres); the last repeats."""
@@ -71,21 +72,6 @@ def align_hypotheses(
     return T
 
 
-def _rotated(R: np.ndarray, p: np.ndarray, t: np.ndarray | None = None) -> list[np.ndarray]:
-    """The three coordinates (M, N) of R_m p_n (+ t_m): `np.einsum("mij,nj->mni", R, p)`
-    written out, 4x faster, as columns. The terms are added in einsum's order ((x + z) + y),
-    so the poses are the ones it gave, bit for bit."""
-    out = []
-    for i in range(3):
-        xi = R[:, i, 0:1] * p[:, 0]
-        xi += R[:, i, 2:3] * p[:, 2]
-        xi += R[:, i, 1:2] * p[:, 1]
-        if t is not None:
-            xi += t[:, i : i + 1]
-        out.append(xi)
-    return out
-
-
 def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
     """Every array as coordinate columns (M, N): no reductions over a last axis of 3, which
     were a fifth of the stage; each sum keeps the order of terms of `.sum(-1)` and `np.cross`."""
@@ -96,8 +82,8 @@ def _align_chunk(obs, nobs, K, p, pn, T, iterations, tolerances):
     for it in range(iterations):
         tau = tolerances[min(it, len(tolerances) - 1)]
         R, t = T[:, :3, :3], T[:, :3, 3]
-        x = _rotated(R, p, t)
-        n = _rotated(R, pn)
+        x = rotated_columns(R, p, t)  # einsum("mij,nj->mni")'s bits, as columns
+        n = rotated_columns(R, pn)
         z = x[2]
         zs = np.where(z > 1e-3, z, 1.0)
         u = np.rint(K[0, 0] * x[0] / zs + K[0, 2]).astype(np.int64)
