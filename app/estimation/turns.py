@@ -51,7 +51,7 @@ import numpy as np
 
 from app.core.types import PoseHypotheses
 from app.geometry.depth import project
-from app.scoring.features import CHANNELS, point_differences
+from app.scoring.features import CHANNELS, COLOUR_FLOOR, point_differences
 
 STEP_DEG = 15
 MAX_GAP = 0.55
@@ -64,8 +64,6 @@ rounding, distinct turns are 7.5 degrees apart or more)."""
 MAX_TURNS = 96
 """A can's turns closed under composition are 47 (24 about the axis, each flipped or not)."""
 
-COLOUR_FLOOR = 5.0 / 255.0
-"""Smallest channel value the logarithm takes: below it a channel is sensor noise, not colour."""
 MIN_COLOUR_POINTS = 10
 """A pose whose depth agrees on fewer points has no colour verdict (inf)."""
 COLOUR_WINDOW = 1
@@ -360,7 +358,7 @@ def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float
     f, valid = point_differences(obs, model, PoseHypotheses(T_cam_obj, np.zeros(M), np.zeros(M, np.int8)),
                                  return_valid=True)
     agree = valid.numpy() & (np.abs(f.numpy()[..., CHANNELS.index("D_diff")]) < depth_tol)
-    chroma = log_chromaticity(obs)
+    chroma = obs.log_chromaticity
     H, W = chroma.shape[:2]
     pose, point = np.nonzero(agree)  # pose by pose, as the per-pose segments below need
     T = np.asarray(T_cam_obj, dtype=np.float64)[pose]
@@ -390,25 +388,6 @@ def balanced_colour_residual(obs, model, T_cam_obj: np.ndarray, depth_tol: float
         dj = d[ends[j] - counts[j]:ends[j]]
         out[j] = float(np.abs(dj - np.median(dj, axis=0)).sum(axis=1).mean())
     return out
-
-
-_CHROMA: list[tuple[np.ndarray, np.ndarray]] = []
-"""(image, its log chromaticity) of the last few observations (a frame's objects share one)."""
-
-
-def log_chromaticity(obs) -> np.ndarray:
-    """(H, W, 3) float32: log RGB of the 5x5-blurred image less its mean over the channels (free
-    of shading), made once per observation's image."""
-    for image, chroma in list(_CHROMA):  # a copy: objects of a frame run on threads
-        if image is obs.rgb:
-            return chroma
-    import cv2
-
-    rgb = cv2.GaussianBlur(np.ascontiguousarray(obs.rgb, dtype=np.float32), (5, 5), 0)
-    chroma = np.log(np.maximum(rgb, COLOUR_FLOOR))
-    chroma -= chroma.mean(axis=2, keepdims=True)
-    _CHROMA[:] = [(obs.rgb, chroma), *_CHROMA[:3]]
-    return chroma
 
 
 def turn_candidates(T_cam_obj: np.ndarray, turns: np.ndarray) -> np.ndarray:

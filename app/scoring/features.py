@@ -29,6 +29,7 @@ drop points.
 from __future__ import annotations
 
 import contextlib
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,6 +80,22 @@ class Observation:
     @property
     def width(self) -> int:
         return int(self.depth.shape[1])
+
+    @functools.cached_property
+    def log_chromaticity(self) -> np.ndarray:
+        """(H, W, 3) float32: log RGB of the 5x5-blurred image (floored at `COLOUR_FLOOR`) less
+        its mean over the channels, free of shading; the shape turns' colour test reads it for
+        every object of the frame (`app.estimation.turns.balanced_colour_residual`)."""
+        import cv2
+
+        rgb = cv2.GaussianBlur(np.ascontiguousarray(self.rgb, dtype=np.float32), (5, 5), 0)
+        chroma = np.log(np.maximum(rgb, COLOUR_FLOOR))
+        chroma -= chroma.mean(axis=2, keepdims=True)
+        return chroma
+
+
+COLOUR_FLOOR = 5.0 / 255.0
+"""Smallest channel value a colour's logarithm takes: below it a channel is sensor noise, not colour."""
 
 
 @dataclass(frozen=True)
