@@ -7,13 +7,20 @@ candidate poses without an initial guess; point-to-plane ICP refines each. Fitne
 of the second pass's points that end within `2 x voxel` of the first pass's surface; it does not
 separate right from wrong (a wrong pose may fit the shared outline better), `seen_through` does:
 an alignment onto the wrong object, or a twin pose, puts surface where the other pass's cameras
-saw empty space, and is refused rather than fused into a wrong mesh."""
+saw empty space, and is refused rather than fused into a wrong mesh.
+
+Open3D's RANSAC and ICP run on one thread (`one_open3d_thread`), the RANSAC with Open3D's global
+random stream held from its seed on: on several threads it draws its samples in the order the
+threads ask, so with correspondence checkers a seed gave another alignment, and another scanned
+model, on a loaded machine (isl-org/Open3D#7475; docs/notes/reconstruction.md)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from app.geometry.threads import one_open3d_thread, open3d_random_stream
 
 
 @dataclass(frozen=True)
@@ -66,11 +73,12 @@ class PartialScanAligner:
         reg = o3d.pipelines.registration
         T = np.asarray(T0, np.float64)
         steps = [start_distance] if start_distance else []
-        for i, dist in enumerate([*steps, 4 * self.voxel, 2 * self.voxel]):
-            src, tgt = (self.src_c, self.tgt_c) if i < len(steps) else (self.src, self.tgt)
-            T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
-                                     reg.ICPConvergenceCriteria(max_iteration=60)).transformation
-        ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, T)
+        with one_open3d_thread():
+            for i, dist in enumerate([*steps, 4 * self.voxel, 2 * self.voxel]):
+                src, tgt = (self.src_c, self.tgt_c) if i < len(steps) else (self.src, self.tgt)
+                T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
+                                         reg.ICPConvergenceCriteria(max_iteration=60)).transformation
+            ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, T)
         return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
                          ransac_fitness)
 
@@ -81,12 +89,13 @@ class PartialScanAligner:
         if self._features is None:
             feat = o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.feature_voxel, max_nn=100)
             self._features = (reg.compute_fpfh_feature(self.src_c, feat), reg.compute_fpfh_feature(self.tgt_c, feat))
-        o3d.utility.random.seed(seed)
         d = 1.5 * self.feature_voxel
-        r = reg.registration_ransac_based_on_feature_matching(
-            self.src_c, self.tgt_c, *self._features, True, d, reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
-            reg.RANSACConvergenceCriteria(200000, 0.9995))
+        with one_open3d_thread(), open3d_random_stream:
+            o3d.utility.random.seed(seed)
+            r = reg.registration_ransac_based_on_feature_matching(
+                self.src_c, self.tgt_c, *self._features, True, d, reg.TransformationEstimationPointToPoint(False), 3,
+                [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+                reg.RANSACConvergenceCriteria(200000, 0.9995))
         return self.refine(r.transformation, ransac_fitness=float(r.fitness))
 
     def colour_residual(self, T: np.ndarray, coarse: bool = False) -> tuple[float | None, float]:

@@ -15,6 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from app.hypotheses.icp import refine_pose
 from app.hypotheses.plane import find_plane
+from reconstruction.align import PartialScanAligner
 
 
 def test_icp_gives_the_same_bits_every_call():
@@ -51,6 +52,31 @@ def test_planes_fitted_on_several_threads_at_once_are_the_ones_fitted_alone():
     alone = {s: find_plane(pts, 0.01, s).tobytes() for s in set(seeds)}
     with ThreadPoolExecutor(8) as ex:
         together = list(ex.map(lambda s: find_plane(pts, 0.01, s).tobytes(), seeds))
+    assert [alone[s] for s in seeds] == together
+
+
+def _two_partial_surfaces():
+    """Two overlapping halves of a noisy ellipsoid, the second turned and moved."""
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(6000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = d * [0.03, 0.02, 0.05]
+    nrm = d / np.array([0.03, 0.02, 0.05]) ** 2
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pts = pts + rng.normal(0, 3e-4, pts.shape)
+    a, b = pts[:, 0] > -0.01, pts[:, 0] < 0.01
+    R = Rotation.from_euler("xyz", [20, 150, -40], degrees=True).as_matrix()
+    return pts[b] @ R.T + 0.01, nrm[b] @ R.T, pts[a], nrm[a]
+
+
+def test_a_scans_pass_alignment_is_the_same_beside_other_alignments():
+    # Open3D's feature RANSAC, threaded and seeded through its global stream, gave the demo's
+    # second pass another alignment (another scanned duck) on a loaded machine
+    aligner = PartialScanAligner(*_two_partial_surfaces())
+    seeds = list(range(4)) * 3
+    alone = {s: aligner.ransac(s).T.tobytes() for s in set(seeds)}
+    with ThreadPoolExecutor(4) as ex:
+        together = list(ex.map(lambda s: aligner.ransac(s).T.tobytes(), seeds))
     assert [alone[s] for s in seeds] == together
 
 

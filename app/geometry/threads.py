@@ -40,3 +40,9 @@ def one_open3d_thread():
             _inside -= 1
             if _inside == 0:
                 o3d.utility.set_max_threads(_before)
+
+
+open3d_random_stream = threading.Lock()
+"""Held from `o3d.utility.random.seed(seed)` to the end of the call that draws from Open3D's one
+global random stream (plane RANSAC, feature RANSAC), so that another thread cannot reseed it or
+draw from it in between and a seed gives one answer."""

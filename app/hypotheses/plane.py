@@ -10,15 +10,11 @@ for box faces sunk into the table. The normal keeps the foot of every object sta
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 
 from app.core.types import RGBDFrame
 from app.geometry.depth import backproject
-from app.geometry.threads import one_open3d_thread
-
-_random_stream = threading.Lock()
+from app.geometry.threads import one_open3d_thread, open3d_random_stream
 
 PLANE_BAND_M = 0.008
 """Points this close to the plane are the plane's, whatever their normal."""
@@ -44,7 +40,7 @@ def find_plane(pts: np.ndarray, voxel: float, seed: int, min_share: float = 0.2)
     # one thread: threaded RANSAC draws depend on the thread count; seed and RANSAC under one
     # lock: Open3D's random stream is global, and another object's thread must not draw from
     # it between the seed and this RANSAC
-    with one_open3d_thread(), _random_stream:
+    with one_open3d_thread(), open3d_random_stream:
         o3d.utility.random.seed(seed)
         plane, inl = small.segment_plane(distance_threshold=0.008, ransac_n=3, num_iterations=200)
     if len(inl) < min_share * len(small.points):
