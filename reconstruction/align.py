@@ -9,10 +9,11 @@ separate right from wrong (a wrong pose may fit the shared outline better), `see
 an alignment onto the wrong object, or a twin pose, puts surface where the other pass's cameras
 saw empty space, and is refused rather than fused into a wrong mesh.
 
-Open3D's RANSAC and ICP run on one thread (`one_open3d_thread`), the RANSAC with Open3D's global
-random stream held from its seed on: on several threads it draws its samples in the order the
-threads ask, so with correspondence checkers a seed gave another alignment, and another scanned
-model, on a loaded machine (isl-org/Open3D#7475; docs/notes/reconstruction.md)."""
+Open3D's RANSAC runs on one thread (`one_open3d_thread`) with Open3D's global random stream held
+from its seed on: on several threads it draws its samples in the order the threads ask, so with
+correspondence checkers a seed gave another alignment, and another scanned model, on a loaded
+machine (isl-org/Open3D#7475; docs/notes/reconstruction.md). ICP is ours (`oriented_icp`):
+Open3D's has no test that paired points face the same way."""
 
 from __future__ import annotations
 
@@ -45,6 +46,54 @@ def _cloud(points: np.ndarray, normals: np.ndarray, voxel: float, colours: np.nd
     return pc.voxel_down_sample(voxel)
 
 
+class _Oriented:
+    """A cloud's points and unit normals as arrays, with a KD-tree over the points."""
+
+    def __init__(self, pc):
+        from scipy.spatial import cKDTree
+
+        p, n = np.asarray(pc.points), np.asarray(pc.normals)
+        self.points = p
+        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.tree = cKDTree(p)
+
+
+def oriented_icp(src: _Oriented, tgt: _Oriented, T: np.ndarray, max_distance: float, max_iteration: int = 60,
+                 min_cos: float = -0.5, relative: float = 1e-6, step_tol: float = 1e-6) -> np.ndarray:
+    """Point-to-plane ICP that pairs a source point only with a target point facing the same
+    way (normals' cosine above `min_cos`); Open3D's pairs by distance alone. Stops, as Open3D's
+    does, when neither the share of paired points nor the RMS of their distances changes by
+    `relative`, or when a step moves less than `step_tol` (metres, radians)."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T, np.float64).copy()
+    last = None
+    for _ in range(max_iteration):
+        P = src.points @ T[:3, :3].T + T[:3, 3]
+        d, j = tgt.tree.query(P, distance_upper_bound=max_distance, workers=-1)
+        i = np.flatnonzero(np.isfinite(d))
+        j = j[i]
+        facing = np.einsum("ij,ij->i", src.normals[i] @ T[:3, :3].T, tgt.normals[j]) > min_cos
+        i, j = i[facing], j[facing]
+        if len(i) < 6:
+            break
+        p, q, nq = P[i], tgt.points[j], tgt.normals[j]
+        r = np.einsum("ij,ij->i", p - q, nq)
+        fit, rmse = len(i) / len(P), float(np.sqrt(np.mean(d[i] ** 2)))  # Open3D's: pair distances
+        if last is not None and abs(last[0] - fit) < relative and abs(last[1] - rmse) < relative:
+            break
+        last = (fit, rmse)
+        A = np.c_[np.cross(p, nq), nq]  # d r / d (rotation vector, translation), linearised
+        x = np.linalg.lstsq(A.T @ A, -A.T @ r, rcond=None)[0]
+        D = np.eye(4)
+        D[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        D[:3, 3] = x[3:]
+        T = D @ T
+        if np.abs(x).max() < step_tol:  # under a micrometre and a microradian: converged
+            break
+    return T
+
+
 class PartialScanAligner:
     """Candidate poses of a source surface (points with outward normals) on a target surface.
 
@@ -52,7 +101,11 @@ class PartialScanAligner:
     spread over the sphere about the centroids (`rotation_starts`). RANSAC alone kept returning
     the same wrong pose on sparse scans (a duck turned 180 deg fits its own outline well), so the
     caller judges both kinds with a test fitness cannot do (`seen_through`). The normals must
-    face outwards (as the fused meshes' do): FPFH depends on their sign.
+    face outwards (as the fused meshes' do): FPFH depends on their sign, and ICP pairs only
+    points that face the same way (`oriented_icp`): paired by distance alone, a mug's second
+    pass slid 7 mm along its axis until its outer bottom (facing down) lay on the first pass's
+    inner floor (facing up), the walls sliding along themselves (docs/notes/reconstruction.md,
+    twenty-fifth session).
     """
 
     def __init__(self, source_pts, source_nrm, target_pts, target_nrm, voxel: float = 0.002,
@@ -64,20 +117,24 @@ class PartialScanAligner:
         self._colour_index = {}
         self.src_c = _cloud(source_pts, source_nrm, feature_voxel, source_col if self.has_colour else None)
         self.tgt_c = _cloud(target_pts, target_nrm, feature_voxel, target_col if self.has_colour else None)
+        self._icp_clouds = (_Oriented(self.src), _Oriented(self.tgt))
         self._features = None
 
     def refine(self, T0: np.ndarray, start_distance: float | None = None, ransac_fitness: float = 0.0) -> Alignment:
-        """Point-to-plane ICP from `T0`, coarse to fine."""
+        """ICP from `T0`: Open3D's point-to-plane for the wide first step (a start far off),
+        then the fine steps with pairs that face the same way (`oriented_icp`)."""
         import open3d as o3d
 
         reg = o3d.pipelines.registration
         T = np.asarray(T0, np.float64)
-        steps = [start_distance] if start_distance else []
         with one_open3d_thread():
-            for i, dist in enumerate([*steps, 4 * self.voxel, 2 * self.voxel]):
-                src, tgt = (self.src_c, self.tgt_c) if i < len(steps) else (self.src, self.tgt)
-                T = reg.registration_icp(src, tgt, dist, T, reg.TransformationEstimationPointToPlane(),
+            if start_distance:
+                T = reg.registration_icp(self.src_c, self.tgt_c, start_distance, T,
+                                         reg.TransformationEstimationPointToPlane(),
                                          reg.ICPConvergenceCriteria(max_iteration=60)).transformation
+        for dist in (4 * self.voxel, 2 * self.voxel):
+            T = oriented_icp(*self._icp_clouds, T, dist)
+        with one_open3d_thread():
             ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, T)
         return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
                          ransac_fitness)

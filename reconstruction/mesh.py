@@ -99,8 +99,9 @@ def boundary_vertices(f: np.ndarray) -> np.ndarray:
 
 def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarray,
                z_cut: float = 0.003, voxel: float = 0.002, target_faces: int = 20000,
-               hole_size: float = 0.01, smooth_iterations: int = 0):
+               hole_size: float = 0.01, smooth_iterations: int = 0, views=None):
     """The steps of the module docstring except the texture; returns (v, f, c, normals).
+    `views`: the frames the mesh was fused from, for `outward_normals`.
 
     Raises AppError when nothing is left after the crop (an empty crop).
     """
@@ -130,21 +131,43 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
         m.remove_unreferenced_vertices()
         m.remove_degenerate_triangles()
     v, f, c = _arrays(m)
-    f, n = outward_normals(v, f)
+    f, n = outward_normals(v, f, views)
     return v, f, c, n
 
 
-def outward_normals(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def outward_normals(v: np.ndarray, f: np.ndarray, views=None, depth_tol: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
     """(faces, vertex normals) with the winding turned outward where it pointed inward.
 
     Marching cubes on a TSDF (positive outside) winds outward already; the check guards the
-    rest (a mesh from elsewhere, an inverted winding): most normals must point away from the
-    centroid.
+    rest (a mesh from elsewhere, an inverted winding). With `views` ((depth in metres, K,
+    T_cam_frame) of the frames the surface was fused from): a surface faces the cameras that saw
+    it, so the winding is turned when fewer than half of the (vertex, camera) pairs where the
+    camera's depth shows the vertex (within `depth_tol`, under a thin wall's thickness, so that
+    the wall's far side does not count as shown) have the camera in front. Without: most
+    normals must point away from the centroid, which an open, hollow surface fails: a mug seen
+    from above shows more of its inside, whose outward normals face the centroid, than of its
+    outside (its first pass came out inside-out, and its alignment slid 7 mm:
+    docs/notes/reconstruction.md, twenty-fifth session).
     """
     m = _legacy(v, f)
     m.compute_vertex_normals()
     n = np.asarray(m.vertex_normals).copy()
-    if np.mean(np.sum((v - v.mean(0)) * n, axis=1)) < 0:
+    seen = facing = 0
+    for depth, K, T in views or ():
+        X = v @ T[:3, :3].T + T[:3, 3]
+        z = X[:, 2]
+        front = z > 1e-6
+        u = np.round(K[0, 0] * X[front, 0] / z[front] + K[0, 2]).astype(np.int64)
+        w = np.round(K[1, 1] * X[front, 1] / z[front] + K[1, 2]).astype(np.int64)
+        idx = np.flatnonzero(front)
+        inside = (u >= 0) & (u < depth.shape[1]) & (w >= 0) & (w < depth.shape[0])
+        idx, u, w = idx[inside], u[inside], w[inside]
+        shown = np.abs(depth[w, u] - z[idx]) < depth_tol
+        idx = idx[shown]
+        seen += len(idx)
+        facing += int((np.einsum("ij,ij->i", n[idx] @ T[:3, :3].T, -X[idx]) > 0).sum())  # n . (camera - v)
+    inward = facing < 0.5 * seen if seen else bool(np.mean(np.sum((v - v.mean(0)) * n, axis=1)) < 0)
+    if inward:
         return f[:, ::-1].copy(), -n
     return f, n
 

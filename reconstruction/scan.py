@@ -297,7 +297,7 @@ def _partial_surface(p: _Pass, spec: BoardSpec, options: ScanOptions, progress: 
     dv, df, dc, _, _ = _fuse(p.frames(), options, progress)
     if len(df) < 20:
         raise AppError(f"the scan {p.scan_dir} fused to no surface; check that the object is on the board")
-    _, dn = outward_normals(dv, df)
+    _, dn = outward_normals(dv, df, _views(p.depths, p.Ks, p.T_up_cams))
     half = np.array(board_size_m(spec)) / 2
     keep = (dv[:, 2] > options.z_cut + 2 * options.voxel_size) & (np.abs(dv[:, :2]) < half).all(1)
     dc = dc if dc.shape[1:] == (3,) else np.full((len(dv), 3), 0.5)
@@ -489,7 +489,7 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
     t0 = time.perf_counter()
     half = np.array(board_size_m(spec)) / 2
     v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces,
-                              smooth_iterations=options.smooth_iterations)
+                              smooth_iterations=options.smooth_iterations, views=_views(depths, Ks, T_up_cams))
     timings["clean_s"] = time.perf_counter() - t0
     T_up_obj = to_object_frame(v)
     v_obj = v - T_up_obj[:3, 3]
@@ -555,13 +555,18 @@ def _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_
     `fusion.vertex_colours_from_frames`), and what the report says about it."""
     wp, bp = board_reference_points(spec)
     refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, d, K, T in zip(rgbs, depths, Ks, T_cam_boards, strict=True)]
-    _, dn = outward_normals(dv, df)
+    _, dn = outward_normals(dv, df, _views(depths, Ks, T_up_cams))
     frames = [(rgb, d, K, np.linalg.inv(T), ref)
               for rgb, d, K, T, ref in zip(rgbs, depths, Ks, T_up_cams, refs, strict=True)]
     colours, info = vertex_colours_from_frames(dv, dn, frames, dc)
     info["frames_with_board_reference"] = sum(r is not None for r in refs)
     info["frames_saturated"] = sum(r is not None and r.saturated for r in refs)
     return colours, info
+
+
+def _views(depths, Ks, T_up_cams) -> list:
+    """(depth in metres, K, T_cam_up) per frame, for `outward_normals`."""
+    return [(d, K, np.linalg.inv(T)) for d, K, T in zip(depths, Ks, T_up_cams, strict=True)]
 
 
 def _gt_board_pose(root: Path) -> np.ndarray | None:
