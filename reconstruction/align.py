@@ -12,8 +12,8 @@ saw empty space, and is refused rather than fused into a wrong mesh.
 Open3D's RANSAC runs on one thread (`one_open3d_thread`) with Open3D's global random stream held
 from its seed on: on several threads it draws its samples in the order the threads ask, so with
 correspondence checkers a seed gave another alignment, and another scanned model, on a loaded
-machine (isl-org/Open3D#7475; docs/notes/reconstruction.md). ICP is ours (`oriented_icp`):
-Open3D's has no test that paired points face the same way."""
+machine (isl-org/Open3D#7475; docs/notes/reconstruction.md). The fine ICP steps are ours
+(`oriented_icp`): Open3D's pairs points facing opposite ways."""
 
 from __future__ import annotations
 
@@ -60,8 +60,9 @@ class _Oriented:
 
 def oriented_icp(src: _Oriented, tgt: _Oriented, T: np.ndarray, max_distance: float, max_iteration: int = 60,
                  min_cos: float = -0.5, relative: float = 1e-6, step_tol: float = 1e-6) -> np.ndarray:
-    """Point-to-plane ICP that pairs a source point only with a target point facing the same
-    way (normals' cosine above `min_cos`); Open3D's pairs by distance alone. Stops, as Open3D's
+    """Point-to-plane ICP that drops a pair whose normals face opposite ways (cosine at most
+    `min_cos`: the far side of a wall, not this surface); Open3D's pairs by distance alone.
+    Perpendicular pairs stay: at an edge they pull a face into place. Stops, as Open3D's
     does, when neither the share of paired points nor the RMS of their distances changes by
     `relative`, or when a step moves less than `step_tol` (metres, radians)."""
     from scipy.spatial.transform import Rotation
@@ -101,11 +102,11 @@ class PartialScanAligner:
     spread over the sphere about the centroids (`rotation_starts`). RANSAC alone kept returning
     the same wrong pose on sparse scans (a duck turned 180 deg fits its own outline well), so the
     caller judges both kinds with a test fitness cannot do (`seen_through`). The normals must
-    face outwards (as the fused meshes' do): FPFH depends on their sign, and ICP pairs only
-    points that face the same way (`oriented_icp`): paired by distance alone, a mug's second
-    pass slid 7 mm along its axis until its outer bottom (facing down) lay on the first pass's
-    inner floor (facing up), the walls sliding along themselves (docs/notes/reconstruction.md,
-    twenty-fifth session).
+    face outwards (as the fused meshes' do): FPFH depends on their sign, and the fine ICP steps
+    pair no points that face opposite ways (`oriented_icp`): paired by distance alone, a mug's
+    second pass slid 7 mm along its axis until its outer bottom (facing down) lay on the first
+    pass's inner floor (facing up), the walls sliding along themselves
+    (docs/notes/reconstruction.md, twenty-fifth session).
     """
 
     def __init__(self, source_pts, source_nrm, target_pts, target_nrm, voxel: float = 0.002,
