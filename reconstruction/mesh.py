@@ -20,6 +20,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.io import atomic_write_bytes, atomic_write_text
+from app.geometry.depth import project
 
 
 @dataclass
@@ -156,10 +157,8 @@ def outward_normals(v: np.ndarray, f: np.ndarray, views=None, depth_tol: float =
     for depth, K, T in views or ():
         X = v @ T[:3, :3].T + T[:3, 3]
         z = X[:, 2]
-        front = z > 1e-6
-        u = np.round(K[0, 0] * X[front, 0] / z[front] + K[0, 2]).astype(np.int64)
-        w = np.round(K[1, 1] * X[front, 1] / z[front] + K[1, 2]).astype(np.int64)
-        idx = np.flatnonzero(front)
+        idx = np.flatnonzero(z > 1e-6)
+        u, w = np.round(project(X[idx], K)).astype(np.int64).T
         inside = (u >= 0) & (u < depth.shape[1]) & (w >= 0) & (w < depth.shape[0])
         idx, u, w = idx[inside], u[inside], w[inside]
         shown = np.abs(depth[w, u] - z[idx]) < depth_tol

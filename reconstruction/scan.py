@@ -312,7 +312,7 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
     the sphere; each is judged by its fitness and by how much of either pass it puts where the
     other pass's cameras saw empty space (`align.seen_through`), the least contradicted wins."""
     def views(q: _Pass):
-        return [(window_min_depth(d), K, np.linalg.inv(T)) for d, K, T in zip(q.depths, q.Ks, q.T_up_cams, strict=True)]
+        return _views([window_min_depth(d) for d in q.depths], q.Ks, q.T_up_cams)
 
     surfaces = [_partial_surface(p, spec, options, progress) for p in passes]
     p0, (pts0, nrm0, col0) = passes[0], surfaces[0]
