@@ -83,3 +83,27 @@ def test_benchmark_with_scanned_models_writes_rows_beside_the_true_ones(world):
     assert r2["scanned"]["methods"]["ppf"]["AR"] == s["methods"]["ppf"]["AR"]
     md2 = (root / "rep2" / "report.md").read_text()
     assert "\n| ppf (scanned) |" in md2 and "\n| ppf |" not in md2
+
+
+def test_the_benchmark_scans_with_the_seed_it_is_given(tmp_path, monkeypatch):
+    # another scan seed draws other scans of the same objects: how far the scanned rows move
+    # with the scan alone (docs/notes/reconstruction.md, twenty-fifth session)
+    from app.cli import main
+
+    seen = {}
+
+    def fake_run(out, **kw):
+        seen.update(kw)
+        (out / "report.md").parent.mkdir(parents=True, exist_ok=True)
+        (out / "report.md").write_text("report\n")
+        return {"seconds": 0.0}
+
+    monkeypatch.setattr(B, "run_benchmark", fake_run)
+    assert main(["benchmark", "--out", str(tmp_path / "a"), "--models", "scanned", "--scan-seed", "3"]) == 0
+    assert seen["scan_settings"] == ScanSettings(seed=3) and seen["scan_settings"].key() != ScanSettings().key()
+    seen.clear()
+    assert main(["benchmark", "--out", str(tmp_path / "b"), "--models", "scanned", "--scan-frames", "8"]) == 0
+    assert seen["scan_settings"] == ScanSettings(frames=8)
+    seen.clear()
+    assert main(["benchmark", "--out", str(tmp_path / "c"), "--models", "scanned"]) == 0
+    assert "scan_settings" not in seen

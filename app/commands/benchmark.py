@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.core.validate import output_folder, positive_float, positive_int
+from app.core.validate import output_folder, positive_float, positive_int, seed_value
 
 HELP = "regenerate the benchmark datasets and the report with the paper's tables"
 
@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "by side; poses are always scored against the true models' ground truth")
     parser.add_argument("--scan-frames", type=positive_int, default=None,
                         help="with --models scanned|both: simulated scan frames per pass (default: the demo's 24)")
+    parser.add_argument("--scan-seed", type=seed_value, default=None,
+                        help="with --models scanned|both: seed of the simulated scans (default 0); another seed scans "
+                             "the same objects again, to see how far the scanned rows move with the scan alone")
     parser.add_argument("--report-only", action="store_true",
                         help="only rewrite OUT/report.md (and the plot) from OUT/report.json")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -71,10 +74,12 @@ def run(args: argparse.Namespace) -> int:
         if bad:
             raise AppError(f"unknown method(s) {', '.join(bad)}; choose from: {', '.join(METHODS)}")
         kw["methods"] = ms
-    if args.scan_frames is not None:
+    if args.scan_frames is not None or args.scan_seed is not None:
         from app.studies.scanned_library import ScanSettings
 
-        kw["scan_settings"] = ScanSettings(frames=args.scan_frames)
+        default = ScanSettings()
+        kw["scan_settings"] = ScanSettings(frames=default.frames if args.scan_frames is None else args.scan_frames,
+                                           seed=default.seed if args.scan_seed is None else args.scan_seed)
     from app.commands.estimator_flags import estimator_config, scorer_of
     from app.studies.parallel import pool_from_args
 
