@@ -123,7 +123,7 @@ class PartialScanAligner:
 
     def refine(self, T0: np.ndarray, start_distance: float | None = None, ransac_fitness: float = 0.0) -> Alignment:
         """ICP from `T0`: Open3D's point-to-plane for the wide first step (a start far off),
-        then the fine steps with pairs that face the same way (`oriented_icp`)."""
+        then the fine steps, which pair no points that face opposite ways (`oriented_icp`)."""
         import open3d as o3d
 
         reg = o3d.pipelines.registration
