@@ -7,8 +7,9 @@ board), fill small holes, close the bottom on the board plane where walls meet i
 where the underside was never seen), simplify by quadric decimation, compute outward normals,
 move the origin to the bottom centre.
 Texture: a per-triangle atlas (two triangles per square cell, one-texel inset so bilinear
-lookups never bleed into a neighbour) baked from the dense mesh's interpolated vertex colours,
-so the simplified mesh keeps the detail of the 1-3 mm fused surface.
+lookups never bleed into a neighbour), each texel coloured at its own position: from the frames
+where the scan gives them (`bake_texture`'s `texel_colours`), else from the dense mesh's
+interpolated vertex colours.
 """
 
 from __future__ import annotations
@@ -280,9 +281,14 @@ def to_object_frame(v: np.ndarray) -> np.ndarray:
     return T
 
 
-def bake_texture(v, f, dense_v, dense_f, dense_c, cell: int = 8):
+def bake_texture(v, f, dense_v, dense_f, dense_c, cell: int = 8, texel_colours=None):
     """(face_uv (F, 3, 2), texture (H, W, 3) uint8) baked from the dense coloured mesh.
 
+    `texel_colours(points, normals, fallback) -> colours` (0-1), when given, colours each texel
+    from its own position and its face's normal (the scan passes the frames' colours): the dense
+    mesh's vertices lie a voxel (2 mm) apart, and interpolating their colours smears a print
+    stroke of 2-3 mm into its background. The dense mesh's colour is the fallback where no
+    frame shows a texel.
     Vectorised: every cell shares one texel layout, so texel -> barycentric is computed once
     and the 3D texel positions of all faces come from one einsum.
     """
@@ -322,6 +328,10 @@ def bake_texture(v, f, dense_v, dense_f, dense_c, cell: int = 8):
     uv = ans["primitive_uvs"].numpy()
     wb = np.stack([1 - uv.sum(1), uv[:, 0], uv[:, 1]], 1)
     col = np.einsum("nk,nkj->nj", wb, dense_c[dense_f[pid]])
+    if texel_colours is not None:
+        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+        col = texel_colours(pts.reshape(-1, 3), fn[texel_face.ravel()], col)
     tex = np.zeros((H, W, 3), np.uint8)
     tex_cells = np.clip(np.round(col * 255), 0, 255).astype(np.uint8).reshape(cells, cell, cell, 3)
     ccx, ccy = (np.arange(cells) % ncol), (np.arange(cells) // ncol)

@@ -481,9 +481,10 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
     T_cam_boards = [p.poses[i].T_cam_board for p in passes for i in p.acc]
     T_up_cams = [T0 @ T for p, T0 in zip(passes, T_fuse, strict=True) for T in p.T_up_cams]
     t0 = time.perf_counter()
-    colour_report = {}
+    colour_report, colour_frames = {}, None
     if len(df):
-        dc, colour_report = _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_cams)
+        dc, colour_report, colour_frames = _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards,
+                                                                T_up_cams)
     timings["colour_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -494,7 +495,8 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
     T_up_obj = to_object_frame(v)
     v_obj = v - T_up_obj[:3, 3]
     t0 = time.perf_counter()
-    face_uv, tex = bake_texture(v, f, dv, df, dc, options.texture_cell)
+    face_uv, tex = bake_texture(v, f, dv, df, dc, options.texture_cell,
+                                texel_colours=_texel_colours(colour_frames) if colour_frames else None)
     timings["texture_s"] = time.perf_counter() - t0
     mesh = ObjectMesh(v_obj, f, c, nrm, T_up_obj, face_uv, tex)
     timings["total_s"] = time.perf_counter() - t_all
@@ -552,7 +554,8 @@ def _is_grey(rgb: np.ndarray) -> bool:
 
 def _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_cams):
     """The dense mesh's vertex colours from the frames, normalised to the board (see
-    `fusion.vertex_colours_from_frames`), and what the report says about it."""
+    `fusion.vertex_colours_from_frames`), what the report says about it, and the frames with
+    their board levels (for the texture)."""
     wp, bp = board_reference_points(spec)
     refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, d, K, T in zip(rgbs, depths, Ks, T_cam_boards, strict=True)]
     _, dn = outward_normals(dv, df, _views(depths, Ks, T_up_cams))
@@ -561,7 +564,19 @@ def _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_
     colours, info = vertex_colours_from_frames(dv, dn, frames, dc)
     info["frames_with_board_reference"] = sum(r is not None for r in refs)
     info["frames_saturated"] = sum(r is not None and r.saturated for r in refs)
-    return colours, info
+    return colours, info, frames
+
+
+def _texel_colours(frames, chunk: int = 200_000):
+    """`bake_texture`'s `texel_colours`: each texel's colour from the frames, as the vertices'
+    (`fusion.vertex_colours_from_frames`), in chunks that bound the memory of the views."""
+    def colours(points, normals, fallback):
+        out = np.empty_like(np.asarray(fallback, np.float64))
+        for i in range(0, len(points), chunk):
+            s = slice(i, i + chunk)
+            out[s] = vertex_colours_from_frames(points[s], normals[s], frames, fallback[s])[0]
+        return out
+    return colours
 
 
 def _views(depths, Ks, T_up_cams) -> list:

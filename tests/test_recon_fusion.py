@@ -120,3 +120,41 @@ def test_baked_texture_opens_in_trimesh(tmp_path):
     px = tex[np.clip(((1 - centre_uv[:, 1]) * H).astype(int), 0, H - 1),
              np.clip((centre_uv[:, 0] * W).astype(int), 0, W - 1)] / 255.0
     assert np.abs(px - c[f].mean(1)).mean() < 0.05
+
+
+def test_texels_take_their_own_colour_where_the_frames_give_one():
+    """A print finer than the dense mesh's vertex spacing survives the bake: each texel is
+    coloured at its own position (the scan passes the frames' colours), not interpolated from
+    vertices 2 mm apart; the dense colour stays where no frame shows the texel."""
+    v = np.array([[0, 0, 0], [0.02, 0, 0], [0.02, 0.02, 0], [0, 0.02, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    grey = np.full((4, 3), 0.5)
+    seen_normals = []
+
+    def stripes(points, normals, fallback):  # 2 mm stripes across x; nothing seen where y > 15 mm
+        seen_normals.append(normals)
+        col = np.where((np.floor(points[:, 0] / 0.002) % 2 == 0)[:, None], [1.0, 0, 0], [0, 0, 1.0])
+        return np.where((points[:, 1] > 0.015)[:, None], fallback, col)
+
+    face_uv, tex = bake_texture(v, f, v, f, grey, cell=48, texel_colours=stripes)
+    plain_uv, plain = bake_texture(v, f, v, f, grey, cell=48)
+    assert np.array_equal(face_uv, plain_uv)
+    assert np.allclose(np.concatenate(seen_normals), [0, 0, 1])  # each texel gets its face's normal
+    # sample the texture at points on the surface: the stripes where seen, grey elsewhere
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0.001, 0.019, (400, 2))
+    H, W = tex.shape[:2]
+    for (x, y) in pts:
+        k = 0 if y <= x else 1  # the face holding the point
+        a, b, c = v[f[k]][:, :2]
+        m = np.c_[b - a, c - a]
+        l1, l2 = np.linalg.solve(m, np.array([x, y]) - a)
+        uv = (1 - l1 - l2) * face_uv[k, 0] + l1 * face_uv[k, 1] + l2 * face_uv[k, 2]
+        px = tex[min(int((1 - uv[1]) * H), H - 1), min(int(uv[0] * W), W - 1)] / 255.0
+        near_edge = min(x % 0.002, 0.002 - x % 0.002) < 0.0005
+        if y > 0.016:
+            assert np.allclose(px, 0.5, atol=0.01)
+        elif y < 0.014 and not near_edge:
+            want = [1.0, 0, 0] if np.floor(x / 0.002) % 2 == 0 else [0, 0, 1.0]
+            assert np.allclose(px, want, atol=0.01), (x, y, px)
+    assert ((np.abs(plain / 255.0 - 0.5) < 0.01) | (plain == 0)).all()  # without: the vertices' grey (or unused texels)

@@ -38,12 +38,13 @@ from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
 from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, scan_simulated_object
 
-SCAN_VERSION = 5
+SCAN_VERSION = 6
 """Part of the settings key: raised when the scan or its placement changes for the same settings
 (2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`;
 3: the least contradicted alignment first, `scan._least_contradicted`; 4: the pass alignment's
 RANSAC on one thread; 5: the passes' surfaces facing their cameras and ICP pairing only points
-that face alike, `reconstruction.align.oriented_icp`)."""
+that face alike, `reconstruction.align.oriented_icp`; 6: each texel coloured from the frames,
+`mesh.bake_texture`'s `texel_colours`)."""
 
 PASS_FIGURES = ("fitness", "rmse_mm", "seen_through", "turned_by_colour", "colour_residual_geometric",
                 "colour_residual", "gt_error")
