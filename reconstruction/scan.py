@@ -91,15 +91,26 @@ class ScanOptions:
     among them."""
     alignment_tries: int = 8
     """RANSAC seeds tried per later pass (besides ICP from 60 rotations)."""
+    rest_tolerance: float = 0.003
+    """A later pass whose alignment leaves the object this far off either board (floating above
+    it or sunk into it, by both passes' contacts alike) is moved onto them (`_rest_on_boards`);
+    below it, depth noise and a rounded contact (about 1 mm) are left to ICP."""
+    rest_agreement: float = 0.002
+    """... only where the two contacts agree within this (where one pass did not see the other's
+    contact, they disagree, and nothing is moved)."""
     colour_alignment: bool = True
     """Let the colours choose among the poses the shape allows (see `_turn_by_colour`)."""
     colour_tries: int = 6
     """Poses the colours judge beside the geometric choice, and poses refined (`_turn_by_colour`)."""
     colour_turn_deg: float = 10.0
     """Step of the turns about the first pass's principal axes that the colours judge."""
-    colour_ratio: float = 0.6
+    colour_ratio: float = 0.75
     """A pose other than the geometric choice is taken only where its colour residual is below
-    this share of the geometric choice's (an even colour never tells poses apart this clearly)."""
+    this share of the geometric choice's (an even colour never tells poses apart this clearly).
+    Set on simulated scans of training objects (docs/notes/reconstruction.md, twenty-sixth
+    session): where the geometric choice was a wrong twin, the best colour candidate was near
+    the truth at 0.20-0.66 of its residual; where colour cannot tell (plain, low-texture,
+    rotationally even prints) the best candidate stayed at 0.85-1.0."""
 
 
 @dataclass
@@ -331,13 +342,19 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
 
         scored = [(a, seen_of(a.T)) for a in distinct(candidates)]
         best = _least_contradicted(scored, options)
+
+        def settle(c, aligner=aligner, pts=pts, seen_of=seen_of):
+            return _rest_on_boards(aligner, c, pts, pts0, seen_of, options)
+
+        best, rest_mm = settle(best)
         colour = {}
         if aligner.has_colour:
-            best, colour = _turn_by_colour(aligner, scored, best, seen_of, options)
+            best, colour = _turn_by_colour(aligner, scored, best, seen_of, options, settle)
+        rest_mm = colour.pop("rested_mm", rest_mm)
         a, seen = best
         rec = {"scan_dir": str(p.scan_dir), "T_pass0_pass": a.T, "fitness": a.fitness,
                "rmse_mm": a.rmse_m * 1000, "ransac_fitness": a.ransac_fitness,
-               "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen, **colour}
+               "inlier_distance_mm": a.max_distance_m * 1000, "seen_through": seen, "rested_mm": rest_mm, **colour}
         if not _acceptable(a, seen, options):
             raise AppError(
                 f"could not align the scan {p.scan_dir} to {p0.scan_dir}: after registration {a.fitness:.0%} of "
@@ -347,6 +364,38 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
                 "but with its sides in view in both (scan the sides, not only the top and the underside)")
         out.append(rec)
     return out
+
+
+def _rest_on_boards(aligner: PartialScanAligner, best: tuple, pts: np.ndarray, pts0: np.ndarray, seen_of,
+                    options: ScanOptions) -> tuple[tuple, float]:
+    """((alignment, seen-through), millimetres moved): a later pass moved along the first pass's
+    vertical until the object rests on both boards.
+
+    Where two passes share only sides (a box or a can turned over: its walls), nothing in the
+    shared surface holds a slide along them, and ICP leaves it where the start was (5-19 mm on
+    printed boxes and a labelled cylinder). The boards do: in the first pass the object stood on
+    its board, so the later pass's lowest point (the underside it saw) belongs at the first
+    board's plane, and the first pass's highest point (its top, which the later pass stood on)
+    at the later board's plane. A slide s puts both contacts s off the same way; the two are
+    measured apart and must agree (`rest_agreement`), so a pass that did not see the other's
+    contact moves nothing. Taken only if it keeps the refusal rules and the free space no more
+    contradicted; not judged by fitness, which the slide raises (the walls overlap further:
+    0.89 slid 7 mm on the cylinder of the tests, 0.83 in place)."""
+    a, seen = best
+    T = a.T
+    T_inv = np.linalg.inv(T)
+    low = np.percentile(pts @ T[2, :3] + T[2, 3], 0.1)  # the later pass's underside, over board 0
+    top = np.percentile(pts0 @ T_inv[2, :3] + T_inv[2, 3], 0.1)  # the first pass's top, over board k
+    s = (low + top) / 2
+    if abs(s) <= options.rest_tolerance or abs(low - top) > options.rest_agreement:
+        return best, 0.0
+    moved = T.copy()
+    moved[2, 3] -= s
+    m = aligner.evaluate(moved)
+    m_seen = seen_of(moved)
+    if not _acceptable(m, m_seen, options) or m_seen > seen + options.seen_through_tolerance:
+        return best, 0.0
+    return (m, m_seen), float(-s * 1000)
 
 
 def _acceptable(a, seen: float, options: ScanOptions) -> bool:
@@ -371,7 +420,8 @@ def _least_contradicted(scored: list, options: ScanOptions) -> tuple:
     return max(near, key=lambda c: c[0].fitness)
 
 
-def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen_of, options: ScanOptions):
+def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen_of, options: ScanOptions,
+                    settle=None):
     """((alignment, seen-through), report fields): the pose of a later pass whose colours agree
     best with the first pass's, among those the shape allows, or the geometric choice `best`.
 
@@ -389,7 +439,9 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     by ICP and checked by the refusal rules again, the winner's angle is refined by smaller
     turns, and it is taken if its residual is below `colour_ratio` x the geometric choice's;
     otherwise (an untextured object: every pose gives about the same residual) the geometric
-    choice stays as it was."""
+    choice stays as it was. `settle((alignment, seen)) -> ((alignment, seen), mm)`, when given,
+    moves each refined candidate before its colours are judged (`_rest_on_boards`: a turn
+    refined onto the walls can be left slid along them, and a slid label matches badly)."""
     def as_uncontradicted(a, seen):  # colour chooses among poses the free space cannot tell apart
         return _acceptable(a, seen, options) and seen <= best[1] + options.seen_through_tolerance
 
@@ -419,10 +471,10 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
 
     def consider(T):
         a = aligner.refine(T)
-        seen = seen_of(a.T)
+        (a, seen), rested = settle((a, seen_of(a.T))) if settle else ((a, seen_of(a.T)), 0.0)
         r, _ = aligner.colour_residual(a.T)
         if r is not None and as_uncontradicted(a, seen):
-            pool.append((r, len(pool), a, seen))
+            pool.append((r, len(pool), a, seen, rested))
 
     for _, _, T in turned[: options.colour_tries]:
         consider(T)
@@ -436,10 +488,10 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
             r, share = aligner.colour_residual(T, coarse=True)
             if r is not None and r < r_win:
                 consider(T)
-    r, _, a, seen = min(pool, key=lambda t: t[:2])
+    r, _, a, seen, rested = min(pool, key=lambda t: t[:2])
     if r < options.colour_ratio * r_geo:
         info.update(colour_residual=r, turned_by_colour=True, T_pass0_pass_geometric=best[0].T,
-                    fitness_geometric=best[0].fitness)
+                    fitness_geometric=best[0].fitness, rested_mm=rested)
         return (a, seen), info
     return best, info
 

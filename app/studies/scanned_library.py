@@ -38,16 +38,18 @@ from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
 from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, scan_simulated_object
 
-SCAN_VERSION = 6
+SCAN_VERSION = 8
 """Part of the settings key: raised when the scan or its placement changes for the same settings
 (2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`;
 3: the least contradicted alignment first, `scan._least_contradicted`; 4: the pass alignment's
 RANSAC on one thread; 5: the passes' surfaces facing their cameras and ICP pairing only points
 that face alike, `reconstruction.align.oriented_icp`; 6: each texel coloured from the frames,
-`mesh.bake_texture`'s `texel_colours`)."""
+`mesh.bake_texture`'s `texel_colours`; 7: the colour turn taken below 0.75 x the geometric
+residual, not 0.6, `scan.ScanOptions.colour_ratio`; 8: a later pass moved onto both boards,
+`scan._rest_on_boards`)."""
 
 PASS_FIGURES = ("fitness", "rmse_mm", "seen_through", "turned_by_colour", "colour_residual_geometric",
-                "colour_residual", "gt_error")
+                "colour_residual", "rested_mm", "gt_error")
 """What LIB_scans.json keeps of each pass's alignment (`scan.reconstruct`'s report; gt_error: against
 the simulated truth, `sim_scan.pass_alignment_error`)."""
 
