@@ -140,14 +140,15 @@ class PartialScanAligner:
         return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
                          ransac_fitness)
 
-    def evaluate(self, T: np.ndarray) -> Alignment:
+    def evaluate(self, T: np.ndarray, ransac_fitness: float = 0.0) -> Alignment:
         """The fitness and RMSE of `T` as it is (no ICP), as `refine` reports them."""
         import open3d as o3d
 
         reg = o3d.pipelines.registration
         with one_open3d_thread():
             ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, np.asarray(T, np.float64))
-        return Alignment(np.asarray(T, np.float64).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel, 0.0)
+        return Alignment(np.asarray(T, np.float64).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
+                         ransac_fitness)
 
     def ransac(self, seed: int = 0) -> Alignment:
         import open3d as o3d

@@ -391,7 +391,7 @@ def _rest_on_boards(aligner: PartialScanAligner, best: tuple, pts: np.ndarray, p
         return best, 0.0
     moved = T.copy()
     moved[2, 3] -= s
-    m = aligner.evaluate(moved)
+    m = aligner.evaluate(moved, a.ransac_fitness)
     m_seen = seen_of(moved)
     if not _acceptable(m, m_seen, options) or m_seen > seen + options.seen_through_tolerance:
         return best, 0.0
