@@ -217,6 +217,33 @@ class PartialScanAligner:
         return out
 
 
+    def flip_starts(self, step_deg: float = 10.0) -> list[Alignment]:
+        """ICP from the source turned over, about the vertical every `step_deg`, its lowest point
+        on the target's board: both clouds in their boards' up frames (z up, the board at z = 0),
+        the source a later pass of a scan with the object turned over.
+
+        The rotation starts (`rotation_starts`) are 40 degrees apart and open with a wide ICP
+        step, which on a smooth, even object drags every start into the few poses that overlap
+        most (on a low-texture blob, 68 starts ended in 4 poses, none within 90 degrees of the
+        truth, while ICP started at the truth stays there). A turned-over object lies with its
+        up axis near the first pass's down (8-10 degrees off on that blob), so these starts are
+        near it and are refined by the fine steps alone."""
+        from scipy.spatial.transform import Rotation
+
+        P = np.asarray(self.src_c.points)
+        cs = np.asarray(self.src_c.get_center())
+        ct = np.asarray(self.tgt_c.get_center())
+        out = []
+        for th in np.arange(0.0, 360.0, step_deg):
+            R = (Rotation.from_euler("z", th, degrees=True) * Rotation.from_euler("x", 180, degrees=True)).as_matrix()
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = ct - R @ cs
+            T[2, 3] -= np.percentile(P @ R[2] + T[2, 3], 0.1)
+            out.append(self.refine(T))
+        return out
+
+
 def _chroma(colours: np.ndarray) -> np.ndarray:
     """(r, g, b) / (r + g + b), with the sum floored at 0.1 (near black the hue is noise)."""
     return colours / np.maximum(colours.sum(1, keepdims=True), 0.1)

@@ -90,7 +90,9 @@ class ScanOptions:
     uncontradicted (a fifth of `max_seen_through`: sensor noise and thin rims); fitness decides
     among them."""
     alignment_tries: int = 8
-    """RANSAC seeds tried per later pass (besides ICP from 60 rotations)."""
+    """RANSAC seeds tried per later pass (besides ICP from 60 rotations and the flip starts)."""
+    flip_step_deg: float = 10.0
+    """Step about the vertical of the turned-over starts (`align.PartialScanAligner.flip_starts`)."""
     rest_tolerance: float = 0.003
     """A later pass whose alignment leaves the object this far off either board (floating above
     it or sunk into it, by both passes' contacts alike) is moved onto them (`_rest_on_boards`);
@@ -332,7 +334,8 @@ def _align_passes(passes: list[_Pass], spec: BoardSpec, options: ScanOptions, pr
     for p, (pts, nrm, col) in zip(passes[1:], surfaces[1:], strict=True):
         aligner = PartialScanAligner(pts, nrm, pts0, nrm0, voxel=options.voxel_size,
                                      source_col=col if options.colour_alignment else None, target_col=col0)
-        candidates = [aligner.ransac(seed) for seed in range(options.alignment_tries)] + aligner.rotation_starts()
+        candidates = ([aligner.ransac(seed) for seed in range(options.alignment_tries)] + aligner.rotation_starts()
+                      + aligner.flip_starts(options.flip_step_deg))
         views_p = views(p)
 
         def seen_of(T, pts=pts, nrm=nrm, views_p=views_p):

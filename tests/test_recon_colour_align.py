@@ -164,3 +164,39 @@ def test_a_slid_pass_rests_on_both_boards_and_nothing_moves_what_it_cannot_check
     (a, _), mm = _rest_on_boards(aligner, slid(0.008), q1[keep1], p0[keep0], lambda T: 0.0 if T[2, 3] > 0.081 else 0.2,
                                  opts)
     assert mm == 0.0
+
+
+def test_a_turned_over_smooth_shape_has_a_start_near_its_pose():
+    """The flip starts (`PartialScanAligner.flip_starts`): a smooth, uneven blob standing, and
+    turned over with its up axis 9 degrees off the first pass's down and turned 37 degrees about
+    the vertical; each pass keeps what lies over 7 mm above its own board. One start lands on
+    the true pose (on the simulated low-texture blob, none of the wide-step rotation starts did)."""
+    from scipy.spatial.transform import Rotation
+
+    from reconstruction.align import PartialScanAligner
+
+    m = trimesh.creation.icosphere(subdivisions=4)
+    v = m.vertices * [0.05, 0.035, 0.03]
+    v = v + 0.006 * np.sin(40 * v[:, [1, 2, 0]]) * m.vertex_normals  # uneven, nothing symmetric
+    m = trimesh.Trimesh(v, m.faces)
+    m.apply_translation((0, 0, -m.vertices[:, 2].min()))
+    M = np.eye(4)  # pass 0 -> pass 1: turned over, tilted, turned, moved, resting on its board
+    M[:3, :3] = (Rotation.from_euler("z", 37, degrees=True) * Rotation.from_euler("x", 180 - 9, degrees=True)).as_matrix()
+    M[:3, 3] = (0.01, -0.02, 0.0)
+    M[2, 3] -= (m.vertices @ M[2, :3]).min()
+    turned = m.copy()
+    turned.apply_transform(M)
+    p0, f0 = trimesh.sample.sample_surface(m, 8000, seed=1)
+    p1, f1 = trimesh.sample.sample_surface(turned, 8000, seed=2)
+    n0, n1 = m.face_normals[f0], turned.face_normals[f1]
+    k0, k1 = p0[:, 2] > 0.007, p1[:, 2] > 0.007
+    aligner = PartialScanAligner(p1[k1], n1[k1], p0[k0], n0[k0])
+    T_true = np.linalg.inv(M)  # pass 1 -> pass 0
+    errs = [_error_between(a.T, T_true) for a in aligner.flip_starts()]
+    best = min(errs, key=lambda e: e[0] + e[1])
+    assert best[0] < 2 and best[1] < 2, best
+
+
+def _error_between(T, T_ref) -> tuple[float, float]:
+    c = (np.trace(T[:3, :3].T @ T_ref[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1)))), float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3]) * 1000)
