@@ -202,20 +202,19 @@ class PartialScanAligner:
         _, _, vt = np.linalg.svd(P - c, full_matrices=False)
         return c, vt
 
+    def _centred(self, R: np.ndarray) -> np.ndarray:
+        """The start turning the source by `R` with its centroid on the target's."""
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = np.asarray(self.tgt_c.get_center()) - R @ np.asarray(self.src_c.get_center())
+        return T
+
     def rotation_starts(self) -> list[Alignment]:
         """ICP from the 60 rotations of the icosahedral group (neighbours ~ 40 deg apart)."""
         from scipy.spatial.transform import Rotation
 
-        cs = np.asarray(self.src_c.get_center())
-        ct = np.asarray(self.tgt_c.get_center())
-        out = []
-        for R in Rotation.create_group("I").as_matrix():
-            T = np.eye(4)
-            T[:3, :3] = R
-            T[:3, 3] = ct - R @ cs
-            out.append(self.refine(T, start_distance=10 * self.feature_voxel))
-        return out
-
+        return [self.refine(self._centred(R), start_distance=10 * self.feature_voxel)
+                for R in Rotation.create_group("I").as_matrix()]
 
     def flip_starts(self, step_deg: float = 10.0) -> list[Alignment]:
         """ICP from the source turned over, about the vertical every `step_deg`, its lowest point
@@ -231,15 +230,11 @@ class PartialScanAligner:
         from scipy.spatial.transform import Rotation
 
         P = np.asarray(self.src_c.points)
-        cs = np.asarray(self.src_c.get_center())
-        ct = np.asarray(self.tgt_c.get_center())
         out = []
         for th in np.arange(0.0, 360.0, step_deg):
-            R = (Rotation.from_euler("z", th, degrees=True) * Rotation.from_euler("x", 180, degrees=True)).as_matrix()
-            T = np.eye(4)
-            T[:3, :3] = R
-            T[:3, 3] = ct - R @ cs
-            T[2, 3] -= np.percentile(P @ R[2] + T[2, 3], 0.1)
+            T = self._centred((Rotation.from_euler("z", th, degrees=True)
+                               * Rotation.from_euler("x", 180, degrees=True)).as_matrix())
+            T[2, 3] -= np.percentile(P @ T[2, :3] + T[2, 3], 0.1)
             out.append(self.refine(T))
         return out
 

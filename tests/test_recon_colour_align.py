@@ -113,14 +113,14 @@ def test_a_narrow_label_turns_a_cylinder(tmp_path):
     """A can or bottle whose label covers a sixth of its side: the colours of the right pose
     beat the turned-back twin's by less than a wide print does, and the twin was kept (180 deg
     off) under the old 0.6 x rule. Its sides alone leave a slide along the axis free (7.6 mm
-    after ICP); resting the pass on both boards (`scan._rest_on_boards`) takes it out (0.3 mm)."""
+    after ICP from the rotation starts, taken out by `scan._rest_on_boards`; the turned-over
+    starts now reach the pose unslid)."""
     res = reconstruct(_passes(tmp_path, _bottle(), BOTTLE[1]), SPEC, ScanOptions(), progress=False)
     p = res.report["passes"][1]
     assert p["turned_by_colour"], p
     assert _error(p["T_pass0_pass_geometric"], BOTTLE[1])[0] > 90, p
     deg, mm = _error(p["T_pass0_pass"], BOTTLE[1])
     assert deg < 5 and mm < 2, (deg, mm)
-    assert abs(p["rested_mm"]) > 3, p  # it was slid, and moved back
 
 
 def _box_surface(rng, n=6000):
