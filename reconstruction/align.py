@@ -135,10 +135,7 @@ class PartialScanAligner:
                                          reg.ICPConvergenceCriteria(max_iteration=60)).transformation
         for dist in (4 * self.voxel, 2 * self.voxel):
             T = oriented_icp(*self._icp_clouds, T, dist)
-        with one_open3d_thread():
-            ev = reg.evaluate_registration(self.src, self.tgt, 2 * self.voxel, T)
-        return Alignment(np.asarray(T).copy(), float(ev.fitness), float(ev.inlier_rmse), 2 * self.voxel,
-                         ransac_fitness)
+        return self.evaluate(T, ransac_fitness)
 
     def evaluate(self, T: np.ndarray, ransac_fitness: float = 0.0) -> Alignment:
         """The fitness and RMSE of `T` as it is (no ICP), as `refine` reports them."""
@@ -234,9 +231,15 @@ class PartialScanAligner:
         for th in np.arange(0.0, 360.0, step_deg):
             T = self._centred((Rotation.from_euler("z", th, degrees=True)
                                * Rotation.from_euler("x", 180, degrees=True)).as_matrix())
-            T[2, 3] -= np.percentile(P @ T[2, :3] + T[2, 3], 0.1)
+            T[2, 3] -= lowest(P, T)
             out.append(self.refine(T))
         return out
+
+
+def lowest(points: np.ndarray, T: np.ndarray) -> float:
+    """Height of the lowest of `points` once `T` has moved them (the 0.1 % lowest: a stray
+    point of depth noise does not count): where a surface meets its board."""
+    return float(np.percentile(points @ T[2, :3] + T[2, 3], 0.1))
 
 
 def _chroma(colours: np.ndarray) -> np.ndarray:

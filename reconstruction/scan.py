@@ -27,7 +27,7 @@ from app.core.io import atomic_dir, atomic_write_bytes, atomic_write_json, to_js
 from app.core.validate import check_intrinsics
 from app.geometry.board import BoardSpec, T_up_board, board_size_m
 from app.geometry.transforms import look_at
-from reconstruction.align import PartialScanAligner, distinct, seen_through, turn, window_min_depth
+from reconstruction.align import PartialScanAligner, distinct, lowest, seen_through, turn, window_min_depth
 from reconstruction.detect import BoardDetector, Camera
 from reconstruction.fusion import (
     FusionBox,
@@ -387,8 +387,8 @@ def _rest_on_boards(aligner: PartialScanAligner, best: tuple, pts: np.ndarray, p
     a, seen = best
     T = a.T
     T_inv = np.linalg.inv(T)
-    low = np.percentile(pts @ T[2, :3] + T[2, 3], 0.1)  # the later pass's underside, over board 0
-    top = np.percentile(pts0 @ T_inv[2, :3] + T_inv[2, 3], 0.1)  # the first pass's top, over board k
+    low = lowest(pts, T)  # the later pass's underside, over board 0
+    top = lowest(pts0, T_inv)  # the first pass's top, over board k
     s = (low + top) / 2
     if abs(s) <= options.rest_tolerance or abs(low - top) > options.rest_agreement:
         return best, 0.0
@@ -535,17 +535,17 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
     Ks = [K for p in passes for K in p.Ks]
     T_cam_boards = [p.poses[i].T_cam_board for p in passes for i in p.acc]
     T_up_cams = [T0 @ T for p, T0 in zip(passes, T_fuse, strict=True) for T in p.T_up_cams]
+    views = _views(depths, Ks, T_up_cams)
     t0 = time.perf_counter()
     colour_report, colour_frames = {}, None
     if len(df):
-        dc, colour_report, colour_frames = _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards,
-                                                                T_up_cams)
+        dc, colour_report, colour_frames = _colours_from_frames(dv, df, dc, spec, rgbs, views, T_cam_boards)
     timings["colour_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     half = np.array(board_size_m(spec)) / 2
     v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces,
-                              smooth_iterations=options.smooth_iterations, views=_views(depths, Ks, T_up_cams))
+                              smooth_iterations=options.smooth_iterations, views=views)
     timings["clean_s"] = time.perf_counter() - t0
     T_up_obj = to_object_frame(v)
     v_obj = v - T_up_obj[:3, 3]
@@ -607,15 +607,14 @@ def _is_grey(rgb: np.ndarray) -> bool:
     return bool((rgb[..., 0] == rgb[..., 1]).all() and (rgb[..., 1] == rgb[..., 2]).all())
 
 
-def _colours_from_frames(dv, df, dc, spec, rgbs, depths, Ks, T_cam_boards, T_up_cams):
+def _colours_from_frames(dv, df, dc, spec, rgbs, views, T_cam_boards):
     """The dense mesh's vertex colours from the frames, normalised to the board (see
     `fusion.vertex_colours_from_frames`), what the report says about it, and the frames with
-    their board levels (for the texture)."""
+    their board levels (for the texture). `views`: (depth, K, T_cam_up) per frame (`_views`)."""
     wp, bp = board_reference_points(spec)
-    refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, d, K, T in zip(rgbs, depths, Ks, T_cam_boards, strict=True)]
-    _, dn = outward_normals(dv, df, _views(depths, Ks, T_up_cams))
-    frames = [(rgb, d, K, np.linalg.inv(T), ref)
-              for rgb, d, K, T, ref in zip(rgbs, depths, Ks, T_up_cams, refs, strict=True)]
+    refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, (d, K, _), T in zip(rgbs, views, T_cam_boards, strict=True)]
+    _, dn = outward_normals(dv, df, views)
+    frames = [(rgb, d, K, T, ref) for rgb, (d, K, T), ref in zip(rgbs, views, refs, strict=True)]
     colours, info = vertex_colours_from_frames(dv, dn, frames, dc)
     info["frames_with_board_reference"] = sum(r is not None for r in refs)
     info["frames_saturated"] = sum(r is not None and r.saturated for r in refs)
