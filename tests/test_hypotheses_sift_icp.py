@@ -95,3 +95,58 @@ def test_bad_depth_raises(textured):
         sift_hypotheses(empty, sm)
     with pytest.raises(AppError):
         refine_pose(empty, model, np.eye(4))
+
+
+def _half_hidden(mesh, model, seed: int, gap: float = 0.03):
+    """The scene of `seed` with a board `gap` in front of the object hiding its left half."""
+    sc = render_scene(mesh, seed=seed, depth_noise=0.0005)
+    f, T = sc.frame, sc.T_cam_obj
+    x = model.points @ T[:3, :3].T + T[:3, 3]
+    u = x[:, 0] / x[:, 2] * f.K[0, 0] + f.K[0, 2]
+    v = x[:, 1] / x[:, 2] * f.K[1, 1] + f.K[1, 2]
+    vv, uu = np.mgrid[: f.depth.shape[0], : f.depth.shape[1]]
+    depth = f.depth.copy()
+    depth[(uu < np.median(u)) & (vv > v.min() - 20) & (vv < v.max() + 20)] = x[:, 2].min() - gap
+    return RGBDFrame(f.rgb, depth.astype(np.float32), f.camera), T
+
+
+def test_icp_on_a_half_hidden_object_stays_at_the_truth(textured):
+    """The seen points (not behind the board) keep ICP started at the truth there; the facing
+    points alone pair the hidden half with the board and walk 2-9 cm away."""
+    mesh, model = textured
+    for seed in (3, 4, 5):
+        frame, T = _half_hidden(mesh, model, seed)
+        r = refine_pose(frame, model, T, occlusion=1.0)
+        te = np.linalg.norm(r.T_cam_obj[:3, 3] - T[:3, 3])
+        assert te < 0.006 and rotation_error_deg(r.T_cam_obj[:3, :3], T[:3, :3]) < 2.0, (seed, te)
+        facing = refine_pose(frame, model, T)  # the reference
+        assert np.linalg.norm(facing.T_cam_obj[:3, 3] - T[:3, 3]) > 0.015, seed
+
+
+def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monkeypatch):
+    """`--icp-seen-points` (RefineConfig.icp_seen_points) gives the refinement's ICP the seen
+    points; off (the default), every ICP call is the reference's."""
+    from types import SimpleNamespace
+
+    import app.estimation.stages as stages
+    from app.core.types import PoseHypotheses
+    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+
+    mesh, model = textured
+    frame, T = _half_hidden(mesh, model, 3)
+    calls = []
+
+    def spy(scene, model, T, **options):
+        calls.append(options.get("occlusion"))
+        return refine_pose(scene, model, T, **options)
+
+    monkeypatch.setattr(stages, "refine_pose", spy)
+    hyps = PoseHypotheses(np.stack([T, T]), np.zeros(2), np.zeros(2, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
+    rate_and_refine(frame, obj, hyps, "handcrafted", cfg, {})
+    assert calls and set(calls) == {None}
+    calls.clear()
+    est = rate_and_refine(frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_seen_points=True), {})
+    assert calls == [1.0, 1.0]
+    assert np.linalg.norm(est.T_cam_obj[:3, 3] - T[:3, 3]) < 0.006

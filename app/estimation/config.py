@@ -122,6 +122,15 @@ class RefineConfig:
     icp: bool = field(default=True, metadata=flag("--no-icp", sets=False,
                                                   help="skip the ICP refinement of the chosen pose"))
     """ICP-refine the chosen pose against the observed depth."""
+    icp_seen_points: bool = field(default=False, metadata=flag(
+        "--icp-seen-points", sets=True,
+        help="pair only the model points the camera sees at the current pose in ICP (not those behind "
+             "a nearer surface or over missing depth); for heavy clutter"))
+    """ICP pairs only the model points seen at the current pose (`app.hypotheses.icp.refine_pose`'s
+    `occlusion`), chosen again as the pose moves; the twin turns keep the facing points. Off by
+    default: ICP itself stays at right poses on occluded objects where the facing points drag
+    it away, but end to end it is a wash, and it narrows the learned rater's lead over the
+    hand-written one (docs/notes/hypotheses.md, twenty-seventh session)."""
     top_k: int = field(default=5, metadata=flag(
         "--refine-top-k", type=positive_int, metavar="K",
         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)"))
@@ -213,14 +222,20 @@ PRESETS: dict[str, tuple[EstimatorConfig, str]] = {
 _LEGACY_NAMES = {"ppf.top_k": "ppf_top_k", "sift.max_hypotheses": "sift_max", "refine.top_k": "refine_top_k"}
 
 
+_ADDED = {"refine.icp_seen_points": False}
+"""Settings added after the flat configuration, with their defaults."""
+
+
 def legacy_dict(config: EstimatorConfig) -> dict:
     """`config` as the flat dict of the configuration before it had sections (its old field
     names, `ppf_settings` the PPF overrides): the key of caches written then (the calibration's
-    evidence), so that they stay valid. SIFT settings other than the count appear only when set."""
+    evidence), so that they stay valid. SIFT settings other than the count, and settings added
+    since (`_ADDED`), appear only when set."""
     out: dict = {}
     for section in ("rating", "refine", "confidence"):
         for k, v in dataclasses.asdict(getattr(config, section)).items():
-            out[_LEGACY_NAMES.get(f"{section}.{k}", k)] = v
+            if _ADDED.get(f"{section}.{k}", object()) != v:
+                out[_LEGACY_NAMES.get(f"{section}.{k}", k)] = v
     out.update(ppf_top_k=config.ppf.top_k, sift_max=config.sift.max_hypotheses, seed=config.seed,
                ppf_settings=config.ppf.overrides())
     if config.sift.overrides():

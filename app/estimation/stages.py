@@ -205,9 +205,9 @@ class Cascade:
         return c
 
 
-def _icp(scene, model, T: np.ndarray) -> np.ndarray:
+def _icp(scene, model, T: np.ndarray, **options) -> np.ndarray:
     """`T` after ICP onto the scene (`refine_pose`), or `T` itself where ICP does not converge."""
-    res = refine_pose(scene, model, T)
+    res = refine_pose(scene, model, T, **options)
     return res.T_cam_obj if res.converged else T
 
 
@@ -239,10 +239,11 @@ class Refine:
         if not self.cfg.icp:
             return chosen, T, False
         t = time.perf_counter()
+        seen = {"occlusion": 1.0} if self.cfg.icp_seen_points else {}
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
             top = np.argsort(-ratings, kind="stable")[:k]
-            refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i]), top)  # k ICPs, on idle cores too
+            refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i], **seen), top)  # k ICPs, on idle cores too
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
             again_r = self.rerate(again)
@@ -257,7 +258,7 @@ class Refine:
             j = int(np.argmax(again_r))
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
-            T = _icp(c.scene, c.obj.model, T)
+            T = _icp(c.scene, c.obj.model, T, **seen)
         c.timings["icp"] = time.perf_counter() - t
         return chosen, T, False
 

@@ -28,7 +28,7 @@ class IcpResult:
     rmse: float
     """RMS distance of those inlier correspondences, metres."""
     converged: bool
-    """True when one more iteration moves the pose by < 0.5 mm / 0.1 deg and fitness > 0."""
+    """True when one more iteration moves the pose by less than `refine_pose`'s `settled` and fitness > 0."""
 
 
 def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: float, stride: int, depth_margin: float):
@@ -54,6 +54,28 @@ def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: flo
     return backproject_pixels(uu, vv, zz, K)
 
 
+def _seen(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, occlusion: float | None) -> np.ndarray:
+    """(N,) the model points ICP pairs at pose T: facing the camera and, with `occlusion`, seen
+    (see `refine_pose`); every point where fewer than 10 qualify (a pose over nothing: the
+    facing ones, else all)."""
+    x = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+    vis = np.einsum("ij,ij->i", model.normals.astype(np.float64) @ T[:3, :3].T, x) < 0
+    if occlusion is not None:
+        H, W = frame.depth.shape
+        front = x[:, 2] > 1e-3
+        uv = np.full((len(x), 2), -1, dtype=np.int64)
+        uv[front] = np.round(project(x[front], frame.K)).astype(np.int64)
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        z = np.zeros(len(x))
+        z[inside] = frame.depth[uv[inside, 1], uv[inside, 0]]
+        seen = vis & (z > 0) & (z > x[:, 2] - occlusion)
+        if seen.sum() >= 10:
+            return seen
+    if vis.sum() < 10:
+        vis[:] = True
+    return vis
+
+
 def refine_pose(
     frame: RGBDFrame,
     model: ObjectModel,
@@ -64,6 +86,9 @@ def refine_pose(
     coarse_factor: float = 2.5,
     box_margin: float = 0.15,
     stride: int = 2,
+    occlusion: float | None = None,
+    block: int = 5,
+    settled: tuple[float, float] = (5e-4, 0.1),
     profile: dict | None = None,
 ) -> IcpResult:
     """Refine `T_cam_obj` by ICP of the visible model points onto the nearby observed depth.
@@ -72,6 +97,14 @@ def refine_pose(
     `max_corr` is the final correspondence distance in metres; a first stage uses
     `coarse_factor` x that. When no usable depth lies near the pose the input pose is returned
     with fitness 0 and converged False (a wrong hypothesis, not an error).
+
+    `occlusion`: the source is the model points the camera can see at the current pose:
+    facing it, on the image, over observed depth no nearer than the point by more than
+    `occlusion` x the stage's correspondence distance; chosen again every `block` iterations.
+    Why: points behind an occluder pair with its surface and drag the pose away from a right
+    start (docs/notes/hypotheses.md, twenty-seventh session). None (default): the facing points,
+    chosen once, as the reference does. `settled` (metres, degrees): one more iteration moves
+    the pose by less than this, or it is not `converged`.
     """
     import open3d as o3d
 
@@ -83,16 +116,18 @@ def refine_pose(
     t0 = time.perf_counter()
     T = np.asarray(T_cam_obj, dtype=np.float64)
     scene = _crop_scene(frame, model, T, box_margin, stride, max(coarse_factor * max_corr, 0.1 * model.diameter))
-    n_cam = model.normals.astype(np.float64) @ T[:3, :3].T
-    x_cam = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
-    vis = np.einsum("ij,ij->i", n_cam, x_cam) < 0
-    if vis.sum() < 10:
-        vis[:] = True
-    prof.update(crop_s=time.perf_counter() - t0, n_scene=len(scene), n_model=int(vis.sum()))
+    points = model.points.astype(np.float64)
+
+    def source(T, dist):
+        vis = _seen(frame, model, T, None if occlusion is None else occlusion * dist)
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[vis])), int(vis.sum())
+
+    dists = ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]
+    src, n_model = source(T, dists[0])
+    prof.update(crop_s=time.perf_counter() - t0, n_scene=len(scene), n_model=n_model)
     if len(scene) < 10:
         return IcpResult(T.copy(), 0.0, float("inf"), False)
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene))
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points[vis].astype(np.float64)))
     t1 = time.perf_counter()
     if method == "point_to_plane":
         tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 3 * max_corr), max_nn=20))
@@ -104,16 +139,23 @@ def refine_pose(
             return reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
         return reg.TransformationEstimationPointToPoint()
 
-    crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+    steps = [iterations] if occlusion is None else [block] * (iterations // block) + [iterations % block] * bool(iterations % block)
+    fresh = True  # the source is the start's
     cur = T
     with one_open3d_thread():  # the threaded reduction is not reproducible
-        for dist in ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]:
-            cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
+        for dist in dists:
+            for n in steps:
+                if not fresh:
+                    src = source(cur, dist)[0]
+                fresh = occlusion is None
+                crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=n)
+                cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
         final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr),
                                      reg.ICPConvergenceCriteria(max_iteration=1))
     step = np.linalg.inv(cur) @ final.transformation
     ang = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
-    converged = bool(final.fitness > 0 and np.linalg.norm(step[:3, 3]) < 5e-4 and ang < 0.1)
+    prof["last_step"] = (float(np.linalg.norm(step[:3, 3])), float(ang))
+    converged = bool(final.fitness > 0 and prof["last_step"][0] < settled[0] and ang < settled[1])
     prof["icp_s"] = time.perf_counter() - t1
     rmse = float(final.inlier_rmse) if final.fitness > 0 else float("inf")
     return IcpResult(np.asarray(final.transformation).copy(), float(final.fitness), rmse, converged)
