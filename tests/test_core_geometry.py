@@ -142,3 +142,18 @@ def test_one_sided_normals_keep_a_rim_beside_missing_depth():
     expected *= np.sign(-expected[2])
     assert (one[has_o] @ expected > 0.999).all()
     assert np.array_equal(one[has_c], central[has_c])
+
+
+def test_depth_at_points_reads_the_pixel_each_point_lands_on():
+    from app.geometry.depth import depth_at_points
+
+    K = np.array([[100.0, 0, 20], [0, 100.0, 15], [0, 0, 1]])
+    depth = np.zeros((30, 40), np.float32)
+    depth[15, 20] = 0.8
+    depth[16, 25] = 1.2
+    pts = np.array([[0.0, 0.0, 1.0],  # lands on (20, 15)
+                    [0.05, 0.01, 1.0],  # (25, 16)
+                    [0.0, 0.0, -1.0],  # behind the camera
+                    [5.0, 0.0, 1.0],  # off the image
+                    [0.01, 0.0, 1.0]])  # on missing depth
+    assert np.allclose(depth_at_points(pts, depth, K), [0.8, 1.2, 0.0, 0.0, 0.0])

@@ -16,7 +16,7 @@ from app.bop.dataset import load_scene_frame
 from app.core.errors import AppError
 from app.estimation.scene_estimate import estimate_scene
 from app.evaluation.metrics import mssd, symmetry_transforms
-from app.geometry.depth import project
+from app.geometry.depth import depth_at_points
 from app.geometry.transforms import rotate_vectors, rotation_error_deg, transform_points
 from app.library.library import ObjectLibrary
 from app.registration import register_object
@@ -86,11 +86,8 @@ def fit_share(frame, model, T_cam_obj, tol: float = 0.01) -> float:
     facing = (p[:, 2] > 0) & (np.sum(n * p, axis=1) < 0)
     if not facing.any():
         return 0.0
-    uv = np.round(project(p, frame.K)).astype(int)
-    h, w = frame.depth.shape
-    ok = facing & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    d = frame.depth[uv[ok, 1], uv[ok, 0]]
-    return float(np.sum((d > 0) & (np.abs(d - p[ok, 2]) < tol)) / facing.sum())
+    d = depth_at_points(p, frame.depth, frame.K)
+    return float(np.sum(facing & (d > 0) & (np.abs(d - p[:, 2]) < tol)) / facing.sum())
 
 
 # ----------------------------------------------------------------------------- scenes

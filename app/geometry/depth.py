@@ -125,6 +125,18 @@ def project(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.stack([u, v], axis=-1)
 
 
+def depth_at_points(points: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) the observed depth at the pixel (nearest) each camera-frame point projects to; 0 where
+    the point is not in front of the camera, falls off the image or lands on missing depth."""
+    h, w = depth.shape
+    out = np.zeros(len(points), dtype=np.float64)
+    front = np.flatnonzero(points[:, 2] > 0)
+    uv = np.round(project(points[front], K)).astype(np.int64)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    out[front[inside]] = depth[uv[inside, 1], uv[inside, 0]]
+    return out
+
+
 def project_homogeneous(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """`project` as the BOP toolkit writes it (`misc.project_pts`): p K^T, then divided by z.
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from app.core.errors import AppError
 from app.core.types import ObjectModel, RGBDFrame
-from app.geometry.depth import backproject_pixels, project
+from app.geometry.depth import backproject_pixels, depth_at_points, project
 from app.geometry.threads import one_open3d_thread
 
 
@@ -61,13 +61,7 @@ def _seen(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, occlusion: float 
     x = model.points.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
     vis = np.einsum("ij,ij->i", model.normals.astype(np.float64) @ T[:3, :3].T, x) < 0
     if occlusion is not None:
-        H, W = frame.depth.shape
-        front = x[:, 2] > 1e-3
-        uv = np.full((len(x), 2), -1, dtype=np.int64)
-        uv[front] = np.round(project(x[front], frame.K)).astype(np.int64)
-        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        z = np.zeros(len(x))
-        z[inside] = frame.depth[uv[inside, 1], uv[inside, 0]]
+        z = depth_at_points(x, frame.depth, frame.K)
         seen = vis & (z > 0) & (z > x[:, 2] - occlusion)
         if seen.sum() >= 10:
             return seen
@@ -140,16 +134,13 @@ def refine_pose(
         return reg.TransformationEstimationPointToPoint()
 
     steps = [iterations] if occlusion is None else [block] * (iterations // block) + [iterations % block] * bool(iterations % block)
-    fresh = True  # the source is the start's
     cur = T
     with one_open3d_thread():  # the threaded reduction is not reproducible
-        for dist in dists:
-            for n in steps:
-                if not fresh:
-                    src = source(cur, dist)[0]
-                fresh = occlusion is None
-                crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=n)
-                cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
+        for k, (dist, n) in enumerate((dist, n) for dist in dists for n in steps):
+            if k and occlusion is not None:
+                src = source(cur, dist)[0]  # the points seen where the pose is now
+            crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=n)
+            cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
         final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr),
                                      reg.ICPConvergenceCriteria(max_iteration=1))
     step = np.linalg.inv(cur) @ final.transformation
