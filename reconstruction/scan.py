@@ -424,7 +424,7 @@ def _least_contradicted(scored: list, options: ScanOptions) -> tuple:
 
 
 def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen_of, options: ScanOptions,
-                    settle=None):
+                    settle):
     """((alignment, seen-through), report fields): the pose of a later pass whose colours agree
     best with the first pass's, among those the shape allows, or the geometric choice `best`.
 
@@ -442,8 +442,8 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
     by ICP and checked by the refusal rules again, the winner's angle is refined by smaller
     turns, and it is taken if its residual is below `colour_ratio` x the geometric choice's;
     otherwise (an untextured object: every pose gives about the same residual) the geometric
-    choice stays as it was. `settle((alignment, seen)) -> ((alignment, seen), mm)`, when given,
-    moves each refined candidate before its colours are judged (`_rest_on_boards`: a turn
+    choice stays as it was. `settle((alignment, seen)) -> ((alignment, seen), mm)` moves each
+    refined candidate before its colours are judged (`_rest_on_boards`: a turn
     refined onto the walls can be left slid along them, and a slid label matches badly)."""
     def as_uncontradicted(a, seen):  # colour chooses among poses the free space cannot tell apart
         return _acceptable(a, seen, options) and seen <= best[1] + options.seen_through_tolerance
@@ -474,7 +474,7 @@ def _turn_by_colour(aligner: PartialScanAligner, scored: list, best: tuple, seen
 
     def consider(T):
         a = aligner.refine(T)
-        (a, seen), rested = settle((a, seen_of(a.T))) if settle else ((a, seen_of(a.T)), 0.0)
+        (a, seen), rested = settle((a, seen_of(a.T)))
         r, _ = aligner.colour_residual(a.T)
         if r is not None and as_uncontradicted(a, seen):
             pool.append((r, len(pool), a, seen, rested))
