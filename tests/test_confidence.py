@@ -383,3 +383,22 @@ def test_the_isotonic_map_calibrates_what_the_logistic_cannot_and_keeps_its_rank
     ev = {"margin": 1.7}
     assert again.probability(ev) == bent.probability(ev) and old.iso_x is None
     assert old.probability(ev) == plain.probability(ev) != again.probability(ev)
+
+
+def test_a_check_says_what_ece_a_perfect_calibration_would_show_on_its_set():
+    """On a small set ECE is mostly noise: a calibrated confidence's own ECE sits at the noise
+    figure the check reports, a miscalibrated one (every confidence 0.3 too high) far above it,
+    and the noise figure falls as the set grows."""
+    from app.studies import calibration as cal
+
+    rng = np.random.default_rng(3)
+    small = rng.uniform(0.0, 1.0, 180)
+    floor = cal.ece_if_calibrated(small)
+    assert 0.03 < floor["median"] < floor["p95"] < 0.12
+    right = (rng.random(180) < small).astype(float)
+    data = {"right": right, "present": np.ones(180, bool)}
+    fig = cal.check(small, data, 0.5)
+    assert fig["ece_if_calibrated"] == floor and fig["ece"] < 2 * floor["p95"]
+    over = np.clip(small + 0.3, 0, 1)
+    assert cal.check(over, data, 0.5)["ece"] > 2 * floor["p95"]
+    assert cal.ece_if_calibrated(rng.uniform(0.0, 1.0, 5000))["median"] < floor["median"] / 3

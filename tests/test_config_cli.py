@@ -205,6 +205,7 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
     # (twenty-third session; the generators' version in the key changed with it)
     assert legacy_dict(EstimatorConfig()) == {**OLD_FLAT_DEFAULTS, "by_confidence": True}
     assert legacy_dict(EstimatorConfig().replace(refine__icp_seen_points=True))["icp_seen_points"] is True  # added: in the key when set
+    assert legacy_dict(EstimatorConfig().replace(refine__icp_method="generalized"))["icp_method"] == "generalized"
     frame = argparse.Namespace(scene_id=1, im_id=2)
     obj = argparse.Namespace(name="obj_000001")
 

@@ -62,7 +62,7 @@ def test_icp_converges_from_perturbation(textured):
     mesh, model = textured
     sc = render_scene(mesh, seed=2, depth_noise=0.0005)
     rng = np.random.default_rng(0)
-    for method in ("point_to_plane", "point_to_point"):
+    for method in ("point_to_plane", "generalized", "point_to_point"):
         d = rng.normal(size=3)
         d /= np.linalg.norm(d)
         P = np.eye(4)
@@ -150,3 +150,56 @@ def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monke
     est = rate_and_refine(frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_seen_points=True), {})
     assert calls == [1.0, 1.0]
     assert np.linalg.norm(est.T_cam_obj[:3, 3] - T[:3, 3]) < 0.006
+
+
+def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(textured, monkeypatch):
+    """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing; the default
+    passes none (the reference's call); a method refine_pose does not know is a clear error."""
+    from types import SimpleNamespace
+
+    import app.estimation.stages as stages
+    from app.core.types import PoseHypotheses
+    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+
+    mesh, model = textured
+    sc = render_scene(mesh, seed=2, depth_noise=0.0005)
+    P = np.eye(4)
+    P[:3, 3] = [0.006, -0.004, 0.0]
+    start = sc.T_cam_obj @ P
+    calls = []
+
+    def spy(scene, model, T, **options):
+        calls.append(options.get("method"))
+        return refine_pose(scene, model, T, **options)
+
+    monkeypatch.setattr(stages, "refine_pose", spy)
+    hyps = PoseHypotheses(np.stack([start, start]), np.zeros(2), np.zeros(2, np.int8))
+    obj = SimpleNamespace(name="box", model=model)
+    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
+    rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg, {})
+    assert calls and set(calls) == {None}
+    calls.clear()
+    est = rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_method="generalized"), {})
+    assert calls == ["generalized", "generalized"]
+    assert np.linalg.norm(est.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3]) < 0.003
+    with pytest.raises(AppError, match="unknown ICP method"):
+        refine_pose(sc.frame, model, start, method="plane_to_point")
+
+
+def test_generalized_icp_holds_a_half_hidden_duck_that_point_to_plane_walks_off(tmp_path):
+    """The demo's duck (pybullet_data's, as the catalogue scales it), 41 % seen behind the
+    clutter: point-to-plane ICP started at the truth slides its rounded surface off the object;
+    plane-to-plane (generalized) stays; on the fully seen scenes both hold."""
+    from app.library.mesh import load_mesh
+    from app.sim.catalog import get_object, materialize
+
+    mesh = load_mesh(materialize(get_object("duck"), tmp_path))
+    model = object_model_from_mesh(mesh, "duck")
+    for seed, hidden in ((5, True), (0, False), (9, False)):
+        sc = render_scene(mesh, seed=seed, depth_noise=0.001, n_distractors=6, distance=0.7)
+        assert (sc.visible_fraction < 0.5) == hidden, seed
+        for method in ("generalized", "point_to_plane"):
+            r = refine_pose(sc.frame, model, sc.T_cam_obj, method=method)
+            te = np.linalg.norm(r.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3])
+            held = te < 0.002 and rotation_error_deg(r.T_cam_obj[:3, :3], sc.T_cam_obj[:3, :3]) < 3.0
+            assert held == (method == "generalized" or not hidden), (seed, method, te)

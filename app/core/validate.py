@@ -67,6 +67,18 @@ def int_in(lo: int | None = None, hi: int | None = None):
     return parse
 
 
+def one_of(*choices: str):
+    """An argparse `type=` for one of the words `choices`."""
+
+    def parse(text: str) -> str:
+        if text not in choices:
+            raise argparse.ArgumentTypeError(f"must be one of {', '.join(choices)}, got {text!r}")
+        return text
+
+    parse.__name__ = "word"
+    return parse
+
+
 finite_float = float_in()
 non_negative_float = float_in(0.0)
 positive_float = float_in(0.0, lo_open=True)

@@ -14,7 +14,8 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from app.core.flags import differences, flag, replace_nested
-from app.core.validate import fraction, non_negative_int, positive_int, seed_value
+from app.core.validate import fraction, non_negative_int, one_of, positive_int, seed_value
+from app.hypotheses.icp import ICP_METHODS
 from app.hypotheses.ppf_settings import PPFSettings
 
 METHODS = ("ppf", "sift", "ppf+zephyr", "sift+zephyr", "both+zephyr", "both+handcrafted", "both+oracle", "ppf+oracle")
@@ -131,6 +132,11 @@ class RefineConfig:
     default: ICP itself stays at right poses on occluded objects where the facing points drag
     it away, but end to end it is a wash, and it narrows the learned rater's lead over the
     hand-written one (docs/notes/hypotheses.md, twenty-seventh session)."""
+    icp_method: str = field(default="point_to_plane", metadata=flag(
+        "--icp-method", type=one_of(*ICP_METHODS), metavar="METHOD",
+        help=f"ICP's pairing: {', '.join(ICP_METHODS)}"))
+    """`app.hypotheses.icp.refine_pose`'s `method`: point-to-plane (the default), generalized
+    (plane-to-plane, Open3D) or point-to-point (docs/notes/hypotheses.md, twenty-eighth session)."""
     top_k: int = field(default=5, metadata=flag(
         "--refine-top-k", type=positive_int, metavar="K",
         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)"))
@@ -222,7 +228,7 @@ PRESETS: dict[str, tuple[EstimatorConfig, str]] = {
 _LEGACY_NAMES = {"ppf.top_k": "ppf_top_k", "sift.max_hypotheses": "sift_max", "refine.top_k": "refine_top_k"}
 
 
-_ADDED = {"refine.icp_seen_points": False}
+_ADDED = {"refine.icp_seen_points": False, "refine.icp_method": "point_to_plane"}
 """Settings added after the flat configuration, with their defaults."""
 
 

@@ -239,11 +239,13 @@ class Refine:
         if not self.cfg.icp:
             return chosen, T, False
         t = time.perf_counter()
-        seen = {"occlusion": 1.0} if self.cfg.icp_seen_points else {}
+        options = {"occlusion": 1.0} if self.cfg.icp_seen_points else {}
+        if self.cfg.icp_method != "point_to_plane":
+            options["method"] = self.cfg.icp_method
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
             top = np.argsort(-ratings, kind="stable")[:k]
-            refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i], **seen), top)  # k ICPs, on idle cores too
+            refined = map_spare(lambda i: _icp(c.scene, c.obj.model, c.hyps.T_cam_obj[i], **options), top)  # k ICPs, on idle cores too
             again = Candidates(c.scene, c.obj, PoseHypotheses(np.stack(refined), c.hyps.scores[top], c.hyps.source[top]),
                                {}, c.gt_T_cam_obj)
             again_r = self.rerate(again)
@@ -258,7 +260,7 @@ class Refine:
             j = int(np.argmax(again_r))
             chosen, T = int(top[j]), again.hyps.T_cam_obj[j]
         else:
-            T = _icp(c.scene, c.obj.model, T, **seen)
+            T = _icp(c.scene, c.obj.model, T, **options)
         c.timings["icp"] = time.perf_counter() - t
         return chosen, T, False
 

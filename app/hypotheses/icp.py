@@ -31,6 +31,9 @@ class IcpResult:
     """True when one more iteration moves the pose by less than `refine_pose`'s `settled` and fitness > 0."""
 
 
+ICP_METHODS = ("point_to_plane", "generalized", "point_to_point")
+
+
 def _crop_scene(frame: RGBDFrame, model: ObjectModel, T: np.ndarray, margin: float, stride: int, depth_margin: float):
     """Back-projected depth pixels inside the enlarged box of the projected model and its depth range."""
     K = frame.K
@@ -87,7 +90,11 @@ def refine_pose(
 ) -> IcpResult:
     """Refine `T_cam_obj` by ICP of the visible model points onto the nearby observed depth.
 
-    `method`: "point_to_plane" (Tukey kernel, default) or "point_to_point" (the reference).
+    `method`: "point_to_plane" (Tukey kernel, default), "generalized" (Open3D's generalized ICP,
+    plane-to-plane: each pair weighed by both surfaces' local covariances) or "point_to_point"
+    (the reference). Why generalized: point-to-plane pairs slide along a rounded surface (the
+    demo's duck), and from right starts it walked away where plane-to-plane held
+    (docs/notes/hypotheses.md, twenty-eighth session).
     `max_corr` is the final correspondence distance in metres; a first stage uses
     `coarse_factor` x that. When no usable depth lies near the pose the input pose is returned
     with fitness 0 and converged False (a wrong hypothesis, not an error).
@@ -103,8 +110,8 @@ def refine_pose(
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    if method not in ("point_to_plane", "point_to_point"):
-        raise AppError(f"unknown ICP method {method!r}; use point_to_plane or point_to_point")
+    if method not in ICP_METHODS:
+        raise AppError(f"unknown ICP method {method!r}; use one of {', '.join(ICP_METHODS)}")
     frame.check_depth()
     prof = profile if profile is not None else {}
     t0 = time.perf_counter()
@@ -131,7 +138,11 @@ def refine_pose(
     def est(dist):
         if method == "point_to_plane":
             return reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
+        if method == "generalized":
+            return reg.TransformationEstimationForGeneralizedICP(kernel=reg.TukeyLoss(k=dist))
         return reg.TransformationEstimationPointToPoint()
+
+    register = reg.registration_generalized_icp if method == "generalized" else reg.registration_icp
 
     steps = [iterations] if occlusion is None else [block] * (iterations // block) + [iterations % block] * bool(iterations % block)
     cur = T
@@ -140,9 +151,8 @@ def refine_pose(
             if k and occlusion is not None:
                 src = source(cur, dist)[0]  # the points seen where the pose is now
             crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=n)
-            cur = reg.registration_icp(src, tgt, dist, cur, est(dist), crit).transformation
-        final = reg.registration_icp(src, tgt, max_corr, cur, est(max_corr),
-                                     reg.ICPConvergenceCriteria(max_iteration=1))
+            cur = register(src, tgt, dist, cur, est(dist), crit).transformation
+        final = register(src, tgt, max_corr, cur, est(max_corr), reg.ICPConvergenceCriteria(max_iteration=1))
     step = np.linalg.inv(cur) @ final.transformation
     ang = np.degrees(np.arccos(np.clip((np.trace(step[:3, :3]) - 1) / 2, -1, 1)))
     prof["last_step"] = (float(np.linalg.norm(step[:3, 3])), float(ang))

@@ -275,9 +275,23 @@ def expected_calibration_error(p: np.ndarray, y: np.ndarray, bins: int = 10) -> 
                      for b in range(bins) if (idx == b).any()) / max(len(p), 1))
 
 
+def ece_if_calibrated(p: np.ndarray, draws: int = 4000, seed: int = 0) -> dict:
+    """The expected calibration error a perfectly calibrated confidence shows on a set of these
+    confidences `p` (each query right with probability p), median and 95th percentile over
+    `draws` such sets. Why: on a small set ECE is mostly noise (180 queries: a median of
+    about 0.05), and a check should say whether its ECE is distinguishable from that."""
+    p = np.asarray(p, dtype=np.float64)
+    if not len(p):
+        return {"median": float("nan"), "p95": float("nan")}
+    rng = np.random.default_rng(seed)
+    ece = [expected_calibration_error(p, (rng.random(len(p)) < p).astype(float)) for _ in range(draws)]
+    return {"median": float(np.median(ece)), "p95": float(np.quantile(ece, 0.95))}
+
+
 def check(p: np.ndarray, data: dict[str, np.ndarray], min_confidence: float, recall: float = 0.95) -> dict:
     """The figures the issue asks for: false accepts at the threshold that keeps `recall` of
-    the right poses, and at `min_confidence`; the expected calibration error."""
+    the right poses, and at `min_confidence`; the expected calibration error, beside what a
+    perfectly calibrated confidence would show on the same set (`ece_if_calibrated`)."""
     y = data["right"].astype(bool)
     absent = ~data["present"].astype(bool)
     wrong = ~y
@@ -292,6 +306,7 @@ def check(p: np.ndarray, data: dict[str, np.ndarray], min_confidence: float, rec
     t_recall = float(np.sort(p[y])[int(np.floor((1 - recall) * y.sum()))]) if y.any() else 1.0
     return {"n_queries": int(len(y)), "n_absent": int(absent.sum()), "n_right": int(y.sum()),
             "n_wrong_present": int((wrong & ~absent).sum()), "ece": expected_calibration_error(p, y.astype(float)),
+            "ece_if_calibrated": ece_if_calibrated(p),
             f"at_recall_{recall:.2f}": at(t_recall), "at_min_confidence": at(min_confidence)}
 
 
