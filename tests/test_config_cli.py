@@ -203,7 +203,7 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 
     # the calibration's evidence cache key: the old one, plus the refinement's choice by confidence
     # (twenty-third session; the generators' version in the key changed with it)
-    assert legacy_dict(EstimatorConfig()) == {**OLD_FLAT_DEFAULTS, "by_confidence": True}
+    assert legacy_dict(EstimatorConfig()) == {**OLD_FLAT_DEFAULTS, "by_confidence": True, "icp_method": "generalized"}
     assert legacy_dict(EstimatorConfig().replace(refine__icp_seen_points=True))["icp_seen_points"] is True  # added: in the key when set
     assert legacy_dict(EstimatorConfig().replace(refine__icp_method="generalized"))["icp_method"] == "generalized"
     frame = argparse.Namespace(scene_id=1, im_id=2)
@@ -228,7 +228,9 @@ def test_cache_keys_of_the_default_configuration_are_unchanged():
 def test_default_run_names_are_unchanged():
     """The names of the eleventh session's runs, plus the generators' version from 3 on (`.g3`, `.g4`, `.g5`:
     PPF's defaults changed, the same settings give other hypotheses) and the rated methods'
-    turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns; `.t6`: the colour window)."""
+    turns version from 2 on (`.t2`: the colour test changed; `.t3`, the oracle's too: near turns; `.t4`: closed turns; `.t5`: twin turns; `.t6`: the colour window),
+    and the refinement's ICP where it is not point-to-plane (`.igen`: generalized, the default
+    since the twenty-eighth session): with point-to-plane every name is the one before."""
     from app.estimation.turns import TURNS_VERSION
     from app.hypotheses import GENERATORS_VERSION
     from app.studies.run_names import chooser_tag, run_name
@@ -246,18 +248,23 @@ def test_default_run_names_are_unchanged():
             "sift+zephyr": "sift+zephyr.k5.a3.s5.t6.x16r4.wabc12345" + z,
             "both+zephyr": "both+zephyr.k5.a3.s5.t6.x16r4.wabc12345" + z, "both+handcrafted": "both+handcrafted.k5.a3.s5.t6" + g,
             "both+oracle": "both+oracle.a3.t6" + g, "ppf+oracle": "ppf+oracle.a3.t6" + g}
-    assert {m: run_name(m, EstimatorConfig(), "abc12345") for m in want} == want
-    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t6.x16r4" + z  # no weights file: no tag
+    p2l = EstimatorConfig().replace(refine__icp_method="point_to_plane")
+    assert {m: run_name(m, p2l, "abc12345") for m in want} == want
+    gen = {m: v.replace(".x16r4", ".x16r4.igen") if ".x16" in v else v.replace(".t6", ".t6.igen") if ".t6" in v
+           else v.replace(g, ".igen" + g) for m, v in want.items()}
+    assert {m: run_name(m, EstimatorConfig(), "abc12345") for m in want} == gen
+    assert run_name("both+zephyr", EstimatorConfig().replace(refine__icp=False)).count(".i") == 0
+    assert run_name("both+zephyr") == "both+zephyr.k5.a3.s5.t6.x16r4.igen" + z  # no weights file: no tag
     k1 = EstimatorConfig().replace(refine__top_k=1)  # the refinement ablation: nothing to choose among
-    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t6" + g
-    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t6.x16r4.wabc12345" + g
+    assert run_name("both+handcrafted", k1) == "both+handcrafted.k1.a3.s5.t6.igen" + g
+    assert run_name("both+zephyr", k1, "abc12345") == "both+zephyr.k1.a3.s5.t6.x16r4.igen.wabc12345" + g
     for st, label in (({"ref_step": 20}, "ref_step20"), ({"ref_step": 10}, "ref_step10"), ({}, "default")):
         cfg = EstimatorConfig(ppf=PPFConfig(**st))  # the PPF sweep
-        assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}" + g
-        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t6.x16r4.wabc12345" + z
+        assert run_name("ppf", cfg, "abc12345", sweep=True) == f"ppf_{label}.igen" + g
+        assert run_name("ppf+zephyr", cfg, "abc12345", sweep=True) == f"ppf+zephyr_{label}.k5.a3.s5.t6.x16r4.igen.wabc12345" + z
     off = EstimatorConfig().replace(rating__align_iterations=0, rating__exact_top_n=0, rating__support_plane_threshold=None,
                                     refine__turn_by_colour=False)
-    assert run_name("both+zephyr", off) == "both+zephyr.k5" + z and run_name("both+oracle", off) == "both+oracle" + g
+    assert run_name("both+zephyr", off) == "both+zephyr.k5.igen" + z and run_name("both+oracle", off) == "both+oracle.igen" + g
 
 
 def test_other_settings_get_their_own_run_names():
@@ -271,4 +278,4 @@ def test_other_settings_get_their_own_run_names():
     assert run_name("ppf", EstimatorConfig().replace(sift__max_hypotheses=10)) == run_name("ppf")
     assert run_name("both+handcrafted", EstimatorConfig().replace(rating__exact_top_n=4)) == run_name("both+handcrafted")
     seeded = run_name("ppf", EstimatorConfig().replace(seed=1))
-    assert seeded.startswith("ppf.c") and seeded != run_name("ppf", EstimatorConfig().replace(seed=2))
+    assert seeded.startswith("ppf.igen.c") and seeded != run_name("ppf", EstimatorConfig().replace(seed=2))

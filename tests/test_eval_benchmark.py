@@ -94,8 +94,9 @@ def test_benchmark_keeps_runs_per_weights_and_reports_the_refinement_ablation(tm
     assert abl["default_k"] == k and set(abl["methods"]) == {"both+zephyr", "both+handcrafted"}
     assert "Refinement" in (tmp_path / "rep" / "report.md").read_text()
     runs = tmp_path / "rep" / "runs" / "toy-like"
-    assert run_name("both+handcrafted") == "both+handcrafted.k5.a3.s5.t6.g5"  # the defaults' names (test below)
-    assert (runs / "both+handcrafted.k5.a3.s5.t6.g5.csv").is_file() and (runs / "both+handcrafted.k1.a3.s5.t6.g5.csv").is_file()
+    assert run_name("both+handcrafted") == "both+handcrafted.k5.a3.s5.t6.igen.g5"  # the defaults' names (test below)
+    assert (runs / "both+handcrafted.k5.a3.s5.t6.igen.g5.csv").is_file()
+    assert (runs / "both+handcrafted.k1.a3.s5.t6.igen.g5.csv").is_file()
     shipped = {p.name for p in runs.glob("both+zephyr.k*.w*.csv")}
     assert len(shipped) == 2  # k and k = 1, tagged with the shipped weights
     torch.manual_seed(0)

@@ -218,18 +218,21 @@ def test_refine_top_k_rerates_the_refined_poses(scene):
     Ts = np.stack([_shift(T, rng.normal(0, 0.006, 3), rng.uniform(4, 12), rng.normal(size=3)) for _ in range(8)])
     hyps = PoseHypotheses(Ts, np.zeros(8), np.zeros(8, np.int8))
     obj = SimpleNamespace(name="box", model=model)
-    cfg1 = EstimatorConfig().replace(refine__top_k=1, rating__free_space_threshold=None, rating__align_iterations=0)
+    # point-to-plane: with it, in this set, re-rating after ICP changes the pick (generalized ICP
+    # brings the top-rated one among the best refined already)
+    cfg1 = EstimatorConfig().replace(refine__top_k=1, rating__free_space_threshold=None, rating__align_iterations=0,
+                                     refine__icp_method="point_to_plane")
     e1 = rate_and_refine(frame, obj, hyps, "handcrafted", cfg1, {})
     assert e1.chosen_index == int(np.argmax(e1.hypothesis_scores))
     e8 = rate_and_refine(frame, obj, hyps, "handcrafted",
                          cfg1.replace(refine__top_k=8), {})
-    refined = np.stack([refine_pose(frame, model, t).T_cam_obj for t in Ts])
+    runs = [refine_pose(frame, model, t, method=cfg1.refine.icp_method) for t in Ts]
+    refined = np.stack([r.T_cam_obj if r.converged else t for r, t in zip(runs, Ts, strict=True)])  # as the estimator keeps them
     again = handcrafted_scores(prepare_observation(frame), model, PoseHypotheses(refined, np.zeros(8), np.zeros(8, np.int8)))
-    best = int(np.argmax(again))
-    assert e8.chosen_index == best
-    assert np.allclose(e8.T_cam_obj, refined[best], atol=1e-9)
-    assert best != e1.chosen_index  # in this set, re-rating after ICP changes the pick
-    assert again[best] >= again[e1.chosen_index] - 1e-9
+    best = np.flatnonzero(again >= again.max() - 1e-6)  # ICP may bring several to one pose
+    assert e8.chosen_index in best
+    assert np.allclose(e8.T_cam_obj, refined[e8.chosen_index], atol=1e-9)
+    assert e1.chosen_index not in best  # in this set, re-rating after ICP changes the pick
     assert np.linalg.norm(e8.T_cam_obj[:3, 3] - T[:3, 3]) < 0.004
 
 

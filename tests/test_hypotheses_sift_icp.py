@@ -153,8 +153,9 @@ def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monke
 
 
 def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(textured, monkeypatch):
-    """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing; the default
-    passes none (the reference's call); a method refine_pose does not know is a clear error."""
+    """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing: generalized by
+    default, point_to_plane passes none (the reference's call); a method refine_pose does not
+    know is a clear error."""
     from types import SimpleNamespace
 
     import app.estimation.stages as stages
@@ -176,10 +177,10 @@ def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(t
     hyps = PoseHypotheses(np.stack([start, start]), np.zeros(2), np.zeros(2, np.int8))
     obj = SimpleNamespace(name="box", model=model)
     cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
-    rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg, {})
+    rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_method="point_to_plane"), {})
     assert calls and set(calls) == {None}
     calls.clear()
-    est = rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_method="generalized"), {})
+    est = rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg, {})
     assert calls == ["generalized", "generalized"]
     assert np.linalg.norm(est.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3]) < 0.003
     with pytest.raises(AppError, match="unknown ICP method"):

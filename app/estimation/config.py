@@ -132,11 +132,13 @@ class RefineConfig:
     default: ICP itself stays at right poses on occluded objects where the facing points drag
     it away, but end to end it is a wash, and it narrows the learned rater's lead over the
     hand-written one (docs/notes/hypotheses.md, twenty-seventh session)."""
-    icp_method: str = field(default="point_to_plane", metadata=flag(
+    icp_method: str = field(default="generalized", metadata=flag(
         "--icp-method", type=one_of(*ICP_METHODS), metavar="METHOD",
-        help=f"ICP's pairing: {', '.join(ICP_METHODS)}"))
-    """`app.hypotheses.icp.refine_pose`'s `method`: point-to-plane (the default), generalized
-    (plane-to-plane, Open3D) or point-to-point (docs/notes/hypotheses.md, twenty-eighth session)."""
+        help=f"the refinement's ICP: {', '.join(ICP_METHODS)}"))
+    """`app.hypotheses.icp.refine_pose`'s `method` for the refinement (the twin turns' ICP keeps
+    point-to-plane, with which their depth test was set). Generalized (plane-to-plane): from
+    right starts, point-to-plane slid rounded and half-hidden objects off their place, and the
+    estimator kept them unrefined (docs/notes/hypotheses.md, twenty-eighth session)."""
     top_k: int = field(default=5, metadata=flag(
         "--refine-top-k", type=positive_int, metavar="K",
         help="ICP-refine the K best-rated hypotheses and keep the best re-rated one (1 = the paper)"))

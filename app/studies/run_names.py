@@ -5,7 +5,7 @@ exactly when its results may: every setting the method uses is in it. The settin
 far have their own short tags (the names of runs made before the configuration had sections,
 kept so that those folders are reused):
 
-    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.c<hash>][.w<weights>][.b<calibration>][.g<version>]
+    METHOD[_PPF][.k<refine top_k>][.a<align>][.s<plane %>][.t[<version>]][.x<exact n>[r<subsets>]][.i<icp>][.c<hash>][.w<weights>][.b<calibration>][.g<version>]
 
 `.k`, `.s` on rated methods (zephyr, handcrafted), `.a`, `.t` on every method with a rater
 (oracle too), `.x` on zephyr, `.w` (sha1 of the weights file) on zephyr, `.b<version>` (the choice's
@@ -18,7 +18,9 @@ time-accuracy sweep (`ref_step20`, `default`). `.g` is the generators' version
 before, and a run made then must not be replayed (the names of version 2 carry none). On rated
 methods `.t` carries the turns' version (`app.estimation.turns.TURNS_VERSION`, the colour test)
 from version 2 on, for the same reason, and the oracle's from version 3 on (it chose its shape
-turns by the ground truth before, and takes the closest near turn too since).
+turns by the ground truth before, and takes the closest near turn too since). `.i` names the
+refinement's ICP where it is not point-to-plane (`igen`, `ip2p`): the default changed to
+generalized, and the runs made before carry none.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from app.estimation.turns import TURNS_VERSION
 from app.hypotheses import GENERATORS_VERSION
 
 TAGGED = ("refine.top_k", "rating.align_iterations", "rating.support_plane_threshold", "refine.turn_by_colour",
-          "rating.exact_top_n", "rating.exact_subsets")
+          "rating.exact_top_n", "rating.exact_subsets", "refine.icp_method")
+ICP_TAGS = {"generalized": ".igen", "point_to_point": ".ip2p", "point_to_plane": ""}
 """Settings with their own tag (or none, where the method does not use them)."""
 RATED = ("zephyr", "handcrafted")
 
@@ -90,6 +93,8 @@ def run_name(method: str, config: EstimatorConfig | None = None, weights_tag: st
         name += ".t" + (str(TURNS_VERSION) if TURNS_VERSION > (1 if rater in RATED else 2) else "")
     if rater == "zephyr" and r.exact_top_n:
         name += f".x{r.exact_top_n}" + (f"r{r.exact_subsets}" if r.exact_subsets else "")
+    if f.icp:
+        name += ICP_TAGS[f.icp_method]
     rest = {p: v for p, v in config.changes().items()
             if p not in TAGGED and _uses(p, gen, rater) and not (sweep and p.startswith("ppf.") and p != "ppf.top_k")}
     if rater in RATED and plane is not None and abs(100 * plane - round(100 * plane)) > 1e-9:
