@@ -110,6 +110,9 @@ def refine_pose(
     import open3d as o3d
 
     reg = o3d.pipelines.registration
+    # generalized ICP makes each cloud's covariances from normals of its 20 nearest neighbours
+    # when the cloud has none; made here once, not in every stage's call: the same poses to the bit
+    neighbours = o3d.geometry.KDTreeSearchParamKNN(20)
     if method not in ICP_METHODS:
         raise AppError(f"unknown ICP method {method!r}; use one of {', '.join(ICP_METHODS)}")
     frame.check_depth()
@@ -121,7 +124,11 @@ def refine_pose(
 
     def source(T, dist):
         vis = _seen(frame, model, T, None if occlusion is None else occlusion * dist)
-        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[vis])), int(vis.sum())
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[vis]))
+        if method == "generalized":  # its covariances, once for every stage (as the call would make them)
+            with one_open3d_thread():
+                cloud.estimate_normals(neighbours)
+        return cloud, int(vis.sum())
 
     dists = ([coarse_factor * max_corr] if coarse_factor > 1 else []) + [max_corr]
     src, n_model = source(T, dists[0])
@@ -133,6 +140,9 @@ def refine_pose(
     if method == "point_to_plane":
         tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=max(0.01, 3 * max_corr), max_nn=20))
         tgt.orient_normals_towards_camera_location(np.zeros(3))
+    elif method == "generalized":
+        with one_open3d_thread():
+            tgt.estimate_normals(neighbours)
     prof["normals_s"] = time.perf_counter() - t1
 
     def est(dist):
