@@ -123,31 +123,42 @@ def test_icp_on_a_half_hidden_object_stays_at_the_truth(textured):
         assert np.linalg.norm(facing.T_cam_obj[:3, 3] - T[:3, 3]) > 0.015, seed
 
 
-def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monkeypatch):
-    """`--icp-seen-points` (RefineConfig.icp_seen_points) gives the refinement's ICP the seen
-    points; off (the default), every ICP call is the reference's."""
+def _spied_refinement(monkeypatch, frame, model, start, option: str, config):
+    """The refinement of two hypotheses at `start` (handcrafted, k = 2) under `config`, and the
+    `option` each of its ICP calls was given (None where absent)."""
     from types import SimpleNamespace
 
     import app.estimation.stages as stages
     from app.core.types import PoseHypotheses
-    from app.estimation.estimator import EstimatorConfig, rate_and_refine
+    from app.estimation.estimator import rate_and_refine
 
-    mesh, model = textured
-    frame, T = _half_hidden(mesh, model, 3)
     calls = []
 
     def spy(scene, model, T, **options):
-        calls.append(options.get("occlusion"))
+        calls.append(options.get(option))
         return refine_pose(scene, model, T, **options)
 
     monkeypatch.setattr(stages, "refine_pose", spy)
-    hyps = PoseHypotheses(np.stack([T, T]), np.zeros(2), np.zeros(2, np.int8))
-    obj = SimpleNamespace(name="box", model=model)
-    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
-    rate_and_refine(frame, obj, hyps, "handcrafted", cfg, {})
+    hyps = PoseHypotheses(np.stack([start, start]), np.zeros(2), np.zeros(2, np.int8))
+    est = rate_and_refine(frame, SimpleNamespace(name="box", model=model), hyps, "handcrafted", config, {})
+    return calls, est
+
+
+def _refinement_config():
+    from app.estimation.estimator import EstimatorConfig
+
+    return EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
+
+
+def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monkeypatch):
+    """`--icp-seen-points` (RefineConfig.icp_seen_points) gives the refinement's ICP the seen
+    points; off (the default), every ICP call is the reference's."""
+    mesh, model = textured
+    frame, T = _half_hidden(mesh, model, 3)
+    cfg = _refinement_config()
+    calls, _ = _spied_refinement(monkeypatch, frame, model, T, "occlusion", cfg)
     assert calls and set(calls) == {None}
-    calls.clear()
-    est = rate_and_refine(frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_seen_points=True), {})
+    calls, est = _spied_refinement(monkeypatch, frame, model, T, "occlusion", cfg.replace(refine__icp_seen_points=True))
     assert calls == [1.0, 1.0]
     assert np.linalg.norm(est.T_cam_obj[:3, 3] - T[:3, 3]) < 0.006
 
@@ -156,31 +167,15 @@ def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(t
     """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing: generalized by
     default, point_to_plane passes none (the reference's call); a method refine_pose does not
     know is a clear error."""
-    from types import SimpleNamespace
-
-    import app.estimation.stages as stages
-    from app.core.types import PoseHypotheses
-    from app.estimation.estimator import EstimatorConfig, rate_and_refine
-
     mesh, model = textured
     sc = render_scene(mesh, seed=2, depth_noise=0.0005)
     P = np.eye(4)
     P[:3, 3] = [0.006, -0.004, 0.0]
     start = sc.T_cam_obj @ P
-    calls = []
-
-    def spy(scene, model, T, **options):
-        calls.append(options.get("method"))
-        return refine_pose(scene, model, T, **options)
-
-    monkeypatch.setattr(stages, "refine_pose", spy)
-    hyps = PoseHypotheses(np.stack([start, start]), np.zeros(2), np.zeros(2, np.int8))
-    obj = SimpleNamespace(name="box", model=model)
-    cfg = EstimatorConfig().replace(rating__free_space_threshold=None, rating__align_iterations=0, refine__top_k=2)
-    rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg.replace(refine__icp_method="point_to_plane"), {})
+    cfg = _refinement_config()
+    calls, _ = _spied_refinement(monkeypatch, sc.frame, model, start, "method", cfg.replace(refine__icp_method="point_to_plane"))
     assert calls and set(calls) == {None}
-    calls.clear()
-    est = rate_and_refine(sc.frame, obj, hyps, "handcrafted", cfg, {})
+    calls, est = _spied_refinement(monkeypatch, sc.frame, model, start, "method", cfg)
     assert calls == ["generalized", "generalized"]
     assert np.linalg.norm(est.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3]) < 0.003
     with pytest.raises(AppError, match="unknown ICP method"):
