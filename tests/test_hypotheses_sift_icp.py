@@ -164,9 +164,8 @@ def test_the_seen_points_flag_reaches_the_refinement_and_only_it(textured, monke
 
 
 def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(textured, monkeypatch):
-    """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing: generalized by
-    default, point_to_plane passes none (the reference's call); a method refine_pose does not
-    know is a clear error."""
+    """`--icp-method` (RefineConfig.icp_method) picks the refinement's pairing, generalized by
+    default; a method refine_pose does not know is a clear error."""
     mesh, model = textured
     sc = render_scene(mesh, seed=2, depth_noise=0.0005)
     P = np.eye(4)
@@ -174,7 +173,7 @@ def test_the_icp_method_flag_reaches_the_refinement_and_a_wrong_one_is_refused(t
     start = sc.T_cam_obj @ P
     cfg = _refinement_config()
     calls, _ = _spied_refinement(monkeypatch, sc.frame, model, start, "method", cfg.replace(refine__icp_method="point_to_plane"))
-    assert calls and set(calls) == {None}
+    assert calls == ["point_to_plane", "point_to_plane"]
     calls, est = _spied_refinement(monkeypatch, sc.frame, model, start, "method", cfg)
     assert calls == ["generalized", "generalized"]
     assert np.linalg.norm(est.T_cam_obj[:3, 3] - sc.T_cam_obj[:3, 3]) < 0.003

@@ -239,9 +239,7 @@ class Refine:
         if not self.cfg.icp:
             return chosen, T, False
         t = time.perf_counter()
-        options = {"occlusion": 1.0} if self.cfg.icp_seen_points else {}
-        if self.cfg.icp_method != "point_to_plane":
-            options["method"] = self.cfg.icp_method
+        options = {"method": self.cfg.icp_method, **({"occlusion": 1.0} if self.cfg.icp_seen_points else {})}
         k = min(int(self.cfg.top_k), int(np.isfinite(ratings).sum()))
         if k > 1 and self.rerate is not None:
             top = np.argsort(-ratings, kind="stable")[:k]
