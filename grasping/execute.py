@@ -14,6 +14,7 @@ grasps all collide with the table or other objects, or the object has no grasps)
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -75,6 +76,12 @@ class PlanConfig:
     """On the approach and at the grasp the fingers may press this far into a *movable*
     neighbour (it gets nudged aside, as fingers do in real clutter); the palm, the arm and the
     table keep `obstacle_margin`."""
+    push_penetration: float = -0.015
+    """When no grasp is free with `clutter_penetration`, planning runs once more letting the
+    fingers press this far into movable neighbours: a duck wedged against a can has every
+    grasp's outer finger 1-3 cm inside the can, and a finger pushes a loose can aside. Grasps
+    that were free before are never displaced by this (the second pass runs only without one);
+    0 or above `clutter_penetration` turns it off."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +109,8 @@ class Plan:
     """(W, 7) joint waypoints from pre-grasp to grasp."""
     opening: float
     score: float
+    finger_penetration: float = 0.0
+    """How far the plan lets the fingers press into movable neighbours (`PlanConfig`)."""
 
 
 @dataclass
@@ -291,13 +300,32 @@ def plan_grasp(
 
     `obstacles` are the bodies the hand must not touch (table, other objects; not the target);
     those also in `movable` (loose objects) may be pressed by the fingers by
-    `cfg.clutter_penetration`.
+    `cfg.clutter_penetration`, and by `cfg.push_penetration` where no grasp is free otherwise
+    (the result's message says so).
     `T_obj_body`: PyBullet's link frame of the target in its mesh (object) frame, where they
     differ (app.sim puts the link at the centre of mass); identity by default. `table_z`: the
     table top height, for a quick vectorised rejection of grasps that would put the hand into it;
     `target_points` / `target_normals` / `obstacle_points` / `observed_target` (world frame): see
     `rank_grasps`.
     """
+    result = _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles, cfg, T_obj_body, table_z,
+                        target_points, obstacle_points, movable, observed_target, target_normals)
+    push = cfg.push_penetration
+    if result.plan is not None or result.outcome != "no_feasible_grasp" or not grasps or not movable \
+            or push >= cfg.clutter_penetration:
+        return result
+    pushed = _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles,
+                        dataclasses.replace(cfg, clutter_penetration=push), T_obj_body, table_z, target_points,
+                        obstacle_points, movable, observed_target, target_normals)
+    if pushed.plan is None:
+        return result
+    pushed.message = (f"no grasp was free with the fingers {-cfg.clutter_penetration * 1000:.0f} mm into a "
+                      f"neighbour; planned with them pushing one by up to {-push * 1000:.0f} mm")
+    return pushed
+
+
+def _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles, cfg, T_obj_body, table_z, target_points,
+               obstacle_points, movable, observed_target, target_normals) -> PlanResult:
     client = panda.client
     loose = set(movable)
     movable = [b for b in obstacles if b in loose]
@@ -365,7 +393,8 @@ def plan_grasp(
                 reasons[bad] = reasons.get(bad, 0) + 1
                 continue
             n_free += 1
-            result = Plan(int(gidx[k]), Tg, q_p, q_g, np.stack([q_p, q_m, q_g]), opening, float(score[k]))
+            result = Plan(int(gidx[k]), Tg, q_p, q_g, np.stack([q_p, q_m, q_g]), opening, float(score[k]),
+                          cfg.clutter_penetration)
             break
     finally:
         _set_body_pose(client, target_body, T_true)
@@ -486,4 +515,4 @@ def rehearse_grasp(
         trace["candidates"] = grasps_in_frame(T_world_obj_est, grasps[:50])
     outcome, lifted = execute_plan(panda, target_body, pr.plan, exec_cfg, trace)
     t2 = time.perf_counter()
-    return TrialResult(outcome, lifted, t1 - t0, t2 - t1, pr.plan.grasp_index, **common)
+    return TrialResult(outcome, lifted, t1 - t0, t2 - t1, pr.plan.grasp_index, message=pr.message, **common)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -147,6 +149,36 @@ def test_fingers_may_nudge_a_loose_neighbour_but_not_a_fixed_one():
             assert r.outcome == expect, (loose, r)
         finally:
             p.disconnect(cid)
+
+
+def test_the_push_pass_runs_only_when_no_grasp_is_free_and_says_so():
+    """The bar of the test above, its loose neighbour 1.7 cm away (the finger presses ~4 mm).
+    Where fingers must keep clear of loose neighbours, nothing is free; the push pass
+    (`push_penetration`, the demo's duck wedged against a can: seed 1, scene 0) lifts the bar and
+    says so; off, or against a fixed neighbour, nothing is planned. Where a grasp is free the
+    push pass changes nothing."""
+    from grasping.execute import PlanConfig
+
+    ext = (0.05, 0.14, 0.06)
+    grasps = annotate_grasps(trimesh.creation.box(ext), seed=0)
+    strict = PlanConfig(clutter_penetration=0.003)
+    cases = ((dataclasses.replace(strict, push_penetration=0.003), True, "no_feasible_grasp"),
+             (strict, False, "no_feasible_grasp"), (strict, True, "success"),
+             (PlanConfig(push_penetration=0.0), True, "success"), (PlanConfig(), True, "success"))
+    picked = []
+    for cfg, loose, expect in cases:
+        cid, panda, table, bar, T_bar = box_scene(ext, (0.1, 0.0))
+        try:
+            col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.08, 0.03], physicsClientId=cid)
+            nbr = p.createMultiBody(0.2, col, basePosition=[0.1 + 0.025 + 0.017 + 0.02, 0.0, TABLE_TOP + 0.03],
+                                    physicsClientId=cid)
+            r = rehearse_grasp(panda, bar, T_bar, grasps, [table, nbr], cfg, movable=[nbr] if loose else [])
+            assert r.outcome == expect, (cfg, loose, r)
+            assert ("pushing" in r.message) == (cfg is strict and loose), r.message
+            picked.append(r.grasp_index)
+        finally:
+            p.disconnect(cid)
+    assert picked[3] == picked[4]
 
 
 def test_cloud_check_lets_fingers_nudge_points_but_not_the_palm():
