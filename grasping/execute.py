@@ -308,15 +308,15 @@ def plan_grasp(
     `target_points` / `target_normals` / `obstacle_points` / `observed_target` (world frame): see
     `rank_grasps`.
     """
-    result = _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles, cfg, T_obj_body, table_z,
-                        target_points, obstacle_points, movable, observed_target, target_normals)
+    def once(c: PlanConfig) -> PlanResult:
+        return _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles, c, T_obj_body, table_z,
+                          target_points, obstacle_points, movable, observed_target, target_normals)
+
+    result = once(cfg)
     push = cfg.push_penetration
-    if result.plan is not None or result.outcome != "no_feasible_grasp" or not grasps or not movable \
-            or push >= cfg.clutter_penetration:
+    if result.plan is not None or result.outcome != "no_feasible_grasp" or not movable or push >= cfg.clutter_penetration:
         return result
-    pushed = _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles,
-                        dataclasses.replace(cfg, clutter_penetration=push), T_obj_body, table_z, target_points,
-                        obstacle_points, movable, observed_target, target_normals)
+    pushed = once(dataclasses.replace(cfg, clutter_penetration=push))
     if pushed.plan is None:
         return result
     pushed.message = (f"no grasp was free with the fingers {-cfg.clutter_penetration * 1000:.0f} mm into a "
@@ -326,6 +326,7 @@ def plan_grasp(
 
 def _plan_once(panda, target_body, T_world_obj_est, grasps, obstacles, cfg, T_obj_body, table_z, target_points,
                obstacle_points, movable, observed_target, target_normals) -> PlanResult:
+    """One planning pass at `cfg`'s margins; `plan_grasp` says what the arguments are."""
     client = panda.client
     loose = set(movable)
     movable = [b for b in obstacles if b in loose]
