@@ -96,20 +96,25 @@ def annotate_grasps(
     n_rotations: int = 12,
     depths: tuple[float, ...] = (0.0,),
     friction: float = 0.5,
-    max_width: float = hand.MAX_OPENING - 0.005,
+    max_width: float = hand.MAX_OPENING - 0.002,
     max_grasps: int = 300,
     n_collision_points: int = 1500,
     max_candidates: int = 6000,
     manual: str | Path | None = None,
     manual_mode: str = "add",
+    finger_margin: float = 0.001,
 ) -> list[Grasp]:
     """Antipodal grasps of `mesh` (object frame, metres), best first.
 
     `friction` is the Coulomb coefficient that sets the friction cone (half-angle atan(mu));
     rays are cast inside half that cone so both contacts keep a margin. `manual` is a grasps JSON
     (grasping.io format) whose grasps are added (`manual_mode='add'`) or replace the automatic
-    ones (`'override'`). Raises AppError when the mesh is unusable; returns [] when no grasp fits
-    (callers report that as "no feasible grasp").
+    ones (`'override'`). The hand's boxes keep 3 mm from the object's surface, the open fingers
+    `finger_margin`: an object nearly as wide as the opening (a duck's 78 mm body in the
+    Panda's 80 mm) is grasped across it, as it holds in the simulator, instead of only by its
+    narrower, less central parts (`max_width` leaves the same margin); the planner checks the
+    fingers against the object at its pose again. Raises AppError when the mesh is unusable;
+    returns [] when no grasp fits (callers report that as "no feasible grasp").
     """
     if manual_mode not in ("add", "override"):
         raise AppError(f"manual_mode must be 'add' or 'override', got {manual_mode!r}")
@@ -187,7 +192,7 @@ def annotate_grasps(
     chunk = max(1, 3_000_000 // max(len(pts), 1))
     for s in range(0, len(R), chunk):  # chunks over candidates keep memory flat
         sl = slice(s, s + chunk)
-        free[sl] = ~hand.hand_collides(pts, R[sl], origin[sl], opening[sl])
+        free[sl] = ~hand.hand_collides(pts, R[sl], origin[sl], opening[sl], finger_margin=finger_margin)
     if not free.any():
         return manual_grasps
 

@@ -101,9 +101,11 @@ def boundary_vertices(f: np.ndarray) -> np.ndarray:
 
 def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarray,
                z_cut: float = 0.003, voxel: float = 0.002, target_faces: int = 20000,
-               hole_size: float = 0.01, smooth_iterations: int = 0, views=None):
+               hole_size: float = 0.01, smooth_iterations: int = 0, views=None, crop_z: float | None = None):
     """The steps of the module docstring except the texture; returns (v, f, c, normals).
-    `views`: the frames the mesh was fused from, for `outward_normals`.
+    `views`: the frames the mesh was fused from, for `outward_normals`. `crop_z` (default
+    `z_cut`): the height of the crop, apart from where the open rim is closed (`z_cut`): a scan
+    whose later pass saw the bottom keeps what lies between.
 
     Raises AppError when nothing is left after the crop (an empty crop).
     """
@@ -111,7 +113,7 @@ def clean_mesh(v: np.ndarray, f: np.ndarray, c: np.ndarray, board_half: np.ndarr
     if not len(f):
         raise AppError("empty crop: the fused volume holds no surface; check that the object is on "
                        "the board, the depth_scale and the --max-height")
-    v, f, c = crop_above_board(v, f, c, board_half, z_cut)
+    v, f, c = crop_above_board(v, f, c, board_half, z_cut if crop_z is None else crop_z)
     if len(f) < 20:
         raise AppError(f"empty crop: nothing stands more than {z_cut * 1000:.0f} mm above the board "
                        "inside the board area; put the object on the board and check the board sizes")

@@ -67,6 +67,12 @@ class ScanOptions:
     """The scan needs at least this many accepted frames."""
     z_cut: float = 0.003
     """Crop this far above the board plane (removes the board)."""
+    bottom_from_later_passes: bool = True
+    """With several passes, the first pass's board is masked out of its frames like a later
+    pass's, and the fused surface is cropped only below the board plane. Why: the band of the
+    object within `z_cut` of the first board is seen by the turned-over pass; cropping at
+    `z_cut` cut it away and left a flat cap or an open rim (a rounded foot lost its curve).
+    Where no later pass closes the bottom, the open rim is still closed on the board."""
     max_height: float = 0.4
     """Tallest object expected."""
     target_faces: int = 20000
@@ -519,8 +525,10 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
         alignment = _align_passes(passes, spec, options, progress)
         timings["alignment_s"] = time.perf_counter() - t0
 
+    multi = options.bottom_from_later_passes and len(passes) > 1
+
     def all_frames():
-        yield from passes[0].frames()
+        yield from passes[0].frames(z_min=options.z_cut if multi else None)
         for p, a in zip(passes[1:], (alignment or [])[1:], strict=False):
             # A later pass's board is a plane through the object in the first pass's frame.
             yield from p.frames(a["T_pass0_pass"], z_min=options.z_cut)
@@ -545,7 +553,8 @@ def reconstruct(scan_dir: Path | list[Path], spec: BoardSpec, options: ScanOptio
     t0 = time.perf_counter()
     half = np.array(board_size_m(spec)) / 2
     v, f, c, nrm = clean_mesh(dv, df, dc, half, options.z_cut, options.voxel_size, options.target_faces,
-                              smooth_iterations=options.smooth_iterations, views=views)
+                              smooth_iterations=options.smooth_iterations, views=views,
+                              crop_z=-options.z_cut if multi else None)
     timings["clean_s"] = time.perf_counter() - t0
     T_up_obj = to_object_frame(v)
     v_obj = v - T_up_obj[:3, 3]

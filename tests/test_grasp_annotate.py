@@ -40,6 +40,18 @@ def test_no_grasp_on_object_wider_than_the_hand():
     assert annotate_grasps(trimesh.creation.box((0.12, 0.12, 0.12)), seed=0) == []
 
 
+def test_an_object_nearly_as_wide_as_the_opening_is_grasped_across_it():
+    """A 77 mm slab in the 80 mm opening: the fingers keep 1 mm each side, as the simulated
+    Panda holds it (the duck's 78 mm body); with the palm's 3 mm for the fingers too it had no
+    grasp at all, and 79 mm leaves less than the fingers' margin."""
+    T, widths, _ = grasps_to_arrays(annotate_grasps(trimesh.creation.box((0.077, 0.12, 0.09)), seed=0))
+    assert len(T) > 10 and np.allclose(widths, 0.077, atol=1.5e-3)
+    assert np.all(np.abs(T[:, 0, 0]) > np.cos(np.radians(15)))
+    assert annotate_grasps(trimesh.creation.box((0.077, 0.12, 0.09)), seed=0, finger_margin=0.003,
+                           max_width=0.075) == []
+    assert annotate_grasps(trimesh.creation.box((0.079, 0.12, 0.09)), seed=0) == []
+
+
 def test_hand_collision_rejects_grasps_through_the_palm():
     # a 30 cm pole, 3 cm thick: an approach along the pole puts the palm inside it, except at
     # its ends, approached from outside (the fingers are 5.4 cm long); the 6.3 cm thick palm

@@ -71,6 +71,25 @@ def test_two_passes_fuse_into_one_model_with_its_underside(passes, tmp_path, cap
     assert open_length < 0.8, open_length
 
 
+def test_a_two_pass_scan_keeps_the_foot_that_the_turned_over_pass_saw(tmp_path):
+    """The duck's rounded foot lies within the board cut (3 mm) of the first board; the turned-over
+    pass sees it. Cropped at the cut, 37 % of the true surface below 6 mm lay over 2 mm from the
+    scan (a flat cap, `ScanOptions.bottom_from_later_passes=False`); kept, none."""
+    from scipy.spatial import cKDTree
+
+    from reconstruction.measure import true_mesh_of_bop_scene
+
+    dirs = [sim_scan.simulate_scan(tmp_path / f"scan_data_{p}", "duck", 12, 0, 480, 360, pose=p, progress=False)
+            for p in sim_scan.PASSES]
+    true_mesh, _ = true_mesh_of_bop_scene(dirs[0])
+    truth, _ = trimesh.sample.sample_surface(true_mesh, 20000, seed=0)
+    m = reconstruct(dirs, load_board(dirs[0] / "board.json"), ScanOptions(), progress=False).mesh
+    scan, _ = trimesh.sample.sample_surface(trimesh.Trimesh(m.vertices + m.T_up_obj[:3, 3], m.faces, process=False),
+                                            300000, seed=0)
+    d = cKDTree(scan).query(truth[truth[:, 2] < 0.006])[0]
+    assert len(d) > 500 and (d > 0.002).mean() < 0.05, (d > 0.002).mean()
+
+
 def test_one_pass_misses_the_underside_that_the_second_pass_adds(passes):
     one = reconstruct(passes[0], SPEC, ScanOptions(), progress=False)
     m = one.mesh
