@@ -19,6 +19,7 @@ again from the frames after extraction, normalised to the board's print
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,38 +257,84 @@ def vertex_colours_from_frames(vertices: np.ndarray, normals: np.ndarray, frames
     plain mean mixes in every shadow and grazing, darker view (measured on the demo duck: value
     0.66 against 1.0 for the true texture), while the brightest few are specular highlights.
     Frames whose board white is saturated are used only when too few others are left, since
-    their exposure cannot be undone. Vertices no frame sees keep `fallback`.
+    their exposure cannot be undone (`fit_saturated_exposures` fits it first). Vertices no frame
+    sees keep `fallback`.
     """
-    import cv2
-
     usable = [f for f in frames if f[4] is not None and not f[4].saturated]
     if len(usable) < 3:
         usable = [f for f in frames if f[4] is not None]
     n = len(vertices)
-    obs, wts, idx = [], [], []
-    k5 = np.ones((5, 5), np.uint8)
-    for rgb, depth, K, T_cam_up, ref in usable:
-        p = vertices @ T_cam_up[:3, :3].T + T_cam_up[:3, 3]
-        nc = normals @ T_cam_up[:3, :3].T
-        z = np.maximum(p[:, 2], 1e-6)
-        cos = -np.sum(nc * p, axis=1) / np.linalg.norm(p, axis=1)
-        u = np.round(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
-        v = np.round(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
-        H, W = depth.shape
-        ok = (p[:, 2] > 1e-3) & (cos > min_cos) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        d32 = depth.astype(np.float32)
-        edge = (cv2.dilate(d32, k5) - cv2.erode(np.where(d32 > 0, d32, 1e3).astype(np.float32), k5)) > 0.01
-        i = np.nonzero(ok)[0]
-        d = depth[v[i], u[i]]
-        i = i[(d > 0) & (np.abs(d - p[i, 2]) < depth_tol) & ~edge[v[i], u[i]]]
-        c = (rgb[v[i], u[i]].astype(np.float64) - ref.black) / (ref.white - ref.black)
-        obs.append(c)
-        wts.append(cos[i])
-        idx.append(i)
     colours = np.asarray(fallback, np.float64).copy()
-    if not obs:
+    views = [_frame_views(vertices, normals, f, min_cos, depth_tol) for f in usable]
+    if not views:
         return colours, {"frames_used": 0, "vertices_seen": 0}
-    obs, wts, idx = np.concatenate(obs), np.concatenate(wts), np.concatenate(idx)
+    obs, wts, idx = (np.concatenate([v[k] for v in views]) for k in range(3))
+    mean = _quantile_mean(obs, wts, idx, n, quantiles)
+    seen = np.isfinite(mean).all(axis=1)
+    colours[seen] = mean[seen]
+    return np.clip(colours, 0.0, 1.0), {"frames_used": len(usable), "vertices_seen": int(seen.sum())}
+
+
+def fit_saturated_exposures(vertices: np.ndarray, normals: np.ndarray, frames, min_cos: float = 0.25,
+                            depth_tol: float = 0.004, quantiles: tuple[float, float] = (0.5, 0.9),
+                            min_shared: int = 50) -> tuple[list, int]:
+    """`frames` with each frame whose board white is saturated given levels fitted to the other
+    frames' colours on the vertices both see, and how many were fitted; a saturated frame that
+    shares fewer than `min_shared` such vertices (colours clipped in no channel) is left out.
+
+    Why: a clipped white hides the frame's exposure, so `vertex_colours_from_frames` leaves the
+    frame out; the frames of one exposure face one side of the object, and without them that side
+    took its colour from a few grazing views (a label's letters lost). The others' colours of the
+    shared vertices fix the frame's gain per channel (the median ratio). With fewer than 3
+    unsaturated frames there is nothing to fit to: `frames` come back as they are.
+    """
+    plain = [f for f in frames if f[4] is not None and not f[4].saturated]
+    saturated = [f for f in frames if f[4] is not None and f[4].saturated]
+    if len(plain) < 3 or not saturated:
+        return list(frames), 0
+    base, _ = vertex_colours_from_frames(vertices, normals, plain, np.full((len(vertices), 3), np.nan), min_cos,
+                                         depth_tol, quantiles)
+    out, n_fitted = list(plain), 0
+    for f in saturated:
+        c, _, i = _frame_views(vertices, normals, f, min_cos, depth_tol)
+        b = base[i]
+        ok = np.isfinite(b).all(axis=1) & (b.min(axis=1) > 0.03) & (c.min(axis=1) > 0.03) & (c.max(axis=1) < 0.97)
+        if ok.sum() < min_shared:
+            continue
+        gain = np.median(b[ok] / c[ok], axis=0)
+        ref = f[4]
+        out.append((*f[:4], dataclasses.replace(ref, white=ref.black + (ref.white - ref.black) / gain, saturated=False)))
+        n_fitted += 1
+    return out, n_fitted
+
+
+def _frame_views(vertices: np.ndarray, normals: np.ndarray, frame, min_cos: float, depth_tol: float):
+    """The views of one frame (`vertex_colours_from_frames`): colours (m, 3) through its board
+    levels, viewing cosines (m,) and vertex indices (m,)."""
+    import cv2
+
+    rgb, depth, K, T_cam_up, ref = frame
+    p = vertices @ T_cam_up[:3, :3].T + T_cam_up[:3, 3]
+    nc = normals @ T_cam_up[:3, :3].T
+    z = np.maximum(p[:, 2], 1e-6)
+    cos = -np.sum(nc * p, axis=1) / np.linalg.norm(p, axis=1)
+    u = np.round(p[:, 0] / z * K[0, 0] + K[0, 2]).astype(int)
+    v = np.round(p[:, 1] / z * K[1, 1] + K[1, 2]).astype(int)
+    H, W = depth.shape
+    ok = (p[:, 2] > 1e-3) & (cos > min_cos) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    d32 = depth.astype(np.float32)
+    k5 = np.ones((5, 5), np.uint8)
+    edge = (cv2.dilate(d32, k5) - cv2.erode(np.where(d32 > 0, d32, 1e3).astype(np.float32), k5)) > 0.01
+    i = np.nonzero(ok)[0]
+    d = depth[v[i], u[i]]
+    i = i[(d > 0) & (np.abs(d - p[i, 2]) < depth_tol) & ~edge[v[i], u[i]]]
+    return (rgb[v[i], u[i]].astype(np.float64) - ref.black) / (ref.white - ref.black), cos[i], i
+
+
+def _quantile_mean(obs: np.ndarray, wts: np.ndarray, idx: np.ndarray, n: int,
+                   quantiles: tuple[float, float]) -> np.ndarray:
+    """(n, 3) per vertex the weighted mean of its views `obs` (weights `wts`, vertex `idx`)
+    between the `quantiles` of brightness; NaN where it has none."""
     # Weighted brightness quantiles per vertex: sort by (vertex, brightness), cumulate weights.
     lum = obs.mean(1)
     order = np.lexsort((lum, idx))
@@ -302,7 +349,8 @@ def vertex_colours_from_frames(vertices: np.ndarray, normals: np.ndarray, frames
     keep |= single
     w = wts * keep
     wsum = np.bincount(idx, w, minlength=n)
+    out = np.full((n, 3), np.nan)
     seen = wsum > 0
     for ch in range(3):
-        colours[seen, ch] = np.bincount(idx, w * obs[:, ch], minlength=n)[seen] / wsum[seen]
-    return np.clip(colours, 0.0, 1.0), {"frames_used": len(usable), "vertices_seen": int(seen.sum())}
+        out[seen, ch] = np.bincount(idx, w * obs[:, ch], minlength=n)[seen] / wsum[seen]
+    return out

@@ -34,6 +34,7 @@ from reconstruction.fusion import (
     TsdfFusion,
     board_reference,
     board_reference_points,
+    fit_saturated_exposures,
     mask_depth,
     object_footprint,
     vertex_colours_from_frames,
@@ -624,7 +625,9 @@ def _colours_from_frames(dv, df, dc, spec, rgbs, views, T_cam_boards):
     refs = [board_reference(rgb, d, K, T, wp, bp) for rgb, (d, K, _), T in zip(rgbs, views, T_cam_boards, strict=True)]
     _, dn = outward_normals(dv, df, views)
     frames = [(rgb, d, K, T, ref) for rgb, (d, K, T), ref in zip(rgbs, views, refs, strict=True)]
+    frames, n_fitted = fit_saturated_exposures(dv, dn, frames)
     colours, info = vertex_colours_from_frames(dv, dn, frames, dc)
+    info["frames_exposure_fitted"] = n_fitted
     info["frames_with_board_reference"] = sum(r is not None for r in refs)
     info["frames_saturated"] = sum(r is not None and r.saturated for r in refs)
     return colours, info, frames

@@ -158,3 +158,41 @@ def test_texels_take_their_own_colour_where_the_frames_give_one():
             want = [1.0, 0, 0] if np.floor(x / 0.002) % 2 == 0 else [0, 0, 1.0]
             assert np.allclose(px, want, atol=0.01), (x, y, px)
     assert ((np.abs(plain / 255.0 - 0.5) < 0.01) | (plain == 0)).all()  # without: the vertices' grey (or unused texels)
+
+
+def test_a_saturated_frame_colours_what_only_it_sees_once_its_exposure_is_fitted():
+    """Frames whose board white is clipped have an unknown exposure. Three frames of known
+    exposure see the left half of a plane, two brighter ones with a clipped white see all of it:
+    the right half takes its colour from those two, their gain fitted on the left half (left out,
+    the right half kept the fallback; taken as they are, it came out 1.4 x too bright)."""
+    from reconstruction.fusion import BoardReference, fit_saturated_exposures, vertex_colours_from_frames
+
+    rng = np.random.default_rng(0)
+    W, H = 64, 48
+    K = np.array([[60.0, 0, W / 2], [0, 60.0, H / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(4, W - 4), np.arange(4, H - 4))
+    z = 0.5
+    pts = np.stack([(u.ravel() - K[0, 2]) * z / K[0, 0], (v.ravel() - K[1, 2]) * z / K[1, 1],
+                    np.full(u.size, z)], 1)
+    normals = np.tile([0.0, 0.0, -1.0], (len(pts), 1))
+    albedo_img = rng.uniform(0.15, 0.6, (H, W, 3))
+    albedo = albedo_img[v.ravel(), u.ravel()]
+    right = u.ravel() >= W // 2
+
+    def frame(gain, white, saturated, left_only):
+        depth = np.full((H, W), z, np.float32)
+        if left_only:
+            depth[:, W // 2 - 3:] = 0.0  # no depth there: the frame does not see the right half
+        rgb = np.clip(albedo_img * 255 * gain, 0, 255).astype(np.uint8)
+        ref = BoardReference(white=np.full(3, white), black=np.zeros(3), saturated=saturated)
+        return rgb, depth, K, np.eye(4), ref
+
+    frames = [frame(1.0, 255.0, False, True) for _ in range(3)] + [frame(1.4, 255.0, True, False) for _ in range(2)]
+    fallback = np.full((len(pts), 3), 0.9)
+    before, _ = vertex_colours_from_frames(pts, normals, frames, fallback)
+    assert np.allclose(before[right], 0.9)  # left out, as before the fit
+    fitted, n_fitted = fit_saturated_exposures(pts, normals, frames)
+    assert n_fitted == 2 and not any(f[4].saturated for f in fitted)
+    colours, _ = vertex_colours_from_frames(pts, normals, fitted, fallback)
+    assert np.abs(colours[right] - albedo[right]).max() < 0.02
+    assert np.abs(colours[~right] - albedo[~right]).max() < 0.02

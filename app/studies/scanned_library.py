@@ -38,7 +38,7 @@ from app.studies.bop_runner import library_name
 from reconstruction.mesh import mesh_in_frame, write_obj
 from reconstruction.sim_scan import FRAMES_PER_PASS, HEIGHT, PASSES, WIDTH, scan_simulated_object
 
-SCAN_VERSION = 10
+SCAN_VERSION = 11
 """Part of the settings key: raised when the scan or its placement changes for the same settings
 (2: a later pass's alignment chosen among the shape's turns by colour, `scan._turn_by_colour`;
 3: the least contradicted alignment first, `scan._least_contradicted`; 4: the pass alignment's
@@ -48,7 +48,8 @@ that face alike, `reconstruction.align.oriented_icp`; 6: each texel coloured fro
 residual, not 0.6, `scan.ScanOptions.colour_ratio`; 8: a later pass moved onto both boards,
 `scan._rest_on_boards`; 9: turned-over starts for the pass alignment,
 `align.PartialScanAligner.flip_starts`; 10: a several-pass scan keeps the band within `z_cut` of the
-first board, `scan.ScanOptions.bottom_from_later_passes`)."""
+first board, `scan.ScanOptions.bottom_from_later_passes`; 11: frames with a saturated board white
+coloured with their exposure fitted to the others', `fusion.vertex_colours_from_frames`)."""
 
 PASS_FIGURES = ("fitness", "rmse_mm", "seen_through", "turned_by_colour", "colour_residual_geometric",
                 "colour_residual", "rested_mm", "gt_error")
